@@ -1,0 +1,212 @@
+"""The integration contract: key expressions, message types, codecs, schema version.
+
+Every Revisor process (and any outside planner) speaks only what is defined here. Key expressions in flow
+order, all under the prefix ``revisor/``:
+
+=========================================  =========  =====================================================
+key expression                             codec      what
+=========================================  =========  =====================================================
+``revisor/map``                            JSON       the road map (queryable on the hub, for late joiners)
+``revisor/vehicle/{id}/state``             JSON       true pose + actuator state, published by the vehicle
+``revisor/perception/{camera}/boxes``      array      detector boxes (N, 8) float64, see ``BOX_COLUMNS``
+``revisor/perception/{camera}/grid``       array      occupancy grid (H, W) uint8, meta: resolution, origin
+``revisor/perception/{camera}/supplementary``  array  supplementary boxes (K, 5) float64 (paper III-A)
+``revisor/scene/obstacles``                array      fused obstacles of all cameras (M, 8) float64
+``revisor/vehicle/{id}/cmd/nominal``       JSON       the planner's command (built-in or external)
+``revisor/vehicle/{id}/cmd/revised``       JSON       the revised command + telemetry (status, barriers...)
+``revisor/control/worker/mode``            JSON       ``{"mode": "off"|"obstacles"|"full"}`` (run-time switch)
+``revisor/control/sim``                    JSON       ``{"paused": bool}`` and disturbance triggers
+``revisor/alive/{role}/{name}``            —          liveliness tokens of every process
+=========================================  =========  =====================================================
+
+JSON messages carry the field names of the revision core's request/response plus ``id`` (vehicle id),
+``stamp_ns`` (UNIX time in ns from ``time.time_ns()``, the clock all processes share), ``seq`` (per
+publisher, increasing) and ``schema`` (= ``SCHEMA_VERSION``).
+
+Array messages ("array" codec) are compact binary, little-endian::
+
+    bytes 0..3   magic b"RVA1"
+    bytes 4..5   uint16 n = length of the header
+    bytes 6..6+n UTF-8 JSON header: {"schema", "dtype" (numpy str, e.g. "<f8"), "shape", "stamp_ns", "seq",
+                 ...metadata such as "camera", "resolution_m", "origin_xy_m"}
+    rest         the array's bytes in C order
+
+A planner in another language needs only a JSON library and, for arrays, the 6-byte prefix above.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import time
+from typing import Any
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+PREFIX = "revisor"
+
+# Columns of a box row on ``.../boxes`` and ``scene/obstacles``. ``track_id`` is the camera's track
+# number (a numeric vehicle id, or -1 for an untracked object); velocities are the tracker's estimate.
+BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad", "vx_mps", "vy_mps", "track_id")
+SUPPLEMENTARY_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad")
+
+_MAGIC = b"RVA1"
+_HDR = struct.Struct("<4sH")
+
+
+# ---------------------------------------------------------------- key expressions
+def key_map() -> str:
+    return f"{PREFIX}/map"
+
+
+def key_state(vehicle_id: str) -> str:
+    return f"{PREFIX}/vehicle/{vehicle_id}/state"
+
+
+def key_nominal(vehicle_id: str) -> str:
+    return f"{PREFIX}/vehicle/{vehicle_id}/cmd/nominal"
+
+
+def key_revised(vehicle_id: str) -> str:
+    return f"{PREFIX}/vehicle/{vehicle_id}/cmd/revised"
+
+
+def key_boxes(camera: str) -> str:
+    return f"{PREFIX}/perception/{camera}/boxes"
+
+
+def key_grid(camera: str) -> str:
+    return f"{PREFIX}/perception/{camera}/grid"
+
+
+def key_supplementary(camera: str) -> str:
+    return f"{PREFIX}/perception/{camera}/supplementary"
+
+
+def key_scene() -> str:
+    return f"{PREFIX}/scene/obstacles"
+
+
+def key_worker_mode() -> str:
+    return f"{PREFIX}/control/worker/mode"
+
+
+def key_sim_control() -> str:
+    return f"{PREFIX}/control/sim"
+
+
+def key_alive(role: str, name: str) -> str:
+    return f"{PREFIX}/alive/{role}/{name}"
+
+
+# Wildcards for subscribers.
+ALL_STATES = f"{PREFIX}/vehicle/*/state"
+ALL_NOMINAL = f"{PREFIX}/vehicle/*/cmd/nominal"
+ALL_REVISED = f"{PREFIX}/vehicle/*/cmd/revised"
+ALL_BOXES = f"{PREFIX}/perception/*/boxes"
+ALL_GRIDS = f"{PREFIX}/perception/*/grid"
+ALL_SUPPLEMENTARY = f"{PREFIX}/perception/*/supplementary"
+ALL_ALIVE = f"{PREFIX}/alive/**"
+
+
+def vehicle_id_of(key: str) -> str:
+    """``revisor/vehicle/{id}/...`` -> ``id``; ``ValueError`` for any other key."""
+    parts = str(key).split("/")
+    if len(parts) < 4 or parts[0] != PREFIX or parts[1] != "vehicle":
+        raise ValueError(f"not a vehicle key: {key!r}")
+    return parts[2]
+
+
+def camera_of(key: str) -> str:
+    parts = str(key).split("/")
+    if len(parts) < 4 or parts[0] != PREFIX or parts[1] != "perception":
+        raise ValueError(f"not a perception key: {key!r}")
+    return parts[2]
+
+
+# ---------------------------------------------------------------- JSON messages
+class MessageError(ValueError):
+    """A message that does not follow the contract (malformed, wrong types, NaN, stale, ...)."""
+
+
+def stamp(msg: dict[str, Any], seq: int, vehicle_id: str | None = None) -> dict[str, Any]:
+    """Add the envelope fields (``schema``, ``stamp_ns``, ``seq``, ``id``) to a message in place."""
+    msg["schema"] = SCHEMA_VERSION
+    msg["stamp_ns"] = time.time_ns()
+    msg["seq"] = int(seq)
+    if vehicle_id is not None:
+        msg["id"] = vehicle_id
+    return msg
+
+
+def encode_json(msg: dict[str, Any]) -> bytes:
+    # allow_nan=False: NaN is not JSON, and a NaN must never leave a process silently.
+    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+
+
+def decode_json(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Parse a JSON message; ``MessageError`` for anything that is not a JSON object."""
+    try:
+        msg = json.loads(bytes(payload))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MessageError(f"malformed JSON: {exc}") from None
+    if not isinstance(msg, dict):
+        raise MessageError(f"expected a JSON object, got {type(msg).__name__}")
+    return msg
+
+
+def require_number(msg: dict[str, Any], field: str) -> float:
+    """``msg[field]`` as a finite float, else ``MessageError`` naming the field."""
+    if field not in msg:
+        raise MessageError(f"missing field {field!r}")
+    value = msg[field]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise MessageError(f"field {field!r} must be a number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise MessageError(f"field {field!r} is not finite ({value})")
+    return value
+
+
+def age_s(msg: dict[str, Any], now_ns: int | None = None) -> float:
+    """Seconds since the message's ``stamp_ns`` (inf when it has none)."""
+    stamp_ns = msg.get("stamp_ns")
+    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int):
+        return math.inf
+    return ((time.time_ns() if now_ns is None else now_ns) - stamp_ns) * 1e-9
+
+
+# ---------------------------------------------------------------- binary arrays
+def encode_array(array: np.ndarray, **meta: Any) -> bytes:
+    """Pack an array and its metadata (``stamp_ns``, ``seq``, ``camera``, ``resolution_m``, ...)."""
+    arr = np.ascontiguousarray(array)
+    if arr.dtype.byteorder == ">":
+        arr = arr.astype(arr.dtype.newbyteorder("<"))
+    header = {"schema": SCHEMA_VERSION, "dtype": arr.dtype.str, "shape": list(arr.shape), **meta}
+    head = json.dumps(header, separators=(",", ":"), allow_nan=False).encode()
+    return _HDR.pack(_MAGIC, len(head)) + head + arr.tobytes()
+
+
+def decode_array(payload: bytes | bytearray | memoryview) -> tuple[np.ndarray, dict[str, Any]]:
+    """Inverse of :func:`encode_array`; ``MessageError`` on a malformed payload. The array is read-only."""
+    buf = bytes(payload)
+    if len(buf) < _HDR.size:
+        raise MessageError("array message shorter than its prefix")
+    magic, n = _HDR.unpack_from(buf)
+    if magic != _MAGIC:
+        raise MessageError(f"bad array magic {magic!r}")
+    try:
+        header = json.loads(buf[_HDR.size:_HDR.size + n])
+        dtype = np.dtype(header["dtype"])
+        shape = tuple(int(d) for d in header["shape"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise MessageError(f"bad array header: {exc}") from None
+    if header.get("schema") != SCHEMA_VERSION:
+        raise MessageError(f"unsupported schema {header.get('schema')!r}, expected {SCHEMA_VERSION}")
+    body = buf[_HDR.size + n:]
+    expected = dtype.itemsize * math.prod(shape)
+    if len(body) != expected or any(d < 0 for d in shape):
+        raise MessageError(f"array body has {len(body)} bytes, shape {shape} of {dtype} needs {expected}")
+    return np.frombuffer(body, dtype=dtype).reshape(shape), header

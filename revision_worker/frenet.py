@@ -1,0 +1,157 @@
+"""Reference paths and the Frenet frame of eq. (frenet system).
+
+A road's centerline arrives as a polyline. Eq. (frenet system) needs, at the ego's closest point, the arc
+length ``s``, the signed lateral offset ``d`` (left of the direction of travel positive), the reference
+heading ``theta`` and the curvature ``kappa``. A polyline's own curvature is zero on every segment with
+kinks at the vertices, which would make ``mu_dot`` (and so the road rows) jump; instead the curvature is
+estimated at every vertex from its two neighbouring segments (turning angle over the mean segment length,
+the discrete curvature of the circle through three points in the limit) and interpolated linearly along
+each segment, and the heading is interpolated the same way so that ``mu = phi - theta`` is continuous.
+
+A path whose first and last points coincide is closed (a loop): arc length then wraps.
+Everything here is pure numpy; a :class:`Path` is immutable after construction.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+_CLOSE_TOL_M = 1e-6
+
+
+def wrap_angle(angle_rad: float) -> float:
+    """Wrap to [-pi, pi)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class Projection:
+    """Frenet coordinates of one point on a :class:`Path` (eq. (frenet system))."""
+
+    s_m: float  # arc length of the closest point
+    d_m: float  # signed lateral offset, left positive
+    heading_rad: float  # reference heading theta at s (smoothed)
+    curvature_1pm: float  # kappa at s (smoothed), left turn positive
+    segment: int  # index of the closest segment
+
+
+class Path:
+    """A polyline reference path with smoothed heading and curvature."""
+
+    __slots__ = (
+        "_heading_v",
+        "_kappa_v",
+        "_seg_dir",
+        "_seg_len",
+        "_seg_start",
+        "closed",
+        "cum_s_m",
+        "length_m",
+        "points_m",
+    )
+
+    def __init__(self, points_m: np.ndarray | list, *, closed: bool | None = None) -> None:
+        pts = np.asarray(points_m, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            raise ValueError(f"centerline must be a list of [x_m, y_m] pairs, got shape {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("centerline contains NaN or inf")
+        # Drop repeated points: zero-length segments have no direction.
+        keep = np.ones(len(pts), dtype=bool)
+        keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > _CLOSE_TOL_M
+        is_loop = len(pts) > 2 and np.linalg.norm(pts[0] - pts[-1]) <= _CLOSE_TOL_M
+        pts = pts[keep]
+        if is_loop and np.linalg.norm(pts[0] - pts[-1]) > _CLOSE_TOL_M:
+            pts = np.vstack([pts, pts[:1]])  # the duplicate end was dropped above: restore closure
+        if len(pts) < 2:
+            raise ValueError("centerline needs at least two distinct points")
+        self.closed = bool(is_loop if closed is None else closed)
+        if self.closed and np.linalg.norm(pts[0] - pts[-1]) > _CLOSE_TOL_M:
+            pts = np.vstack([pts, pts[:1]])
+        self.points_m = pts
+        seg = np.diff(pts, axis=0)
+        self._seg_len = np.linalg.norm(seg, axis=1)
+        self._seg_dir = seg / self._seg_len[:, None]
+        self._seg_start = pts[:-1]
+        self.cum_s_m = np.concatenate([[0.0], np.cumsum(self._seg_len)])
+        self.length_m = float(self.cum_s_m[-1])
+
+        seg_heading = np.unwrap(np.arctan2(self._seg_dir[:, 1], self._seg_dir[:, 0]))
+        n_seg = len(seg_heading)
+        # Turning angle and curvature at interior vertices; at a loop's seam the first and last
+        # segments are neighbours, on an open path the end vertices take their neighbour's value.
+        heading_v = np.empty(n_seg + 1)
+        kappa_v = np.empty(n_seg + 1)
+        if n_seg >= 2:
+            turn = np.diff(seg_heading)
+            mean_len = 0.5 * (self._seg_len[:-1] + self._seg_len[1:])
+            heading_v[1:-1] = seg_heading[:-1] + 0.5 * turn
+            kappa_v[1:-1] = turn / mean_len
+        if self.closed and n_seg >= 2:
+            turn0 = wrap_angle(seg_heading[0] - seg_heading[-1])
+            k0 = turn0 / (0.5 * (self._seg_len[0] + self._seg_len[-1]))
+            kappa_v[0] = kappa_v[-1] = k0
+            heading_v[0] = seg_heading[0] - 0.5 * turn0
+            heading_v[-1] = heading_v[0] + (seg_heading[-1] - seg_heading[0]) + turn0
+        else:
+            heading_v[0] = seg_heading[0]
+            heading_v[-1] = seg_heading[-1]
+            kappa_v[0] = kappa_v[1] if n_seg >= 2 else 0.0
+            kappa_v[-1] = kappa_v[-2] if n_seg >= 2 else 0.0
+        self._heading_v = heading_v
+        self._kappa_v = kappa_v
+
+    # ------------------------------------------------------------------ queries
+    def project(self, x_m: float, y_m: float) -> Projection:
+        """Closest point on the polyline and the smoothed Frenet quantities there."""
+        rel_x = x_m - self._seg_start[:, 0]
+        rel_y = y_m - self._seg_start[:, 1]
+        along = rel_x * self._seg_dir[:, 0] + rel_y * self._seg_dir[:, 1]
+        np.clip(along, 0.0, self._seg_len, out=along)
+        dx = rel_x - along * self._seg_dir[:, 0]
+        dy = rel_y - along * self._seg_dir[:, 1]
+        i = int(np.argmin(dx * dx + dy * dy))
+        return self._frenet_on_segment(i, x_m, y_m)
+
+    def _frenet_on_segment(self, i: int, x_m: float, y_m: float) -> Projection:
+        ux, uy = self._seg_dir[i]
+        sx, sy = self._seg_start[i]
+        seg_len = float(self._seg_len[i])
+        along = (x_m - sx) * ux + (y_m - sy) * uy
+        along_c = min(max(along, 0.0), seg_len)
+        # Signed offset: the cross product with the segment direction (left positive). Beyond the ends
+        # of an open path the offset is still measured perpendicular to the end segment.
+        d = -(x_m - sx) * uy + (y_m - sy) * ux
+        f = along_c / seg_len
+        heading = self._heading_v[i] + f * (self._heading_v[i + 1] - self._heading_v[i])
+        kappa = self._kappa_v[i] + f * (self._kappa_v[i + 1] - self._kappa_v[i])
+        # Past an open path's ends, s keeps counting (negative before the start) so callers can tell.
+        extrapolate = not self.closed and (
+            (i == 0 and along < 0.0) or (i == len(self._seg_len) - 1 and along > seg_len))
+        s = float(self.cum_s_m[i] + (along if extrapolate else along_c))
+        return Projection(s_m=s, d_m=float(d), heading_rad=wrap_angle(float(heading)),
+                          curvature_1pm=float(kappa), segment=i)
+
+    def pose_at(self, s_m: float, d_m: float = 0.0) -> tuple[float, float, float]:
+        """World ``(x_m, y_m, heading_rad)`` of the Frenet point ``(s, d)``; ``s`` wraps on a loop."""
+        if self.closed:
+            s_m = s_m % self.length_m
+        s_c = min(max(s_m, 0.0), self.length_m)
+        i = int(np.searchsorted(self.cum_s_m, s_c, side="right") - 1)
+        i = min(max(i, 0), len(self._seg_len) - 1)
+        along = s_m - float(self.cum_s_m[i])  # may run past an open path's ends: extrapolate
+        ux, uy = self._seg_dir[i]
+        sx, sy = self._seg_start[i]
+        f = min(max(along / float(self._seg_len[i]), 0.0), 1.0)
+        heading = self._heading_v[i] + f * (self._heading_v[i + 1] - self._heading_v[i])
+        nx, ny = -math.sin(heading), math.cos(heading)
+        return (sx + along * ux + d_m * nx, sy + along * uy + d_m * ny, wrap_angle(float(heading)))
+
+    def offset_polyline(self, d_m: float) -> np.ndarray:
+        """The polyline shifted laterally by ``d_m`` (left positive), e.g. a road edge for drawing."""
+        nx = -np.sin(self._heading_v)
+        ny = np.cos(self._heading_v)
+        return self.points_m + d_m * np.stack([nx, ny], axis=1)
