@@ -8,14 +8,15 @@ key expression                             codec      what
 =========================================  =========  =====================================================
 ``revisor/map``                            JSON       the road map (queryable on the hub, for late joiners)
 ``revisor/vehicle/{id}/state``             JSON       true pose + actuator state, published by the vehicle
-``revisor/perception/{camera}/boxes``      array      detector boxes (N, 8) float64, see ``BOX_COLUMNS``
+``revisor/perception/{camera}/boxes``      array      detector boxes (N, 8) f8 ``BOX_COLUMNS``, meta "labels"
 ``revisor/perception/{camera}/grid``       array      occupancy grid (H, W) uint8, meta: resolution, origin
 ``revisor/perception/{camera}/supplementary``  array  supplementary boxes (K, 5) float64 (paper III-A)
-``revisor/scene/obstacles``                array      fused obstacles of all cameras (M, 8) float64
+``revisor/scene/obstacles``                array      fused obstacles of all cameras (M, 8), meta "labels"
 ``revisor/vehicle/{id}/cmd/nominal``       JSON       the planner's command (built-in or external)
 ``revisor/vehicle/{id}/cmd/revised``       JSON       the revised command + telemetry (status, barriers...)
 ``revisor/control/worker/mode``            JSON       ``{"mode": "off"|"obstacles"|"full"}`` (run-time switch)
-``revisor/control/sim``                    JSON       ``{"paused": bool}`` and disturbance triggers
+``revisor/control/sim``                    JSON       ``{"command": "pause"|"resume"}`` or ``{"command":
+                                                      "disturb", "vehicle": id, "kind": "brake"|"cut_in"}``
 ``revisor/alive/{role}/{name}``            —          liveliness tokens of every process
 =========================================  =========  =====================================================
 
@@ -47,9 +48,13 @@ import numpy as np
 SCHEMA_VERSION = 1
 PREFIX = "revisor"
 
-# Columns of a box row on ``.../boxes`` and ``scene/obstacles``. ``track_id`` is the camera's track
-# number (a numeric vehicle id, or -1 for an untracked object); velocities are the tracker's estimate.
-BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad", "vx_mps", "vy_mps", "track_id")
+# Columns of a box row on ``.../boxes`` and ``scene/obstacles``; velocities are the tracker's estimate.
+# ``kind`` is KIND_DETECTED (a detector box) or KIND_SUPPLEMENTARY (from the occupancy grid, paper III-A).
+# The header's "labels" list gives, row by row, the tracked vehicle id or "" for an unknown object; the
+# worker uses it to leave each ego out of its own obstacle list.
+BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad", "vx_mps", "vy_mps", "kind")
+KIND_DETECTED = 0.0
+KIND_SUPPLEMENTARY = 1.0
 SUPPLEMENTARY_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad")
 
 _MAGIC = b"RVA1"
