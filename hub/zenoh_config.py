@@ -1,0 +1,92 @@
+"""Zenoh session configuration shared by every Revisor process.
+
+One place decides how the fleet talks: the hub is a Python session in ``router`` mode (there is no
+``zenohd`` here), every other process is a ``client`` with an explicit ``connect`` endpoint. Multicast
+scouting is always off (it misbehaves in containers/CI and would let a process attach to a stranger's
+router). The router's admin space is on, so a router listening on port 0 can report the port it got
+(:func:`hub.router.listening_endpoints`).
+
+Consumes: endpoint strings such as ``tcp/127.0.0.1:7447``. Produces: ``zenoh.Config`` objects.
+Also defines the shared command-line flags (``--connect`` / ``--listen``) so every role parses them alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterable
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# A client waits this long for the router at start-up instead of failing at once: the launcher starts all
+# roles together, and a role started on its own may come up before the hub.
+DEFAULT_CONNECT_TIMEOUT_MS = 10_000
+# Liveliness lease: a frozen process's token disappears after about this long (default zenoh: 10 s).
+DEFAULT_LEASE_MS = 2_000
+
+
+def _as_list(endpoints: str | Iterable[str] | None) -> list[str]:
+    if endpoints is None:
+        return []
+    if isinstance(endpoints, str):
+        return [endpoints]
+    return [str(e) for e in endpoints]
+
+
+def _common(cfg: zenoh.Config, lease_ms: int | None) -> None:
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    if lease_ms:
+        cfg.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+
+
+def client_config(connect: str | Iterable[str] = DEFAULT_ENDPOINT, *,
+                  timeout_ms: int = DEFAULT_CONNECT_TIMEOUT_MS,
+                  lease_ms: int | None = DEFAULT_LEASE_MS) -> zenoh.Config:
+    """Config of a client that connects to the hub's router at ``connect`` (one or several endpoints)."""
+    endpoints = _as_list(connect)
+    if not endpoints:
+        raise ValueError("a client needs at least one connect endpoint")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps(endpoints))
+    cfg.insert_json5("listen/endpoints", "[]")
+    # Wait for the router at open() (retrying) rather than raising at once.
+    cfg.insert_json5("connect/timeout_ms", str(int(timeout_ms)))
+    cfg.insert_json5("connect/exit_on_failure", "true")
+    _common(cfg, lease_ms)
+    return cfg
+
+
+def router_config(listen: str | Iterable[str] = DEFAULT_ENDPOINT, *,
+                  lease_ms: int | None = DEFAULT_LEASE_MS, timestamping: bool = True) -> zenoh.Config:
+    """Config of the hub's embedded router listening on ``listen`` (port 0 = any free port)."""
+    endpoints = _as_list(listen)
+    if not endpoints:
+        raise ValueError("a router needs at least one listen endpoint")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"router"')
+    cfg.insert_json5("listen/endpoints", json.dumps(endpoints))
+    cfg.insert_json5("connect/endpoints", "[]")
+    cfg.insert_json5("adminspace/enabled", "true")
+    if timestamping:
+        cfg.insert_json5("timestamping/enabled", "true")
+    _common(cfg, lease_ms)
+    return cfg
+
+
+def add_connect_flag(parser: argparse.ArgumentParser) -> None:
+    """``--connect ENDPOINT`` (repeatable), default the hub's default endpoint."""
+    parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help=f"router endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})")
+
+
+def connect_endpoints(args: argparse.Namespace) -> list[str]:
+    """The endpoints given with :func:`add_connect_flag`, or the default."""
+    return list(args.connect) if getattr(args, "connect", None) else [DEFAULT_ENDPOINT]
+
+
+def open_client(connect: str | Iterable[str] = DEFAULT_ENDPOINT, **kwargs) -> zenoh.Session:
+    """Open a client session (see :func:`client_config`)."""
+    return zenoh.open(client_config(connect, **kwargs))
