@@ -147,48 +147,63 @@ def _as_link_distance(link_distance_m: float | None, res: float) -> float:
 
 
 def _clear_covered(occ: NDArray[np.bool_], boxes: BoxArray, res: float, x0: float, y0: float) -> None:
-    """Set to False, in place, every cell of ``occ`` that overlaps a box with positive area."""
+    """Set to False, in place, every cell of ``occ`` (C-contiguous) that a box overlaps with positive area.
+
+    Separating-axis test of each cell square against each box, evaluated row by row for all boxes at
+    once: for a fixed cell row, each of the four strict SAT conditions is an open interval of the
+    cell-centre x, so the covered cells of one (box, row) pair are one run of columns. The runs are
+    turned into flat indices with no Python loop over boxes, rows or cells.
+    """
     n_rows, n_cols = occ.shape
-    half_cell = 0.5 * res
-    for bx, by, length, width, yaw in boxes:
-        c, s = math.cos(yaw), math.sin(yaw)
-        hl, hw = 0.5 * length, 0.5 * width
-        ac, as_ = abs(c), abs(s)
-        # Half extents of the box's axis-aligned bounding box: the grid-x / grid-y separating axes.
-        ex = hl * ac + hw * as_
-        ey = hl * as_ + hw * ac
-        # Candidate window, one cell wider each side than needed; the strict 1-D tests below decide
-        # exactly, so rounding in floor/ceil cannot lose a cell.
-        c_lo = max(math.floor((bx - ex - x0) / res) - 1, 0)
-        c_hi = min(math.ceil((bx + ex - x0) / res) + 1, n_cols)
-        r_lo = max(math.floor((by - ey - y0) / res) - 1, 0)
-        r_hi = min(math.ceil((by + ey - y0) / res) + 1, n_rows)
-        if c_lo >= c_hi or r_lo >= r_hi:
-            continue
-        # Cell centres relative to the box centre (1-D: the grid axes are separable).
-        dx = x0 + (np.arange(c_lo, c_hi) + 0.5) * res - bx
-        dy = y0 + (np.arange(r_lo, r_hi) + 0.5) * res - by
-        kx = np.abs(dx) < half_cell + ex
-        ky = np.abs(dy) < half_cell + ey
-        if not kx.any() or not ky.any():
-            continue
-        # Trim the window to the cells passing the grid-axis tests before the 2-D work.
-        ix = np.flatnonzero(kx)
-        iy = np.flatnonzero(ky)
-        cx0, cx1 = ix[0], ix[-1] + 1
-        ry0, ry1 = iy[0], iy[-1] + 1
-        dx = dx[cx0:cx1]
-        dy = dy[ry0:ry1]
-        window = occ[r_lo + ry0 : r_lo + ry1, c_lo + cx0 : c_lo + cx1]
-        if not window.any():
-            continue
-        # Box-axis tests: the cell square projects onto a unit axis (a, b) with half-extent
-        # half_cell * (|a| + |b|); the same for both box axes since they are perpendicular.
-        reach = half_cell * (ac + as_)
-        du = dx[None, :] * c + dy[:, None] * s
-        dv = dy[:, None] * c - dx[None, :] * s
-        hit = (np.abs(du) < hl + reach) & (np.abs(dv) < hw + reach)
-        window &= ~hit
+    if boxes.shape[0] == 0 or occ.size == 0:
+        return
+    h = 0.5 * res
+    bx, by = boxes[:, 0], boxes[:, 1]
+    hl, hw = 0.5 * boxes[:, 2], 0.5 * boxes[:, 3]
+    c, s = np.cos(boxes[:, 4]), np.sin(boxes[:, 4])
+    ac, as_ = np.abs(c), np.abs(s)
+    ex = hl * ac + hw * as_  # half extents of the box's axis-aligned bound: grid-axis SAT tests
+    ey = hl * as_ + hw * ac
+    reach = h * (ac + as_)  # half extent of a cell square projected on either box axis
+    # Candidate rows, one extra each side; the strict row test below decides exactly.
+    r_lo = np.clip(np.floor((by - ey - y0) / res) - 1.0, 0, n_rows).astype(np.int64)
+    r_hi = np.clip(np.ceil((by + ey - y0) / res) + 1.0, 0, n_rows).astype(np.int64)
+    n_r = np.maximum(r_hi - r_lo, 0)
+    total = int(n_r.sum())
+    if total == 0:
+        return
+    bi = np.repeat(np.arange(boxes.shape[0]), n_r)
+    first = np.cumsum(n_r) - n_r
+    rows = r_lo[bi] + (np.arange(total) - first[bi])
+    dy = y0 + (rows + 0.5) * res - by[bi]
+    cb, sb, A, B = c[bi], s[bi], hl[bi] + reach[bi], hw[bi] + reach[bi]
+    ok = np.abs(dy) < h + ey[bi]  # grid-y axis
+    lo = -(h + ex[bi])  # grid-x axis: |dx| < h + ex
+    hi = -lo
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # Length axis: |dx*c + dy*s| < A  <=>  dx*c in (-A - dy*s, A - dy*s).
+        p1, p2 = (-A - dy * sb) / cb, (A - dy * sb) / cb
+        zero = cb == 0.0
+        lo = np.where(zero, lo, np.maximum(lo, np.minimum(p1, p2)))
+        hi = np.where(zero, hi, np.minimum(hi, np.maximum(p1, p2)))
+        ok &= ~zero | (np.abs(dy * sb) < A)
+        # Width axis: |dy*c - dx*s| < B  <=>  dx*s in (dy*c - B, dy*c + B).
+        q1, q2 = (dy * cb - B) / sb, (dy * cb + B) / sb
+        zero = sb == 0.0
+        lo = np.where(zero, lo, np.maximum(lo, np.minimum(q1, q2)))
+        hi = np.where(zero, hi, np.minimum(hi, np.maximum(q1, q2)))
+        ok &= ~zero | (np.abs(dy * cb) < B)
+    # Columns whose centre offset dx_j = x0 + (j + 0.5) res - bx lies strictly inside (lo, hi).
+    j_lo = np.floor((lo + bx[bi] - x0) / res - 0.5) + 1.0
+    j_hi = np.ceil((hi + bx[bi] - x0) / res - 0.5) - 1.0
+    j_lo = np.clip(j_lo, 0, n_cols).astype(np.int64)
+    j_hi = np.clip(j_hi, -1, n_cols - 1).astype(np.int64)
+    n = np.where(ok, np.maximum(j_hi - j_lo + 1, 0), 0)
+    total = int(n.sum())
+    if total == 0:
+        return
+    start = rows * n_cols + j_lo - (np.cumsum(n) - n)
+    occ.reshape(-1)[np.repeat(start, n) + np.arange(total)] = False
 
 
 def covered_mask(
@@ -208,17 +223,110 @@ def covered_mask(
 # --------------------------------------------------------------------------------------------
 
 
-def _link_offsets(t_cells: float, max_di: int, max_dj: int) -> list[tuple[int, int]]:
-    """Half-plane of lattice offsets (di, dj) != 0 with hypot(di, dj) <= t_cells, within the window."""
+def _link_offsets(t_cells: float) -> list[tuple[int, int]]:
+    """Half-plane of lattice offsets (di, dj) != 0 with di^2 + dj^2 <= t_cells^2."""
     r = math.floor(t_cells) + 1
-    out = []
     t2 = t_cells * t_cells
-    for di in range(0, min(r, max_di) + 1):
-        for dj in range(-min(r, max_dj), min(r, max_dj) + 1):
-            if (di == 0 and dj <= 0) or di * di + dj * dj > t2:
-                continue
-            out.append((di, dj))
-    return out
+    return [
+        (di, dj)
+        for di in range(0, r + 1)
+        for dj in range(-r, r + 1)
+        if not (di == 0 and dj <= 0) and di * di + dj * dj <= t2
+    ]
+
+
+def _components(n: int, a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Connected components of the graph on nodes 0..n-1 with edges (a[e], b[e]): a root id per node.
+
+    Vectorised union-find: hook every larger root onto the smallest root it shares an edge with,
+    then shortcut all paths to their roots; the number of roots at least halves per round while
+    edges still cross components, so rounds are O(log n).
+    """
+    parent = np.arange(n, dtype=np.int64)
+    while a.size:
+        pa, pb = parent[a], parent[b]
+        cross = pa != pb
+        if not cross.any():
+            break
+        pa, pb = pa[cross], pb[cross]
+        a, b = a[cross], b[cross]
+        np.minimum.at(parent, np.maximum(pa, pb), np.minimum(pa, pb))
+        while True:  # shortcut to stars: parent[x] is a root for every x
+            grand = parent[parent]
+            if np.array_equal(grand, parent):
+                break
+            parent = grand
+    return parent
+
+
+def _lattice_edges(
+    rows: NDArray[np.int64], cols: NDArray[np.int64], offsets: list[tuple[int, int]], r_max: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Pairs (i, j) of listed cells (row-major order) whose index offset is in ``offsets``."""
+    # Row-major order = sorted keys; the padded row width keeps column shifts from wrapping rows.
+    width = int(cols.max()) + 2 * r_max + 1
+    keys = rows * width + cols
+    n = keys.size
+    ea, eb = [], []
+    for di, dj in offsets:
+        q = keys + (di * width + dj)
+        pos = np.searchsorted(keys, q)
+        pos[pos == n] = 0
+        hit = keys[pos] == q
+        ea.append(np.flatnonzero(hit))
+        eb.append(pos[hit])
+    return np.concatenate(ea), np.concatenate(eb)
+
+
+def _cluster_cells(
+    occ: NDArray[np.bool_], rows: NDArray[np.int64], cols: NDArray[np.int64], t_cells: float
+) -> tuple[NDArray[np.int64], int]:
+    """Cluster id (0..k-1) per occupied cell; ``rows, cols`` list the cells of ``occ`` in row-major order.
+
+    The link graph has an edge between two cells iff their lattice offset (di, dj) satisfies
+    di^2 + dj^2 <= t_cells^2; clusters are its connected components (= single linkage cut at
+    t_cells), numbered by their first cell in row-major order.
+    """
+    n = rows.size
+    if t_cells < 1.0:
+        # No two distinct cells are within the threshold: every cell is its own cluster.
+        return np.arange(n, dtype=np.int64), n
+    offsets = _link_offsets(t_cells)
+    r_max = math.floor(t_cells) + 1
+    if 16 * n > occ.size:
+        # Dense: OpenCV's connected components give the 4-/8-neighbourhood part of the graph on
+        # the image; offsets further out only merge whole components.
+        if t_cells >= math.sqrt(2.0):
+            connectivity, base = 8, {(0, 1), (1, -1), (1, 0), (1, 1)}
+        else:
+            connectivity, base = 4, {(0, 1), (1, 0)}
+        n_lab, labels = cv2.connectedComponents(
+            occ.view(np.uint8), connectivity=connectivity, ltype=cv2.CV_32S
+        )
+        lab = labels[rows, cols].astype(np.int64)
+        extra = [o for o in offsets if o not in base]
+        if extra and n_lab > 2:
+            ea, eb = _lattice_edges(rows, cols, extra, r_max)
+            lab = _components(n_lab, lab[ea], lab[eb])[lab]
+    else:
+        # Sparse (the usual case: few cells survive the deletion): edges straight from the cell list.
+        ea, eb = _lattice_edges(rows, cols, offsets, r_max)
+        lab = _components(n, ea, eb)
+    # Renumber 0..k-1 by first appearance, independent of how the components were numbered.
+    uniq, first, inverse = np.unique(lab, return_index=True, return_inverse=True)
+    rank = np.empty(uniq.size, dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(uniq.size)
+    return rank[inverse.reshape(-1)], int(uniq.size)
+
+
+def _occupied_cells(occ: NDArray[np.bool_]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(rows, cols) of the set cells in row-major order; cv2.findNonZero is ~20x faster than np.nonzero."""
+    pts = cv2.findNonZero(occ.view(np.uint8))
+    if pts is None:
+        empty = np.empty(0, dtype=np.int64)
+        return empty, empty
+    pts = pts.reshape(-1, 2).astype(np.int64)
+    return pts[:, 1], pts[:, 0]
 
 
 def label_clusters(
@@ -230,78 +338,18 @@ def label_clusters(
     8-neighbourhood, see the module docstring). Returns ``(labels, k)``: ``labels`` is 0 on empty
     cells and ``1..k`` on occupied ones, numbered by each cluster's first cell in row-major order.
     """
-    occ = _as_grid(occupied)
+    occ = np.ascontiguousarray(_as_grid(occupied))
     res = _as_resolution(resolution_m)
     t_cells = _as_link_distance(link_distance_m, res) / res
-    labels, k, _ = _label_clusters(occ, t_cells)
+    labels = np.zeros(occ.shape, dtype=np.int32)
+    if occ.size == 0:
+        return labels, 0
+    rows, cols = _occupied_cells(occ)
+    if rows.size == 0:
+        return labels, 0
+    lab, k = _cluster_cells(occ, rows, cols, t_cells)
+    labels[rows, cols] = lab + 1
     return labels, k
-
-
-def _label_clusters(
-    occ: NDArray[np.bool_], t_cells: float
-) -> tuple[NDArray[np.int32], int, NDArray[np.int64]]:
-    """``(labels, k, windows)``; ``windows[j] = (row_lo, col_lo, row_hi, col_hi)`` (exclusive hi)."""
-    n_rows, n_cols = occ.shape
-    if occ.size == 0 or not occ.any():
-        return np.zeros(occ.shape, dtype=np.int32), 0, np.zeros((1, 4), dtype=np.int64)
-    if t_cells < 1.0:
-        # No two distinct cells are within the threshold: every cell is its own cluster.
-        labels = np.zeros(occ.shape, dtype=np.int32)
-        rr, cc = np.nonzero(occ)
-        labels[rr, cc] = np.arange(1, rr.size + 1, dtype=np.int32)
-        win = np.zeros((rr.size + 1, 4), dtype=np.int64)
-        win[1:] = np.stack([rr, cc, rr + 1, cc + 1], axis=1)
-        return labels, int(rr.size), win
-    img = np.ascontiguousarray(occ).view(np.uint8)
-    if t_cells >= math.sqrt(2.0):
-        connectivity, base = 8, {(0, 1), (1, -1), (1, 0), (1, 1)}
-    else:
-        connectivity, base = 4, {(0, 1), (1, 0)}
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(img, connectivity=connectivity, ltype=cv2.CV_32S)
-    left = stats[:, cv2.CC_STAT_LEFT].astype(np.int64)
-    top = stats[:, cv2.CC_STAT_TOP].astype(np.int64)
-    win = np.stack(
-        [top, left, top + stats[:, cv2.CC_STAT_HEIGHT], left + stats[:, cv2.CC_STAT_WIDTH]], axis=1
-    )
-    k = n - 1
-    extra = [o for o in _link_offsets(t_cells, n_rows - 1, n_cols - 1) if o not in base]
-    if not extra or k <= 1:
-        return labels, k, win
-    # Offsets beyond the OpenCV neighbourhood only merge whole components: collect the pairs of
-    # distinct components they link, then union-find over component ids (few of them).
-    pairs = []
-    for di, dj in extra:
-        a = labels[: n_rows - di, max(0, -dj) : n_cols - max(0, dj)]
-        b = labels[di:, max(0, dj) : n_cols - max(0, -dj)]
-        m = (a != b) & (a > 0) & (b > 0)
-        if m.any():
-            pairs.append(np.unique(np.stack([a[m], b[m]], axis=1), axis=0))
-    if not pairs:
-        return labels, k, win
-    parent = list(range(n))
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for a, b in np.unique(np.concatenate(pairs), axis=0).tolist():
-        ra, rb = find(a), find(b)
-        if ra != rb:
-            # The smaller id wins: a root is its set's first component in row-major order.
-            parent[max(ra, rb)] = min(ra, rb)
-    roots = np.array([find(i) for i in range(n)], dtype=np.int64)
-    uniq, inverse = np.unique(roots, return_inverse=True)  # uniq[0] == 0: background stays 0
-    lut = inverse.astype(np.int32)
-    merged = np.empty((uniq.size, 4), dtype=np.int64)
-    merged[:, :2] = np.iinfo(np.int64).max
-    merged[:, 2:] = np.iinfo(np.int64).min
-    np.minimum.at(merged[:, 0], lut, win[:, 0])
-    np.minimum.at(merged[:, 1], lut, win[:, 1])
-    np.maximum.at(merged[:, 2], lut, win[:, 2])
-    np.maximum.at(merged[:, 3], lut, win[:, 3])
-    return lut[labels], int(uniq.size - 1), merged
 
 
 # --------------------------------------------------------------------------------------------
@@ -348,28 +396,24 @@ def min_area_rectangle(hull_xy: ArrayLike) -> tuple[float, float, float, float, 
     return float(cx), float(cy), float(length), float(width), float(yaw)
 
 
-def _box_of_component(
-    sub: NDArray[np.bool_], row0: int, col0: int, res: float, x0: float, y0: float
+_CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.int32)
+
+
+def _box_of_cluster(
+    rows: NDArray[np.int64], cols: NDArray[np.int64], res: float, x0: float, y0: float
 ) -> tuple[float, float, float, float, float]:
-    """World box of the cells set in ``sub`` (a window whose top-left cell is (row0, col0))."""
-    rows_any = sub.any(axis=1)
-    r = np.flatnonzero(rows_any)
-    s = sub[r]
-    left = np.argmax(s, axis=1)
-    right = s.shape[1] - np.argmax(s[:, ::-1], axis=1)  # one past the last cell: its right edge
-    # Corners in lattice units (x = col, y = row); only row extremes can be hull vertices.
-    pts = np.empty((4 * r.size, 2), dtype=np.int32)
-    pts[0::4, 0] = left
-    pts[0::4, 1] = r
-    pts[1::4, 0] = left
-    pts[1::4, 1] = r + 1
-    pts[2::4, 0] = right
-    pts[2::4, 1] = r
-    pts[3::4, 0] = right
-    pts[3::4, 1] = r + 1
-    hull = cv2.convexHull(pts).reshape(-1, 2)  # integer input: exact
+    """World box of a cluster of cells: min-area rectangle of the hull of the cells' squares."""
+    # Lattice units, x = col, y = row; cell (r, c) is the square [c, c+1] x [r, r+1].
+    r0, c0 = int(rows.min()), int(cols.min())
+    pts = np.stack([cols - c0, rows - r0], axis=1).astype(np.int32)
+    # conv(union of squares) = conv(hull vertices of the lower-left corners + the 4 square corners):
+    # hull the corners first, then only the hull vertices get their four corners. Integer input
+    # keeps both hulls exact.
+    if pts.shape[0] > 2:
+        pts = cv2.convexHull(pts).reshape(-1, 2)
+    hull = cv2.convexHull((pts[:, None, :] + _CORNERS[None, :, :]).reshape(-1, 2)).reshape(-1, 2)
     cx, cy, length, width, yaw = min_area_rectangle(hull)
-    return x0 + (col0 + cx) * res, y0 + (row0 + cy) * res, length * res, width * res, yaw
+    return x0 + (c0 + cx) * res, y0 + (r0 + cy) * res, length * res, width * res, yaw
 
 
 def box_of_cells(
@@ -385,10 +429,7 @@ def box_of_cells(
     c = np.asarray(cols, dtype=np.int64)
     if r.shape != c.shape or r.ndim != 1 or r.size == 0:
         raise ValueError("rows, cols: expected two non-empty 1-D index arrays of equal length")
-    r0, c0 = int(r.min()), int(c.min())
-    sub = np.zeros((int(r.max()) - r0 + 1, int(c.max()) - c0 + 1), dtype=np.bool_)
-    sub[r - r0, c - c0] = True
-    return _box_of_component(sub, r0, c0, res, x0, y0)
+    return _box_of_cluster(r, c, res, x0, y0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -420,41 +461,20 @@ def supplement(
     t_cells = _as_link_distance(link_distance_m, res) / res
     if occ.size == 0:
         return np.empty((0, 5), dtype=np.float64)
-    # Our own copy: deletion is in place and the caller's grid must stay untouched.
-    occ = np.array(occ, dtype=np.bool_, copy=True)
+    # Our own contiguous copy: deletion is in place and the caller's grid must stay untouched.
+    occ = np.array(occ, dtype=np.bool_, order="C", copy=True)
     _clear_covered(occ, arr, res, x0, y0)
-
-    # Crop to the bounding window of what is left: later steps scale with it, not with the grid.
-    rows_any = occ.any(axis=1)
-    if not rows_any.any():
+    rows, cols = _occupied_cells(occ)
+    if rows.size == 0:
         return np.empty((0, 5), dtype=np.float64)
-    r_idx = np.flatnonzero(rows_any)
-    r_lo, r_hi = int(r_idx[0]), int(r_idx[-1]) + 1
-    band = occ[r_lo:r_hi]
-    c_idx = np.flatnonzero(band.any(axis=0))
-    c_lo, c_hi = int(c_idx[0]), int(c_idx[-1]) + 1
-    crop = np.ascontiguousarray(band[:, c_lo:c_hi])
-
-    labels, k, win = _label_clusters(crop, t_cells)
+    # Crop to the bounding window of what is left before the image-wide connected components.
+    r_lo, c_lo = int(rows.min()), int(cols.min())
+    crop = occ[r_lo : int(rows.max()) + 1, c_lo : int(cols.max()) + 1]
+    lab, k = _cluster_cells(np.ascontiguousarray(crop), rows - r_lo, cols - c_lo, t_cells)
     out = np.empty((k, 5), dtype=np.float64)
-    for j in range(1, k + 1):
-        r0, c0, r1, c1 = (int(v) for v in win[j])
-        # Mask by label, not by occupancy: windows of neighbouring clusters may overlap.
-        sub = labels[r0:r1, c0:c1] == j
-        out[j - 1] = _box_of_component(sub, r_lo + r0, c_lo + c0, res, x0, y0)
-    return out
-    # Per-cluster bounding windows in one pass, so each hull only looks at its own cells.
-    rr, cc = np.nonzero(labels)
-    lab = labels[rr, cc]
-    rmin = np.full(k + 1, np.iinfo(np.int64).max)
-    cmin = rmin.copy()
-    rmax = np.full(k + 1, -1)
-    cmax = rmax.copy()
-    np.minimum.at(rmin, lab, rr)
-    np.minimum.at(cmin, lab, cc)
-    np.maximum.at(rmax, lab, rr)
-    np.maximum.at(cmax, lab, cc)
-    for j in range(1, k + 1):
-        sub = labels[rmin[j] : rmax[j] + 1, cmin[j] : cmax[j] + 1] == j
-        out[j - 1] = _box_of_component(sub, r_lo + int(rmin[j]), c_lo + int(cmin[j]), res, x0, y0)
+    order = np.argsort(lab, kind="stable")
+    bounds = np.searchsorted(lab[order], np.arange(k + 1))
+    for j in range(k):
+        idx = order[bounds[j] : bounds[j + 1]]
+        out[j] = _box_of_cluster(rows[idx], cols[idx], res, x0, y0)
     return out
