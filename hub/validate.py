@@ -1,0 +1,95 @@
+"""Validation helpers for Revisor's data files (road maps, fleet scenarios).
+
+Data files are checked strictly: an unknown key is an error naming the key's path
+(``roads[1].zones[0].rigth_m``), so a typo never silently falls back to a default. Pure Python, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from typing import Any
+
+
+class DataError(ValueError):
+    """A data file that does not follow its schema; the message starts with the offending key's path."""
+
+
+def obj(value: Any, path: str, required: Iterable[str] = (), optional: Iterable[str] = ()) -> dict:
+    """``value`` as a dict with exactly the allowed keys; ``DataError`` naming unknown or missing ones."""
+    if not isinstance(value, dict):
+        raise DataError(f"{path or '<root>'}: expected an object, got {type(value).__name__}")
+    req, opt = set(required), set(optional)
+    for key in value:
+        if key not in req and key not in opt:
+            raise DataError(f"{join(path, key)}: unknown key (allowed: {', '.join(sorted(req | opt))})")
+    for key in req:
+        if key not in value:
+            raise DataError(f"{join(path, key)}: missing required key")
+    return value
+
+
+def join(path: str, key: str | int) -> str:
+    if isinstance(key, int):
+        return f"{path}[{key}]"
+    return f"{path}.{key}" if path else key
+
+
+def number(d: dict, key: str, path: str, default: float | None = None, *, lo: float = -math.inf,
+           hi: float = math.inf) -> float:
+    """A finite number in [lo, hi]."""
+    if key not in d:
+        if default is None:
+            raise DataError(f"{join(path, key)}: missing required number")
+        return float(default)
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise DataError(f"{join(path, key)}: expected a finite number, got {v!r}")
+    if not lo <= v <= hi:
+        raise DataError(f"{join(path, key)}: {v} outside [{lo}, {hi}]")
+    return float(v)
+
+
+def string(d: dict, key: str, path: str, default: str | None = None,
+           choices: Iterable[str] | None = None) -> str:
+    if key not in d:
+        if default is None:
+            raise DataError(f"{join(path, key)}: missing required string")
+        return default
+    v = d[key]
+    if not isinstance(v, str):
+        raise DataError(f"{join(path, key)}: expected a string, got {v!r}")
+    if choices is not None and v not in set(choices):
+        raise DataError(f"{join(path, key)}: {v!r} is not one of {sorted(set(choices))}")
+    return v
+
+
+def boolean(d: dict, key: str, path: str, default: bool) -> bool:
+    v = d.get(key, default)
+    if not isinstance(v, bool):
+        raise DataError(f"{join(path, key)}: expected true/false, got {v!r}")
+    return v
+
+
+def array(d: dict, key: str, path: str, default: list | None = None) -> list:
+    if key not in d:
+        if default is None:
+            raise DataError(f"{join(path, key)}: missing required list")
+        return default
+    v = d[key]
+    if not isinstance(v, list):
+        raise DataError(f"{join(path, key)}: expected a list, got {type(v).__name__}")
+    return v
+
+
+def points(d: dict, key: str, path: str, min_len: int = 2) -> list[list[float]]:
+    """A polyline ``[[x_m, y_m], ...]`` of finite numbers."""
+    pts = array(d, key, path)
+    if len(pts) < min_len:
+        raise DataError(f"{join(path, key)}: needs at least {min_len} points, got {len(pts)}")
+    for i, p in enumerate(pts):
+        ok = (isinstance(p, list) and len(p) == 2
+              and all(not isinstance(c, bool) and isinstance(c, int | float) and math.isfinite(c) for c in p))
+        if not ok:
+            raise DataError(f"{join(path, key)}[{i}]: expected [x_m, y_m] finite numbers, got {p!r}")
+    return pts
