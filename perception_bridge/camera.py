@@ -1,0 +1,329 @@
+"""Simulated bird's-eye-view cameras: true world state in, detector boxes and an occupancy grid out.
+
+Consumes the true poses the vehicles publish (:func:`vehicle_truth_from_state` parses one state message)
+and the map's static objects (debris: world-frame polygons). Produces, per camera and frame, a
+:class:`CameraFrame`:
+
+* ``boxes`` (N, 8) float64 in ``hub.contract.BOX_COLUMNS`` order, ``kind = KIND_DETECTED``: what a BEV
+  detector + tracker reports, i.e. the **main body only** of every vehicle whose body overlaps the field of
+  view (the tracker keeps the full box of a vehicle half out of view). Position noise ``N(0, pos_sigma_m)``
+  on x and y, yaw noise ``N(0, yaw_sigma_rad)``, and a vehicle is missed with probability ``miss_prob``.
+  Velocities are the true ones (standing in for the tracker's estimate); ``labels`` are the vehicle ids.
+* ``grid`` (H, W) uint8, 1 = occupied: what is **really** there, including the irregular parts a detector
+  misses: the ``extras`` polygons a vehicle state declares in its own frame (an opened door, a load sticking
+  out of a truck) and debris. Rasterisation is exact: a cell is occupied iff an object overlaps the cell's
+  square with positive area (separating-axis test), the same convention as
+  :func:`perception_bridge.conversion.supplement` uses to delete covered cells, so a noise-free box deletes
+  exactly the cells of its body.
+
+Grid layout (as in ``conversion``): cell ``(row, col)`` covers ``x in [x0 + col*res, x0 + (col+1)*res)``,
+``y in [y0 + row*res, y0 + (row+1)*res)``, ``(x0, y0) = origin_xy_m`` = the camera's field-of-view corner.
+
+Polygons must be convex (a door, a load, a rock); a non-convex one is replaced by its convex hull, which
+over-approximates (safe side). Give a non-convex object as several convex parts to keep it exact.
+
+Parameters: a camera's field of view (axis-aligned world rectangle, m) and ``resolution_m`` (cell side, m;
+0.02 for the 1:10 sandbox); :class:`DetectorNoise` (``pos_sigma_m``, ``yaw_sigma_rad``, ``miss_prob``);
+the RNG (seeded by the caller, one generator per camera for reproducible runs).
+Pure numpy: no middleware, no clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from hub.contract import BOX_COLUMNS, KIND_DETECTED
+
+__all__ = [
+    "CameraFrame",
+    "CameraSpec",
+    "DetectorNoise",
+    "ObjectTruth",
+    "default_cameras",
+    "polygon_cells",
+    "rasterise",
+    "rectangle_corners",
+    "render_frame",
+    "vehicle_truth_from_state",
+]
+
+_N_COLS = len(BOX_COLUMNS)
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """One BEV camera: an axis-aligned field of view in world metres and the grid resolution."""
+
+    name: str
+    x_min_m: float
+    y_min_m: float
+    x_max_m: float
+    y_max_m: float
+    resolution_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        vals = (self.x_min_m, self.y_min_m, self.x_max_m, self.y_max_m, self.resolution_m)
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"camera {self.name!r}: non-finite field of view or resolution")
+        if self.x_max_m <= self.x_min_m or self.y_max_m <= self.y_min_m:
+            raise ValueError(f"camera {self.name!r}: empty field of view {vals[:4]}")
+        if self.resolution_m <= 0:
+            raise ValueError(f"camera {self.name!r}: resolution_m must be > 0, got {self.resolution_m}")
+
+    @property
+    def origin_xy_m(self) -> tuple[float, float]:
+        return (self.x_min_m, self.y_min_m)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Grid (rows, cols); the last row/column may reach slightly past the field of view."""
+        res = self.resolution_m
+        # The small tolerance keeps an extent that is an exact multiple of res from gaining a cell.
+        rows = math.ceil((self.y_max_m - self.y_min_m) / res - 1e-9)
+        cols = math.ceil((self.x_max_m - self.x_min_m) / res - 1e-9)
+        return rows, cols
+
+
+@dataclass(frozen=True)
+class DetectorNoise:
+    """The detector's imperfections. Defaults suit the 1:10 sandbox (5 mm, ~0.6 deg, 2 % misses)."""
+
+    pos_sigma_m: float = 0.005
+    yaw_sigma_rad: float = 0.01
+    miss_prob: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not (self.pos_sigma_m >= 0 and self.yaw_sigma_rad >= 0 and 0.0 <= self.miss_prob <= 1.0):
+            raise ValueError(f"bad detector noise {self}")
+
+
+@dataclass(frozen=True)
+class ObjectTruth:
+    """A vehicle as it really is: the body rectangle, its velocity and irregular parts (vehicle frame)."""
+
+    label: str
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    length_m: float
+    width_m: float
+    vx_mps: float = 0.0
+    vy_mps: float = 0.0
+    extras: tuple[NDArray[np.float64], ...] = field(default=())  # each (K, 2) in the vehicle frame
+
+    def body_world(self) -> NDArray[np.float64]:
+        return rectangle_corners(self.x_m, self.y_m, self.length_m, self.width_m, self.yaw_rad)
+
+    def extras_world(self) -> list[NDArray[np.float64]]:
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        rot = np.array([[c, s], [-s, c]])  # row vectors: p_world = p_local @ rot + t
+        return [poly @ rot + (self.x_m, self.y_m) for poly in self.extras]
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """One camera's output for one frame."""
+
+    camera: str
+    boxes: NDArray[np.float64]  # (N, 8) BOX_COLUMNS
+    labels: list[str]
+    grid: NDArray[np.uint8]  # (H, W), 1 = occupied
+    resolution_m: float
+    origin_xy_m: tuple[float, float]
+
+
+# ------------------------------------------------------------------------------------------ geometry
+def rectangle_corners(x_m: float, y_m: float, length_m: float, width_m: float, yaw_rad: float
+                      ) -> NDArray[np.float64]:
+    """(4, 2) corners, counter-clockwise, of a box ``[x, y, length, width, yaw]`` (the box column order)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    hl, hw = 0.5 * length_m, 0.5 * width_m
+    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+    return local @ np.array([[c, s], [-s, c]]) + (x_m, y_m)
+
+
+def _convex(poly: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The polygon itself if convex, else its convex hull (float64, relative coordinates for precision)."""
+    if len(poly) <= 3:
+        return poly
+    ref = poly[0]
+    hull = cv2.convexHull((poly - ref).astype(np.float32)).reshape(-1, 2).astype(np.float64) + ref
+    if len(hull) == len(poly):
+        return poly  # already convex: keep the float64 vertices
+    return hull
+
+
+def polygon_cells(poly_xy_m: NDArray[np.float64], shape: tuple[int, int], resolution_m: float,
+                  origin_xy_m: tuple[float, float]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Rows and columns of the grid cells a convex polygon overlaps with positive area (exact SAT).
+
+    Cells outside ``shape`` are left out (the object is clipped to the field of view).
+    """
+    poly = _convex(np.asarray(poly_xy_m, dtype=np.float64).reshape(-1, 2))
+    res = resolution_m
+    x0, y0 = origin_xy_m
+    # Work in cell units relative to the grid origin: cell (r, c) is the square [c, c+1) x [r, r+1).
+    p = (poly - (x0, y0)) / res
+    n_rows, n_cols = shape
+    # _EPS (in cells): a contact of zero area that rounding makes a hair positive does not count.
+    c_lo = max(math.floor(p[:, 0].min() + _EPS), 0)
+    c_hi = min(math.ceil(p[:, 0].max() - _EPS), n_cols)
+    r_lo = max(math.floor(p[:, 1].min() + _EPS), 0)
+    r_hi = min(math.ceil(p[:, 1].max() - _EPS), n_rows)
+    if c_lo >= c_hi or r_lo >= r_hi:
+        return np.empty(0, np.intp), np.empty(0, np.intp)
+    # Zero-width polygons along x or y (a segment on a cell line) have no area: nothing is occupied.
+    if p[:, 0].max() - p[:, 0].min() <= 0 or p[:, 1].max() - p[:, 1].min() <= 0:
+        return np.empty(0, np.intp), np.empty(0, np.intp)
+    cols = np.arange(c_lo, c_hi)
+    rows = np.arange(r_lo, r_hi)
+    cx = cols[None, :] + 0.5  # cell centres
+    cy = rows[:, None] + 0.5
+    keep = np.ones((len(rows), len(cols)), dtype=bool)
+    # The bounding-box range above already separates on the x and y axes; test the edge normals.
+    edges = np.roll(p, -1, axis=0) - p
+    lengths = np.hypot(edges[:, 0], edges[:, 1])
+    for (ex, ey), length in zip(edges, lengths, strict=True):
+        if length <= 1e-12:
+            continue
+        nx, ny = -ey / length, ex / length
+        if abs(nx) < 1e-12 or abs(ny) < 1e-12:
+            continue  # axis-aligned edge: covered by the bounding-box range
+        proj = p @ (nx, ny)
+        pmin, pmax = proj.min(), proj.max()
+        centre = cx * nx + cy * ny
+        half = 0.5 * (abs(nx) + abs(ny))
+        keep &= (centre + half > pmin + _EPS) & (centre - half < pmax - _EPS)
+    rr, cc = np.nonzero(keep)
+    return rr + r_lo, cc + c_lo
+
+
+def rasterise(grid: NDArray[np.uint8], polygons: Iterable[NDArray[np.float64]], resolution_m: float,
+              origin_xy_m: tuple[float, float]) -> int:
+    """Mark every cell any of the polygons overlaps; returns how many cells were newly marked."""
+    before = int(grid.sum())
+    for poly in polygons:
+        rr, cc = polygon_cells(poly, grid.shape, resolution_m, origin_xy_m)
+        grid[rr, cc] = 1
+    return int(grid.sum()) - before
+
+
+# ------------------------------------------------------------------------------------------ cameras
+def default_cameras(extent_xy_m: Sequence[float], *, n_x: int = 2, n_y: int = 2,
+                    overlap_m: float | None = None, resolution_m: float = 0.02,
+                    margin_m: float = 0.0) -> list[CameraSpec]:
+    """Cameras tiling a map's extent ``(x_min, y_min, x_max, y_max)`` in an ``n_x`` x ``n_y`` grid.
+
+    Neighbouring fields of view overlap by ``overlap_m`` (default: 15 % of the smaller tile side), so a
+    vehicle on a seam is seen whole by at least one camera. ``margin_m`` grows the covered extent on
+    every side. Names are ``cam0``.. row-major from the (x_min, y_min) corner.
+    """
+    x_min, y_min, x_max, y_max = (float(v) for v in extent_xy_m)
+    x_min, y_min, x_max, y_max = x_min - margin_m, y_min - margin_m, x_max + margin_m, y_max + margin_m
+    if not (x_max > x_min and y_max > y_min) or n_x < 1 or n_y < 1:
+        raise ValueError(f"bad extent {extent_xy_m} or camera layout {n_x}x{n_y}")
+    tile_x, tile_y = (x_max - x_min) / n_x, (y_max - y_min) / n_y
+    ov = 0.15 * min(tile_x, tile_y) if overlap_m is None else float(overlap_m)
+    cams = []
+    for j in range(n_y):
+        for i in range(n_x):
+            # Each tile grows by half the overlap toward each inner neighbour, never past the extent.
+            x0 = x_min + i * tile_x - (0.5 * ov if i > 0 else 0.0)
+            x1 = x_min + (i + 1) * tile_x + (0.5 * ov if i < n_x - 1 else 0.0)
+            y0 = y_min + j * tile_y - (0.5 * ov if j > 0 else 0.0)
+            y1 = y_min + (j + 1) * tile_y + (0.5 * ov if j < n_y - 1 else 0.0)
+            cams.append(CameraSpec(f"cam{j * n_x + i}", x0, y0, x1, y1, resolution_m))
+    return cams
+
+
+def render_frame(camera: CameraSpec, objects: Sequence[ObjectTruth],
+                 static_polygons: Sequence[NDArray[np.float64]] = (), *,
+                 noise: DetectorNoise = DetectorNoise(),
+                 rng: np.random.Generator | None = None) -> CameraFrame:
+    """What ``camera`` sees of ``objects`` (vehicles) and ``static_polygons`` (debris, world frame)."""
+    rng = np.random.default_rng() if rng is None else rng
+    shape = camera.shape
+    res, origin = camera.resolution_m, camera.origin_xy_m
+    grid = np.zeros(shape, dtype=np.uint8)
+    rows: list[list[float]] = []
+    labels: list[str] = []
+    for obj in objects:
+        rr, cc = polygon_cells(obj.body_world(), shape, res, origin)
+        extras = obj.extras_world()
+        if rr.size == 0 and not extras:
+            continue  # out of view
+        grid[rr, cc] = 1
+        rasterise(grid, extras, res, origin)
+        if rr.size == 0:
+            continue  # only an extra part reaches into view: the grid has it, the detector does not
+        # Draw the noise whether or not the vehicle is missed so one vehicle's miss does not shift the
+        # random stream of the others (reproducible runs compare like with like).
+        dx, dy = rng.normal(0.0, noise.pos_sigma_m, 2) if noise.pos_sigma_m > 0 else (0.0, 0.0)
+        dyaw = rng.normal(0.0, noise.yaw_sigma_rad) if noise.yaw_sigma_rad > 0 else 0.0
+        missed = noise.miss_prob > 0 and rng.random() < noise.miss_prob
+        if missed:
+            continue
+        yaw = math.remainder(obj.yaw_rad + dyaw, math.tau)
+        rows.append([obj.x_m + dx, obj.y_m + dy, obj.length_m, obj.width_m, yaw, obj.vx_mps, obj.vy_mps,
+                     KIND_DETECTED])
+        labels.append(obj.label)
+    rasterise(grid, static_polygons, res, origin)
+    boxes = np.array(rows, dtype=np.float64).reshape(-1, _N_COLS)
+    return CameraFrame(camera.name, boxes, labels, grid, res, origin)
+
+
+# ------------------------------------------------------------------------------------------ parsing
+def _finite(msg: Mapping[str, Any], name: str) -> float:
+    value = msg.get(name)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"state field {name!r} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _polygons(raw: Any, what: str) -> tuple[NDArray[np.float64], ...]:
+    if raw is None:
+        return ()
+    if not isinstance(raw, list):
+        raise ValueError(f"{what} must be a list of polygons")
+    out = []
+    for i, poly in enumerate(raw):
+        try:
+            arr = np.asarray(poly, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{what}[{i}] is not a list of [x, y] points") from None
+        if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.isfinite(arr).all():
+            raise ValueError(f"{what}[{i}] must be >= 3 finite [x, y] points, got shape {arr.shape}")
+        out.append(arr)
+    return tuple(out)
+
+
+def parse_polygons(raw: Any, what: str = "polygons") -> tuple[NDArray[np.float64], ...]:
+    """A JSON list of polygons (lists of [x, y]) as arrays; ``ValueError`` naming the bad entry."""
+    return _polygons(raw, what)
+
+
+def vehicle_truth_from_state(msg: Mapping[str, Any], vehicle_id: str,
+                             default_size_m: tuple[float, float] | None = None) -> ObjectTruth:
+    """An :class:`ObjectTruth` from a vehicle state message (``ValueError`` if malformed).
+
+    Needs ``x_m, y_m, yaw_rad, speed_mps`` and ``length_m, width_m`` (or ``default_size_m``);
+    optional ``extras``: polygons in the vehicle frame (x forward, y left, metres).
+    """
+    x, y, yaw, speed = (_finite(msg, k) for k in ("x_m", "y_m", "yaw_rad", "speed_mps"))
+    if "length_m" in msg or default_size_m is None:
+        length, width = _finite(msg, "length_m"), _finite(msg, "width_m")
+    else:
+        length, width = default_size_m
+    if length <= 0 or width <= 0:
+        raise ValueError(f"vehicle size must be positive, got {length} x {width}")
+    extras = _polygons(msg.get("extras"), "extras")
+    return ObjectTruth(str(vehicle_id), x, y, yaw, length, width, speed * math.cos(yaw),
+                       speed * math.sin(yaw), extras)
