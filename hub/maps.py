@@ -15,7 +15,8 @@ Map file schema (all lengths in metres, unknown keys are rejected with their pat
                 "zones": [{"id", "kind": "merge"|"virtual_boundary"|"narrowing", "s_from_m", "s_to_m",
                            "left_m"?, "right_m"?, "note"?}]}],
      "lanes": [{"id", "road", "closed", "polyline": [[x, y], ...], "next": lane id | null}],
-     "cameras": [{"id", "x_min_m", "y_min_m", "x_max_m", "y_max_m"}]}
+     "cameras": [{"id", "x_min_m", "y_min_m", "x_max_m", "y_max_m"}],
+     "static_objects": [{"id", "kind": "debris"|..., "polygon": [[x, y], ...] (world frame, convex)}]}
 
 Offsets are signed lateral distances from the road's centerline, left of the direction of travel positive,
 exactly as the revision core's request wants them (``road = {"centerline", "left_m", "right_m"}``).
@@ -99,7 +100,8 @@ class RoadMap:
     vehicle: VehicleParams
     roads: dict[str, Road]
     lanes: dict[str, Lane]
-    cameras: tuple[dict[str, Any], ...]
+    cameras: tuple[dict[str, Any], ...]  # suggested fields of view (world rectangles)
+    static_objects: tuple[dict[str, Any], ...]  # debris etc.: {"id", "kind", "polygon"} world frame
     raw: dict[str, Any]  # the validated JSON object, as served on ``revisor/map``
 
     def road_at(self, x_m: float, y_m: float) -> tuple[Road, float, float]:
@@ -164,7 +166,7 @@ def parse_map(data: Any, source: str = "map") -> RoadMap:
     """Validate a map object (parsed JSON) and build the :class:`RoadMap`; ``DataError`` names the key."""
     obj(data, "", required=("schema", "name", "scale", "lane_width_m", "speed_limit_mps", "bounds_m",
                             "vehicle", "roads", "lanes"),
-        optional=("description", "dimensions", "cameras"))
+        optional=("description", "dimensions", "cameras", "static_objects"))
     try:
         if data["schema"] != 1:
             raise DataError(f"schema: unsupported version {data['schema']!r}, expected 1")
@@ -216,13 +218,21 @@ def parse_map(data: Any, source: str = "map") -> RoadMap:
             for k in ("x_min_m", "y_min_m", "x_max_m", "y_max_m"):
                 number(c, k, p)
             cams.append(dict(c))
+        statics = []
+        for i, so in enumerate(array(data, "static_objects", "", [])):
+            p = f"static_objects[{i}]"
+            obj(so, p, required=("id", "polygon"), optional=("kind", "note"))
+            string(so, "id", p)
+            string(so, "kind", p, "debris")
+            points(so, "polygon", p, min_len=3)
+            statics.append(dict(so))
         if data.get("dimensions") is not None and not isinstance(data["dimensions"], dict):
             raise DataError("dimensions: expected an object")
     except DataError as exc:
         raise DataError(f"{source}: {exc}") from None
     return RoadMap(name=name, scale=scale, lane_width_m=lane_w, speed_limit_mps=speed_limit,
                    bounds_m=bounds_t, vehicle=vehicle, roads=roads, lanes=lanes,  # type: ignore[arg-type]
-                   cameras=tuple(cams), raw=data)
+                   cameras=tuple(cams), static_objects=tuple(statics), raw=data)
 
 
 def list_maps() -> list[str]:

@@ -137,6 +137,16 @@ def build(name: str, scale: float, description: str, speed_limit_mps: float, veh
             {"id": "ramp", "road": "ramp", "closed": False, "polyline": ramp["lane"], "next": "outer"},
         ],
         "cameras": cams,
+        # Debris just beyond the virtual boundary (inside the physical road, outside the drivable area):
+        # the detector does not report it, only the occupancy grid shows it (paper III-A).
+        "static_objects": [
+            {"id": "debris0", "kind": "debris", "polygon": [
+                [round(x, 4), round(y, 4)] for x, y in (
+                    (0.05 * straight_m, radius_m + 0.9 * lane_m),
+                    (-0.05 * straight_m, radius_m + 0.92 * lane_m),
+                    (-0.04 * straight_m, radius_m + 0.98 * lane_m),
+                    (0.04 * straight_m, radius_m + 0.99 * lane_m))]},
+        ],
     }
 
 
