@@ -1,0 +1,682 @@
+"""One run of the SUMO traffic-flow experiment (the paper's Table I), with or without control revision.
+
+Per step of ``step_s`` (SUMO and our loop run in lock-step through libsumo, in-process):
+
+1. **Perception** from SUMO's vehicle states within ``perception_range_m``: vehicle boxes, of which each
+   is missed by the "detector" with probability ``miss_prob`` per frame (seeded), plus an occupancy grid
+   around the ego that rasterises *every* vehicle footprint. ``perception_bridge.supplement`` turns the
+   occupied cells no box covers into supplementary boxes (their velocity is taken from the nearest
+   obstacle of the previous frame, zero if none) - the paper's perception conversion.
+2. **Nominal command from SUMO's own driver model** (the planning backbone). Longitudinal: SUMO's
+   car-following model of the ego's vType (Krauss) via ``vehicle.getFollowSpeed`` toward the leader in
+   the ego's lane (and, during a lane change, also the leader in the target lane), capped by the allowed
+   speed; ``accel = (v_follow - v) / step_s``. The planner assumes a leader brakes at most with its
+   vType's ordinary ``decel``. Lateral: SUMO's lane-change model (``getLaneChangeState``, the state SUMO
+   would act on: a wish to the left/right that is not blocked) picks the target lane; pure pursuit on the
+   target lane's centerline (continued through the junction along the route) gives the front-wheel angle.
+3. **Revision** ``revision_worker.revise`` with mode ``full`` (obstacles and road); the road is the ego's
+   current edge: centerline of its current lane and signed offsets to the outer borders of the edge
+   (``null`` on junction-internal lanes). The arm "without revision" applies the nominal command.
+4. **Ego motion** by ``vehicle_agents.dynamics.step`` (kinematic bicycle, actuator lag), written back
+   into SUMO with ``moveToXY(keepRoute=2)`` and ``setSpeed`` so SUMO's traffic reacts to the ego.
+5. **Collisions** are detected geometrically (rectangle overlap, SAT) between the ego's footprint and
+   every vehicle; each first contact with a vehicle is one ego collision, classified by
+   :mod:`hub.experiments.fault`. The other vehicle is then removed (towed) and the run continues.
+   Background-background collisions reported by SUMO remove both vehicles.
+
+Aggressive traffic: the vTypes of :mod:`hub.experiments.network` plus scripted disturbances aimed at
+the ego, one every ``U(event_gap_s)`` seconds (seeded), drawn from
+- ``cut_in``: a vehicle in an adjacent lane, between abreast and 12 m ahead of the ego's front, is
+  forced (lane-change mode 0: ignore safety) into the ego's lane and, 1 s later, brakes to 40-80 % of its
+  speed; if there is none, one is inserted 4-10 m ahead in the adjacent lane and forced 0.5 s later;
+- ``brake``: the ego's leader (<= 40 m) brakes at 6-9 m/s^2 for 1.5 s, holds for 1-3 s, then resumes;
+- ``side_swipe``: a vehicle abreast of the ego in an adjacent lane is forced into the ego's lane;
+- ``tailgate``: the ego's follower (<= 30 m) gets tau 0.1 s, minGap 0.3 m and speed factor 1.4.
+Every cross-street vehicle ignores right of way at the junction (speed mode 23) with probability
+``junction_violation_prob``. Lane changes take ``lanechange_duration_s`` (SUMO ``--lanechange.duration``),
+so a cut-in is a continuous lateral motion the ego can react to, not a teleport.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path as FsPath
+from typing import Any
+
+import numpy as np
+
+from hub.experiments import fault
+from hub.experiments.network import EGO_ROUTE, build_network, sumo_binary, write_routes
+from revision_worker.frenet import Path
+from vehicle_agents.dynamics import VehicleParams, VehicleState, step
+from vehicle_agents.planners import pure_pursuit_steer
+
+EGO = "ego"
+LCA_LEFT, LCA_RIGHT = 2, 4
+LCA_BLOCKED = 268459520
+LCA_REASONS = 8 | 16 | 32 | 64  # strategic, cooperative, speed gain, keep right
+ASSUMED_LEADER_DECEL_MPS2 = 4.5  # what the nominal planner assumes a leader can brake at
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    seed: int = 1
+    revision: bool = True
+    duration_s: float = 120.0  # of ego driving, after the warm-up
+    warmup_s: float = 40.0  # background traffic fills the network before the ego starts
+    step_s: float = 0.05
+    perception_range_m: float = 40.0
+    obstacle_range_m: float = 30.0  # obstacles passed to the revision
+    grid_half_m: float = 24.0
+    grid_res_m: float = 0.4
+    miss_prob: float = 0.1
+    event_gap_s: tuple[float, float] = (2.0, 5.0)
+    event_weights: tuple[tuple[str, float], ...] = (
+        ("cut_in", 0.4), ("brake", 0.3), ("side_swipe", 0.15), ("tailgate", 0.15))
+    junction_violation_prob: float = 0.4
+    lanechange_duration_s: float = 1.5
+    lc_cooldown_s: float = 4.0
+    ego: VehicleParams = field(default_factory=lambda: VehicleParams(
+        length_m=4.6, width_m=1.9, wheelbase_m=2.8, accel_min_mps2=-8.0, accel_max_mps2=3.0,
+        steer_max_rad=0.5, steer_rate_max_radps=1.0, speed_max_mps=25.0, actuator_tau_s=0.15))
+    keep_trajectory: bool = True
+
+
+@dataclass
+class Collision:
+    t_s: float
+    other: str
+    kind: str
+    ego_at_fault: bool
+    reason: str
+    ego_speed_mps: float
+    other_speed_mps: float
+    x_m: float
+    y_m: float
+    edge: str
+
+
+@dataclass
+class RunResult:
+    seed: int
+    revision: bool
+    collisions: list[Collision]
+    distance_m: float
+    reached_goal: bool
+    sim_s: float
+    wall_s: float
+    steps: int
+    revised_steps: int
+    fallback_steps: int
+    revision_errors: int
+    offroad_s: float
+    max_road_excursion_m: float
+    events: dict[str, int]
+    bg_collisions: int
+    trajectory_xy: list[list[float]]
+
+    @property
+    def accident(self) -> bool:
+        return bool(self.collisions)
+
+    @property
+    def at_fault(self) -> bool:
+        return any(c.ego_at_fault for c in self.collisions)
+
+    def to_json(self, with_trajectory: bool = False) -> dict[str, Any]:
+        d = asdict(self)
+        d["accident"], d["at_fault"] = self.accident, self.at_fault
+        if not with_trajectory:
+            d.pop("trajectory_xy")
+        return d
+
+
+# ----------------------------------------------------------------------------------- geometry helpers
+def _corners(x: float, y: float, yaw: float, length: float, width: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    hl, hw = 0.5 * length, 0.5 * width
+    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+    return np.array([x, y]) + local @ np.array([[c, s], [-s, c]])
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Separating-axis test of two convex quadrilaterals (corners in order); touching is no overlap."""
+    for poly in (a, b):
+        for i in range(4):
+            e = poly[(i + 1) % 4] - poly[i]
+            axis = np.array([-e[1], e[0]])
+            pa, pb = a @ axis, b @ axis
+            if pa.max() <= pb.min() or pb.max() <= pa.min():
+                return False
+    return True
+
+
+class _Veh:
+    """What we read from SUMO about one background vehicle this step (centre of the rectangle)."""
+
+    __slots__ = ("lane", "lat", "length", "speed", "vid", "width", "x", "y", "yaw")
+
+    def __init__(self, vid, x, y, yaw, length, width, speed, lane, lat):
+        self.vid, self.x, self.y, self.yaw = vid, x, y, yaw
+        self.length, self.width, self.speed, self.lane, self.lat = length, width, speed, lane, lat
+
+
+# ----------------------------------------------------------------------------------------- the run
+class SumoRun:
+    def __init__(self, cfg: RunConfig, work_dir: FsPath) -> None:
+        import libsumo
+
+        self.ls = libsumo
+        self.cfg = cfg
+        self.rng = np.random.default_rng([cfg.seed, 7])  # disturbances: identical stream in both arms
+        self.perc_rng = np.random.default_rng([cfg.seed, 11])
+        self.net = build_network(work_dir)
+        end_s = cfg.warmup_s + cfg.duration_s + 30.0
+        self.routes = write_routes(work_dir, end_s)
+        self.dt = cfg.step_s
+        self._dims: dict[str, tuple[float, float]] = {}
+        self._lane_paths: dict[str, tuple[Path, float, float] | None] = {}
+        self._lane_chain: dict[str, list[str]] = {}
+        self._lc: dict[str, tuple[str, int, float]] = {}  # vid -> (edge, lane index, t of last change)
+        self._prio: dict[str, bool] = {}  # vid -> hasPrio of its approach link at the next junction
+        self._prev_xy: dict[str, tuple[float, float]] = {}
+        self._prev_obstacles: np.ndarray = np.empty((0, 4))  # x, y, vx, vy
+        self._pending: list[tuple[float, str, tuple]] = []  # (t, action, args)
+        self._released: set[str] = set()
+        self.events: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ SUMO plumbing
+    def _start(self) -> None:
+        self.ls.start([
+            sumo_binary("sumo"), "-n", str(self.net), "-r", str(self.routes),
+            "--step-length", f"{self.dt}", "--seed", str(self.cfg.seed),
+            "--lanechange.duration", f"{self.cfg.lanechange_duration_s}",
+            "--collision.action", "warn", "--collision.check-junctions", "true",
+            "--collision.mingap-factor", "0", "--no-step-log", "true", "--no-warnings", "true",
+            "--time-to-teleport", "-1", "--default.action-step-length", f"{self.dt}",
+        ])
+
+    def _dim(self, vid: str) -> tuple[float, float]:
+        d = self._dims.get(vid)
+        if d is None:
+            d = self._dims[vid] = (self.ls.vehicle.getLength(vid), self.ls.vehicle.getWidth(vid))
+        return d
+
+    def _read(self, vid: str) -> _Veh:
+        v = self.ls.vehicle
+        fx, fy = v.getPosition(vid)
+        yaw = math.radians(90.0 - v.getAngle(vid))
+        length, width = self._dim(vid)
+        cx, cy = fx - 0.5 * length * math.cos(yaw), fy - 0.5 * length * math.sin(yaw)
+        return _Veh(vid, cx, cy, yaw, length, width, v.getSpeed(vid), v.getLaneID(vid),
+                    v.getLateralLanePosition(vid))
+
+    def _lane_chain_of(self, lane_id: str) -> list[str]:
+        """The lane and its continuation along the ego route (internal lanes included), ~3 lanes."""
+        chain = self._lane_chain.get(lane_id)
+        if chain is not None:
+            return chain
+        chain, cur = [lane_id], lane_id
+        for _ in range(4):
+            links = self.ls.lane.getLinks(cur)
+            nxt = None
+            for link in links:
+                to_edge = link[0].rsplit("_", 1)[0]
+                if to_edge in EGO_ROUTE:
+                    nxt = link
+                    break
+            if nxt is None:
+                break
+            if not cur.startswith(":") and nxt[4]:
+                chain.append(nxt[4])  # the internal (junction) lane
+            chain.append(nxt[0])
+            cur = nxt[0]
+            if sum(1 for c in chain if not c.startswith(":")) >= 3:
+                break
+        self._lane_chain[lane_id] = chain
+        return chain
+
+    def _dead_end(self, lane_id: str) -> bool:
+        """True for a lane that does not continue along the ego route (not on the last edge)."""
+        edge = lane_id.rsplit("_", 1)[0]
+        return edge != EGO_ROUTE[-1] and len(self._lane_chain_of(lane_id)) == 1
+
+    def _path_of(self, lane_id: str) -> tuple[Path, float, float] | None:
+        """Pure-pursuit path along the lane chain and the road offsets of the lane's edge."""
+        if lane_id in self._lane_paths:
+            return self._lane_paths[lane_id]
+        pts: list[tuple[float, float]] = []
+        for lid in self._lane_chain_of(lane_id):
+            for p in self.ls.lane.getShape(lid):
+                if not pts or math.hypot(p[0] - pts[-1][0], p[1] - pts[-1][1]) > 0.2:
+                    pts.append((p[0], p[1]))
+        if len(pts) < 2:
+            self._lane_paths[lane_id] = None
+            return None
+        left = right = 0.0
+        if not lane_id.startswith(":"):
+            edge, idx = lane_id.rsplit("_", 1)
+            n = self.ls.edge.getLaneNumber(edge)
+            widths = [self.ls.lane.getWidth(f"{edge}_{i}") for i in range(n)]
+            i = int(idx)
+            left = 0.5 * widths[i] + sum(widths[i + 1:])
+            right = -(0.5 * widths[i] + sum(widths[:i]))
+        res = (Path(pts), left, right)
+        self._lane_paths[lane_id] = res
+        return res
+
+    def _approach_prio(self, vid: str, lane: str) -> None:
+        if not lane or lane.startswith(":"):
+            return
+        v = self.ls.vehicle
+        route = v.getRoute(vid)
+        i = v.getRouteIndex(vid)
+        if i + 1 >= len(route):
+            return
+        for link in self.ls.lane.getLinks(lane):
+            if link[0].rsplit("_", 1)[0] == route[i + 1]:
+                self._prio[vid] = bool(link[1])
+                return
+
+    def _track_lane(self, vid: str, lane: str, t: float) -> None:
+        if not lane or lane.startswith(":"):
+            return
+        edge, idx = lane.rsplit("_", 1)
+        old = self._lc.get(vid)
+        if old is None or old[0] != edge:
+            self._lc[vid] = (edge, int(idx), -math.inf if old is None else old[2])
+        elif old[1] != int(idx):
+            self._lc[vid] = (edge, int(idx), t)
+
+    # ------------------------------------------------------------------ disturbances
+    def _disturb(self, t: float, ego_lane: str) -> None:
+        ls = self.ls
+        for item in [p for p in self._pending if p[0] <= t]:
+            self._pending.remove(item)
+            _, action, args = item
+            vid = args[0]
+            if vid not in self._alive:
+                if action == "change" and vid.startswith("cut"):
+                    # a spawned cut-in that SUMO could not insert in time: drop it
+                    with contextlib.suppress(self.ls.TraCIException):
+                        ls.vehicle.remove(vid)
+                continue
+            if action == "change":
+                ls.vehicle.setLaneChangeMode(vid, 0)
+                ls.vehicle.changeLane(vid, args[1], 5.0)
+                self._pending.append((t + 0.8, "brake", (vid, float(self.rng.uniform(0.2, 0.6)))))
+            elif action == "brake":
+                v0 = ls.vehicle.getSpeed(vid)
+                ls.vehicle.setDecel(vid, 9.0)
+                ls.vehicle.slowDown(vid, v0 * args[1], 1.0)
+                self._pending.append((t + float(self.rng.uniform(2.0, 4.0)), "release", (vid,)))
+            elif action == "release":
+                ls.vehicle.setSpeed(vid, -1.0)
+                ls.vehicle.setDecel(vid, 5.0)
+        if t < self._next_event_t or not ego_lane or ego_lane.startswith(":"):
+            return
+        self._next_event_t = t + float(self.rng.uniform(*self.cfg.event_gap_s))
+        names = [n for n, _ in self.cfg.event_weights]
+        w = np.array([p for _, p in self.cfg.event_weights])
+        kind = str(self.rng.choice(names, p=w / w.sum()))
+        edge, idx_s = ego_lane.rsplit("_", 1)
+        idx, n_lanes = int(idx_s), ls.edge.getLaneNumber(edge)
+        ego_front = ls.vehicle.getLanePosition(EGO)
+        ego_len = self.cfg.ego.length_m
+        ego_speed = ls.vehicle.getSpeed(EGO)
+        sides = [s for s in (-1, 1) if 0 <= idx + s < n_lanes]
+        if kind == "brake":
+            lead = ls.vehicle.getLeader(EGO, 40.0)
+            if lead and lead[0]:
+                self._pending.append((t, "brake", (lead[0], float(self.rng.uniform(0.0, 0.3)))))
+                self._count("brake")
+                # brake: v -> (0..0.5) v over 1 s, i.e. 6-9 m/s^2 at urban speeds
+                return
+            kind = "cut_in"
+        if kind == "tailgate":
+            fol = ls.vehicle.getFollower(EGO, 30.0)
+            if fol and fol[0]:
+                f = fol[0]
+                ls.vehicle.setTau(f, 0.1)
+                ls.vehicle.setMinGap(f, 0.3)
+                ls.vehicle.setSpeedFactor(f, 1.4)
+                self._count("tailgate")
+                return
+            kind = "cut_in"
+        if not sides:
+            return
+        cands = []
+        for s in sides:
+            for vid in ls.lane.getLastStepVehicleIDs(f"{edge}_{idx + s}"):
+                front = ls.vehicle.getLanePosition(vid)
+                rear = front - self._dim(vid)[0]
+                if kind == "side_swipe":
+                    if rear < ego_front and front > ego_front - ego_len:
+                        cands.append(vid)
+                elif -1.0 <= rear - ego_front <= 8.0:
+                    cands.append(vid)
+        cands.sort()
+        if cands:
+            vid = str(self.rng.choice(cands))
+            self._pending.append((t, "change", (vid, idx)))
+            self._count(kind)
+            return
+        if kind == "side_swipe":
+            return
+        # Nobody to cut in: insert one in an adjacent lane just ahead of the ego, forced in 0.5 s later.
+        s = int(self.rng.choice(sides))
+        vid = f"cut{int(t * 100)}"
+        remaining = list(EGO_ROUTE[EGO_ROUTE.index(edge):]) if edge in EGO_ROUTE else None
+        if remaining is None:
+            return
+        rid = f"r_{edge}"
+        if rid not in self._routes_added:
+            ls.route.add(rid, remaining)
+            self._routes_added.add(rid)
+        pos = ego_front + float(self.rng.uniform(1.0, 6.0)) + 4.5
+        if pos > ls.lane.getLength(f"{edge}_{idx + s}") - 30.0:
+            return
+        try:
+            ls.vehicle.add(vid, rid, typeID="car", departLane=str(idx + s), departPos=f"{pos:.2f}",
+                           departSpeed=f"{max(ego_speed, 1.0):.2f}")
+        except self.ls.TraCIException:
+            return
+        self._pending.append((t + 0.3, "change", (vid, idx)))
+        self._count("cut_in_spawned")
+
+    def _count(self, name: str) -> None:
+        self.events[name] = self.events.get(name, 0) + 1
+
+    # ------------------------------------------------------------------ perception
+    def _perceive(self, near: list[_Veh], ego: VehicleState) -> list[dict[str, float]]:
+        from perception_bridge import supplement
+
+        cfg = self.cfg
+        half, res = cfg.grid_half_m, cfg.grid_res_m
+        n = round(2 * half / res)
+        x0, y0 = ego.x_m - half, ego.y_m - half
+        grid = np.zeros((n, n), dtype=np.uint8)
+        boxes, obstacles = [], []
+        import cv2
+
+        for o in near:
+            corners = _corners(o.x, o.y, o.yaw, o.length, o.width)
+            cells = np.round((corners - [x0, y0]) / res * 16.0).astype(np.int32)
+            cv2.fillConvexPoly(grid, cells, 1, lineType=cv2.LINE_8, shift=4)
+            if self.perc_rng.random() < cfg.miss_prob:
+                continue  # the detector missed it: only the grid sees it
+            boxes.append([o.x, o.y, o.length, o.width, o.yaw])
+            obstacles.append(
+                {"x_m": o.x, "y_m": o.y, "yaw_rad": o.yaw, "length_m": o.length, "width_m": o.width,
+                 "vx_mps": o.speed * math.cos(o.yaw), "vy_mps": o.speed * math.sin(o.yaw)})
+        supp = supplement(np.array(boxes).reshape(-1, 5), grid, res, (x0, y0)) if near else np.empty((0, 5))
+        prev = self._prev_obstacles
+        for bx, by, bl, bw, byaw in supp:
+            vx = vy = 0.0
+            if len(prev):
+                d2 = (prev[:, 0] - bx) ** 2 + (prev[:, 1] - by) ** 2
+                j = int(np.argmin(d2))
+                if d2[j] < 2.5**2:
+                    vx, vy = float(prev[j, 2]), float(prev[j, 3])
+            obstacles.append({"x_m": float(bx), "y_m": float(by), "yaw_rad": float(byaw),
+                              "length_m": float(bl), "width_m": float(bw), "vx_mps": vx, "vy_mps": vy})
+        self._supp_count += len(supp)
+        self._prev_obstacles = np.array(
+            [[o.x, o.y, o.speed * math.cos(o.yaw), o.speed * math.sin(o.yaw)] for o in near]).reshape(-1, 4)
+        r2 = cfg.obstacle_range_m**2
+        return [o for o in obstacles if (o["x_m"] - ego.x_m) ** 2 + (o["y_m"] - ego.y_m) ** 2 <= r2]
+
+    # ------------------------------------------------------------------ nominal (SUMO driver model)
+    def _nominal(self, ego: VehicleState, lane: str, t: float) -> tuple[float, float, str]:
+        ls, p = self.ls, self.cfg.ego
+        v = ego.speed_mps
+        v_target = ls.vehicle.getAllowedSpeed(EGO)
+        leaders = []
+        lead = ls.vehicle.getLeader(EGO, 100.0)
+        if lead and lead[0]:
+            leaders.append(lead)
+        # lane-change intention of SUMO's lane-change model
+        if lane and not lane.startswith(":"):
+            edge, idx = lane.rsplit("_", 1)
+            if self._target is not None and self._target.rsplit("_", 1)[0] != edge:
+                # edge changed during a lane change: continue on the target's successor on this edge
+                chain = [c for c in self._lane_chain_of(self._target) if c.startswith(edge + "_")]
+                self._target = chain[0] if chain else None
+            if self._target == lane:
+                self._target = None
+                self._last_lc_t = t
+            if self._target is None and t - self._last_lc_t >= self.cfg.lc_cooldown_s:
+                for d, bit in ((1, LCA_LEFT), (-1, LCA_RIGHT)):
+                    state = ls.vehicle.getLaneChangeState(EGO, d)[0]
+                    cand = f"{edge}_{int(idx) + d}"
+                    if state & bit and state & LCA_REASONS and not state & LCA_BLOCKED \
+                            and not self._dead_end(cand):
+                        self._target = cand
+                        self._lc_count += 1
+                        break
+                else:
+                    if self._dead_end(lane):
+                        # on a lane that ends (the acceleration lane): the strategic change is a must
+                        self._target = f"{edge}_{int(idx) + 1}"
+                        self._lc_count += 1
+            if self._target is not None:
+                mode = 0b011 if int(self._target.rsplit("_", 1)[1]) > int(idx) else 0b010
+                for nb in ls.vehicle.getNeighbors(EGO, mode):
+                    leaders.append(nb)
+        for lid, gap in leaders:
+            if not lid:
+                continue
+            vf = ls.vehicle.getFollowSpeed(EGO, v, max(gap, 0.0), ls.vehicle.getSpeed(lid),
+                                           ASSUMED_LEADER_DECEL_MPS2, lid)
+            v_target = min(v_target, vf)
+        accel = min(max((v_target - v) / self.dt, p.accel_min_mps2), p.accel_max_mps2)
+        if lane:
+            self._last_lane = lane
+        path_lane = self._target or lane or self._last_lane
+        pp = self._path_of(path_lane)
+        steer = 0.0
+        if pp is not None:
+            lookahead = min(max(4.0 + 0.9 * v, 6.0), 25.0)
+            steer = pure_pursuit_steer(ego, pp[0], p.wheelbase_m, lookahead)
+        return accel, steer, path_lane
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> RunResult:
+        t_wall = time.perf_counter()
+        revise = None
+        if self.cfg.revision:
+            from revision_worker import revise
+        self._start()
+        try:
+            return self._run(revise, t_wall)
+        finally:
+            self.ls.close()
+
+    def _insert_ego(self) -> VehicleState:
+        ls = self.ls
+        ls.vehicle.add(EGO, "main", typeID="ego", departLane="1", departPos="20", departSpeed="10")
+        for _ in range(int(20.0 / self.dt)):
+            ls.simulationStep()
+            if EGO in ls.vehicle.getIDList():
+                break
+        else:
+            raise RuntimeError("the ego could not be inserted")
+        ls.vehicle.setSpeedMode(EGO, 32)
+        ls.vehicle.setLaneChangeMode(EGO, 0)
+        e = self._read(EGO)
+        return VehicleState(e.x, e.y, e.yaw, e.speed)
+
+    def _run(self, revise, t_wall: float) -> RunResult:
+        ls, cfg, p = self.ls, self.cfg, self.cfg.ego
+        dt = self.dt
+        for _ in range(round(cfg.warmup_s / dt)):
+            ls.simulationStep()
+        ego = self._insert_ego()
+        t0 = ls.simulation.getTime()
+        self._next_event_t = 3.0
+        self._target: str | None = None
+        self._last_lane = ls.vehicle.getLaneID(EGO)
+        self._last_lc_t = -math.inf
+        self._lc_count = 0
+        self._supp_count = 0
+        self._routes_added: set[str] = set()
+        self._alive: set[str] = set(ls.vehicle.getIDList())
+        contacts: set[str] = set()
+        collisions: list[Collision] = []
+        traj: list[list[float]] = []
+        distance = offroad_s = max_exc = 0.0
+        steps = revised = fallback = errors = bg_coll = 0
+        reached = False
+        prev_ego_xy = (ego.x_m, ego.y_m)
+        goal_lane_len = ls.lane.getLength(f"{EGO_ROUTE[-1]}_0")
+        r_perc2 = cfg.perception_range_m**2
+        while True:
+            t = ls.simulation.getTime() - t0
+            if t >= cfg.duration_s:
+                break
+            lane = ls.vehicle.getLaneID(EGO)
+            on_goal_edge = lane.startswith(EGO_ROUTE[-1] + "_")
+            if on_goal_edge and ls.vehicle.getLanePosition(EGO) > goal_lane_len - 15.0:
+                reached = True
+                break
+            self._alive = set(ls.vehicle.getIDList())
+            self._disturb(t, lane)
+            # ---- world state around the ego
+            near: list[_Veh] = []
+            for vid in self._alive:
+                if vid == EGO:
+                    continue
+                fx, fy = ls.vehicle.getPosition(vid)
+                if (fx - ego.x_m) ** 2 + (fy - ego.y_m) ** 2 <= r_perc2:
+                    o = self._read(vid)
+                    near.append(o)
+                    self._track_lane(vid, o.lane, t)
+                    self._approach_prio(vid, o.lane)
+            near.sort(key=lambda o: o.vid)
+            self._track_lane(EGO, lane, t)
+            self._approach_prio(EGO, lane)
+            # ---- nominal, perception, revision
+            a_nom, s_nom, _ = self._nominal(ego, lane, t)
+            road = None
+            pp = None if not lane or lane.startswith(":") else self._path_of(lane)
+            if pp is not None:
+                proj = pp[0].project(ego.x_m, ego.y_m)
+                exc = max(proj.d_m + 0.5 * p.width_m - pp[1], pp[2] - (proj.d_m - 0.5 * p.width_m), 0.0)
+                max_exc = max(max_exc, exc)
+                if exc > 0.3:
+                    offroad_s += dt
+                road = {"centerline": pp[0].points_m.tolist(), "left_m": pp[1], "right_m": pp[2]}
+            a_cmd, s_cmd = a_nom, s_nom
+            if revise is not None:
+                obstacles = self._perceive(near, ego)
+                request = {
+                    "ego": {"x_m": ego.x_m, "y_m": ego.y_m, "yaw_rad": ego.yaw_rad,
+                            "speed_mps": ego.speed_mps, "length_m": p.length_m, "width_m": p.width_m,
+                            "wheelbase_m": p.wheelbase_m},
+                    "nominal": {"accel_mps2": a_nom, "steer_rad": s_nom},
+                    "obstacles": obstacles,
+                    "road": road,
+                    "limits": {"accel_min_mps2": p.accel_min_mps2, "accel_max_mps2": p.accel_max_mps2,
+                               "steer_max_rad": p.steer_max_rad},
+                    "mode": "full",
+                }
+                try:
+                    resp = revise(request)
+                    a_cmd, s_cmd = float(resp["accel_mps2"]), float(resp["steer_rad"])
+                    status = resp.get("status")
+                    revised += status == "revised"
+                    fallback += status == "fallback"
+                except Exception:
+                    errors += 1
+            # ---- ego motion by our vehicle model, written back into SUMO
+            ego = step(ego, p, a_cmd, s_cmd, dt)
+            distance += math.hypot(ego.x_m - prev_ego_xy[0], ego.y_m - prev_ego_xy[1])
+            prev_ego_xy = (ego.x_m, ego.y_m)
+            fx = ego.x_m + 0.5 * p.length_m * math.cos(ego.yaw_rad)
+            fy = ego.y_m + 0.5 * p.length_m * math.sin(ego.yaw_rad)
+            ls.vehicle.moveToXY(EGO, "", -1, fx, fy, 90.0 - math.degrees(ego.yaw_rad), keepRoute=2)
+            ls.vehicle.setSpeed(EGO, ego.speed_mps)
+            ls.simulationStep()
+            steps += 1
+            if cfg.keep_trajectory and steps % 10 == 0:
+                traj.append([round(ego.x_m, 2), round(ego.y_m, 2)])
+            if EGO not in ls.vehicle.getIDList():
+                reached = True  # SUMO let the ego arrive at the end of its route
+                break
+            # ---- background-background collisions: tow both away
+            for c in ls.simulation.getCollisions():
+                if EGO in (c.collider, c.victim):
+                    continue
+                bg_coll += 1
+                for vid in (c.collider, c.victim):
+                    if vid in ls.vehicle.getIDList():
+                        ls.vehicle.remove(vid)
+            # ---- ego collisions: geometric first contacts
+            ego_c = _corners(ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m)
+            t_now = ls.simulation.getTime() - t0
+            ego_lane_now = ls.vehicle.getLaneID(EGO)
+            now_in_contact = set()
+            for o0 in near:
+                if o0.vid not in ls.vehicle.getIDList():
+                    continue
+                o = self._read(o0.vid)
+                if (o.x - ego.x_m) ** 2 + (o.y - ego.y_m) ** 2 > 15.0**2:
+                    continue
+                if not _overlap(ego_c, _corners(o.x, o.y, o.yaw, o.length, o.width)):
+                    continue
+                now_in_contact.add(o.vid)
+                if o.vid in contacts:
+                    continue
+                collisions.append(self._classify(ego, o, ego_lane_now, t_now, dt))
+                ls.vehicle.remove(o.vid)
+            contacts = now_in_contact
+            self._prev_xy = {o.vid: (o.x, o.y) for o in near}
+            self._prev_xy[EGO] = prev_ego_xy
+        events = dict(self.events)
+        events["ego_lane_changes"] = self._lc_count
+        events["supplementary_boxes"] = self._supp_count
+        return RunResult(
+            seed=cfg.seed, revision=cfg.revision, collisions=collisions, distance_m=round(distance, 2),
+            reached_goal=reached, sim_s=round(ls.simulation.getTime() - t0, 2),
+            wall_s=round(time.perf_counter() - t_wall, 2), steps=steps, revised_steps=revised,
+            fallback_steps=fallback, revision_errors=errors, offroad_s=round(offroad_s, 2),
+            max_road_excursion_m=round(max_exc, 3), events=events, bg_collisions=bg_coll,
+            trajectory_xy=traj)
+
+    def _classify(self, ego: VehicleState, o: _Veh, ego_lane: str, t: float, dt: float) -> Collision:
+        p = self.cfg.ego
+        # lane frame at the ego: heading of its lane (ego heading on junction lanes)
+        pp = None if not ego_lane or ego_lane.startswith(":") else self._path_of(ego_lane)
+        heading = pp[0].project(ego.x_m, ego.y_m).heading_rad if pp is not None else ego.yaw_rad
+        nx, ny = -math.sin(heading), math.cos(heading)
+        ego_lat_v = ego.speed_mps * (math.cos(ego.yaw_rad) * nx + math.sin(ego.yaw_rad) * ny)
+        px, py = self._prev_xy.get(o.vid, (o.x - o.speed * math.cos(o.yaw) * dt,
+                                          o.y - o.speed * math.sin(o.yaw) * dt))
+        o_lat_v = ((o.x - px) * nx + (o.y - py) * ny) / dt
+        at_junction = ego_lane.startswith(":") or o.lane.startswith(":") or not ego_lane
+
+        def party(vid, x, y, yaw, length, width, lat_v, changing):
+            since = t - self._lc.get(vid, ("", 0, -math.inf))[2]
+            return fault.Party(x, y, yaw, length, width, lat_v, since, changing,
+                               self._prio.get(vid) if at_junction else None)
+
+        ego_changing = self._target is not None
+        ego_p = party(EGO, ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m, ego_lat_v, ego_changing)
+        o_p = party(o.vid, o.x, o.y, o.yaw, o.length, o.width, o_lat_v, abs(o.lat) > 0.3)
+        verdict = fault.classify(ego_p, o_p)
+        return Collision(t_s=round(t, 2), other=o.vid, kind=verdict.kind, ego_at_fault=verdict.ego_at_fault,
+                         reason=verdict.reason, ego_speed_mps=round(ego.speed_mps, 2),
+                         other_speed_mps=round(o.speed, 2), x_m=round(ego.x_m, 1), y_m=round(ego.y_m, 1),
+                         edge=ego_lane)
+
+
+def run_once(cfg: RunConfig, work_dir: FsPath | None = None) -> RunResult:
+    """One run in ``work_dir`` (a fresh temporary directory if None)."""
+    if work_dir is not None:
+        return SumoRun(cfg, work_dir).run()
+    with tempfile.TemporaryDirectory(prefix="revisor-sumo-") as tmp:
+        return SumoRun(cfg, FsPath(tmp)).run()
