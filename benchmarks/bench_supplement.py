@@ -50,9 +50,7 @@ def build_scene(seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
     while len(boxes) < 20:
         x, y = rng.uniform(-22.0, 22.0, size=2)
         if all(math.hypot(x - b[0], y - b[1]) > 6.0 for b in boxes):
-            boxes.append(
-                [x, y, rng.uniform(4.0, 5.0), rng.uniform(1.7, 2.0), rng.uniform(-math.pi, math.pi)]
-            )
+            boxes.append([x, y, rng.uniform(4.0, 5.0), rng.uniform(1.7, 2.0), rng.uniform(-math.pi, math.pi)])
     car_boxes = np.array(boxes)
     grid = covered_mask(SHAPE, RES_M, ORIGIN_XY_M, car_boxes).astype(np.uint8)
 
@@ -63,11 +61,15 @@ def build_scene(seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
     door_yaw = yaw + math.pi - math.radians(60.0)
     d = np.array([math.cos(door_yaw), math.sin(door_yaw)])
     n = np.array([-d[1], d[0]])
-    _fill_world_polygon(grid, np.array([hinge, hinge + 1.1 * d, hinge + 1.1 * d + 0.12 * n, hinge + 0.12 * n]))
+    _fill_world_polygon(
+        grid, np.array([hinge, hinge + 1.1 * d, hinge + 1.1 * d + 0.12 * n, hinge + 0.12 * n])
+    )
     # Ladder on the roof of car 1 overhanging its rear by 1.5 m.
     x, y, length, width, yaw = car_boxes[1]
     back = np.array([x, y]) - (length / 2 - 0.5) * np.array([math.cos(yaw), math.sin(yaw)])
-    _fill_world_polygon(grid, _box_corners(*(back - 0.5 * np.array([math.cos(yaw), math.sin(yaw)])), 2.0, 0.5, yaw))
+    _fill_world_polygon(
+        grid, _box_corners(*(back - 0.5 * np.array([math.cos(yaw), math.sin(yaw)])), 2.0, 0.5, yaw)
+    )
     # Debris: a random star-shaped polygon away from cars.
     ang = np.sort(rng.uniform(0.0, 2 * math.pi, size=11))
     rad = rng.uniform(0.4, 1.3, size=11)

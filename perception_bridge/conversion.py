@@ -180,7 +180,7 @@ def _clear_covered(occ: NDArray[np.bool_], boxes: BoxArray, res: float, x0: floa
     ok = np.abs(dy) < h + ey[bi]  # grid-y axis
     lo = -(h + ex[bi])  # grid-x axis: |dx| < h + ex
     hi = -lo
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # Length axis: |dx*c + dy*s| < A  <=>  dx*c in (-A - dy*s, A - dy*s).
         p1, p2 = (-A - dy * sb) / cb, (A - dy * sb) / cb
         zero = cb == 0.0
@@ -193,9 +193,10 @@ def _clear_covered(occ: NDArray[np.bool_], boxes: BoxArray, res: float, x0: floa
         lo = np.where(zero, lo, np.maximum(lo, np.minimum(q1, q2)))
         hi = np.where(zero, hi, np.minimum(hi, np.maximum(q1, q2)))
         ok &= ~zero | (np.abs(dy * cb) < B)
-    # Columns whose centre offset dx_j = x0 + (j + 0.5) res - bx lies strictly inside (lo, hi).
-    j_lo = np.floor((lo + bx[bi] - x0) / res - 0.5) + 1.0
-    j_hi = np.ceil((hi + bx[bi] - x0) / res - 0.5) - 1.0
+        # Columns whose centre offset dx_j = x0 + (j + 0.5) res - bx lies strictly inside (lo, hi).
+        # (An empty row can have lo = +inf from a near-zero divisor; the clip below absorbs it.)
+        j_lo = np.floor((lo + bx[bi] - x0) / res - 0.5) + 1.0
+        j_hi = np.ceil((hi + bx[bi] - x0) / res - 0.5) - 1.0
     j_lo = np.clip(j_lo, 0, n_cols).astype(np.int64)
     j_hi = np.clip(j_hi, -1, n_cols - 1).astype(np.int64)
     n = np.where(ok, np.maximum(j_hi - j_lo + 1, 0), 0)
