@@ -1,0 +1,303 @@
+"""Multi-camera fusion: the cameras' boxes and supplementary boxes in, one obstacle list (the scene) out.
+
+Consumes one :class:`CameraObservation` per camera (its latest frame): the detector boxes (N, 8) in
+``hub.contract.BOX_COLUMNS`` order with per-row ``labels`` (vehicle id or ""), and the paper's supplementary
+boxes (K, 5) ``[x_m, y_m, length_m, width_m, yaw_rad]`` from that camera's occupancy grid.
+Produces a :class:`Scene`: obstacles (M, 8) in ``BOX_COLUMNS`` order, their labels, ``stamp_ns`` = the
+**oldest** camera stamp used (a consumer judging staleness by it is never optimistic) and every used
+camera's stamp.
+
+Where fields of view overlap, the same vehicle must not become two obstacles:
+
+1. **Stale frames are dropped**: a camera whose frame is older than ``max_age_ms`` does not contribute
+   (its stamp is reported under ``dropped``).
+2. **Labelled detections merge by label** (the tracker's vehicle id is the identity): one obstacle per
+   label, the mean of the cameras' boxes (circular mean of yaw). Two labels never merge, whatever their
+   boxes look like.
+3. **Absorption**: an unlabelled box (unlabelled detection or supplementary box) lying mostly
+   (``absorb_frac`` of its area) inside a labelled obstacle grown by ``absorb_margin_m`` is that vehicle's
+   body as another camera's grid saw it (a missed detection there, or the sliver a noisy box leaves
+   uncovered). The labelled box grows along its own axes over the part within the margin and the unlabelled
+   box disappears. An opened door or a protruding load lies mostly *outside* its vehicle's box and stays a
+   separate (kind = supplementary) obstacle, as in the paper.
+4. **Unlabelled boxes** left from *different* cameras merge when they overlap by at least ``merge_overlap``
+   of the smaller one's area (polygon intersection). In a merged group the largest box absorbs the others
+   as in step 3 (a field-of-view edge clips what one camera sees); if some are not absorbable, the group
+   becomes the minimum-area rectangle over all corners (the union is covered: conservative). Boxes of one
+   camera never merge with each other: the camera already told them apart.
+
+Pure numpy + shapely; no middleware, no clock (``now_ns`` is an argument). The thin Zenoh service around it
+is :mod:`hub.fusion_service`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+
+from hub.contract import BOX_COLUMNS, KIND_DETECTED, KIND_SUPPLEMENTARY
+
+__all__ = ["CameraObservation", "FusionParams", "Scene", "box_polygons", "fuse", "min_area_box"]
+
+_N = len(BOX_COLUMNS)
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Tuning of :func:`fuse`. Lengths in metres; defaults suit the 1:10 sandbox (scale the margin)."""
+
+    max_age_ms: float = 200.0  # a camera frame older than this is dropped
+    merge_overlap: float = 0.3  # unlabelled boxes of two cameras merge above this overlap / smaller area
+    absorb_frac: float = 0.6  # an unlabelled box this much inside a labelled one (grown) is its body
+    absorb_margin_m: float = 0.04  # growth of the labelled box for absorption (noise + a grid cell)
+
+    def __post_init__(self) -> None:
+        if not (self.max_age_ms > 0 and 0 < self.merge_overlap <= 1 and 0 < self.absorb_frac <= 1
+                and self.absorb_margin_m >= 0):
+            raise ValueError(f"bad fusion parameters {self}")
+
+
+@dataclass(frozen=True)
+class CameraObservation:
+    """One camera's latest frame as the fusion sees it."""
+
+    camera: str
+    stamp_ns: int
+    boxes: NDArray[np.float64]  # (N, 8) BOX_COLUMNS
+    labels: Sequence[str]  # N entries, "" = unlabelled
+    supplementary: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 5)))  # (K, 5)
+
+    def __post_init__(self) -> None:
+        b = np.asarray(self.boxes)
+        s = np.asarray(self.supplementary)
+        if b.ndim != 2 or b.shape[1] != _N:
+            raise ValueError(f"camera {self.camera!r}: boxes must be (N, {_N}), got {b.shape}")
+        if s.ndim != 2 or s.shape[1] != 5:
+            raise ValueError(f"camera {self.camera!r}: supplementary must be (K, 5), got {s.shape}")
+        if len(self.labels) != len(b):
+            raise ValueError(f"camera {self.camera!r}: {len(self.labels)} labels for {len(b)} boxes")
+        if not (np.isfinite(b).all() and np.isfinite(s).all()):
+            raise ValueError(f"camera {self.camera!r}: non-finite box values")
+        if (b[:, 2:4] < 0).any() or (s[:, 2:4] < 0).any():
+            raise ValueError(f"camera {self.camera!r}: negative box size")
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The fused obstacles of all fresh cameras."""
+
+    obstacles: NDArray[np.float64]  # (M, 8) BOX_COLUMNS
+    labels: list[str]
+    stamp_ns: int | None  # oldest camera stamp used; None when no camera was fresh
+    camera_stamps: dict[str, int]  # cameras used -> their frame stamps
+    dropped: dict[str, int]  # stale cameras -> their frame stamps
+
+
+# ------------------------------------------------------------------------------------------ geometry
+def _corners(boxes: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 4, 2) corners of boxes ``[x, y, length, width, yaw, ...]``."""
+    c, s = np.cos(boxes[:, 4]), np.sin(boxes[:, 4])
+    hl, hw = 0.5 * boxes[:, 2], 0.5 * boxes[:, 3]
+    sx = np.array([1.0, -1.0, -1.0, 1.0])
+    sy = np.array([1.0, 1.0, -1.0, -1.0])
+    dx = sx[None, :] * hl[:, None]
+    dy = sy[None, :] * hw[:, None]
+    x = boxes[:, 0:1] + c[:, None] * dx - s[:, None] * dy
+    y = boxes[:, 1:2] + s[:, None] * dx + c[:, None] * dy
+    return np.stack([x, y], axis=2)
+
+
+def box_polygons(boxes: NDArray[np.float64]) -> NDArray[np.object_]:
+    """Shapely polygons of boxes ``[x, y, length, width, yaw, ...]`` (zero-size boxes get a tiny area)."""
+    b = np.array(boxes[:, :5], dtype=np.float64, copy=True)
+    # A one-cell-thin supplementary box can have width 0 (cells on one line): give it a hair of area so
+    # overlap fractions stay defined.
+    np.maximum(b[:, 2:4], 1e-6, out=b[:, 2:4])
+    return shapely.polygons(_corners(b))
+
+
+def min_area_box(points_xy: NDArray[np.float64]) -> tuple[float, float, float, float, float]:
+    """Minimum-area rectangle ``(x, y, length, width, yaw)`` covering the points (length >= width)."""
+    from perception_bridge.conversion import min_area_rectangle
+
+    pts = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    hull = shapely.convex_hull(shapely.multipoints(pts))
+    if isinstance(hull, shapely.Polygon):
+        ring = np.asarray(hull.exterior.coords)[:-1]
+    else:  # collinear or a single point
+        ring = np.asarray(hull.coords) if hasattr(hull, "coords") else pts
+    return min_area_rectangle(ring)
+
+
+def _grow_to_cover(box: NDArray[np.float64], points_xy: NDArray[np.float64]) -> None:
+    """Grow ``box`` (row of BOX_COLUMNS, in place) along its own axes until it covers the points."""
+    c, s = math.cos(box[4]), math.sin(box[4])
+    rel = points_xy - box[:2]
+    u = rel @ (c, s)
+    v = rel @ (-s, c)
+    hl, hw = 0.5 * box[2], 0.5 * box[3]
+    u_lo, u_hi = min(-hl, u.min()), max(hl, u.max())
+    v_lo, v_hi = min(-hw, v.min()), max(hw, v.max())
+    mu, mv = 0.5 * (u_lo + u_hi), 0.5 * (v_lo + v_hi)
+    box[0] += mu * c - mv * s
+    box[1] += mu * s + mv * c
+    box[2], box[3] = u_hi - u_lo, v_hi - v_lo
+
+
+def _components(n: int, pairs: NDArray[np.intp]) -> list[list[int]]:
+    parent = list(range(n))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a, b in pairs.tolist():
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(i)
+    return list(groups.values())
+
+
+# ------------------------------------------------------------------------------------------ fusion
+def _merge_labelled(obs: Sequence[CameraObservation]) -> tuple[NDArray[np.float64], list[str]]:
+    rows: dict[str, list[NDArray[np.float64]]] = {}
+    for o in obs:
+        for row, label in zip(o.boxes, o.labels, strict=True):
+            if label:
+                rows.setdefault(label, []).append(row)
+    labels = list(rows)
+    out = np.empty((len(labels), _N))
+    for i, label in enumerate(labels):
+        group = np.asarray(rows[label])
+        out[i] = group.mean(axis=0)
+        out[i, 4] = math.atan2(np.sin(group[:, 4]).mean(), np.cos(group[:, 4]).mean())
+        out[i, 7] = KIND_DETECTED
+    return out, labels
+
+
+def _unlabelled(obs: Sequence[CameraObservation]) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """All unlabelled boxes as (U, 8) rows and the index of the camera each came from."""
+    rows, cams = [], []
+    for k, o in enumerate(obs):
+        mask = np.array([not lab for lab in o.labels], dtype=bool)
+        if mask.any():
+            rows.append(o.boxes[mask])
+            cams += [k] * int(mask.sum())
+        s = o.supplementary
+        if len(s):
+            sup = np.zeros((len(s), _N))
+            sup[:, :5] = s
+            sup[:, 7] = KIND_SUPPLEMENTARY
+            rows.append(sup)
+            cams += [k] * len(s)
+    if not rows:
+        return np.empty((0, _N)), np.empty(0, np.intp)
+    return np.vstack(rows), np.asarray(cams, dtype=np.intp)
+
+
+def _merge_unlabelled(rows: NDArray[np.float64], cams: NDArray[np.intp], params: FusionParams
+                      ) -> NDArray[np.float64]:
+    if len(rows) <= 1:
+        return rows
+    polys = box_polygons(rows)
+    tree = shapely.STRtree(polys)
+    a, b = tree.query(polys, predicate="intersects")
+    keep = (a < b) & (cams[a] != cams[b])
+    a, b = a[keep], b[keep]
+    if a.size == 0:
+        return rows
+    inter = shapely.area(shapely.intersection(polys[a], polys[b]))
+    areas = shapely.area(polys)
+    linked = inter >= params.merge_overlap * np.minimum(areas[a], areas[b])
+    groups = _components(len(rows), np.stack([a[linked], b[linked]], axis=1))
+    if len(groups) == len(rows):
+        return rows
+    corners = _corners(rows)
+    out = np.empty((len(groups), _N))
+    for i, g in enumerate(groups):
+        if len(g) == 1:
+            out[i] = rows[g[0]]
+            continue
+        # The largest box is the object as the camera that sees most of it saw it; the others are
+        # absorbed into it like bodies into a labelled box (a field-of-view edge clips them). Whatever
+        # is not absorbable makes the group the minimum-area rectangle over all corners.
+        g_arr = np.asarray(g)
+        anchor = int(g_arr[np.argmax(areas[g_arr])])
+        box = rows[anchor].copy()
+        others = g_arr[g_arr != anchor]
+        keep = _absorb_mask(box[None], rows[others], params)
+        if keep.any():
+            box[:5] = min_area_box(np.vstack([_corners(box[None]).reshape(-1, 2),
+                                              corners[others[keep]].reshape(-1, 2)]))
+        out[i] = box
+        out[i, 5:7] = rows[g_arr, 5:7].mean(axis=0)
+        out[i, 7] = rows[g_arr, 7].min()  # a detection in the group makes it a detection
+    return out
+
+
+def _absorb_mask(labelled: NDArray[np.float64], rows: NDArray[np.float64], params: FusionParams
+                 ) -> NDArray[np.bool_]:
+    """Grow labelled boxes over the unlabelled boxes that are their bodies; mask of the rows left.
+
+    A labelled box grows only over the part of the absorbed box within ``absorb_margin_m`` of it: that
+    is the body a noisy detection left out; the rest is the hull-to-rectangle over-approximation of a
+    grid cluster (e.g. a body clipped by a field-of-view edge), not the vehicle.
+    """
+    if len(labelled) == 0 or len(rows) == 0:
+        return np.ones(len(rows), dtype=bool)
+    grown = labelled.copy()
+    grown[:, 2:4] += 2.0 * params.absorb_margin_m
+    lab_polys = box_polygons(grown)
+    polys = box_polygons(rows)
+    tree = shapely.STRtree(lab_polys)
+    u, v = tree.query(polys, predicate="intersects")  # u: unlabelled index, v: labelled index
+    if u.size == 0:
+        return np.ones(len(rows), dtype=bool)
+    common = shapely.intersection(polys[u], lab_polys[v])
+    inside = shapely.area(common) / shapely.area(polys[u])
+    ok = inside >= params.absorb_frac
+    u, v, inside, common = u[ok], v[ok], inside[ok], common[ok]
+    if u.size == 0:
+        return np.ones(len(rows), dtype=bool)
+    # An unlabelled box between two vehicles goes to the one that contains more of it.
+    order = np.lexsort((-inside, u))
+    u, v, common = u[order], v[order], common[order]
+    first = np.ones(u.size, dtype=bool)
+    first[1:] = u[1:] != u[:-1]
+    for vi, poly in zip(v[first].tolist(), common[first], strict=True):
+        _grow_to_cover(labelled[vi], shapely.get_coordinates(poly))
+    absorbed = np.zeros(len(rows), dtype=bool)
+    absorbed[u[first]] = True
+    return ~absorbed
+
+
+def fuse(observations: Sequence[CameraObservation], now_ns: int,
+         params: FusionParams = FusionParams()) -> Scene:
+    """Fuse the cameras' latest frames into one scene (see the module docstring for the rules)."""
+    max_age_ns = int(params.max_age_ms * 1e6)
+    fresh = [o for o in observations if now_ns - o.stamp_ns <= max_age_ns]
+    dropped = {o.camera: int(o.stamp_ns) for o in observations if now_ns - o.stamp_ns > max_age_ns}
+    if not fresh:
+        return Scene(np.empty((0, _N)), [], None, {}, dropped)
+    labelled, labels = _merge_labelled(fresh)
+    rows, cams = _unlabelled(fresh)
+    # Absorb each camera's own boxes first: merging a vehicle's grid clusters of several cameras first
+    # would make one box larger than the vehicle, only partly inside its labelled box.
+    if len(rows):
+        keep = _absorb_mask(labelled, rows, params)
+        rows, cams = rows[keep], cams[keep]
+    rows = _merge_unlabelled(rows, cams, params)
+    obstacles = np.vstack([labelled, rows]) if len(rows) else labelled
+    return Scene(obstacles=obstacles, labels=labels + [""] * len(rows),
+                 stamp_ns=min(int(o.stamp_ns) for o in fresh),
+                 camera_stamps={o.camera: int(o.stamp_ns) for o in fresh}, dropped=dropped)
