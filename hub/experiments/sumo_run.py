@@ -257,9 +257,14 @@ class SumoRun:
         if len(pts) < 2:
             self._lane_paths[lane_id] = None
             return None
+        # Drivable area = the edge of the lane; a junction-internal lane takes the layout of the edge
+        # it leads to (its successor in the chain).
+        chain = self._lane_chain_of(lane_id)
+        normal = [c for c in chain if not c.startswith(":")]
+        ref = normal[0] if normal else None
         left = right = 0.0
-        if not lane_id.startswith(":"):
-            edge, idx = lane_id.rsplit("_", 1)
+        if ref is not None:
+            edge, idx = ref.rsplit("_", 1)
             n = self.ls.edge.getLaneNumber(edge)
             widths = [self.ls.lane.getWidth(f"{edge}_{i}") for i in range(n)]
             i = int(idx)
@@ -405,7 +410,8 @@ class SumoRun:
 
         for o in near:
             corners = _corners(o.x, o.y, o.yaw, o.length, o.width)
-            cells = np.round((corners - [x0, y0]) / res * 16.0).astype(np.int32)
+            # OpenCV puts pixel (col, row) at integer coordinates = the centre of cell (row, col)
+            cells = np.round(((corners - [x0, y0]) / res - 0.5) * 16.0).astype(np.int32)
             cv2.fillConvexPoly(grid, cells, 1, lineType=cv2.LINE_8, shift=4)
             if self.perc_rng.random() < cfg.miss_prob:
                 continue  # the detector missed it: only the grid sees it
@@ -434,7 +440,8 @@ class SumoRun:
     def _nominal(self, ego: VehicleState, lane: str, t: float) -> tuple[float, float, str]:
         ls, p = self.ls, self.cfg.ego
         v = ego.speed_mps
-        v_target = ls.vehicle.getAllowedSpeed(EGO)
+        # off the network (revision pushed the ego off the road): the last lane's speed limit
+        v_target = ls.vehicle.getAllowedSpeed(EGO) if lane else ls.lane.getMaxSpeed(self._last_lane)
         leaders = []
         lead = ls.vehicle.getLeader(EGO, 100.0)
         if lead and lead[0]:
@@ -453,13 +460,15 @@ class SumoRun:
                 for d, bit in ((1, LCA_LEFT), (-1, LCA_RIGHT)):
                     state = ls.vehicle.getLaneChangeState(EGO, d)[0]
                     cand = f"{edge}_{int(idx) + d}"
+                    if not 0 <= int(idx) + d < ls.edge.getLaneNumber(edge):
+                        continue
                     if state & bit and state & LCA_REASONS and not state & LCA_BLOCKED \
                             and not self._dead_end(cand):
                         self._target = cand
                         self._lc_count += 1
                         break
                 else:
-                    if self._dead_end(lane):
+                    if self._dead_end(lane) and int(idx) + 1 < ls.edge.getLaneNumber(edge):
                         # on a lane that ends (the acceleration lane): the strategic change is a must
                         self._target = f"{edge}_{int(idx) + 1}"
                         self._lc_count += 1
@@ -562,7 +571,7 @@ class SumoRun:
             # ---- nominal, perception, revision
             a_nom, s_nom, _ = self._nominal(ego, lane, t)
             road = None
-            pp = None if not lane or lane.startswith(":") else self._path_of(lane)
+            pp = self._path_of(lane or self._last_lane)
             if pp is not None:
                 proj = pp[0].project(ego.x_m, ego.y_m)
                 exc = max(proj.d_m + 0.5 * p.width_m - pp[1], pp[2] - (proj.d_m - 0.5 * p.width_m), 0.0)
