@@ -1,0 +1,235 @@
+"""``revisor experiment sumo``: the paper's Table I (continuous traffic flow), with and without revision.
+
+Each run ``i`` uses seed ``S + i`` for both arms (SUMO's demand, the scripted disturbances and the
+perception misses draw from it), so the two arms face the same traffic until the ego's behaviour makes
+them diverge. A run is an *accident run* if the ego touches any vehicle, an *at-fault run* if at least one
+of those contacts is the ego's fault under :mod:`hub.experiments.fault`. Everything is deterministic given
+the seed.
+
+    revisor experiment sumo --runs 10 --seed 1 --out docs/sumo/runs10
+    revisor experiment sumo --runs 1 --duration-s 30 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from hub.experiments import fault
+
+ARMS = (("without_revision", False), ("with_revision", True))
+
+
+def _progress(total: int, desc: str):
+    """tqdm on stderr when installed, else a plain carriage-return line."""
+    try:
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=desc, file=sys.stderr, unit="run", leave=True)
+    except ImportError:
+        return _PlainBar(total, desc)
+
+
+class _PlainBar:
+    def __init__(self, total: int, desc: str) -> None:
+        self.total, self.desc, self.n, self.t0 = total, desc, 0, time.perf_counter()
+
+    def update(self, k: int = 1) -> None:
+        self.n += k
+        print(f"\r{self.desc}: {self.n}/{self.total} runs ({time.perf_counter() - self.t0:.0f} s)",
+              end="", file=sys.stderr, flush=True)
+
+    def set_postfix_str(self, s: str) -> None:
+        pass
+
+    def close(self) -> None:
+        print(file=sys.stderr)
+
+
+def summarise(results: Iterable[Any]) -> dict[str, Any]:
+    rs = list(results)
+    n = max(len(rs), 1)
+    return {
+        "accident_runs": sum(r.accident for r in rs),
+        "at_fault_runs": sum(r.at_fault for r in rs),
+        "collisions": sum(len(r.collisions) for r in rs),
+        "at_fault_collisions": sum(sum(c.ego_at_fault for c in r.collisions) for r in rs),
+        "reached_goal_runs": sum(r.reached_goal for r in rs),
+        "mean_distance_m": round(sum(r.distance_m for r in rs) / n, 1),
+        "mean_sim_s": round(sum(r.sim_s for r in rs) / n, 1),
+        "mean_offroad_s": round(sum(r.offroad_s for r in rs) / n, 2),
+        "max_road_excursion_m": round(max((r.max_road_excursion_m for r in rs), default=0.0), 2),
+        "revised_step_share": round(sum(r.revised_steps for r in rs) / max(sum(r.steps for r in rs), 1), 4),
+        "fallback_step_share": round(sum(r.fallback_steps for r in rs) / max(sum(r.steps for r in rs), 1), 4),
+        "revision_errors": sum(r.revision_errors for r in rs),
+        "mean_wall_s": round(sum(r.wall_s for r in rs) / n, 2),
+    }
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    n = doc["runs"]
+    lines = [
+        f"# SUMO continuous traffic flow: {n} runs, seeds {doc['seed']}..{doc['seed'] + n - 1}",
+        "",
+        f"Ego route {doc['route_length_m']:.0f} m (straight, curve, on-ramp merge, junction); "
+        f"at most {doc['duration_s']:.0f} s of driving per run; step {doc['step_s']} s.",
+        "",
+        "| Method | Accident number | At-fault accident number | Reached goal | Collisions (at fault) "
+        "| Mean distance [m] | Mean off-road [s] | Max road excursion [m] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for key, label in (("without_revision", "w/o control revision"), ("with_revision", "w control revision")):
+        s = doc[key]
+        lines.append(
+            f"| {label} | {s['accident_runs']}/{n} | {s['at_fault_runs']}/{n} | {s['reached_goal_runs']}/{n} "
+            f"| {s['collisions']} ({s['at_fault_collisions']}) | {s['mean_distance_m']} "
+            f"| {s['mean_offroad_s']} | {s['max_road_excursion_m']} |")
+    lines += [
+        "",
+        "Paper (Table I): w/o revision 10/10 accidents, 3/10 at fault; with revision 4/10 and 0/10.",
+        "",
+        "## Fault rule",
+        "",
+        (fault.__doc__ or "").split("\n\n", 1)[1].strip(),
+        "",
+        "## Collisions",
+        "",
+        "| Arm | Seed | t [s] | Edge | Kind | Ego at fault | Reason |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for run in doc["per_run"]:
+        arm = "with" if run["revision"] else "w/o"
+        for c in run["collisions"]:
+            lines.append(f"| {arm} | {run['seed']} | {c['t_s']} | {c['edge']} | {c['kind']} | "
+                         f"{'yes' if c['ego_at_fault'] else 'no'} | {c['reason']} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_network(net_file: Path, png: Path, trajectories: dict[str, list[list[float]]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import sumolib
+
+    from hub.experiments.network import EGO_ROUTE
+
+    net = sumolib.net.readNet(str(net_file), withInternal=True)
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for edge in net.getEdges(withInternal=True):
+        on_route = edge.getID() in EGO_ROUTE
+        for lane in edge.getLanes():
+            xs, ys = zip(*lane.getShape(), strict=True)
+            ax.plot(xs, ys, color="#f2c200" if on_route else "#999999", lw=4 if on_route else 2.5,
+                    solid_capstyle="butt", zorder=1)
+    colours = {"without_revision": "#d62728", "with_revision": "#1f77b4"}
+    for name, xy in trajectories.items():
+        if xy:
+            xs, ys = zip(*xy, strict=True)
+            ax.plot(xs, ys, color=colours.get(name, "k"), lw=1.2, label=f"ego, {name.replace('_', ' ')}",
+                    zorder=3)
+    for text, (x, y) in (("straight", (150, 12)), ("curve", (330, 60)), ("on-ramp", (520, 95)),
+                         ("merge", (470, 230)), ("junction", (470, 450)), ("goal", (465, 640))):
+        ax.annotate(text, (x, y), fontsize=9)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("Revisor SUMO network: ego route (yellow)")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def _route_length(net_file: Path) -> float:
+    import sumolib
+
+    from hub.experiments.network import EGO_ROUTE
+
+    net = sumolib.net.readNet(str(net_file))
+    return sum(net.getEdge(e).getLength() for e in EGO_ROUTE) + 20.0  # + the junction internals
+
+
+def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work: Path,
+                   show_progress: bool = True) -> dict[str, Any]:
+    from hub.experiments.network import build_network
+    from hub.experiments.sumo_run import RunConfig, run_once
+
+    net = build_network(work)
+    results: dict[str, list] = {k: [] for k, _ in ARMS}
+    bar = _progress(2 * runs, "sumo") if show_progress else None
+    t0 = time.perf_counter()
+    for i in range(runs):
+        for key, revision in ARMS:
+            cfg = RunConfig(seed=seed + i, revision=revision, duration_s=duration_s, step_s=step_s)
+            results[key].append(run_once(cfg, work))
+            if bar is not None:
+                w, r = results["without_revision"], results["with_revision"]
+                bar.set_postfix_str(
+                    f"accidents w/o {sum(x.accident for x in w)} with {sum(x.accident for x in r)} | "
+                    f"at fault w/o {sum(x.at_fault for x in w)} with {sum(x.at_fault for x in r)}")
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    doc: dict[str, Any] = {
+        "runs": runs, "seed": seed, "duration_s": duration_s, "step_s": step_s,
+        "route_length_m": round(_route_length(net), 1), "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    for key, _ in ARMS:
+        doc[key] = summarise(results[key])
+    doc["per_run"] = [r.to_json() for key, _ in ARMS for r in results[key]]
+    doc["_trajectories"] = {key: results[key][0].trajectory_xy for key, _ in ARMS} if runs else {}
+    return doc
+
+
+def _cmd_sumo(args: argparse.Namespace) -> int:
+    try:
+        import libsumo  # noqa: F401
+    except ImportError as exc:
+        print(f"revisor experiment sumo: SUMO is not installed ({exc}); "
+              "pip install eclipse-sumo libsumo sumolib", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory(prefix="revisor-sumo-") as tmp:
+        work = Path(tmp)
+        doc = run_experiment(args.runs, args.seed, args.duration_s, args.step_s, work,
+                             show_progress=not args.no_progress)
+        traj = doc.pop("_trajectories")
+        if args.out is not None:
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "results.json").write_text(json.dumps(doc, indent=1) + "\n")
+            (out / "results.md").write_text(markdown(doc))
+            plot_network(work / "revisor.net.xml", out / "network.png", traj)
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        print(markdown(doc).split("\n## Fault rule", 1)[0])
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="revisor experiment", description="the paper's experiments")
+    sub = parser.add_subparsers(dest="experiment", required=True)
+    p = sub.add_parser("sumo", help="continuous traffic flow in SUMO (Table I), with and without revision")
+    p.add_argument("--runs", type=int, default=10, help="runs per arm (default 10)")
+    p.add_argument("--seed", type=int, default=1, help="seed of run 0; run i uses seed + i (default 1)")
+    p.add_argument("--duration-s", type=float, default=120.0,
+                   help="maximum ego driving time per run, s (default 120; the route takes ~70 s)")
+    p.add_argument("--step-s", type=float, default=0.05, help="simulation step, s (default 0.05)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
+    p.add_argument("--out", default=None, help="write results.json, results.md and network.png here")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    args = parser.parse_args(argv)
+    if args.runs < 0:
+        parser.error("--runs must be >= 0")
+    return _cmd_sumo(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
