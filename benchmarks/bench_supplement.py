@@ -23,7 +23,13 @@ import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
 
 from perception_bridge import supplement
-from perception_bridge.conversion import DEFAULT_LINK_FACTOR, _clear_covered, box_of_cells, covered_mask
+from perception_bridge.conversion import (
+    DEFAULT_LINK_FACTOR,
+    _boxes_of_hulls,
+    _cell_hull,
+    _clear_covered,
+    covered_mask,
+)
 
 RES_M = 0.1
 SHAPE = (500, 500)
@@ -94,10 +100,13 @@ def baseline(boxes: np.ndarray, grid: np.ndarray) -> np.ndarray:
     if rr.size == 0:
         return np.empty((0, 5))
     if rr.size == 1:
-        return np.array([box_of_cells(rr, cc, RES_M, ORIGIN_XY_M)])
-    centres = np.stack([cc + 0.5, rr + 0.5], axis=1) * RES_M
-    lab = fcluster(linkage(centres, method="single"), DEFAULT_LINK_FACTOR * RES_M, criterion="distance")
-    return np.array([box_of_cells(rr[lab == j], cc[lab == j], RES_M, ORIGIN_XY_M) for j in np.unique(lab)])
+        lab = np.ones(1, dtype=int)
+    else:
+        centres = np.stack([cc + 0.5, rr + 0.5], axis=1) * RES_M
+        lab = fcluster(linkage(centres, method="single"), DEFAULT_LINK_FACTOR * RES_M, criterion="distance")
+    # The same (batched) hull and rectangle step as supplement, so the ratio measures clustering.
+    hulls = [_cell_hull(rr[lab == j], cc[lab == j]) for j in np.unique(lab)]
+    return _boxes_of_hulls(hulls, 0, 0, RES_M, *ORIGIN_XY_M)
 
 
 def _time_us(fn, repeats: int) -> tuple[float, float]:

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from itertools import pairwise
 
 import cv2
 import numpy as np
@@ -368,53 +369,81 @@ def min_area_rectangle(hull_xy: ArrayLike) -> tuple[float, float, float, float, 
     p = np.asarray(hull_xy, dtype=np.float64).reshape(-1, 2)
     if p.shape[0] == 0 or not np.isfinite(p).all():
         raise ValueError("hull_xy: expected (H, 2) finite vertices with H >= 1")
+    if p.shape[0] == 1:
+        return float(p[0, 0]), float(p[0, 1]), 0.0, 0.0, 0.0
+    cx, cy, length, width, yaw = _min_area_rectangles(p[None]).tolist()[0]
+    return cx, cy, length, width, yaw
+
+
+def _min_area_rectangles(p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Batched :func:`min_area_rectangle`: ``p`` (K, H, 2) hulls, each padded by repeating its first
+    vertex; returns (K, 5) ``[cx, cy, length, width, yaw]``. One set of numpy calls for all hulls,
+    since per-hull calls would be dominated by numpy's per-call overhead on tiny arrays.
+    """
+    k, h, _ = p.shape
     # Work relative to a vertex so large world coordinates do not cost precision.
-    ref = p[0].copy()
-    q = p - ref
-    e = np.roll(q, -1, axis=0) - q
-    norm = np.hypot(e[:, 0], e[:, 1])
-    keep = norm > 0.0
-    if not keep.any():  # a single point
-        return float(ref[0]), float(ref[1]), 0.0, 0.0, 0.0
-    u = e[keep] / norm[keep, None]  # (E, 2) candidate length directions
-    pu = q @ u.T  # (H, E) projections on the edge directions
-    pv = q @ np.stack([-u[:, 1], u[:, 0]], axis=1).T  # on their normals
-    umin, umax = pu.min(axis=0), pu.max(axis=0)
-    vmin, vmax = pv.min(axis=0), pv.max(axis=0)
-    i = int(np.argmin((umax - umin) * (vmax - vmin)))
-    ux, uy = float(u[i, 0]), float(u[i, 1])
-    su, sv = float(umax[i] - umin[i]), float(vmax[i] - vmin[i])
-    mu, mv = 0.5 * float(umax[i] + umin[i]), 0.5 * float(vmax[i] + vmin[i])
-    cx = ref[0] + mu * ux - mv * uy
-    cy = ref[1] + mu * uy + mv * ux
-    if su >= sv:
-        length, width, yaw = su, sv, math.atan2(uy, ux)
-    else:
-        length, width, yaw = sv, su, math.atan2(ux, -uy)  # the normal (-uy, ux)
-    yaw = (yaw + 0.5 * math.pi) % math.pi - 0.5 * math.pi
-    if yaw >= 0.5 * math.pi:  # the modulo can round up to exactly pi/2
-        yaw -= math.pi
-    return float(cx), float(cy), float(length), float(width), float(yaw)
+    q = p - p[:, :1, :]
+    e = np.concatenate((q[:, 1:], q[:, :1]), axis=1) - q  # edge i: vertex i -> i + 1 (padding: zero)
+    norm = np.hypot(e[..., 0], e[..., 1])
+    valid = norm > 0.0
+    u = e / np.where(valid, norm, 1.0)[..., None]  # (K, H, 2) candidate length directions
+    # Columns 0..H-1: projections on the edge directions u; H..2H-1: on their normals (-uy, ux).
+    axes = np.empty((k, 2, 2 * h))
+    axes[:, :, :h] = u.transpose(0, 2, 1)
+    axes[:, 0, h:] = -u[..., 1]
+    axes[:, 1, h:] = u[..., 0]
+    proj = q @ axes  # (K, H, 2H)
+    lo, hi = proj.min(axis=1), proj.max(axis=1)
+    span = hi - lo
+    area = np.where(valid, span[:, :h] * span[:, h:], np.inf)
+    i = np.argmin(area, axis=1)
+    rows = np.arange(k)
+    ux, uy = u[rows, i, 0], u[rows, i, 1]
+    su, sv = span[rows, i], span[rows, h + i]
+    mu = 0.5 * (hi[rows, i] + lo[rows, i])
+    mv = 0.5 * (hi[rows, h + i] + lo[rows, h + i])
+    out = np.empty((k, 5))
+    out[:, 0] = p[:, 0, 0] + mu * ux - mv * uy
+    out[:, 1] = p[:, 0, 1] + mu * uy + mv * ux
+    along_u = su >= sv  # length along the edge direction, else along its normal (-uy, ux)
+    out[:, 2] = np.where(along_u, su, sv)
+    out[:, 3] = np.where(along_u, sv, su)
+    yaw = np.where(along_u, np.arctan2(uy, ux), np.arctan2(ux, -uy))
+    yaw = np.mod(yaw + 0.5 * np.pi, np.pi) - 0.5 * np.pi
+    out[:, 4] = np.where(yaw >= 0.5 * np.pi, yaw - np.pi, yaw)  # mod can round up to pi
+    return out
 
 
 _CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.int32)
 
 
-def _box_of_cluster(
-    rows: NDArray[np.int64], cols: NDArray[np.int64], res: float, x0: float, y0: float
-) -> tuple[float, float, float, float, float]:
-    """World box of a cluster of cells: min-area rectangle of the hull of the cells' squares."""
-    # Lattice units, x = col, y = row; cell (r, c) is the square [c, c+1] x [r, r+1].
-    r0, c0 = int(rows.min()), int(cols.min())
-    pts = np.stack([cols - c0, rows - r0], axis=1).astype(np.int32)
-    # conv(union of squares) = conv(hull vertices of the lower-left corners + the 4 square corners):
-    # hull the corners first, then only the hull vertices get their four corners. Integer input
-    # keeps both hulls exact.
+def _cell_hull(rows: NDArray[np.int64], cols: NDArray[np.int64]) -> NDArray[np.int32]:
+    """Hull vertices (lattice units, x = col, y = row) of the union of the cells' squares.
+
+    Cell (r, c) is the square [c, c+1] x [r, r+1]. conv(union of squares) = conv(hull vertices of
+    the lower-left corners + the 4 square corners): hull the corners first, then give only the hull
+    vertices their four corners. Integer input keeps both hulls exact.
+    """
+    pts = np.stack([cols, rows], axis=1).astype(np.int32)
     if pts.shape[0] > 2:
         pts = cv2.convexHull(pts).reshape(-1, 2)
-    hull = cv2.convexHull((pts[:, None, :] + _CORNERS[None, :, :]).reshape(-1, 2)).reshape(-1, 2)
-    cx, cy, length, width, yaw = min_area_rectangle(hull)
-    return x0 + (c0 + cx) * res, y0 + (r0 + cy) * res, length * res, width * res, yaw
+    return cv2.convexHull((pts[:, None, :] + _CORNERS[None, :, :]).reshape(-1, 2)).reshape(-1, 2)
+
+
+def _boxes_of_hulls(
+    hulls: list[NDArray[np.int32]], row0: int, col0: int, res: float, x0: float, y0: float
+) -> BoxArray:
+    """World boxes of lattice hulls whose lattice origin is cell (row0, col0)."""
+    h = max(len(v) for v in hulls)
+    p = np.empty((len(hulls), h, 2))
+    for j, v in enumerate(hulls):
+        p[j, : len(v)] = v
+        p[j, len(v) :] = v[0]  # padding by the first vertex adds only zero-length edges
+    out = _min_area_rectangles(p)
+    out[:, 0] = x0 + (col0 + out[:, 0]) * res
+    out[:, 1] = y0 + (row0 + out[:, 1]) * res
+    out[:, 2:4] *= res
+    return out
 
 
 def box_of_cells(
@@ -430,7 +459,9 @@ def box_of_cells(
     c = np.asarray(cols, dtype=np.int64)
     if r.shape != c.shape or r.ndim != 1 or r.size == 0:
         raise ValueError("rows, cols: expected two non-empty 1-D index arrays of equal length")
-    return _box_of_cluster(r, c, res, x0, y0)
+    r0, c0 = int(r.min()), int(c.min())
+    cx, cy, length, width, yaw = _boxes_of_hulls([_cell_hull(r - r0, c - c0)], r0, c0, res, x0, y0)[0]
+    return float(cx), float(cy), float(length), float(width), float(yaw)
 
 
 # --------------------------------------------------------------------------------------------
@@ -472,10 +503,10 @@ def supplement(
     r_lo, c_lo = int(rows.min()), int(cols.min())
     crop = occ[r_lo : int(rows.max()) + 1, c_lo : int(cols.max()) + 1]
     lab, k = _cluster_cells(np.ascontiguousarray(crop), rows - r_lo, cols - c_lo, t_cells)
-    out = np.empty((k, 5), dtype=np.float64)
+    # Hull per cluster (cv2, exact on the lattice), then all rectangles in one batched pass.
     order = np.argsort(lab, kind="stable")
     bounds = np.searchsorted(lab[order], np.arange(k + 1))
-    for j in range(k):
-        idx = order[bounds[j] : bounds[j + 1]]
-        out[j] = _box_of_cluster(rows[idx], cols[idx], res, x0, y0)
+    r_rel, c_rel = rows - r_lo, cols - c_lo
+    hulls = [_cell_hull(r_rel[order[a:b]], c_rel[order[a:b]]) for a, b in pairwise(bounds.tolist())]
+    out = _boxes_of_hulls(hulls, r_lo, c_lo, res, x0, y0)
     return out
