@@ -1,1 +1,21 @@
-"""TODO"""
+"""revision_worker: the paper's control revision (section III-B, III-C) and the worker process.
+
+Consumes, per vehicle: the ego state, the planner's nominal command, the obstacles (fused detector boxes +
+supplementary boxes from the occupancy grid) and the road. Produces the revised command.
+
+The core is pure and needs no network:
+
+- ``revise(request) -> response``              (``core.py``: the QP of eq. (whole cbf), fail-safe rules)
+- ``barrier.py``  eq. (bf), (d cbf), (fs cbf), (ob fs cons): obstacle barrier and rows
+- ``road.py``     eq. (frenet system), (road boundary), (road cons): road-edge rows on curved roads
+- ``frenet.py``   polyline reference paths with smoothed heading and curvature
+- ``qp.py``       PIQP dense solver kept per row bucket, set up once and then updated
+- ``request.py``  validation of the request dict; ``Limits`` and ``RevisionParams`` (documented defaults)
+
+``process.py`` is the thin Zenoh process around it (``revisor worker``).
+"""
+
+from revision_worker.core import fallback_command, revise
+from revision_worker.request import Limits, RevisionParams
+
+__all__ = ["Limits", "RevisionParams", "fallback_command", "revise"]

@@ -26,6 +26,9 @@ class IdmParams:
     accel_mps2: float = 1.5  # a: maximum acceleration of the model
     comfort_decel_mps2: float = 2.0  # b: the model's comfortable deceleration
     exponent: float = 4.0
+    # The planner's own braking authority, like an ACC that never brakes harder than this: the naive
+    # backbone of the paper's experiments, which trusts the safety layer for emergencies.
+    max_decel_mps2: float = 9.0
 
 
 def idm_accel(speed_mps: float, gap_m: float | None, leader_speed_mps: float, p: IdmParams) -> float:
@@ -100,7 +103,7 @@ class LaneFollower:
                 others: Iterable[Neighbour]) -> tuple[float, float]:
         """Nominal ``(accel_mps2, steer_rad)``."""
         gap, leader_speed = self.leader(ego, params, others)
-        accel = idm_accel(ego.speed_mps, gap, leader_speed, self.idm)
+        accel = max(idm_accel(ego.speed_mps, gap, leader_speed, self.idm), -self.idm.max_decel_mps2)
         lookahead = max(self.min_lookahead_m, self.lookahead_time_s * ego.speed_mps)
         steer = pure_pursuit_steer(ego, self.lane, params.wheelbase_m, lookahead)
         return (min(max(accel, params.accel_min_mps2), params.accel_max_mps2),

@@ -1,0 +1,156 @@
+"""Obstacle barrier of eq. (bf) and its constraint rows, eqs. (d cbf), (fs cbf) and (ob fs cons).
+
+Pure numpy, vectorised over the obstacles. Notation (``../shared/notes/math.md``): ego state
+``x = [x, y, v, phi]``, control ``u = [a, t]`` with ``t = tan(delta)``, wheelbase ``L``.
+
+Barrier, eq. (bf), in the ego frame *frozen at the current heading* (the paper: the ego coordinate "won't
+rotate when the ego vehicle steers"), with ``d = (d_lon, d_lat)`` the obstacle centre in that frame::
+
+    h = sqrt(d_lon^2 / l_lon^2 + d_lat^2 / l_lat^2) - c_safe,      c_safe = 1
+
+``l_lon``, ``l_lat`` (:func:`ellipse_axes`) depend on both shapes and the relative heading so that
+**h >= 0 implies the two rectangles do not overlap**: the obstacle centre must be outside the Minkowski sum
+of the rectangles, which lies inside the axis-aligned box of half-extents ``A``, ``B``; the ellipse with
+semi-axes ``sqrt(2) A``, ``sqrt(2) B`` passes through that box's corners and contains it.
+
+In the frozen frame the relative velocity is ``w = R (v_obs - v [cos phi, sin phi])`` and, with a
+constant-velocity obstacle, ``w_dot = (-a, -v^2 t / L)`` (eq. (veh system)). Writing ``a_ = 1/l_lon^2``,
+``b_ = 1/l_lat^2``, ``q = h + 1``, ``m1 = a_ d_lon w_lon + b_ d_lat w_lat``,
+``m2 = a_ w_lon^2 + b_ w_lat^2``::
+
+    h_dot  = m1 / q
+    h_ddot = m2 / q - m1^2 / q^3  +  g_a a + g_t t,   g_a = -a_ d_lon / q,  g_t = -(v^2/L) b_ d_lat / q
+
+Eq. (d cbf) with linear class-K functions: ``B(u) = h_ddot + (alpha1 + alpha2) h_dot + alpha1 alpha2 h >= 0``
+(the paper's obstacle-velocity terms are the ``v_obs`` parts of ``w``). One linear row in ``u``.
+
+Feasibility, eqs. (fs cbf), (ob fs cons), with the paper's remark: ``u* = (a*, 0)``, ``a* = a_min``
+when braking raises ``B`` (``g_a < 0``: obstacle ahead) and ``a_max`` otherwise; ``h_F = B(x, x_obs, u*)`` and
+the row ``h_F_dot + beta h_F >= 0`` where ``h_F_dot = grad_d h_F . w + grad_w h_F . w_dot`` is again affine
+in ``u`` (gradients analytic below; checked against finite differences in the tests). ``h_F`` also
+depends on the heading through ``g_a`` (braking acts along the current heading, which turns when steering
+even though the frame is frozen): that term is included.
+
+Every row is returned as ``G u <= b`` for the QP of eq. (whole cbf).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SQRT2 = float(np.sqrt(2.0))
+_Q_MIN = 1e-6  # centres coincide: the barrier's gradient is undefined, keep rows finite
+
+
+def ellipse_axes(ego_length_m: float, ego_width_m: float, obs_length_m: np.ndarray, obs_width_m: np.ndarray,
+                 rel_yaw_rad: np.ndarray, margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(l_lon, l_lat)`` of eq. (bf) such that ``h >= 0`` implies no overlap (plus ``margin_m``)."""
+    c = np.abs(np.cos(rel_yaw_rad))
+    s = np.abs(np.sin(rel_yaw_rad))
+    half_lon = 0.5 * ego_length_m + 0.5 * obs_length_m * c + 0.5 * obs_width_m * s
+    half_lat = 0.5 * ego_width_m + 0.5 * obs_length_m * s + 0.5 * obs_width_m * c
+    return SQRT2 * half_lon + margin_m, SQRT2 * half_lat + margin_m
+
+
+@dataclass(frozen=True)
+class ObstacleTerms:
+    """Barrier values and QP rows for N obstacles (all arrays of length N, rows (N, 2))."""
+
+    h: np.ndarray  # eq. (bf)
+    h_dot: np.ndarray
+    cbf_G: np.ndarray  # eq. (d cbf) as  cbf_G @ u <= cbf_b
+    cbf_b: np.ndarray
+    fs_G: np.ndarray  # eq. (ob fs cons) as  fs_G @ u <= fs_b
+    fs_b: np.ndarray
+    h_f: np.ndarray  # eq. (fs cbf) at u*
+
+
+def frame_quantities(x_m: float, y_m: float, yaw_rad: float, speed_mps: float, obs: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Obstacle positions and relative velocities in the ego frame: ``(d_lon, d_lat, w_lon, w_lat)``.
+
+    ``obs`` columns: x_m, y_m, yaw_rad, length_m, width_m, vx_mps, vy_mps.
+    """
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    rx = obs[:, 0] - x_m
+    ry = obs[:, 1] - y_m
+    d_lon = c * rx + s * ry
+    d_lat = c * ry - s * rx
+    w_lon = c * obs[:, 5] + s * obs[:, 6] - speed_mps
+    w_lat = c * obs[:, 6] - s * obs[:, 5]
+    return d_lon, d_lat, w_lon, w_lat
+
+
+def barrier_values(ego: np.ndarray, obs: np.ndarray, margin_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(h, h_dot)`` per obstacle.
+
+    ``ego`` = [x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m].
+    """
+    d_lon, d_lat, w_lon, w_lat = frame_quantities(ego[0], ego[1], ego[2], ego[3], obs)
+    l_lon, l_lat = ellipse_axes(ego[4], ego[5], obs[:, 3], obs[:, 4], obs[:, 2] - ego[2], margin_m)
+    a_ = 1.0 / (l_lon * l_lon)
+    b_ = 1.0 / (l_lat * l_lat)
+    q = np.maximum(np.sqrt(a_ * d_lon * d_lon + b_ * d_lat * d_lat), _Q_MIN)
+    return q - 1.0, (a_ * d_lon * w_lon + b_ * d_lat * w_lat) / q
+
+
+def obstacle_terms(ego: np.ndarray, obs: np.ndarray, *, accel_min_mps2: float, accel_max_mps2: float,
+                   alpha1: float, alpha2: float, beta: float, margin_m: float) -> ObstacleTerms:
+    """Barrier values and the rows of eqs. (d cbf) and (ob fs cons) for every obstacle in ``obs``."""
+    speed, wheelbase = float(ego[3]), float(ego[6])
+    d1, d2, w1, w2 = frame_quantities(ego[0], ego[1], ego[2], speed, obs)
+    l_lon, l_lat = ellipse_axes(ego[4], ego[5], obs[:, 3], obs[:, 4], obs[:, 2] - ego[2], margin_m)
+    a_ = 1.0 / (l_lon * l_lon)
+    b_ = 1.0 / (l_lat * l_lat)
+    q = np.maximum(np.sqrt(a_ * d1 * d1 + b_ * d2 * d2), _Q_MIN)
+    inv_q = 1.0 / q
+    h = q - 1.0
+    m1 = a_ * d1 * w1 + b_ * d2 * w2
+    m2 = a_ * w1 * w1 + b_ * w2 * w2
+    h_dot = m1 * inv_q
+    h_ddot0 = m2 * inv_q - m1 * m1 * inv_q**3
+    v2_over_l = speed * speed / wheelbase
+    g_a = -a_ * d1 * inv_q
+    g_t = -v2_over_l * b_ * d2 * inv_q
+    k1 = alpha1 + alpha2
+    k0 = alpha1 * alpha2
+
+    # eq. (d cbf): h_ddot0 + g_a a + g_t t + k1 h_dot + k0 h >= 0
+    cbf_G = np.stack([-g_a, -g_t], axis=1)
+    cbf_b = h_ddot0 + k1 * h_dot + k0 * h
+
+    # eq. (fs cbf): u* = (a*, 0) maximising B over the accel bounds (the paper's remark).
+    a_star = np.where(g_a < 0.0, accel_min_mps2, accel_max_mps2)
+    h_f = h_ddot0 + g_a * a_star + k1 * h_dot + k0 * h
+
+    # Gradients of h_F with respect to the frame position d and relative velocity w (a* held fixed).
+    q_d1 = a_ * d1 * inv_q
+    q_d2 = b_ * d2 * inv_q
+    m1_d1, m1_d2 = a_ * w1, b_ * w2
+    m1_w1, m1_w2 = a_ * d1, b_ * d2
+    inv_q2 = inv_q * inv_q
+    hd_d1 = m1_d1 * inv_q - m1 * q_d1 * inv_q2
+    hd_d2 = m1_d2 * inv_q - m1 * q_d2 * inv_q2
+    c3 = 3.0 * m1 * m1 * inv_q2 * inv_q2
+    c2 = 2.0 * m1 * inv_q2 * inv_q
+    hdd_d1 = -m2 * q_d1 * inv_q2 - c2 * m1_d1 + c3 * q_d1
+    hdd_d2 = -m2 * q_d2 * inv_q2 - c2 * m1_d2 + c3 * q_d2
+    hdd_w1 = 2.0 * a_ * w1 * inv_q - c2 * m1_w1
+    hdd_w2 = 2.0 * b_ * w2 * inv_q - c2 * m1_w2
+    ga_d1 = -a_ * inv_q + a_ * d1 * q_d1 * inv_q2
+    ga_d2 = a_ * d1 * q_d2 * inv_q2
+    hf_d1 = hdd_d1 + a_star * ga_d1 + k1 * hd_d1 + k0 * q_d1
+    hf_d2 = hdd_d2 + a_star * ga_d2 + k1 * hd_d2 + k0 * q_d2
+    hf_w1 = hdd_w1 + k1 * m1_w1 * inv_q
+    hf_w2 = hdd_w2 + k1 * m1_w2 * inv_q
+
+    # g_a is the ego's braking direction seen in the frozen frame: it turns with the heading, so h_F
+    # also depends on phi through g_a a*:  d(g_a)/d(phi) = -b_ d_lat / q, times phi_dot = v t / L.
+    hf_phi_t = -a_star * b_ * d2 * inv_q * (speed / wheelbase)
+
+    # eq. (ob fs cons): hf_d . w + hf_w . w_dot + hf_phi_t t + beta h_F >= 0, w_dot = (-a, -v^2 t / L)
+    fs_G = np.stack([hf_w1, hf_w2 * v2_over_l - hf_phi_t], axis=1)
+    fs_b = hf_d1 * w1 + hf_d2 * w2 + beta * h_f
+    return ObstacleTerms(h=h, h_dot=h_dot, cbf_G=cbf_G, cbf_b=cbf_b, fs_G=fs_G, fs_b=fs_b, h_f=h_f)

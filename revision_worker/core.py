@@ -1,0 +1,158 @@
+"""``revise(request) -> response``: the control revision of eq. (whole cbf), request to response.
+
+1. Validate the request (``ValueError`` naming the field).
+2. Barrier values ``h`` (eq. (bf)) of every obstacle, for telemetry and the risk rule.
+3. Only *risky* obstacles enter the QP: ``h <= risk_h_max`` (within a few ellipses of the ego), or closing
+   in so fast that ``h`` would reach 0 within ``risk_time_s`` at the current ``h_dot``. Far, receding
+   obstacles add rows that are slack anyway and only cost solve time.
+4. Rows: eq. (d cbf) and eq. (ob fs cons) per risky obstacle (modes "obstacles" and "full"), eq. (road cons)
+   for both road edges (mode "full" with a road).
+5. If the nominal command already satisfies every row and the actuator bounds it is returned unchanged
+   (``passthrough``, no solve). Otherwise PIQP solves the QP (``revised``).
+6. Fail safe, never silent. If the QP is infeasible or the solver fails: first the road rows are relaxed
+   (collision avoidance outranks lane keeping), then maximum braking with a steer that follows the road at
+   the current offset (on a curve, braking with the wheel straight drives off the road; without a road the
+   wheel is held straight). Both come back as ``fallback`` with a ``reason``; the raw nominal never does.
+
+Mode "off" returns the nominal command untouched (status ``passthrough``) with the barriers still reported.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from revision_worker.barrier import barrier_values, obstacle_terms
+from revision_worker.qp import QpSolver
+from revision_worker.request import RevisionInput, parse_request
+from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms
+
+_SOLVER = QpSolver()
+_EMPTY_G = np.zeros((0, 2))
+_EMPTY_B = np.zeros(0)
+
+
+def _satisfied(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
+    if G.shape[0] == 0:
+        return True
+    return bool(np.all(G @ u <= b + tol * np.maximum(1.0, np.abs(b))))
+
+
+def _active(G: np.ndarray, b: np.ndarray, u: np.ndarray, names: list[str]) -> list[str]:
+    if G.shape[0] == 0:
+        return []
+    slack = b - G @ u
+    return [n for n, s, bb in zip(names, slack, b, strict=True) if s <= 1e-6 * max(1.0, abs(bb))]
+
+
+def revise(request: dict[str, Any]) -> dict[str, Any]:
+    """Revise one vehicle's nominal command; see the module docstring and the README's contract."""
+    inp = parse_request(request)
+    return revise_parsed(inp)
+
+
+def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
+    ego, lim, prm = inp.ego, inp.limits, inp.params
+    x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m = (float(v) for v in ego)
+    margin_m = prm.margin_ratio * length_m
+    obs = inp.obstacles
+
+    if obs.shape[0]:
+        h_all, hdot_all = barrier_values(ego, obs, margin_m)
+    else:
+        h_all = hdot_all = _EMPTY_B
+    road: RoadTerms | None = None
+    if inp.road is not None:
+        road = road_terms(inp.road.path, inp.road.left_m, inp.road.right_m, x_m, y_m, yaw_rad, speed_mps,
+                          length_m, width_m, wheelbase_m, prm.gamma)
+    response: dict[str, Any] = {
+        "barriers": h_all.tolist(),
+        "road_barriers": list(road.h) if road is not None else [],
+        "min_h": float(h_all.min()) if h_all.size else None,
+    }
+    if inp.mode == "off":
+        response.update(accel_mps2=float(inp.nominal[0]), steer_rad=inp.nominal_steer_rad,
+                        status="passthrough", active=[])
+        return response
+
+    # --- rows of eq. (whole cbf)
+    blocks_G, blocks_b, names = [], [], []
+    if obs.shape[0]:
+        closing = hdot_all < 0.0
+        risky = (h_all <= prm.risk_h_max) | (closing & (h_all <= -hdot_all * prm.risk_time_s))
+        idx = np.flatnonzero(risky)
+        if idx.size:
+            terms = obstacle_terms(ego, obs[idx], accel_min_mps2=lim.accel_min_mps2,
+                                   accel_max_mps2=lim.accel_max_mps2, alpha1=prm.alpha1,
+                                   alpha2=prm.alpha2, beta=prm.beta, margin_m=margin_m)
+            blocks_G.append(terms.cbf_G)
+            blocks_b.append(terms.cbf_b)
+            names += [f"obstacle:{i}" for i in idx]
+            if prm.feasibility:
+                blocks_G.append(terms.fs_G)
+                blocks_b.append(terms.fs_b)
+                names += [f"feasibility:{i}" for i in idx]
+    n_obstacle_rows = len(names)
+    if road is not None and inp.mode == "full":
+        blocks_G.append(road.G)
+        blocks_b.append(road.b)
+        names += ["road:right", "road:left"]
+    G = np.concatenate(blocks_G) if blocks_G else _EMPTY_G
+    b = np.concatenate(blocks_b) if blocks_b else _EMPTY_B
+
+    t_max = math.tan(lim.steer_max_rad)
+    u_min = np.array([lim.accel_min_mps2, -t_max])
+    u_max = np.array([lim.accel_max_mps2, t_max])
+    u0 = inp.nominal
+    in_bounds = bool(np.all(u0 >= u_min) and np.all(u0 <= u_max))
+    if in_bounds and _satisfied(G, b, u0, prm.tolerance):
+        response.update(accel_mps2=float(u0[0]), steer_rad=inp.nominal_steer_rad, status="passthrough",
+                        active=[])
+        return response
+
+    q_diag = (prm.q_accel, prm.q_steer)
+    u, status = _SOLVER.solve(u0, q_diag, G, b, u_min, u_max)
+    if u is not None and _satisfied(G, b, u, 1e-5):
+        response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="revised",
+                        active=_active(G, b, u, names))
+        return response
+
+    reason = f"QP infeasible or unsolved (PIQP status {status})"
+    if n_obstacle_rows < G.shape[0]:  # relax the road rows first
+        G_o, b_o = G[:n_obstacle_rows], b[:n_obstacle_rows]
+        u, _ = _SOLVER.solve(u0, q_diag, G_o, b_o, u_min, u_max)
+        if u is not None and _satisfied(G_o, b_o, u, 1e-5):
+            response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
+                            reason=f"{reason}; road constraints relaxed",
+                            active=_active(G_o, b_o, u, names[:n_obstacle_rows]))
+            return response
+    steer = 0.0
+    if road is not None and inp.road is not None:
+        steer = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, width_m, speed_mps,
+                                       wheelbase_m, lim.steer_max_rad)
+    response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer, status="fallback",
+                    reason=f"{reason}; maximum braking" + (" along the road" if road is not None else ""),
+                    active=[])
+    return response
+
+
+def fallback_command(request: dict[str, Any], reason: str) -> dict[str, Any]:
+    """The defined safe command for a request that cannot be revised normally (e.g. stale inputs):
+    maximum braking, steering along the road when there is one. Never raises on a well-formed request."""
+    inp = parse_request(request)
+    ego, lim = inp.ego, inp.limits
+    steer = 0.0
+    road_h: list[float] = []
+    if inp.road is not None:
+        terms = road_terms(inp.road.path, inp.road.left_m, inp.road.right_m, *(float(v) for v in ego),
+                           inp.params.gamma)
+        steer = lane_keeping_steer_rad(terms, inp.road.left_m, inp.road.right_m, float(ego[5]),
+                                       float(ego[3]), float(ego[6]), lim.steer_max_rad)
+        road_h = list(terms.h)
+    h = barrier_values(ego, inp.obstacles, inp.params.margin_ratio * float(ego[4]))[0] \
+        if inp.obstacles.shape[0] else _EMPTY_B
+    return {"accel_mps2": lim.accel_min_mps2, "steer_rad": steer, "status": "fallback", "reason": reason,
+            "barriers": h.tolist(), "road_barriers": road_h, "min_h": float(h.min()) if h.size else None,
+            "active": []}

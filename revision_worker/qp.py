@@ -1,0 +1,67 @@
+"""The QP of eq. (whole cbf) and its PIQP solve.
+
+``min (u - u0)^T Q (u - u0)  s.t.  G u <= b,  u_min <= u <= u_max`` with ``u = [a, tan(delta)]``.
+As PIQP's dense form: ``P = 2Q``, ``c = -2 Q u0``, ``G u <= h_u`` one-sided (``h_l`` left out: with
+``h_l = -1e9`` PIQP 0.7 was seen to stop at its iteration limit on a trivially feasible 2-row problem).
+
+PIQP 0.7 facts that shape this module (``../shared/notes/piqp.md``): always pass keywords to ``setup``
+(the positional order builds a different problem); ``update`` reuses memory only when the dimensions stay
+the same, so one solver is kept per row count (and Q) and only updated after its first setup. Rows are
+*not* padded to a fixed count: padding rows with ``G = 0, h_u = 1e9`` made PIQP 0.7 stop at its iteration
+limit on feasible problems (seen in ``tests/test_revise.py``'s oracle test), and a row count is at most
+``2 * risky obstacles + 2``, so a solver per count is cheap. A ``solve()`` after a ``setup()`` that raised
+can crash the process, so shapes are checked before and a solver whose setup failed is thrown away.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import piqp
+
+
+class QpSolver:
+    """PIQP dense solvers, one per (row count, Q) and per thread, set up once and then only updated."""
+
+    def __init__(self) -> None:
+        self._local = threading.local()
+
+    def _solver(self, rows: int, q_diag: tuple[float, float], G: np.ndarray, h_u: np.ndarray,
+                c: np.ndarray, x_l: np.ndarray, x_u: np.ndarray) -> tuple[piqp.DenseSolver, bool]:
+        cache = getattr(self._local, "solvers", None)
+        if cache is None:
+            cache = self._local.solvers = {}
+        key = (rows, q_diag)
+        solver = cache.get(key)
+        if solver is not None:
+            return solver, False
+        solver = piqp.DenseSolver()
+        solver.settings.verbose = False
+        solver.settings.compute_timings = False
+        P = np.asfortranarray(np.diag([2.0 * q_diag[0], 2.0 * q_diag[1]]))
+        solver.setup(P=P, c=c, G=G, h_u=h_u, x_l=x_l, x_u=x_u)
+        cache[key] = solver
+        return solver, True
+
+    def solve(self, u0: np.ndarray, q_diag: tuple[float, float], G: np.ndarray, b: np.ndarray,
+              u_min: np.ndarray, u_max: np.ndarray) -> tuple[np.ndarray | None, int]:
+        """Solve; returns ``(u, status)`` with ``u = None`` unless PIQP reports solved."""
+        rows = G.shape[0]
+        if G.shape != (rows, 2) or b.shape != (rows,) or u0.shape != (2,):
+            raise ValueError(f"QP shapes do not match: G {G.shape}, b {b.shape}, u0 {u0.shape}")
+        if rows == 0:  # Q is diagonal, so the box-constrained minimiser is the clipped nominal
+            return np.clip(u0, u_min, u_max), int(piqp.PIQP_SOLVED)
+        G_f = np.asfortranarray(G, dtype=np.float64)
+        h_u = np.ascontiguousarray(b, dtype=np.float64)
+        c = np.array([-2.0 * q_diag[0] * u0[0], -2.0 * q_diag[1] * u0[1]])
+        try:
+            solver, fresh = self._solver(rows, q_diag, G_f, h_u, c, u_min, u_max)
+        except Exception:  # a failed setup must never be solved (segfault): drop it
+            return None, piqp.PIQP_INVALID_SETTINGS
+        if not fresh:
+            solver.update(c=c, G=G_f, h_u=h_u, x_l=u_min, x_u=u_max)
+        status = solver.solve()
+        if status != piqp.PIQP_SOLVED:
+            return None, int(status)
+        return np.array(solver.result.x, dtype=np.float64), int(status)

@@ -1,0 +1,243 @@
+"""Validation of a revision request (the JSON-shaped dict of the wire contract) into numpy inputs.
+
+Every problem raises ``ValueError`` naming the field (``"ego.speed_mps must be a finite number, got nan"``):
+a safety layer must not guess what a malformed request meant. The fast path builds arrays directly and only
+falls back to field-by-field checks to name the culprit when something is wrong.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from revision_worker.frenet import Path
+
+EGO_FIELDS = ("x_m", "y_m", "yaw_rad", "speed_mps", "length_m", "width_m", "wheelbase_m")
+NOMINAL_FIELDS = ("accel_mps2", "steer_rad")
+OBSTACLE_FIELDS = ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "vx_mps", "vy_mps")
+MODES = ("full", "obstacles", "off")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Actuator bounds of the ego (defaults: a full-size passenger car)."""
+
+    accel_min_mps2: float = -6.0
+    accel_max_mps2: float = 3.0
+    steer_max_rad: float = 0.5
+
+
+@dataclass(frozen=True)
+class RevisionParams:
+    """Tuning of the CBF-QP. Gains are rates [1/s]; ``q_*`` weigh the cost of eq. (cost)."""
+
+    alpha1: float = 1.0  # class-K gains of eq. (d cbf)
+    alpha2: float = 2.0
+    beta: float = 1.0  # eq. (ob fs cons)
+    gamma: float = 1.5  # eq. (road cons)
+    margin_ratio: float = 0.05  # ellipse margin as a fraction of the ego length (scale-free)
+    q_accel: float = 1.0  # Q = diag(q_accel, q_steer) on u = [a, tan(delta)]
+    q_steer: float = 40.0  # steering is dearer than braking: small lateral escapes, as in the paper
+    risk_h_max: float = 3.0  # an obstacle enters the QP when h <= risk_h_max ...
+    risk_time_s: float = 4.0  # ... or when it closes in, reaching h = 0 within risk_time_s at h_dot
+    feasibility: bool = True  # include eq. (ob fs cons)
+    tolerance: float = 1e-7  # row slack accepted as satisfied (passthrough and solution checks)
+
+
+@dataclass(frozen=True)
+class Road:
+    path: Path
+    left_m: float
+    right_m: float
+
+
+@dataclass(frozen=True)
+class RevisionInput:
+    ego: np.ndarray  # EGO_FIELDS
+    nominal: np.ndarray  # [accel_mps2, tan(steer)]
+    nominal_steer_rad: float
+    obstacles: np.ndarray  # (N, 7) OBSTACLE_FIELDS
+    road: Road | None
+    limits: Limits
+    mode: str
+    params: RevisionParams = field(default_factory=RevisionParams)
+
+
+def _number(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise ValueError(f"{name} must be a finite number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value}")
+    return value
+
+
+def _section(request: dict, key: str) -> dict:
+    if key not in request:
+        raise ValueError(f"missing field {key!r}")
+    section = request[key]
+    if not isinstance(section, dict):
+        raise ValueError(f"{key} must be an object, got {type(section).__name__}")
+    return section
+
+
+def _record(section: dict, names: tuple[str, ...], where: str) -> list[float]:
+    out = []
+    for name in names:
+        if name not in section:
+            raise ValueError(f"missing field {where}.{name}")
+        out.append(_number(section[name], f"{where}.{name}"))
+    return out
+
+
+def _obstacles(raw: Any) -> np.ndarray:
+    if raw is None:
+        return np.zeros((0, 7))
+    if isinstance(raw, np.ndarray):
+        arr = raw
+        if arr.ndim != 2 or arr.shape[1] != 7:
+            raise ValueError(f"obstacles array must have shape (N, 7) {OBSTACLE_FIELDS}, got {arr.shape}")
+        if arr.dtype.kind not in "fi":
+            raise ValueError(f"obstacles array must be numeric, got dtype {arr.dtype}")
+        arr = arr.astype(np.float64, copy=False)
+        if not np.all(np.isfinite(arr)):
+            i, j = np.argwhere(~np.isfinite(arr))[0]
+            raise ValueError(f"obstacles[{i}].{OBSTACLE_FIELDS[j]} must be a finite number, got {arr[i, j]}")
+    else:
+        if not isinstance(raw, list | tuple):
+            raise ValueError(f"obstacles must be a list, got {type(raw).__name__}")
+        if not raw:
+            return np.zeros((0, 7))
+        try:
+            arr = np.array([[o[k] for k in OBSTACLE_FIELDS] for o in raw])
+            ok = arr.dtype.kind in "fi" and arr.ndim == 2 and bool(np.all(np.isfinite(arr)))
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:  # slow path: name the culprit
+            for i, o in enumerate(raw):
+                if not isinstance(o, dict):
+                    raise ValueError(f"obstacles[{i}] must be an object, got {type(o).__name__}")
+                _record(o, OBSTACLE_FIELDS, f"obstacles[{i}]")
+            raise ValueError("obstacles could not be read")  # pragma: no cover
+        arr = arr.astype(np.float64, copy=False)
+    if arr.shape[0] and (np.any(arr[:, 3] <= 0.0) or np.any(arr[:, 4] <= 0.0)):
+        i = int(np.argmax((arr[:, 3] <= 0.0) | (arr[:, 4] <= 0.0)))
+        raise ValueError(f"obstacles[{i}] length_m and width_m must be positive")
+    return arr
+
+
+# Roads are usually the same few centerlines over and over: build each Path once. The cache holds the
+# list object itself, so its id cannot be reused by another list while cached.
+_ROAD_CACHE: dict[int, tuple[Any, int, Path]] = {}
+_ROAD_CACHE_MAX = 256
+
+
+def _path(centerline: Any) -> Path:
+    if isinstance(centerline, Path):
+        return centerline
+    if not isinstance(centerline, list | tuple | np.ndarray):
+        raise ValueError(f"road.centerline must be a list of [x_m, y_m], got {type(centerline).__name__}")
+    hit = _ROAD_CACHE.get(id(centerline))
+    if hit is not None and hit[0] is centerline and hit[1] == len(centerline):
+        return hit[2]
+    try:
+        path = Path(np.asarray(centerline, dtype=np.float64))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"road.centerline: {exc}") from None
+    if len(_ROAD_CACHE) >= _ROAD_CACHE_MAX:
+        _ROAD_CACHE.clear()
+    _ROAD_CACHE[id(centerline)] = (centerline, len(centerline), path)
+    return path
+
+
+def _road(raw: Any) -> Road | None:
+    if raw is None:
+        return None
+    if not isinstance(raw, dict):
+        raise ValueError(f"road must be an object or null, got {type(raw).__name__}")
+    if "centerline" not in raw:
+        raise ValueError("missing field road.centerline")
+    left = _number(raw.get("left_m", None), "road.left_m") if "left_m" in raw else None
+    right = _number(raw.get("right_m", None), "road.right_m") if "right_m" in raw else None
+    if left is None or right is None:
+        raise ValueError(f"missing field road.{'left_m' if left is None else 'right_m'}")
+    if not right < left:
+        raise ValueError(f"road.right_m ({right}) must be less than road.left_m ({left})")
+    return Road(path=_path(raw["centerline"]), left_m=left, right_m=right)
+
+
+def _limits(raw: Any) -> Limits:
+    if raw is None:
+        return _DEFAULT_LIMITS
+    if not isinstance(raw, dict):
+        raise ValueError(f"limits must be an object, got {type(raw).__name__}")
+    unknown = set(raw) - {f.name for f in fields(Limits)}
+    if unknown:
+        raise ValueError(f"unknown field limits.{sorted(unknown)[0]}")
+    values = {k: _number(v, f"limits.{k}") for k, v in raw.items()}
+    lim = Limits(**values)
+    if not lim.accel_min_mps2 < 0.0 < lim.accel_max_mps2:
+        raise ValueError("limits must satisfy accel_min_mps2 < 0 < accel_max_mps2 (braking must be possible)")
+    if not 0.0 < lim.steer_max_rad < 1.5:
+        raise ValueError("limits.steer_max_rad must be in (0, 1.5)")
+    return lim
+
+
+_DEFAULT_LIMITS = Limits()
+_DEFAULT_PARAMS = RevisionParams()
+_PARAM_NAMES = {f.name for f in fields(RevisionParams)}
+
+
+def _params(raw: Any) -> RevisionParams:
+    if raw is None:
+        return _DEFAULT_PARAMS
+    if isinstance(raw, RevisionParams):
+        return raw
+    if not isinstance(raw, dict):
+        raise ValueError(f"params must be an object, got {type(raw).__name__}")
+    unknown = set(raw) - _PARAM_NAMES
+    if unknown:
+        raise ValueError(f"unknown field params.{sorted(unknown)[0]}")
+    values = {}
+    for k, v in raw.items():
+        values[k] = bool(v) if k == "feasibility" else _number(v, f"params.{k}")
+    return RevisionParams(**values)
+
+
+def parse_request(request: Any) -> RevisionInput:
+    """Validate a request dict; ``ValueError`` naming the field on any problem."""
+    if not isinstance(request, dict):
+        raise ValueError(f"request must be an object, got {type(request).__name__}")
+    ego = _section(request, "ego")
+    nominal = _section(request, "nominal")
+    try:  # fast path: all present and plain floats
+        ego_v = [float(ego[k]) for k in EGO_FIELDS]
+        nom_v = [float(nominal[k]) for k in NOMINAL_FIELDS]
+        fast = (all(type(ego[k]) in (float, int) for k in EGO_FIELDS)
+                and all(type(nominal[k]) in (float, int) for k in NOMINAL_FIELDS)
+                and math.isfinite(math.fsum(ego_v) + math.fsum(nom_v)))
+    except (KeyError, TypeError, ValueError):
+        fast = False
+    if not fast:
+        ego_v = _record(ego, EGO_FIELDS, "ego")
+        nom_v = _record(nominal, NOMINAL_FIELDS, "nominal")
+    if ego_v[4] <= 0.0 or ego_v[5] <= 0.0 or ego_v[6] <= 0.0:
+        raise ValueError("ego.length_m, ego.width_m and ego.wheelbase_m must be positive")
+    if abs(nom_v[1]) >= 0.5 * math.pi:
+        raise ValueError(f"nominal.steer_rad must be within (-pi/2, pi/2), got {nom_v[1]}")
+    mode = request.get("mode", "full")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    return RevisionInput(
+        ego=np.array(ego_v),
+        nominal=np.array([nom_v[0], math.tan(nom_v[1])]),
+        nominal_steer_rad=nom_v[1],
+        obstacles=_obstacles(request.get("obstacles")),
+        road=_road(request.get("road")),
+        limits=_limits(request.get("limits")),
+        mode=mode,
+        params=_params(request.get("params")),
+    )

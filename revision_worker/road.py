@@ -1,0 +1,82 @@
+"""Road-boundary constraints in the Frenet frame: eqs. (frenet system), (road boundary), (road cons).
+
+With the ego projected on the road's reference path (arc length ``s``, signed offset ``d``, reference
+heading ``theta``, curvature ``kappa``; ``mu = phi - theta``), eq. (frenet system) gives::
+
+    d_dot  = v sin(mu)
+    mu_dot = -kappa v cos(mu) / (1 - d kappa) + v t / L
+    d_ddot = a sin(mu) + v cos(mu) mu_dot          (affine in u = [a, t])
+
+Eq. (road boundary) with the ego's own lateral extent inside the caller's edges (``right_m < left_m``,
+signed offsets of the drivable area from the centerline, left positive)::
+
+    h_r0 = d - (right_m + e),   h_r1 = (left_m - e) - d,   e = (w/2) cos(mu) + (l/2) |sin(mu)|
+
+``e`` is how far the rectangle's corners reach sideways at the current heading error (``w/2`` when aligned;
+treated as a constant when differentiating, like the frozen ego frame). Eq. (road cons) with
+``gamma_j = gamma``: ``h_ddot + 2 gamma h_dot + gamma^2 h >= 0`` for both, returned as ``G u <= b`` rows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from revision_worker.frenet import Path, wrap_angle
+
+_MIN_METRIC = 0.1  # 1 - d kappa: the ego is never near the road's centre of curvature; keep finite
+
+
+@dataclass(frozen=True)
+class RoadTerms:
+    """Frenet state of the ego and the two rows of eq. (road cons)."""
+
+    s_m: float
+    d_m: float
+    mu_rad: float
+    curvature_1pm: float
+    heading_rad: float
+    h: tuple[float, float]  # (h_r0 right edge, h_r1 left edge) [m]
+    G: np.ndarray  # (2, 2)
+    b: np.ndarray  # (2,)
+
+
+def road_terms(path: Path, left_m: float, right_m: float, x_m: float, y_m: float, yaw_rad: float,
+               speed_mps: float, length_m: float, width_m: float, wheelbase_m: float,
+               gamma: float) -> RoadTerms:
+    proj = path.project(x_m, y_m)
+    d, kappa = proj.d_m, proj.curvature_1pm
+    mu = wrap_angle(yaw_rad - proj.heading_rad)
+    sin_mu, cos_mu = math.sin(mu), math.cos(mu)
+    extent = 0.5 * width_m * abs(cos_mu) + 0.5 * length_m * abs(sin_mu)
+    h_r0 = d - (right_m + extent)
+    h_r1 = (left_m - extent) - d
+    d_dot = speed_mps * sin_mu
+    metric = max(1.0 - d * kappa, _MIN_METRIC)
+    drift = -kappa * speed_mps * speed_mps * cos_mu * cos_mu / metric  # d_ddot at u = 0
+    c_a = sin_mu  # d d_ddot / d a
+    c_t = speed_mps * speed_mps * cos_mu / wheelbase_m  # d d_ddot / d t
+    g2 = gamma * gamma
+    G = np.array([[-c_a, -c_t], [c_a, c_t]])
+    b = np.array([drift + 2.0 * gamma * d_dot + g2 * h_r0,
+                  -drift - 2.0 * gamma * d_dot + g2 * h_r1])
+    return RoadTerms(s_m=proj.s_m, d_m=d, mu_rad=mu, curvature_1pm=kappa, heading_rad=proj.heading_rad,
+                     h=(h_r0, h_r1), G=G, b=b)
+
+
+def lane_keeping_steer_rad(terms: RoadTerms, left_m: float, right_m: float, width_m: float,
+                           speed_mps: float, wheelbase_m: float, steer_max_rad: float) -> float:
+    """Steer that follows the road's curvature at the current offset (clamped into the drivable band).
+
+    Used by the braking fallback: on a curve, braking with the wheel straight leaves the road, so the
+    fallback steers along the road (curvature feed-forward, heading and offset feedback, Stanley-like).
+    """
+    half = 0.5 * width_m
+    lo, hi = right_m + half, left_m - half
+    d_target = terms.d_m if lo > hi else min(max(terms.d_m, lo), hi)
+    kappa_here = terms.curvature_1pm / max(1.0 - terms.d_m * terms.curvature_1pm, _MIN_METRIC)
+    steer = (math.atan(wheelbase_m * kappa_here) - terms.mu_rad
+             - math.atan2(1.0 * (terms.d_m - d_target), speed_mps + 0.5))
+    return min(max(steer, -steer_max_rad), steer_max_rad)

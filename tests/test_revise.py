@@ -1,0 +1,209 @@
+"""Laws of ``revision_worker.revise``: passthrough, bounds, QP optimality, fail-safe, validation."""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from revision_worker import revise
+from revision_worker.qp import QpSolver
+from revision_worker.request import parse_request
+
+STRAIGHT = [[-200.0, 0.0], [400.0, 0.0]]
+
+
+def request(**over):
+    req = {
+        "ego": {"x_m": 0.0, "y_m": 0.0, "yaw_rad": 0.0, "speed_mps": 12.0, "length_m": 4.5, "width_m": 1.8,
+                "wheelbase_m": 2.7},
+        "nominal": {"accel_mps2": 0.5, "steer_rad": 0.0},
+        "obstacles": [],
+        "road": {"centerline": STRAIGHT, "left_m": 5.25, "right_m": -1.75},
+    }
+    req.update(over)
+    return req
+
+
+def car(x, y, vx=0.0, vy=0.0, yaw=0.0):
+    return {"x_m": x, "y_m": y, "yaw_rad": yaw, "length_m": 4.5, "width_m": 1.8, "vx_mps": vx, "vy_mps": vy}
+
+
+# ------------------------------------------------------------------ passthrough and revision
+def test_safe_nominal_passes_through_unchanged():
+    req = request(obstacles=[car(80.0, 3.5, vx=12.0)], nominal={"accel_mps2": 0.3, "steer_rad": 0.01})
+    out = revise(req)
+    assert out["status"] == "passthrough"
+    assert out["accel_mps2"] == 0.3 and out["steer_rad"] == 0.01  # bit-identical, not re-derived
+
+
+def test_unsafe_nominal_is_revised_within_bounds_and_rows():
+    req = request(obstacles=[car(35.0, 0.0)], nominal={"accel_mps2": 2.0, "steer_rad": 0.0}, mode="obstacles")
+    out = revise(req)
+    assert out["status"] == "revised"
+    assert -6.0 <= out["accel_mps2"] <= 3.0 and abs(out["steer_rad"]) <= 0.5 + 1e-12
+    assert out["accel_mps2"] < 2.0  # it brakes (or at least stops accelerating)
+    assert out["active"], "a revised command must name the constraint that bound it"
+
+
+def test_mode_off_returns_nominal_even_when_unsafe():
+    req = request(obstacles=[car(10.0, 0.0)], nominal={"accel_mps2": 3.0, "steer_rad": 0.1}, mode="off")
+    out = revise(req)
+    assert (out["status"], out["accel_mps2"], out["steer_rad"]) == ("passthrough", 3.0, 0.1)
+    assert len(out["barriers"]) == 1
+
+
+def test_out_of_bounds_nominal_is_clipped_not_passed():
+    out = revise(request(nominal={"accel_mps2": 9.0, "steer_rad": 0.0}, limits={"accel_min_mps2": -5.0,
+                         "accel_max_mps2": 2.0, "steer_max_rad": 0.4}))
+    assert out["status"] == "revised" and out["accel_mps2"] == pytest.approx(2.0, abs=1e-6)
+
+
+def test_barriers_reported_in_request_order():
+    obs = [car(50.0, 0.0), car(8.0, 3.5), car(200.0, 0.0)]
+    out = revise(request(obstacles=obs, mode="off"))
+    h = out["barriers"]
+    assert len(h) == 3 and h[1] < h[0] < h[2]
+    assert out["min_h"] == min(h)
+    assert len(out["road_barriers"]) == 2
+
+
+# ------------------------------------------------------------------ fail-safe
+def test_infeasible_gives_fallback_braking_never_the_nominal():
+    # 15 m/s, a stopped car 8 m ahead, the road leaves no room to swerve: nothing satisfies the rows.
+    req = request(ego={**request()["ego"], "speed_mps": 15.0}, obstacles=[car(8.0, 0.0)],
+                  road={"centerline": STRAIGHT, "left_m": 1.75, "right_m": -1.75},
+                  nominal={"accel_mps2": 2.0, "steer_rad": 0.0})
+    out = revise(req)
+    assert out["status"] == "fallback" and out["reason"]
+    assert out["accel_mps2"] == -6.0
+
+
+def test_road_rows_relaxed_before_giving_up():
+    # A car cuts in beside us: braking alone cannot avoid it, staying between the road edges neither.
+    req = request(obstacles=[car(2.0, 2.4, vx=12.0, vy=-3.0)], nominal={"accel_mps2": 0.0, "steer_rad": 0.0},
+                  road={"centerline": STRAIGHT, "left_m": 1.75, "right_m": -1.75})
+    out = revise(req)
+    assert out["status"] == "fallback"
+    assert "road constraints relaxed" in out["reason"] or "maximum braking" in out["reason"]
+
+
+def test_fallback_on_a_curve_steers_along_the_road():
+    radius = 40.0
+    th = np.linspace(-0.2, 2.5, 400)
+    curve = np.c_[radius * np.sin(th), radius - radius * np.cos(th)].tolist()  # left turn through the origin
+    req = request(obstacles=[car(6.0, 0.6)], road={"centerline": curve, "left_m": 1.75, "right_m": -1.75},
+                  ego={**request()["ego"], "speed_mps": 15.0})
+    out = revise(req)
+    assert out["status"] == "fallback" and out["accel_mps2"] == -6.0
+    assert out["steer_rad"] == pytest.approx(math.atan(2.7 / radius), abs=0.02)
+
+
+# ------------------------------------------------------------------ validation
+@pytest.mark.parametrize(("path", "value", "needle"), [
+    (("ego", "speed_mps"), float("nan"), "ego.speed_mps"),
+    (("ego", "x_m"), "1.0", "ego.x_m"),
+    (("nominal", "accel_mps2"), float("inf"), "nominal.accel_mps2"),
+    (("nominal", "steer_rad"), None, "nominal.steer_rad"),
+    (("ego", "width_m"), -1.0, "ego.width_m"),
+])
+def test_bad_fields_raise_value_error_naming_the_field(path, value, needle):
+    req = copy.deepcopy(request())
+    req[path[0]][path[1]] = value
+    with pytest.raises(ValueError, match=needle.replace(".", r"\.")):
+        revise(req)
+
+
+def test_missing_and_malformed_sections():
+    req = request()
+    del req["ego"]["wheelbase_m"]
+    with pytest.raises(ValueError, match=r"ego\.wheelbase_m"):
+        revise(req)
+    with pytest.raises(ValueError, match=r"obstacles\[1\]\.vx_mps"):
+        revise(request(obstacles=[car(1.0, 1.0), {**car(2.0, 2.0), "vx_mps": float("nan")}]))
+    with pytest.raises(ValueError, match=r"obstacles\[0\]\.yaw_rad"):
+        bad = car(1.0, 1.0)
+        del bad["yaw_rad"]
+        revise(request(obstacles=[bad]))
+    with pytest.raises(ValueError, match="mode"):
+        revise(request(mode="fast"))
+    with pytest.raises(ValueError, match=r"road\.centerline"):
+        revise(request(road={"centerline": [[0.0, 0.0]], "left_m": 1.0, "right_m": -1.0}))
+    with pytest.raises(ValueError, match="right_m"):
+        revise(request(road={"centerline": STRAIGHT, "left_m": -1.0, "right_m": 1.0}))
+    with pytest.raises(ValueError, match=r"params\.alpha9"):
+        revise(request(params={"alpha9": 1.0}))
+    with pytest.raises(ValueError, match="request"):
+        revise([1, 2])  # type: ignore[arg-type]
+
+
+def test_obstacles_may_be_an_array():
+    nominal = {"accel_mps2": 2.0, "steer_rad": 0.0}
+    as_dicts = revise(request(obstacles=[car(30.0, 0.5, vx=3.0)], nominal=nominal))
+    arr = np.array([[30.0, 0.5, 0.0, 4.5, 1.8, 3.0, 0.0]])
+    as_array = revise(request(obstacles=arr, nominal={"accel_mps2": 2.0, "steer_rad": 0.0}))
+    assert as_dicts == as_array
+
+
+# ------------------------------------------------------------------ the QP against an exact oracle
+def exact_qp(u0, q, G, b, lo, hi):
+    """Enumerate active sets of a 2-variable QP (bounds as rows): exact to rounding."""
+    A = np.vstack([G, np.eye(2), -np.eye(2)])
+    c = np.concatenate([b, hi, -lo])
+    Qm = np.diag(q)
+    best, best_cost = None, math.inf
+    feasible = lambda u: np.all(A @ u <= c + 1e-9)  # noqa: E731
+    candidates = [u0]
+    for i in range(len(A)):  # one active row: minimise on the line A_i u = c_i
+        a = A[i]
+        lam = (a @ u0 - c[i]) / (a @ np.linalg.solve(Qm, a))
+        candidates.append(u0 - lam * np.linalg.solve(Qm, a))
+    for i, j in itertools.combinations(range(len(A)), 2):  # two active rows: a vertex
+        M = A[[i, j]]
+        if abs(np.linalg.det(M)) > 1e-12:
+            candidates.append(np.linalg.solve(M, c[[i, j]]))
+    for u in candidates:
+        if feasible(u):
+            cost = (u - u0) @ Qm @ (u - u0)
+            if cost < best_cost:
+                best, best_cost = u, cost
+    return best, best_cost
+
+
+@settings(max_examples=400, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), rows=st.integers(1, 12))
+def test_piqp_solution_matches_active_set_enumeration(seed, rows):
+    rng = np.random.default_rng(seed)
+    u0 = rng.uniform([-6, -0.5], [3, 0.5])
+    q = (1.0, float(rng.uniform(1, 100)))
+    G = rng.normal(size=(rows, 2))
+    feasible_point = rng.uniform([-5, -0.4], [2, 0.4])
+    b = G @ feasible_point + rng.uniform(0, 2, rows)  # feasible by construction
+    lo, hi = np.array([-6.0, -0.55]), np.array([3.0, 0.55])
+    u, status = QpSolver().solve(u0, q, G, b, lo, hi)
+    _, ref_cost = exact_qp(u0, q, G, b, lo, hi)
+    assert u is not None, f"PIQP status {status} on a feasible QP"
+    cost = (u - u0) @ np.diag(q) @ (u - u0)
+    assert cost <= ref_cost + 1e-6 * max(1.0, ref_cost)
+    assert np.all(G @ u <= b + 1e-6) and np.all(u >= lo - 1e-7) and np.all(u <= hi + 1e-7)
+
+
+@settings(max_examples=300, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 10))
+def test_revised_command_respects_bounds_and_is_never_raw_unsafe_nominal(seed, n):
+    rng = np.random.default_rng(seed)
+    obs = [car(float(rng.uniform(-30, 60)), float(rng.uniform(-6, 6)), float(rng.uniform(-5, 15)),
+               float(rng.uniform(-2, 2)), float(rng.uniform(-0.5, 0.5))) for _ in range(n)]
+    nominal = {"accel_mps2": float(rng.uniform(-6, 3)), "steer_rad": float(rng.uniform(-0.5, 0.5))}
+    req = request(obstacles=obs, nominal=nominal, mode=str(rng.choice(["obstacles", "full"])))
+    out = revise(req)
+    assert -6.0 - 1e-9 <= out["accel_mps2"] <= 3.0 + 1e-9
+    assert abs(out["steer_rad"]) <= 0.5 + 1e-9
+    if out["status"] == "passthrough":
+        assert (out["accel_mps2"], out["steer_rad"]) == (nominal["accel_mps2"], nominal["steer_rad"])
+    parse_request(req)  # the request itself stays valid (revise does not mutate it)
