@@ -1,0 +1,336 @@
+"""`revisor vehicles`: one process running a group of simulated vehicles over Zenoh.
+
+Consumes ``revisor/vehicle/{id}/cmd/revised`` (per own vehicle), ``revisor/scene/obstacles`` (the fused
+scene: what the built-in planners see of the vehicles in other processes), ``revisor/control/sim``
+(pause / resume / disturb). Produces, per vehicle, ``revisor/vehicle/{id}/state`` (``--state-hz``, default
+50) and, for built-in planners, ``revisor/vehicle/{id}/cmd/nominal`` (``--nominal-hz``, default 20); a
+liveliness token ``revisor/alive/vehicles/{name}``. Physics at ``--physics-hz`` (default 50).
+
+The fleet is multi-process: the launcher starts one such process per group of up to
+``vehicles_per_process`` vehicles of the scenario (``--ids`` picks the group; every process resolves the
+same scenario). ``--stats-out FILE`` writes, at exit, per-vehicle counts and latencies of the revised
+commands received (end-to-end from the perception frame's stamp, and from the nominal's stamp).
+All the behaviour is in :mod:`vehicle_agents.agent`; this module only moves messages and keeps time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from hub import contract
+from hub.fleet_scenario import DEFAULT_SCENARIO, FleetScenario, list_scenarios, load_scenario
+from hub.validate import DataError
+from hub.zenoh_config import add_connect_flag, client_config, connect_endpoints
+from vehicle_agents.agent import WATCHDOG_S, VehicleAgent
+from vehicle_agents.planners import Neighbour
+
+log = logging.getLogger("revisor.vehicles")
+
+# Field names under which the worker reports the stamps of what it used (first one present wins).
+PERCEPTION_STAMP_FIELDS = ("scene_stamp_ns", "perception_stamp_ns", "frame_stamp_ns")
+NOMINAL_STAMP_FIELDS = ("nominal_stamp_ns",)
+SCENE_STALE_S = 0.5  # an older scene is not used by the planners
+
+
+def _first_int(msg: dict[str, Any], names: tuple[str, ...]) -> int | None:
+    for n in names:
+        v = msg.get(n)
+        if isinstance(v, int) and not isinstance(v, bool):
+            return v
+    return None
+
+
+class VehicleStats:
+    """Counters and latency samples of one vehicle's revised commands (for the benchmark)."""
+
+    def __init__(self) -> None:
+        self.received = 0
+        self.rejected = 0
+        self.e2e_ms: list[float] = []
+        self.nominal_ms: list[float] = []
+        self.watchdog_ticks = 0
+        self.first_rx_s: float | None = None
+        self.last_rx_s: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"received": self.received, "rejected": self.rejected, "e2e_ms": self.e2e_ms,
+                "nominal_to_revised_ms": self.nominal_ms, "watchdog_ticks": self.watchdog_ticks,
+                "first_rx_s": self.first_rx_s, "last_rx_s": self.last_rx_s}
+
+
+class FleetProcess:
+    """A group of :class:`VehicleAgent` s on one Zenoh session."""
+
+    def __init__(self, session: zenoh.Session, scenario: FleetScenario, ids: list[str], name: str,
+                 physics_hz: float = 50.0, state_hz: float = 50.0, nominal_hz: float = 20.0,
+                 watchdog_s: float = WATCHDOG_S) -> None:
+        self.session = session
+        self.scenario = scenario
+        self.physics_dt_s = 1.0 / physics_hz
+        self.state_period_s = 1.0 / state_hz
+        self.nominal_period_s = 1.0 / nominal_hz
+        now = time.monotonic()
+        self.agents = {vid: VehicleAgent(scenario.vehicle(vid), scenario.road_map, now, watchdog_s=watchdog_s)
+                       for vid in ids}
+        self.stats = {vid: VehicleStats() for vid in ids}
+        self.paused = False
+        self._seq = 0
+        self._inbox: dict[str, tuple[dict[str, Any], float]] = {}
+        self._scene: tuple[bytes, float] | None = None
+        self._control: collections.deque[dict[str, Any]] = collections.deque()
+        self._log_budget: dict[str, float] = {}
+        def publisher(key: str, priority: zenoh.Priority) -> zenoh.Publisher:
+            # DROP: newest wins, a dropped sample is superseded within 20-50 ms, and a slow subscriber
+            # (dashboard, logger) can never throttle the vehicles (BLOCK would).
+            return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                             priority=priority, express=True)
+
+        self._state_pub = {vid: publisher(contract.key_state(vid), zenoh.Priority.DATA_HIGH) for vid in ids}
+        self._nominal_pub = {vid: publisher(contract.key_nominal(vid), zenoh.Priority.REAL_TIME)
+                             for vid in ids if not self.agents[vid].spec.external}
+        self._subs = [session.declare_subscriber(contract.key_revised(vid), self._revised_cb(vid))
+                      for vid in ids]
+        self._subs.append(session.declare_subscriber(contract.key_scene(), self._on_scene))
+        self._subs.append(session.declare_subscriber(contract.key_sim_control(), self._on_control))
+        self._token = session.liveliness().declare_token(contract.key_alive("vehicles", name))
+
+    # ------------------------------------------------------------------ callbacks (zenoh threads: short)
+    def _revised_cb(self, vid: str):
+        stats = self.stats[vid]
+
+        def on_revised(sample: zenoh.Sample) -> None:
+            rx_ns = time.time_ns()
+            rx_s = time.monotonic()
+            try:
+                msg = contract.decode_json(sample.payload.to_bytes())
+            except contract.MessageError as exc:
+                stats.rejected += 1
+                self._warn(vid, f"{vid}: rejected revised command: {exc}")
+                return
+            stats.received += 1
+            stats.first_rx_s = stats.first_rx_s or rx_s
+            stats.last_rx_s = rx_s
+            frame_ns = _first_int(msg, PERCEPTION_STAMP_FIELDS)
+            if frame_ns is not None:
+                stats.e2e_ms.append((rx_ns - frame_ns) * 1e-6)
+            nominal_ns = _first_int(msg, NOMINAL_STAMP_FIELDS)
+            if nominal_ns is not None:
+                stats.nominal_ms.append((rx_ns - nominal_ns) * 1e-6)
+            self._inbox[vid] = (msg, rx_s)
+
+        return on_revised
+
+    def _on_scene(self, sample: zenoh.Sample) -> None:
+        self._scene = (sample.payload.to_bytes(), time.monotonic())
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            self._control.append(contract.decode_json(sample.payload.to_bytes()))
+        except contract.MessageError as exc:
+            log.warning("rejected sim control message: %s", exc)
+
+    def _warn(self, key: str, text: str) -> None:
+        """Log at most once a second per key: a flood of bad messages must not flood the log."""
+        now = time.monotonic()
+        if now - self._log_budget.get(key, -math.inf) >= 1.0:
+            self._log_budget[key] = now
+            log.warning(text)
+
+    # ------------------------------------------------------------------ main loop pieces
+    def _apply_control(self, now_s: float) -> None:
+        while self._control:
+            msg = self._control.popleft()
+            cmd = msg.get("command")
+            if cmd == "pause":
+                self.paused = True
+            elif cmd == "resume":
+                self.paused = False
+            elif cmd == "disturb":
+                vid = msg.get("vehicle")
+                if vid not in self.agents:
+                    continue  # another process's vehicle (or unknown): not ours to answer
+                reason = self.agents[vid].disturb(str(msg.get("kind")), now_s)
+                if reason:
+                    log.warning("disturb rejected: %s", reason)
+                else:
+                    log.info("disturbance %s on %s", msg.get("kind"), vid)
+            else:
+                log.warning("unknown sim control command %r", cmd)
+
+    def _take_revised(self, now_s: float) -> None:
+        now_ns = time.time_ns()
+        for vid in list(self._inbox):
+            msg, _rx_s = self._inbox.pop(vid)
+            reason = self.agents[vid].on_revised(msg, now_s, now_ns)
+            if reason:
+                self.stats[vid].rejected += 1
+                self._warn(vid, f"{vid}: rejected revised command: {reason}")
+
+    def _scene_rows(self, now_s: float) -> tuple[np.ndarray, list[str]]:
+        """Fresh fused obstacles as (M, 8) rows + labels, minus this process's own vehicles."""
+        scene = self._scene
+        if scene is None or now_s - scene[1] > SCENE_STALE_S:
+            return np.zeros((0, 8)), []
+        try:
+            arr, header = contract.decode_array(scene[0])
+            labels = header.get("labels") or [""] * len(arr)
+            if arr.ndim != 2 or arr.shape[1] < 7 or len(labels) != len(arr) or not np.isfinite(arr).all():
+                raise contract.MessageError(f"scene rows of shape {arr.shape} with {len(labels)} labels")
+        except contract.MessageError as exc:
+            self._warn("scene", f"ignoring malformed scene: {exc}")
+            self._scene = None
+            return np.zeros((0, 8)), []
+        keep = [i for i, lb in enumerate(labels) if lb not in self.agents]
+        return arr[keep], [labels[i] for i in keep]
+
+    def _neighbours(self, agent: VehicleAgent, rows: np.ndarray, local: list[Neighbour],
+                    local_ids: list[str]) -> list[Neighbour]:
+        r = agent.neighbour_radius_m()
+        x, y = agent.state.x_m, agent.state.y_m
+        out = [n for n, vid in zip(local, local_ids, strict=True)
+               if vid != agent.id and abs(n.x_m - x) < r and abs(n.y_m - y) < r]
+        if len(rows):
+            near = (np.abs(rows[:, 0] - x) < r) & (np.abs(rows[:, 1] - y) < r)
+            for row in rows[near]:
+                # Columns: x, y, length, width, yaw, vx, vy, kind (hub.contract.BOX_COLUMNS).
+                out.append(Neighbour(float(row[0]), float(row[1]), float(row[4]), math.hypot(row[5], row[6]),
+                                     float(row[2]), float(row[3])))
+        return out
+
+    def _publish_nominal(self, now_s: float) -> None:
+        rows, _ = self._scene_rows(now_s)
+        local_ids = list(self.agents)
+        local = [a.as_neighbour() for a in self.agents.values()]
+        for vid, agent in self.agents.items():
+            if agent.spec.external:
+                continue
+            cmd = agent.nominal(now_s, self._neighbours(agent, rows, local, local_ids))
+            if cmd is None or vid not in self._nominal_pub:
+                continue
+            if not agent.spec.revised:
+                continue  # an unrevised disturber applies its nominal itself; nobody revises it
+            msg = {"accel_mps2": cmd[0], "steer_rad": cmd[1], "planner": agent.spec.planner.kind,
+                   "disturbance": agent.disturbance.kind if agent.disturbance else None}
+            self._seq += 1
+            self._nominal_pub[vid].put(contract.encode_json(contract.stamp(msg, self._seq, vid)))
+
+    def _publish_states(self) -> None:
+        for vid, agent in self.agents.items():
+            self._seq += 1
+            msg = contract.stamp(agent.state_message(self.paused), self._seq, vid)
+            self._state_pub[vid].put(contract.encode_json(msg))
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        t0 = last = time.monotonic()
+        next_tick = t0
+        next_state = t0
+        next_nominal = t0
+        while not stop.is_set():
+            now = time.monotonic()
+            if duration_s is not None and now - t0 >= duration_s:
+                break
+            self._apply_control(now)
+            self._take_revised(now)
+            if now >= next_nominal:
+                self._publish_nominal(now)
+                next_nominal += self.nominal_period_s
+                if next_nominal < now:  # fell behind (overloaded): skip, do not burst
+                    next_nominal = now + self.nominal_period_s
+            dt = min(now - last, 3.0 * self.physics_dt_s)  # a stall must not teleport the vehicles
+            last = now
+            for vid, agent in self.agents.items():
+                agent.step(now, dt, self.paused)
+                if agent.watchdog:
+                    self.stats[vid].watchdog_ticks += 1
+            if now >= next_state:
+                self._publish_states()
+                next_state += self.state_period_s
+                if next_state < now:
+                    next_state = now + self.state_period_s
+            next_tick += self.physics_dt_s
+            delay = next_tick - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            else:
+                next_tick = time.monotonic()
+
+    def close(self) -> None:
+        for entity in [*self._subs, self._token, *self._state_pub.values(), *self._nominal_pub.values()]:
+            try:
+                entity.undeclare()
+            except Exception as exc:  # closing must go on whatever one entity says
+                log.debug("undeclare failed: %s", exc)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="revisor vehicles", description=__doc__.split("\n\n")[0])
+    add_connect_flag(p)
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO,
+                   help=f"fleet scenario ({', '.join(list_scenarios())})")
+    p.add_argument("--vehicles", type=int, default=None, help="fleet size N (as given to `revisor up`)")
+    p.add_argument("--external", action="append", default=[], metavar="ID",
+                   help="vehicle driven by an outside planner (repeatable, as given to `revisor up`)")
+    p.add_argument("--ids", default="", help="comma-separated vehicle ids to run here (default: all)")
+    p.add_argument("--name", default="", help="name of this process's liveliness token (default: first id)")
+    p.add_argument("--physics-hz", type=float, default=50.0)
+    p.add_argument("--state-hz", type=float, default=50.0)
+    p.add_argument("--nominal-hz", type=float, default=20.0)
+    p.add_argument("--watchdog-ms", type=float, default=WATCHDOG_S * 1e3,
+                   help="brake to a stop when no revised command arrived for this long (default 200)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--seed", type=int, default=0, help="accepted for symmetry with `revisor up` (unused)")
+    p.add_argument("--stats-out", default="", help="write per-vehicle revised-command statistics (JSON)")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        scenario = load_scenario(args.scenario, args.vehicles, args.external)
+    except DataError as exc:
+        print(f"revisor vehicles: {exc}", file=sys.stderr)
+        return 2
+    ids = [i for i in args.ids.split(",") if i] or [v.id for v in scenario.vehicles]
+    unknown = [i for i in ids if i not in {v.id for v in scenario.vehicles}]
+    if unknown:
+        print(f"revisor vehicles: unknown vehicle ids {unknown} in scenario {scenario.name}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    endpoints = connect_endpoints(args)
+    try:
+        session = zenoh.open(client_config(endpoints))
+    except zenoh.ZError as exc:
+        print(f"revisor vehicles: cannot reach the hub at {endpoints}: {exc}", file=sys.stderr)
+        return 1
+    fleet = FleetProcess(session, scenario, ids, args.name or f"grp-{ids[0]}", args.physics_hz, args.state_hz,
+                         args.nominal_hz, args.watchdog_ms * 1e-3)
+    print(f"vehicles: running {','.join(ids)} ({scenario.name}) via {' '.join(endpoints)}", flush=True)
+    try:
+        fleet.run(stop, args.duration)
+    finally:
+        fleet.close()
+        session.close()
+        if args.stats_out:
+            with open(args.stats_out, "w") as f:
+                json.dump({vid: s.as_dict() for vid, s in fleet.stats.items()}, f)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
