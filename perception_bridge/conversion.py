@@ -20,16 +20,19 @@ Algorithm (one call per frame, pure numpy/OpenCV, no middleware):
    closure of links. Single linkage cut at height ``t`` (scipy ``fcluster(criterion="distance")``)
    is exactly this: its clusters are the connected components of the graph "distance <= t". We use
    that equivalence: on the integer lattice the link graph is fixed by the set of cell offsets
-   ``(di, dj)`` with ``res * hypot(di, dj) <= t``; OpenCV's connected components give the 4- or
-   8-neighbourhood part, and offsets further out merge those components with a union-find.
-   Default ``t = 1.01 * sqrt(2) * res``: the 8-neighbourhood, nothing further.
+   ``(di, dj)`` with ``di^2 + dj^2 <= (t / res)^2``. When few cells survive step 1 (the usual case:
+   "their density and numbers would not be large"), the edges come straight from the sorted cell
+   list (one ``searchsorted`` per offset) and a vectorised union-find labels them; when many
+   survive (OGM-only input), OpenCV's connected components give the 4-/8-neighbourhood part on the
+   image and offsets further out merge whole components. Default ``t = 1.01 * sqrt(2) * res``: the
+   8-neighbourhood, nothing further. Distances at exact ties are decided in float arithmetic.
 3. **Convex hull per cluster over the cells' full extent** (cell corners, not centres), so the hull
-   covers every cell square of the cluster. Only each row's leftmost and rightmost cells can
-   contribute hull vertices, so only their corners are passed to the hull (integer lattice points:
-   the hull is exact).
+   covers every cell square of the cluster. The paper uses Graham scan; we use OpenCV's hull
+   (Sklansky) on integer lattice points, which is exact. Only the hull vertices of the cells'
+   lower-left corners can generate hull vertices of the squares, so those get their four corners.
 4. **Minimum-area rectangle** among the rectangles that share an edge with the hull (the paper
    enumerates them; the optimum always shares an edge, Freeman & Shapira 1975). Computed in
-   float64 by projecting the hull onto every edge direction.
+   float64 by projecting each hull onto every one of its edge directions, batched over clusters.
 
 Box convention (input and output): ``[x_m, y_m, length_m, width_m, yaw_rad]`` in the world frame;
 ``(x_m, y_m)`` is the centre, ``yaw_rad`` is the direction of the *length* side, counter-clockwise
@@ -420,10 +423,18 @@ _CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.int32)
 def _cell_hull(rows: NDArray[np.int64], cols: NDArray[np.int64]) -> NDArray[np.int32]:
     """Hull vertices (lattice units, x = col, y = row) of the union of the cells' squares.
 
-    Cell (r, c) is the square [c, c+1] x [r, r+1]. conv(union of squares) = conv(hull vertices of
-    the lower-left corners + the 4 square corners): hull the corners first, then give only the hull
-    vertices their four corners. Integer input keeps both hulls exact.
+    ``rows, cols`` must be in row-major order. Cell (r, c) is the square [c, c+1] x [r, r+1].
+    conv(union of squares) = conv(hull vertices of the lower-left corners + the 4 square corners):
+    hull the corners first, then give only the hull vertices their four corners. Integer input
+    keeps both hulls exact.
     """
+    n = rows.size
+    if n > 2:
+        # Only the first and last cell of each row run can be a hull vertex: drop the rest before
+        # the O(n log n) hull (large clusters of OGM-only input have ~10x more cells than extremes).
+        keep = np.ones(n, dtype=np.bool_)
+        keep[1:-1] = (rows[1:-1] != rows[:-2]) | (rows[1:-1] != rows[2:])
+        rows, cols = rows[keep], cols[keep]
     pts = np.stack([cols, rows], axis=1).astype(np.int32)
     if pts.shape[0] > 2:
         pts = cv2.convexHull(pts).reshape(-1, 2)
@@ -460,7 +471,9 @@ def box_of_cells(
     if r.shape != c.shape or r.ndim != 1 or r.size == 0:
         raise ValueError("rows, cols: expected two non-empty 1-D index arrays of equal length")
     r0, c0 = int(r.min()), int(c.min())
-    cx, cy, length, width, yaw = _boxes_of_hulls([_cell_hull(r - r0, c - c0)], r0, c0, res, x0, y0)[0]
+    order = np.lexsort((c, r))  # row-major, as _cell_hull expects
+    hull = _cell_hull(r[order] - r0, c[order] - c0)
+    cx, cy, length, width, yaw = _boxes_of_hulls([hull], r0, c0, res, x0, y0)[0]
     return float(cx), float(cy), float(length), float(width), float(yaw)
 
 
@@ -495,6 +508,8 @@ def supplement(
         return np.empty((0, 5), dtype=np.float64)
     # Our own contiguous copy: deletion is in place and the caller's grid must stay untouched.
     occ = np.array(occ, dtype=np.bool_, order="C", copy=True)
+    if cv2.countNonZero(occ.view(np.uint8)) == 0:
+        return np.empty((0, 5), dtype=np.float64)
     _clear_covered(occ, arr, res, x0, y0)
     rows, cols = _occupied_cells(occ)
     if rows.size == 0:

@@ -21,6 +21,7 @@ from scipy.spatial import ConvexHull
 from perception_bridge import supplement
 from perception_bridge.conversion import (
     DEFAULT_LINK_FACTOR,
+    box_of_cells,
     covered_mask,
     label_clusters,
     min_area_rectangle,
@@ -391,3 +392,16 @@ def test_bad_input_raises_value_error_naming_the_argument(change, needle):
     link = kwargs.pop("link_distance_m", None)
     with pytest.raises(ValueError, match=needle):
         supplement(**kwargs, link_distance_m=link)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 40))
+def test_box_of_cells_does_not_depend_on_cell_order(seed, n):
+    rng = np.random.default_rng(seed)
+    rows, cols = rng.integers(-5, 9, n), rng.integers(3, 20, n)
+    perm = rng.permutation(n)
+    a = box_of_cells(rows, cols, 0.1, (2.0, -1.0))
+    b = box_of_cells(rows[perm], cols[perm], 0.1, (2.0, -1.0))
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    corners = cell_corners(rows, cols, 0.1, (2.0, -1.0))
+    assert inside_box(corners, a).all()
