@@ -1,0 +1,244 @@
+"""`revisor up`: start the whole fleet on this machine, stop all of it on Ctrl-C/SIGTERM or ``--duration``.
+
+Starts, each as its own subprocess in its own process group (``revisor ROLE ...``):
+
+1. the hub (``revisor hub``: router + map + scene fusion) listening on ``--listen``; waits for its
+   ``hub: listening on ...`` line (so ``tcp/127.0.0.1:0`` works: the real port is read from it);
+2. the perception bridges (``revisor perception``): the map's four cameras with overlapping fields of view,
+   split over ``--bridges`` processes (default 2);
+3. the revision worker (``revisor worker``), when ``revision_worker/process.py`` exists;
+4. the vehicles (``revisor vehicles``): one process per group of up to ``vehicles_per_process`` vehicles
+   of the scenario (default scenario: 5 per process, so the default 10 vehicles run in 2 processes);
+5. the dashboard (``revisor dashboard --port``) unless ``--no-dashboard`` or ``dashboard/app.py`` is absent.
+
+Prints the endpoint, the process layout and the dashboard URL. A child that dies unexpectedly is logged.
+Stopping: SIGTERM to every process group (clients first, the hub last), wait, then SIGKILL what is left,
+so no process stays behind. Children also get SIGTERM if the launcher itself dies (Linux PDEATHSIG).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from hub.fleet_scenario import DEFAULT_SCENARIO, list_scenarios, load_scenario
+from hub.validate import DataError
+from hub.zenoh_config import DEFAULT_ENDPOINT
+
+HUB_READY_TIMEOUT_S = 15.0
+TERM_GRACE_S = 4.0
+
+
+def _say(text: str) -> None:
+    print(f"revisor up: {text}", flush=True)
+
+
+def _die_with_parent() -> None:
+    """preexec: ask Linux to SIGTERM this child when the launcher dies (even by SIGKILL)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+
+
+@dataclass
+class Child:
+    role: str
+    argv: list[str]
+    proc: subprocess.Popen
+    reported: bool = False
+    lines: list[str] = field(default_factory=list)
+
+    @property
+    def pgid(self) -> int:
+        return self.proc.pid  # start_new_session: the child leads its own process group
+
+
+def role_available(module: str) -> bool:
+    return importlib.util.find_spec(module) is not None
+
+
+class Launcher:
+    def __init__(self) -> None:
+        self.children: list[Child] = []
+        self.stopping = False
+
+    def spawn(self, role: str, args: list[str], capture: bool = False) -> Child:
+        argv = [sys.executable, "-m", "hub.cli", *args]
+        proc = subprocess.Popen(argv, start_new_session=True, preexec_fn=_die_with_parent,
+                                stdout=subprocess.PIPE if capture else None, text=capture or None,
+                                bufsize=1 if capture else -1)
+        child = Child(role, argv, proc)
+        self.children.append(child)
+        return child
+
+    def wait_hub(self, hub: Child, timeout_s: float) -> str | None:
+        """Read the hub's stdout until its ``hub: listening on EP`` line; forward the rest."""
+        found: list[str] = []
+        ready = threading.Event()
+
+        def pump() -> None:
+            assert hub.proc.stdout is not None
+            for line in hub.proc.stdout:
+                sys.stdout.write(line)
+                sys.stdout.flush()
+                if not ready.is_set() and line.startswith("hub: listening on "):
+                    found.append(line.split()[3])
+                    ready.set()
+            ready.set()
+
+        threading.Thread(target=pump, name="hub-stdout", daemon=True).start()
+        ready.wait(timeout_s)
+        return found[0] if found else None
+
+    def check_children(self) -> None:
+        for c in self.children:
+            rc = c.proc.poll()
+            if rc is not None and not c.reported:
+                c.reported = True
+                _say(f"{c.role} (pid {c.proc.pid}) exited unexpectedly with code {rc}")
+
+    def stop_all(self) -> None:
+        """SIGTERM clients first, the hub last; SIGKILL any process group still alive after the grace."""
+        self.stopping = True
+        hubs = [c for c in self.children if c.role == "hub"]
+        clients = [c for c in self.children if c.role != "hub"]
+        for group in (clients, hubs):
+            for c in group:
+                _signal_group(c.pgid, signal.SIGTERM)
+            deadline = time.monotonic() + TERM_GRACE_S
+            for c in group:
+                try:
+                    c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    _say(f"{c.role} (pid {c.proc.pid}) ignored SIGTERM: SIGKILL")
+        for c in self.children:
+            # Also any grandchild left in the group after its leader exited.
+            _signal_group(c.pgid, signal.SIGKILL)
+            try:
+                c.proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                _say(f"{c.role} (pid {c.proc.pid}) did not die after SIGKILL")
+
+
+def _signal_group(pgid: int, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(pgid, sig)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="revisor up", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO,
+                   help=f"fleet scenario ({', '.join(list_scenarios())})")
+    p.add_argument("--vehicles", type=int, default=None, help="fleet size (default: the scenario's vehicles)")
+    p.add_argument("--external", action="append", default=[], metavar="ID",
+                   help="vehicle whose nominal commands come from an outside planner (repeatable)")
+    p.add_argument("--listen", default=DEFAULT_ENDPOINT, metavar="ENDPOINT",
+                   help=f"hub endpoint (default {DEFAULT_ENDPOINT}; port 0 = any free port)")
+    p.add_argument("--duration", type=float, default=None, help="stop everything after S seconds")
+    p.add_argument("--no-dashboard", action="store_true", help="do not start the dashboard")
+    p.add_argument("--dashboard-port", type=int, default=8080, help="dashboard HTTP port (default 8080)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the perception noise (reproducible runs)")
+    p.add_argument("--bridges", type=int, default=2,
+                   help="perception bridge processes, the cameras split among them (default 2)")
+    p.add_argument("--vehicles-per-process", type=int, default=None,
+                   help="override the scenario's vehicles per vehicle process")
+    p.add_argument("--state-hz", type=float, default=50.0, help="vehicle state publication rate (default 50)")
+    p.add_argument("--no-perception", action="store_true", help="do not start the perception bridges")
+    p.add_argument("--no-worker", action="store_true", help="do not start the revision worker")
+    p.add_argument("--vehicle-stats-dir", default="", help="vehicle processes write stats JSON here at exit")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        scenario = load_scenario(args.scenario, args.vehicles, args.external)
+    except DataError as exc:
+        print(f"revisor up: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    launcher = Launcher()
+    try:
+        return _run(args, scenario, launcher, stop)
+    finally:
+        launcher.stop_all()
+        _say("stopped; no process left")
+
+
+def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading.Event) -> int:
+    hub = launcher.spawn("hub", ["hub", "--listen", args.listen, "--map", scenario.map_name], capture=True)
+    endpoint = launcher.wait_hub(hub, HUB_READY_TIMEOUT_S)
+    if endpoint is None:
+        _say(f"the hub did not come up within {HUB_READY_TIMEOUT_S:.0f} s (is {args.listen} in use?)")
+        return 1
+    connect = ["--connect", endpoint]
+    _say(f"hub at {endpoint} (scenario {scenario.name}, map {scenario.map_name})")
+    layout: list[str] = []
+    cameras = [str(c["id"]) for c in scenario.road_map.cameras]
+    if args.no_perception:
+        layout.append("perception: off (--no-perception)")
+    elif not role_available("perception_bridge.process"):
+        layout.append("perception: perception_bridge/process.py not there yet: skipped")
+    else:
+        n = max(1, min(args.bridges, len(cameras) or 1))
+        for i in range(n):
+            part = cameras[i::n]
+            extra = ["--cameras", ",".join(part)] if part else []
+            launcher.spawn("perception", ["perception", *connect, *extra, "--seed", str(args.seed + i),
+                                          "--name", f"bridge{i}"])
+            layout.append(f"perception bridge{i}: cameras {','.join(part) or 'all'}")
+    if args.no_worker:
+        layout.append("worker: off (--no-worker)")
+    elif not role_available("revision_worker.process"):
+        layout.append("worker: revision_worker/process.py not there yet: skipped (vehicles will hold still)")
+    else:
+        launcher.spawn("worker", ["worker", *connect])
+        layout.append("worker: 1 process")
+    k = args.vehicles_per_process or scenario.vehicles_per_process
+    ids = [v.id for v in scenario.vehicles]
+    for g, start in enumerate(range(0, len(ids), k)):
+        group = ids[start:start + k]
+        vargs = ["vehicles", *connect, "--scenario", args.scenario, "--ids", ",".join(group),
+                 "--name", f"g{g}", "--state-hz", str(args.state_hz)]
+        if args.vehicles is not None:
+            vargs += ["--vehicles", str(args.vehicles)]
+        for ext in args.external:
+            vargs += ["--external", ext]
+        if args.vehicle_stats_dir:
+            vargs += ["--stats-out", os.path.join(args.vehicle_stats_dir, f"g{g}.json")]
+        launcher.spawn("vehicles", vargs)
+        layout.append(f"vehicles g{g}: {','.join(group)}")
+    if args.external:
+        layout.append(f"external (nominal from outside): {','.join(args.external)}")
+    url = None
+    if args.no_dashboard:
+        layout.append("dashboard: off (--no-dashboard)")
+    elif not role_available("dashboard.app"):
+        layout.append("dashboard: dashboard/app.py not there yet: skipped")
+    else:
+        launcher.spawn("dashboard", ["dashboard", *connect, "--port", str(args.dashboard_port)])
+        url = f"http://127.0.0.1:{args.dashboard_port}"
+    for line in layout:
+        _say(line)
+    _say(f"endpoint {endpoint}" + (f"  dashboard {url}" if url else "")
+         + ("" if args.duration is None else f"  (stopping after {args.duration:g} s)") + "; Ctrl-C stops")
+    t_end = None if args.duration is None else time.monotonic() + args.duration
+    while not stop.wait(0.2):
+        launcher.check_children()
+        if t_end is not None and time.monotonic() >= t_end:
+            break
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
