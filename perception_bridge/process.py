@@ -1,0 +1,264 @@
+"""`revisor perception`: the simulated BEV cameras as one Zenoh process.
+
+Consumes ``revisor/vehicle/*/state`` (the true poses; newest per vehicle) and the road map (from the hub,
+for the cameras' fields of view and the static objects such as debris). Produces, per camera and frame
+(default 20 Hz), in this order:
+
+* ``revisor/perception/{camera}/boxes``         (N, 8) float64 ``BOX_COLUMNS``, meta ``labels``
+* ``revisor/perception/{camera}/supplementary`` (K, 5) float64, ``perception_bridge.supplement`` of this
+  frame's boxes and grid (run once per frame, not per vehicle)
+* ``revisor/perception/{camera}/grid``          (H, W) uint8 occupancy, meta ``resolution_m``,
+  ``origin_xy_m``
+
+all with meta ``camera``, ``stamp_ns`` (when the frame was taken: the states it shows were sampled then),
+``seq`` (per camera) and ``published_ns``. Boxes and supplementary first: the fusion needs those, the grid
+is for the dashboard. Perception data is latest-value: ``CongestionControl.DROP``, ``Priority.DATA``.
+Liveliness token ``revisor/alive/perception/{name}``.
+
+Cameras: the map's (``cameras`` in the map file) or, if it has none, four derived from its bounds with
+overlapping fields of view (:func:`perception_bridge.camera.default_cameras`). ``--cameras`` picks a
+subset (a count or names). Grid resolution: ``--resolution-m``, default ``0.2 m x map scale`` (2 cm in the
+1:10 sandbox). A vehicle that stops publishing is dropped after ``--state-timeout-s``. A malformed state is
+logged (once per vehicle and reason) and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from hub import contract
+from hub.map_client import fetch_map
+from hub.maps import RoadMap
+from hub.zenoh_config import add_connect_flag, client_config, connect_endpoints
+from perception_bridge import supplement
+from perception_bridge.camera import (
+    CameraSpec,
+    DetectorNoise,
+    ObjectTruth,
+    default_cameras,
+    parse_polygons,
+    render_frame,
+    vehicle_truth_from_state,
+)
+
+log = logging.getLogger("revisor.perception")
+
+
+def cameras_for_map(road_map: RoadMap, resolution_m: float | None = None) -> list[CameraSpec]:
+    """The map's cameras, or four derived from its bounds; all at ``resolution_m`` (default 0.2 x scale)."""
+    res = resolution_m if resolution_m else 0.2 * road_map.scale
+    if road_map.cameras:
+        return [CameraSpec(str(c["id"]), float(c["x_min_m"]), float(c["y_min_m"]), float(c["x_max_m"]),
+                           float(c["y_max_m"]), res) for c in road_map.cameras]
+    return default_cameras(road_map.bounds_m, resolution_m=res)
+
+
+def select_cameras(cameras: list[CameraSpec], choice: str | None) -> list[CameraSpec]:
+    """``None``/"" = all; ``"2"`` = the first two; ``"cam0,cam3"`` = those (``ValueError`` if unknown)."""
+    if not choice:
+        return cameras
+    if choice.isdigit():
+        n = int(choice)
+        if not 1 <= n <= len(cameras):
+            raise ValueError(f"--cameras {n}: the map has {len(cameras)} cameras")
+        return cameras[:n]
+    names = [c for c in choice.split(",") if c]
+    by_name = {c.name: c for c in cameras}
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise ValueError(f"unknown camera(s) {unknown}; the map has {sorted(by_name)}")
+    return [by_name[n] for n in names]
+
+
+class StateTable:
+    """Newest state per vehicle, parsed lazily; malformed states are logged once and skipped."""
+
+    def __init__(self, default_size_m: tuple[float, float], timeout_s: float) -> None:
+        self.default_size_m = default_size_m
+        self.timeout_ns = int(timeout_s * 1e9)
+        self._raw: dict[str, tuple[bytes, int]] = {}
+        self._parsed: dict[str, tuple[bytes, ObjectTruth]] = {}
+        self._warned: set[tuple[str, str]] = set()
+        self.rejected = 0
+
+    def store(self, key: str, payload: bytes, now_ns: int) -> None:
+        self._raw[key] = (payload, now_ns)
+
+    def truths(self, now_ns: int) -> list[ObjectTruth]:
+        out = []
+        for key, (payload, seen_ns) in list(self._raw.items()):
+            if now_ns - seen_ns > self.timeout_ns:
+                del self._raw[key]
+                self._parsed.pop(key, None)
+                log.info("vehicle state %s timed out: dropped from the cameras", key)
+                continue
+            hit = self._parsed.get(key)
+            if hit is not None and hit[0] is payload:
+                out.append(hit[1])
+                continue
+            try:
+                vid = contract.vehicle_id_of(key)
+                truth = vehicle_truth_from_state(contract.decode_json(payload), vid, self.default_size_m)
+            except (contract.MessageError, ValueError) as exc:
+                self.rejected += 1
+                reason = str(exc)
+                if (key, reason) not in self._warned:
+                    self._warned.add((key, reason))
+                    log.warning("rejected state on %s: %s", key, reason)
+                self._parsed.pop(key, None)
+                continue
+            self._parsed[key] = (payload, truth)
+            out.append(truth)
+        return out
+
+
+class PerceptionBridge:
+    """The cameras' frame loop on a Zenoh session."""
+
+    def __init__(self, session: zenoh.Session, cameras: list[CameraSpec], road_map: RoadMap, *,
+                 rate_hz: float = 20.0, noise: DetectorNoise | None = None, seed: int | None = None,
+                 state_timeout_s: float = 1.0, name: str = "bridge") -> None:
+        self.session = session
+        self.cameras = cameras
+        self.period_s = 1.0 / rate_hz
+        self.noise = noise or DetectorNoise()
+        self.rngs = [np.random.default_rng(None if seed is None else [seed, k]) for k in range(len(cameras))]
+        self.static_polygons: list[np.ndarray] = []
+        for obj in road_map.static_objects:
+            try:
+                self.static_polygons += list(parse_polygons([obj["polygon"]], f"static_objects.{obj['id']}"))
+            except (ValueError, KeyError) as exc:
+                log.warning("static object skipped: %s", exc)
+        v = road_map.vehicle
+        self.states = StateTable((v.length_m, v.width_m), state_timeout_s)
+        self._lock = threading.Lock()
+        self.seq = 0
+        qos: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.DROP,
+                               "priority": zenoh.Priority.DATA}
+        self._pubs = {c.name: (session.declare_publisher(contract.key_boxes(c.name), **qos),
+                               session.declare_publisher(contract.key_supplementary(c.name), **qos),
+                               session.declare_publisher(contract.key_grid(c.name), **qos))
+                      for c in cameras}
+        self._sub = session.declare_subscriber(contract.ALL_STATES, self._on_state)
+        self._token = session.liveliness().declare_token(contract.key_alive("perception", name))
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        # Short: store the bytes; parsing happens on the frame thread, only for the newest state.
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            self.states.store(str(sample.key_expr), payload, time.time_ns())
+
+    def frame(self) -> None:
+        """Take one frame with every camera and publish it."""
+        stamp_ns = time.time_ns()
+        with self._lock:
+            truths = self.states.truths(stamp_ns)
+        self.seq += 1
+        for cam, rng in zip(self.cameras, self.rngs, strict=True):
+            f = render_frame(cam, truths, self.static_polygons, noise=self.noise, rng=rng)
+            try:
+                sup = supplement(f.boxes[:, :5], f.grid, f.resolution_m, f.origin_xy_m)
+            except ValueError as exc:
+                # Skip the whole camera frame: a frame without its supplementary boxes would hide what
+                # the grid shows; a missing frame makes the camera visibly stale instead.
+                log.error("camera %s: supplement failed, frame skipped: %s", cam.name, exc)
+                continue
+            meta = {"camera": cam.name, "stamp_ns": stamp_ns, "seq": self.seq}
+            boxes_pub, sup_pub, grid_pub = self._pubs[cam.name]
+            boxes_pub.put(contract.encode_array(f.boxes, labels=f.labels, published_ns=time.time_ns(),
+                                                **meta))
+            sup_pub.put(contract.encode_array(sup, resolution_m=f.resolution_m, published_ns=time.time_ns(),
+                                              **meta))
+            grid_pub.put(contract.encode_array(f.grid, resolution_m=f.resolution_m,
+                                               origin_xy_m=list(f.origin_xy_m), published_ns=time.time_ns(),
+                                               **meta))
+
+    def run(self, stop: threading.Event) -> None:
+        next_t = time.monotonic()
+        while not stop.is_set():
+            try:
+                self.frame()
+            except Exception:  # a bug in one frame must not stop the cameras
+                log.exception("frame failed")
+            next_t += self.period_s
+            now = time.monotonic()
+            if next_t < now:  # overrun: skip the missed frames instead of bursting
+                next_t = now + self.period_s - ((now - next_t) % self.period_s)
+            stop.wait(next_t - now)
+
+    def close(self) -> None:
+        for entity in (self._sub, self._token, *(p for pubs in self._pubs.values() for p in pubs)):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="revisor perception", description=__doc__.split("\n\n")[0])
+    add_connect_flag(p)
+    p.add_argument("--cameras", default="",
+                   help="a count (the first N) or comma-separated camera ids (default: all)")
+    p.add_argument("--rate-hz", type=float, default=20.0, help="frame rate per camera (default 20)")
+    p.add_argument("--noise", type=float, default=None, metavar="POS_SIGMA_M",
+                   help="detector position noise sigma in m (default 0.05 m x map scale)")
+    p.add_argument("--yaw-noise", type=float, default=0.01, metavar="RAD",
+                   help="detector yaw noise sigma (rad, default 0.01)")
+    p.add_argument("--miss-prob", type=float, default=0.02, help="probability of a missed detection")
+    p.add_argument("--seed", type=int, default=None, help="seed of the detector noise (default: random)")
+    p.add_argument("--resolution-m", type=float, default=None, help="grid cell side (default 0.2 m x scale)")
+    p.add_argument("--map", default=None, help="use this local map instead of asking the hub")
+    p.add_argument("--state-timeout-s", type=float, default=1.0,
+                   help="drop a vehicle whose state has not arrived for this long (default 1 s)")
+    p.add_argument("--name", default="bridge", help="process name for the liveliness token")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not (args.rate_hz > 0 and math.isfinite(args.rate_hz)):
+        print("revisor perception: --rate-hz must be > 0", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    endpoints = connect_endpoints(args)
+    try:
+        session = zenoh.open(client_config(endpoints))
+    except zenoh.ZError as exc:
+        print(f"revisor perception: cannot connect to {endpoints}: {exc}", file=sys.stderr)
+        return 1
+    bridge = None
+    try:
+        road_map = fetch_map(session, args.map)
+        cams = select_cameras(cameras_for_map(road_map, args.resolution_m), args.cameras)
+        pos_sigma = 0.05 * road_map.scale if args.noise is None else args.noise
+        noise = DetectorNoise(pos_sigma, args.yaw_noise, args.miss_prob)
+        bridge = PerceptionBridge(session, cams, road_map, rate_hz=args.rate_hz, noise=noise, seed=args.seed,
+                                  state_timeout_s=args.state_timeout_s, name=args.name)
+        print(f"perception: cameras {','.join(c.name for c in cams)} at {args.rate_hz:g} Hz, "
+              f"map={road_map.name}, connected to {' '.join(endpoints)}", flush=True)
+        bridge.run(stop)
+    except ValueError as exc:
+        print(f"revisor perception: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if bridge is not None:
+            bridge.close()
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
