@@ -15,6 +15,7 @@ key expression                             codec      what
 ``revisor/vehicle/{id}/cmd/nominal``       JSON       the planner's command (built-in or external)
 ``revisor/vehicle/{id}/cmd/revised``       JSON       the revised command + telemetry (status, barriers...)
 ``revisor/control/worker/mode``            JSON       ``{"mode": "off"|"obstacles"|"full"}`` (run-time switch)
+``revisor/status/worker/mode``             JSON       each worker's current mode ``{"mode", "shard", ...}``
 ``revisor/control/sim``                    JSON       ``{"command": "pause"|"resume"}`` or ``{"command":
                                                       "disturb", "vehicle": id, "kind": "brake"|"cut_in"}``
 ``revisor/alive/{role}/{name}``            —          liveliness tokens of every process
@@ -96,6 +97,11 @@ def key_scene() -> str:
 
 def key_worker_mode() -> str:
     return f"{PREFIX}/control/worker/mode"
+
+
+def key_worker_status() -> str:
+    """Where every worker (shard) publishes its current mode, on change and once a second."""
+    return f"{PREFIX}/status/worker/mode"
 
 
 def key_sim_control() -> str:
