@@ -9,10 +9,16 @@
    for both road edges (mode "full" with a road).
 5. If the nominal command already satisfies every row and the actuator bounds it is returned unchanged
    (``passthrough``, no solve). Otherwise PIQP solves the QP (``revised``).
-6. Fail safe, never silent. If the QP is infeasible or the solver fails: first the road rows are relaxed
-   (collision avoidance outranks lane keeping), then maximum braking with a steer that follows the road at
-   the current offset (on a curve, braking with the wheel straight drives off the road; without a road the
-   wheel is held straight). Both come back as ``fallback`` with a ``reason``; the raw nominal never does.
+6. Fail safe, never silent. If the QP is infeasible or the solver fails, the rows are relaxed in order of
+   what they protect, each stage a new solve, and the answer comes back as ``fallback`` with a ``reason``
+   (the raw nominal never does):
+
+   a. drop the feasibility rows (eq. (ob fs cons) only helps keep the QP feasible; with linear class-K
+      gains it can itself become infeasible at speed) -- keep collision and road rows;
+   b. drop the road rows too (collision avoidance outranks lane keeping) and aim at *maximum braking
+      along the road* instead of the nominal, so the escape is as short as the obstacle rows allow;
+   c. maximum braking with a steer that follows the road at the current offset (on a curve, braking with
+      the wheel straight drives off the road; without a road the wheel is held straight).
 
 Mode "off" returns the nominal command untouched (status ``passthrough``) with the barriers still reported.
 """
@@ -26,7 +32,7 @@ import numpy as np
 
 from revision_worker.barrier import barrier_values, obstacle_terms
 from revision_worker.qp import QpSolver
-from revision_worker.request import RevisionInput, parse_request
+from revision_worker.request import RevisionInput, RevisionParams, parse_request
 from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms
 
 _SOLVER = QpSolver()
@@ -47,6 +53,22 @@ def _active(G: np.ndarray, b: np.ndarray, u: np.ndarray, names: list[str]) -> li
     return [n for n, s, bb in zip(names, slack, b, strict=True) if s <= 1e-6 * max(1.0, abs(bb))]
 
 
+def class_k_gains(prm: RevisionParams, accel_min_mps2: float, speed_mps: float) -> tuple[float, float]:
+    """``(alpha1, alpha2)`` of eq. (d cbf): fixed when both are set, else speed-adaptive.
+
+    Straight approach to a stopped obstacle at closing speed ``v`` with ``x = d_lon - l_lon``, braking
+    authority ``A = |accel_min|`` and ``alpha1 = alpha2 = alpha``: ``h_F * l_lon = A - 2 alpha v + alpha^2 x``
+    and, under full braking, ``d(h_F)/dt * l_lon = 2 alpha A - alpha^2 v``. On the boundary ``h_F = 0`` this
+    is non-negative iff ``v <= 2 A / alpha``: the feasibility row of eq. (ob fs cons) can be met there only
+    while ``alpha <= 2 A / v``. The gain is evaluated once per call and held constant in the derivatives,
+    like the frozen ego frame.
+    """
+    if prm.alpha1 > 0.0 and prm.alpha2 > 0.0:
+        return prm.alpha1, prm.alpha2
+    alpha = min(prm.alpha_max, prm.alpha_gain * abs(accel_min_mps2) / max(speed_mps, 1e-3))
+    return alpha, alpha
+
+
 def revise(request: dict[str, Any]) -> dict[str, Any]:
     """Revise one vehicle's nominal command; see the module docstring and the README's contract."""
     inp = parse_request(request)
@@ -58,6 +80,7 @@ def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
     x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m = (float(v) for v in ego)
     margin_m = prm.margin_ratio * length_m
     obs = inp.obstacles
+    alpha1, alpha2 = class_k_gains(prm, lim.accel_min_mps2, speed_mps)
 
     if obs.shape[0]:
         h_all, hdot_all = barrier_values(ego, obs, margin_m)
@@ -85,8 +108,8 @@ def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
         idx = np.flatnonzero(risky)
         if idx.size:
             terms = obstacle_terms(ego, obs[idx], accel_min_mps2=lim.accel_min_mps2,
-                                   accel_max_mps2=lim.accel_max_mps2, alpha1=prm.alpha1,
-                                   alpha2=prm.alpha2, beta=prm.beta, margin_m=margin_m)
+                                   accel_max_mps2=lim.accel_max_mps2, alpha1=alpha1,
+                                   alpha2=alpha2, beta=prm.beta, margin_m=margin_m)
             blocks_G.append(terms.cbf_G)
             blocks_b.append(terms.cbf_b)
             names += [f"obstacle:{i}" for i in idx]
@@ -94,6 +117,7 @@ def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
                 blocks_G.append(terms.fs_G)
                 blocks_b.append(terms.fs_b)
                 names += [f"feasibility:{i}" for i in idx]
+    n_cbf_rows = len(idx) if obs.shape[0] and idx.size else 0
     n_obstacle_rows = len(names)
     if road is not None and inp.mode == "full":
         blocks_G.append(road.G)
@@ -120,19 +144,34 @@ def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
         return response
 
     reason = f"QP infeasible or unsolved (PIQP status {status})"
-    if n_obstacle_rows < G.shape[0]:  # relax the road rows first
-        G_o, b_o = G[:n_obstacle_rows], b[:n_obstacle_rows]
-        u, _ = _SOLVER.solve(u0, q_diag, G_o, b_o, u_min, u_max)
-        if u is not None and _satisfied(G_o, b_o, u, 1e-5):
+    # (a) without the feasibility rows: collision rows (first n_cbf_rows) and road rows stay.
+    if n_obstacle_rows > n_cbf_rows:
+        keep = np.r_[0:n_cbf_rows, n_obstacle_rows:G.shape[0]]
+        G_a, b_a = G[keep], b[keep]
+        u, _ = _SOLVER.solve(u0, q_diag, G_a, b_a, u_min, u_max)
+        if u is not None and _satisfied(G_a, b_a, u, 1e-5):
             response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
-                            reason=f"{reason}; road constraints relaxed",
-                            active=_active(G_o, b_o, u, names[:n_obstacle_rows]))
+                            reason=f"{reason}; feasibility constraints relaxed",
+                            active=_active(G_a, b_a, u, [names[i] for i in keep]))
             return response
-    steer = 0.0
+    steer_brake = 0.0
     if road is not None and inp.road is not None:
-        steer = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, width_m, speed_mps,
-                                       wheelbase_m, lim.steer_max_rad)
-    response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer, status="fallback",
+        steer_brake = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, width_m, speed_mps,
+                                             wheelbase_m, lim.steer_max_rad)
+    # (b) collision rows only, as close as possible to braking hard along the road.
+    if n_cbf_rows:
+        u_brake = np.array([lim.accel_min_mps2, math.tan(steer_brake)])
+        G_b, b_b = G[:n_cbf_rows], b[:n_cbf_rows]
+        u, _ = _SOLVER.solve(u_brake, q_diag, G_b, b_b, u_min, u_max)
+        if u is not None and _satisfied(G_b, b_b, u, 1e-5):
+            relaxed = "feasibility and road constraints" if road is not None and inp.mode == "full" \
+                else "feasibility constraints"
+            response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
+                            reason=f"{reason}; {relaxed} relaxed, braking", active=_active(G_b, b_b, u,
+                                                                                        names[:n_cbf_rows]))
+            return response
+    # (c) the defined safe command.
+    response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",
                     reason=f"{reason}; maximum braking" + (" along the road" if road is not None else ""),
                     active=[])
     return response

@@ -34,8 +34,15 @@ class Limits:
 class RevisionParams:
     """Tuning of the CBF-QP. Gains are rates [1/s]; ``q_*`` weigh the cost of eq. (cost)."""
 
-    alpha1: float = 1.0  # class-K gains of eq. (d cbf)
-    alpha2: float = 2.0
+    # Class-K gains of eq. (d cbf). 0 (the default) = speed-adaptive: alpha1 = alpha2 = min(alpha_max,
+    # alpha_gain * |accel_min| / v). Why: with alpha1 = alpha2 = alpha the set {h_F >= 0} of eq. (fs cbf)
+    # stays invariant under full braking only while v <= 2 |accel_min| / alpha (a straight approach
+    # worked through in core.py); fixed gains tuned for one speed make the QP infeasible at higher speeds
+    # and needlessly timid at lower ones. Set both > 0 for fixed gains.
+    alpha1: float = 0.0
+    alpha2: float = 0.0
+    alpha_gain: float = 1.8  # < 2 keeps a margin on the invariance bound above
+    alpha_max: float = 2.0  # [1/s] at low speed the gains saturate here
     beta: float = 1.0  # eq. (ob fs cons)
     gamma: float = 1.5  # eq. (road cons)
     margin_ratio: float = 0.05  # ellipse margin as a fraction of the ego length (scale-free)

@@ -10,10 +10,13 @@ heading ``theta``, curvature ``kappa``; ``mu = phi - theta``), eq. (frenet syste
 Eq. (road boundary) with the ego's own lateral extent inside the caller's edges (``right_m < left_m``,
 signed offsets of the drivable area from the centerline, left positive)::
 
-    h_r0 = d - (right_m + e),   h_r1 = (left_m - e) - d,   e = (w/2) cos(mu) + (l/2) |sin(mu)|
+    h_r0 = d - (right_m + e),   h_r1 = (left_m - e) - d,
+    e = (w/2) cos(mu) + (l/2) |sin(mu)| + (l/2)^2 |kappa| / 2
 
-``e`` is how far the rectangle's corners reach sideways at the current heading error (``w/2`` when aligned;
-treated as a constant when differentiating, like the frozen ego frame). Eq. (road cons) with
+``e`` is how far the rectangle's corners reach sideways from the reference line: at the current heading
+error, plus, on a curve, the sagitta by which the straight body's ends leave the bending road (``w/2``
+on a straight road when aligned). It is treated as a constant when differentiating, like the frozen
+ego frame. Eq. (road cons) with
 ``gamma_j = gamma``: ``h_ddot + 2 gamma h_dot + gamma^2 h >= 0`` for both, returned as ``G u <= b`` rows.
 """
 
@@ -50,7 +53,8 @@ def road_terms(path: Path, left_m: float, right_m: float, x_m: float, y_m: float
     d, kappa = proj.d_m, proj.curvature_1pm
     mu = wrap_angle(yaw_rad - proj.heading_rad)
     sin_mu, cos_mu = math.sin(mu), math.cos(mu)
-    extent = 0.5 * width_m * abs(cos_mu) + 0.5 * length_m * abs(sin_mu)
+    half_l = 0.5 * length_m
+    extent = 0.5 * width_m * abs(cos_mu) + half_l * abs(sin_mu) + 0.5 * half_l * half_l * abs(kappa)
     h_r0 = d - (right_m + extent)
     h_r1 = (left_m - extent) - d
     d_dot = speed_mps * sin_mu

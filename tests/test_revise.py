@@ -90,18 +90,38 @@ def test_road_rows_relaxed_before_giving_up():
                   road={"centerline": STRAIGHT, "left_m": 1.75, "right_m": -1.75})
     out = revise(req)
     assert out["status"] == "fallback"
-    assert "road constraints relaxed" in out["reason"] or "maximum braking" in out["reason"]
+    assert "relaxed" in out["reason"] or "maximum braking" in out["reason"]
 
 
-def test_fallback_on_a_curve_steers_along_the_road():
+def test_fallback_on_a_curve_brakes_along_the_road_and_stays_on_it():
+    """The defined safe command on a curve: full braking with the wheel following the road. Braking with
+    the wheel straight from 15 m/s on a 40 m radius leaves a 3.5 m road; the fallback keeps the ego on it."""
+    from revision_worker import fallback_command
+    from revision_worker.frenet import Path
+    from vehicle_agents.dynamics import VehicleParams, VehicleState, footprint, step
+
     radius = 40.0
     th = np.linspace(-0.2, 2.5, 400)
     curve = np.c_[radius * np.sin(th), radius - radius * np.cos(th)].tolist()  # left turn through the origin
-    req = request(obstacles=[car(6.0, 0.6)], road={"centerline": curve, "left_m": 1.75, "right_m": -1.75},
-                  ego={**request()["ego"], "speed_mps": 15.0})
-    out = revise(req)
-    assert out["status"] == "fallback" and out["accel_mps2"] == -6.0
-    assert out["steer_rad"] == pytest.approx(math.atan(2.7 / radius), abs=0.02)
+    road = {"centerline": curve, "left_m": 1.75, "right_m": -1.75}
+    path = Path(curve)
+    params = VehicleParams()
+
+    def brake(steer_policy):
+        state, worst = VehicleState(0.0, 0.0, 0.0, 15.0), 0.0
+        for _ in range(200):
+            pose = {"x_m": state.x_m, "y_m": state.y_m, "yaw_rad": state.yaw_rad, "speed_mps": state.speed_mps}
+            req = request(ego={**request()["ego"], **pose}, road=road)
+            cmd = fallback_command(req, reason="test")
+            assert cmd["status"] == "fallback" and cmd["accel_mps2"] == -6.0 and cmd["reason"] == "test"
+            state = step(state, params, cmd["accel_mps2"], steer_policy(cmd), 0.05)
+            corners = footprint(state.x_m, state.y_m, state.yaw_rad, params.length_m, params.width_m)
+            worst = max(worst, max(abs(path.project(x, y).d_m) for x, y in corners))
+        assert state.speed_mps == 0.0
+        return worst
+
+    assert brake(lambda cmd: cmd["steer_rad"]) < 1.75
+    assert brake(lambda cmd: 0.0) > 1.75  # the naive "full brake, zero steer" drives off the road
 
 
 # ------------------------------------------------------------------ validation
@@ -147,7 +167,10 @@ def test_obstacles_may_be_an_array():
     as_dicts = revise(request(obstacles=[car(30.0, 0.5, vx=3.0)], nominal=nominal))
     arr = np.array([[30.0, 0.5, 0.0, 4.5, 1.8, 3.0, 0.0]])
     as_array = revise(request(obstacles=arr, nominal={"accel_mps2": 2.0, "steer_rad": 0.0}))
-    assert as_dicts == as_array
+    # Same problem, same answer (to solver precision: PIQP's setup and update paths round differently).
+    assert as_dicts["status"] == as_array["status"] and as_dicts["barriers"] == as_array["barriers"]
+    assert as_dicts["accel_mps2"] == pytest.approx(as_array["accel_mps2"], abs=1e-7)
+    assert as_dicts["steer_rad"] == pytest.approx(as_array["steer_rad"], abs=1e-7)
 
 
 # ------------------------------------------------------------------ the QP against an exact oracle
