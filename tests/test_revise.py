@@ -110,7 +110,8 @@ def test_fallback_on_a_curve_brakes_along_the_road_and_stays_on_it():
     def brake(steer_policy):
         state, worst = VehicleState(0.0, 0.0, 0.0, 15.0), 0.0
         for _ in range(200):
-            pose = {"x_m": state.x_m, "y_m": state.y_m, "yaw_rad": state.yaw_rad, "speed_mps": state.speed_mps}
+            pose = {"x_m": state.x_m, "y_m": state.y_m, "yaw_rad": state.yaw_rad,
+                    "speed_mps": state.speed_mps}
             req = request(ego={**request()["ego"], **pose}, road=road)
             cmd = fallback_command(req, reason="test")
             assert cmd["status"] == "fallback" and cmd["accel_mps2"] == -6.0 and cmd["reason"] == "test"
