@@ -1,0 +1,158 @@
+"""Shared fixtures for tests with real processes: a real hub on a free loopback port, process-group cleanup.
+
+* :class:`Procs` starts ``revisor ROLE ...`` (or any argv) as subprocesses, each in its own session/process
+  group, with stdout+stderr to a log file; at teardown every group gets SIGTERM, then SIGKILL — also when
+  the test failed. The logs are printed on failure (pytest shows captured stdout).
+* ``hub`` starts ``revisor hub --listen tcp/127.0.0.1:0`` and returns the endpoint it really listens on.
+* ``zsession`` is a zenoh client session connected to that hub.
+* :class:`Recorder` keeps every sample of a key expression (decoded JSON) with its arrival time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class Procs:
+    """Subprocesses in their own process groups, all stopped by :meth:`close`."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.started: list[tuple[str, subprocess.Popen, Path]] = []
+
+    def start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
+        log = self.log_dir / f"{name}-{len(self.started)}.log"
+        fh = open(log, "w")  # noqa: SIM115 - owned by the child for its lifetime
+        proc = subprocess.Popen(argv, cwd=REPO, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+        fh.close()
+        self.started.append((name, proc, log))
+        return proc
+
+    def revisor(self, name: str, *args: str) -> subprocess.Popen:
+        return self.start(name, [sys.executable, "-m", "hub.cli", *args])
+
+    def log_of(self, proc: subprocess.Popen) -> str:
+        for _, p, log in self.started:
+            if p is proc:
+                return log.read_text(errors="replace")
+        return ""
+
+    def wait_line(self, proc: subprocess.Popen, prefix: str, timeout_s: float = 20.0) -> str:
+        """The first line of the process's log starting with ``prefix`` (fails on timeout or exit)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in self.log_of(proc).splitlines():
+                if line.startswith(prefix):
+                    return line
+            if proc.poll() is not None:
+                raise AssertionError(f"process exited ({proc.returncode}) before {prefix!r}:\n"
+                                     f"{self.log_of(proc)}")
+            time.sleep(0.05)
+        raise AssertionError(f"no {prefix!r} line within {timeout_s} s:\n{self.log_of(proc)}")
+
+    @staticmethod
+    def kill_group(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, sig)
+
+    def close(self) -> None:
+        for _, proc, _ in self.started:
+            self.kill_group(proc, signal.SIGTERM)
+        deadline = time.monotonic() + 5.0
+        for _, proc, _ in self.started:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+        for _, proc, _ in self.started:
+            self.kill_group(proc, signal.SIGKILL)  # the leader and anything left in its group
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=3.0)
+
+    def dump_logs(self) -> None:
+        for name, proc, log in self.started:
+            print(f"----- {name} (pid {proc.pid}, rc {proc.poll()}) -----")
+            print(log.read_text(errors="replace")[-4000:])
+
+
+def start_hub(procs: Procs, *extra: str) -> tuple[subprocess.Popen, str]:
+    proc = procs.revisor("hub", "hub", "--listen", "tcp/127.0.0.1:0", *extra)
+    line = procs.wait_line(proc, "hub: listening on ", 20.0)
+    return proc, line.split()[3]
+
+
+@pytest.fixture
+def procs(tmp_path: Path, request: pytest.FixtureRequest):
+    p = Procs(tmp_path)
+    yield p
+    failed = getattr(request.node, "rep_call", None)
+    if failed is not None and failed.failed:
+        p.dump_logs()
+    p.close()
+
+
+@pytest.fixture
+def hub(procs: Procs) -> str:
+    return start_hub(procs)[1]
+
+
+@pytest.fixture
+def zsession(hub: str):
+    import zenoh
+
+    from hub.zenoh_config import client_config
+
+    s = zenoh.open(client_config(hub))
+    yield s
+    s.close()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    setattr(item, f"rep_{rep.when}", rep)
+
+
+class Recorder:
+    """Every JSON sample on ``key_expr``: ``(rx_time_s, key, msg)``; malformed payloads are counted."""
+
+    def __init__(self, session, key_expr: str) -> None:
+        self.samples: list[tuple[float, str, dict]] = []
+        self.malformed = 0
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, sample) -> None:
+        t = time.time()
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            self.malformed += 1
+            return
+        with self._lock:
+            self.samples.append((t, str(sample.key_expr), msg))
+
+    def snapshot(self) -> list[tuple[float, str, dict]]:
+        with self._lock:
+            return list(self.samples)
+
+    def by_vehicle(self) -> dict[str, list[tuple[float, dict]]]:
+        out: dict[str, list[tuple[float, dict]]] = {}
+        for t, key, msg in self.snapshot():
+            out.setdefault(key.split("/")[2], []).append((t, msg))
+        return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
