@@ -156,3 +156,44 @@ class Recorder:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+def first_overlap(states: dict[str, list[tuple[float, dict]]], step_s: float = 0.02,
+                  max_age_s: float = 0.1) -> tuple[float, str, str, float] | None:
+    """The first moment two vehicle rectangles overlap (positive area), from recorded state messages.
+
+    The fleet's states arrive at different instants; at every ``step_s`` each vehicle is taken at its latest
+    state (by ``stamp_ns``) not older than ``max_age_s``. Returns ``(t, id_a, id_b, area_m2)`` or None.
+    """
+    import numpy as np
+    import shapely
+
+    from vehicle_agents.dynamics import footprint
+
+    tracks = {}
+    for vid, rows in states.items():
+        rows = sorted(rows, key=lambda r: r[1]["stamp_ns"])
+        ts = np.array([r[1]["stamp_ns"] * 1e-9 for r in rows])
+        polys = shapely.polygons([footprint(m["x_m"], m["y_m"], m["yaw_rad"], m["length_m"], m["width_m"])
+                                  for _, m in rows])
+        tracks[vid] = (ts, polys)
+    if len(tracks) < 2:
+        return None
+    t0 = max(ts[0] for ts, _ in tracks.values())
+    t1 = min(ts[-1] for ts, _ in tracks.values())
+    ids = sorted(tracks)
+    for t in np.arange(t0, t1, step_s):
+        current = []
+        for vid in ids:
+            ts, polys = tracks[vid]
+            i = int(np.searchsorted(ts, t, side="right")) - 1
+            if i >= 0 and t - ts[i] <= max_age_s:
+                current.append((vid, polys[i]))
+        for a in range(len(current)):
+            for b in range(a + 1, len(current)):
+                pa, pb = current[a][1], current[b][1]
+                if shapely.intersects(pa, pb):
+                    area = float(shapely.area(shapely.intersection(pa, pb)))
+                    if area > 1e-9:
+                        return float(t), current[a][0], current[b][0], area
+    return None

@@ -1,0 +1,86 @@
+"""`revisor up` leaves no process behind: after --duration, after SIGTERM, and it reports a dead child.
+
+Processes are found by the hub endpoint in their command line (the launcher passes ``--connect EP`` to
+every role, and the hub listens on a port chosen at run time, so nothing else on the machine matches).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+
+from tests.conftest import Procs
+
+
+def _processes_with(text: str) -> dict[int, str]:
+    """pid -> command line of every live (non-zombie) process whose command line contains ``text``."""
+    found = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if text in cmd and state != "Z":
+            found[int(d.name)] = cmd
+    return found
+
+
+def _endpoint(procs: Procs, launcher) -> str:
+    line = procs.wait_line(launcher, "revisor up: hub at ", 30.0)
+    return line.split()[4]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _up(procs: Procs, *extra: str):
+    return procs.start("up", [sys.executable, "-m", "hub.cli", "up", "--listen", "tcp/127.0.0.1:0",
+                              "--vehicles", "3", "--bridges", "1", *extra])
+
+
+def test_up_with_duration_stops_everything(procs: Procs) -> None:
+    launcher = _up(procs, "--duration", "5", "--no-dashboard")
+    endpoint = _endpoint(procs, launcher)
+    procs.wait_line(launcher, "revisor up: endpoint ", 30.0)
+    time.sleep(1.0)
+    running = _processes_with(endpoint)
+    # hub (--listen is port 0, so it is found by the clients' --connect only) + bridge + vehicles (+ worker)
+    assert len(running) >= 2, running
+    assert launcher.wait(timeout=40) == 0
+    assert "stopped; no process left" in procs.log_of(launcher)
+    time.sleep(0.3)
+    assert _processes_with(endpoint) == {}
+
+
+def test_up_sigterm_stops_everything_and_reports_a_dead_child(procs: Procs) -> None:
+    port = _free_port()
+    launcher = _up(procs, "--dashboard-port", str(port))
+    endpoint = _endpoint(procs, launcher)
+    procs.wait_line(launcher, "revisor up: endpoint ", 30.0)
+    time.sleep(2.0)
+    running = _processes_with(endpoint)
+    vehicles = [pid for pid, cmd in running.items() if " vehicles " in cmd]
+    assert vehicles, running
+    os.killpg(vehicles[0], signal.SIGKILL)  # a child dying on its own is logged, the rest keeps running
+    procs.wait_line(launcher, "revisor up: vehicles", 5.0)
+    deadline = time.monotonic() + 5.0
+    while "exited unexpectedly" not in procs.log_of(launcher) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert "exited unexpectedly" in procs.log_of(launcher)
+    launcher.send_signal(signal.SIGTERM)
+    assert launcher.wait(timeout=30) == 0
+    time.sleep(0.3)
+    left = _processes_with(endpoint)
+    assert left == {}, left
+    for pid in running:
+        assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text()
