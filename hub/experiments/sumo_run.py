@@ -16,7 +16,11 @@ Per step of ``step_s`` (SUMO and our loop run in lock-step through libsumo, in-p
    target lane's centerline (continued through the junction along the route) gives the front-wheel angle.
 3. **Revision** ``revision_worker.revise`` with mode ``full`` (obstacles and road); the road is the ego's
    current edge: centerline of its current lane and signed offsets to the outer borders of the edge
-   (``null`` on junction-internal lanes). The arm "without revision" applies the nominal command.
+   (on junction-internal lanes: the internal lane and the layout of the edge it leads to). Obstacles are
+   the perceived boxes within ``obstacle_range_m``, except those behind the ego's rear bumper that do
+   not close in faster than ``follower_closing_mps`` (a queue standing behind a stopped ego is no threat
+   it could act on, and its overlapping barriers would otherwise pin the ego in the fallback).
+   The arm "without revision" applies the nominal command.
 4. **Ego motion** by ``vehicle_agents.dynamics.step`` (kinematic bicycle, actuator lag), written back
    into SUMO with ``moveToXY(keepRoute=2)`` and ``setSpeed`` so SUMO's traffic reacts to the ego.
 5. **Collisions** are detected geometrically (rectangle overlap, SAT) between the ego's footprint and
@@ -71,10 +75,11 @@ class RunConfig:
     step_s: float = 0.05
     perception_range_m: float = 40.0
     obstacle_range_m: float = 30.0  # obstacles passed to the revision
+    follower_closing_mps: float = 0.5  # obstacles behind the ego are passed only when closing faster
     grid_half_m: float = 24.0
     grid_res_m: float = 0.4
     miss_prob: float = 0.1
-    event_gap_s: tuple[float, float] = (2.0, 5.0)
+    event_gap_s: tuple[float, float] = (1.5, 4.0)
     event_weights: tuple[tuple[str, float], ...] = (
         ("cut_in", 0.4), ("brake", 0.3), ("side_swipe", 0.15), ("tailgate", 0.15))
     junction_violation_prob: float = 0.4
@@ -240,6 +245,17 @@ class SumoRun:
         self._lane_chain[lane_id] = chain
         return chain
 
+    def _ego_lane(self) -> str:
+        """The ego's SUMO lane if it lies on the ego route, else "" (off the network, or mapped by
+        moveToXY onto a lane that leaves the route, e.g. the right-turn lane inside the junction)."""
+        lane = self.ls.vehicle.getLaneID(EGO)
+        if not lane:
+            return ""
+        if lane.startswith(":"):
+            links = self.ls.lane.getLinks(lane)
+            return lane if links and links[0][0].rsplit("_", 1)[0] in EGO_ROUTE else ""
+        return lane if lane.rsplit("_", 1)[0] in EGO_ROUTE else ""
+
     def _dead_end(self, lane_id: str) -> bool:
         """True for a lane that does not continue along the ego route (not on the last edge)."""
         edge = lane_id.rsplit("_", 1)[0]
@@ -313,11 +329,13 @@ class SumoRun:
             if action == "change":
                 ls.vehicle.setLaneChangeMode(vid, 0)
                 ls.vehicle.changeLane(vid, args[1], 5.0)
-                self._pending.append((t + 0.8, "brake", (vid, float(self.rng.uniform(0.2, 0.6)))))
+                self._pending.append((t + 0.8, "brake", (vid, float(self.rng.uniform(0.2, 0.6)),
+                                                         float(self.rng.uniform(5.0, 8.0)))))
             elif action == "brake":
+                # sudden braking to args[1] x the current speed at args[2] m/s^2
                 v0 = ls.vehicle.getSpeed(vid)
                 ls.vehicle.setDecel(vid, 9.0)
-                ls.vehicle.slowDown(vid, v0 * args[1], 1.0)
+                ls.vehicle.slowDown(vid, v0 * args[1], max(v0 * (1.0 - args[1]) / args[2], 0.1))
                 self._pending.append((t + float(self.rng.uniform(2.0, 4.0)), "release", (vid,)))
             elif action == "release":
                 ls.vehicle.setSpeed(vid, -1.0)
@@ -337,9 +355,9 @@ class SumoRun:
         if kind == "brake":
             lead = ls.vehicle.getLeader(EGO, 40.0)
             if lead and lead[0]:
-                self._pending.append((t, "brake", (lead[0], float(self.rng.uniform(0.0, 0.3)))))
+                self._pending.append((t, "brake", (lead[0], float(self.rng.uniform(0.0, 0.3)),
+                                                  float(self.rng.uniform(6.0, 9.0)))))
                 self._count("brake")
-                # brake: v -> (0..0.5) v over 1 s, i.e. 6-9 m/s^2 at urban speeds
                 return
             kind = "cut_in"
         if kind == "tailgate":
@@ -434,7 +452,18 @@ class SumoRun:
         self._prev_obstacles = np.array(
             [[o.x, o.y, o.speed * math.cos(o.yaw), o.speed * math.sin(o.yaw)] for o in near]).reshape(-1, 4)
         r2 = cfg.obstacle_range_m**2
-        return [o for o in obstacles if (o["x_m"] - ego.x_m) ** 2 + (o["y_m"] - ego.y_m) ** 2 <= r2]
+        c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
+        out = []
+        for o in obstacles:
+            dx, dy = o["x_m"] - ego.x_m, o["y_m"] - ego.y_m
+            if dx * dx + dy * dy > r2:
+                continue
+            behind = dx * c + dy * s < -0.5 * cfg.ego.length_m
+            closing = o["vx_mps"] * c + o["vy_mps"] * s - ego.speed_mps
+            if behind and closing <= cfg.follower_closing_mps:
+                continue  # behind the ego and not closing in: no threat the ego could act on
+            out.append(o)
+        return out
 
     # ------------------------------------------------------------------ nominal (SUMO driver model)
     def _nominal(self, ego: VehicleState, lane: str, t: float) -> tuple[float, float, str]:
@@ -547,7 +576,7 @@ class SumoRun:
             t = ls.simulation.getTime() - t0
             if t >= cfg.duration_s:
                 break
-            lane = ls.vehicle.getLaneID(EGO)
+            lane = self._ego_lane()
             on_goal_edge = lane.startswith(EGO_ROUTE[-1] + "_")
             if on_goal_edge and ls.vehicle.getLanePosition(EGO) > goal_lane_len - 15.0:
                 reached = True
@@ -627,7 +656,7 @@ class SumoRun:
             # ---- ego collisions: geometric first contacts
             ego_c = _corners(ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m)
             t_now = ls.simulation.getTime() - t0
-            ego_lane_now = ls.vehicle.getLaneID(EGO)
+            ego_lane_now = self._ego_lane()
             now_in_contact = set()
             for o0 in near:
                 if o0.vid not in ls.vehicle.getIDList():
@@ -673,7 +702,8 @@ class SumoRun:
             return fault.Party(x, y, yaw, length, width, lat_v, since, changing,
                                self._prio.get(vid) if at_junction else None)
 
-        ego_changing = self._target is not None
+        # mid lane change counts only toward a vehicle in the lane the ego is changing into
+        ego_changing = self._target is not None and o.lane == self._target
         ego_p = party(EGO, ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m, ego_lat_v, ego_changing)
         o_p = party(o.vid, o.x, o.y, o.yaw, o.length, o.width, o_lat_v, abs(o.lat) > 0.3)
         verdict = fault.classify(ego_p, o_p)

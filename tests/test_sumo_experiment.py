@@ -1,0 +1,80 @@
+"""The SUMO traffic-flow experiment (paper Table I): fault rule laws and one short closed-loop run per arm."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from hub.experiments import fault
+
+
+def _party(x, y, yaw=0.0, lat_v=0.0, since=math.inf, changing=False, prio=None, length=4.5, width=1.8):
+    return fault.Party(x, y, yaw, length, width, lat_v, since, changing, prio)
+
+
+# ------------------------------------------------------------------ fault rule (no SUMO needed)
+def test_ego_rear_ending_a_leader_is_at_fault():
+    v = fault.classify(_party(0, 0), _party(4.4, 0.2))
+    assert v.kind == "rear_end_ego_behind" and v.ego_at_fault
+
+
+def test_rear_ending_a_leader_that_just_cut_in_is_not_at_fault():
+    assert not fault.classify(_party(0, 0), _party(4.4, 0.2, since=1.5)).ego_at_fault
+    assert not fault.classify(_party(0, 0), _party(4.4, 0.2, changing=True)).ego_at_fault
+    assert fault.classify(_party(0, 0), _party(4.4, 0.2, since=2.5)).ego_at_fault
+
+
+def test_being_rear_ended_is_not_at_fault_unless_the_ego_cut_in():
+    assert not fault.classify(_party(0, 0), _party(-4.4, 0.0)).ego_at_fault
+    assert fault.classify(_party(0, 0, since=1.0), _party(-4.4, 0.0)).ego_at_fault
+
+
+def test_side_contact_blames_the_vehicle_moving_sideways():
+    # other on the ego's left, moving right toward it
+    assert not fault.classify(_party(0, 0), _party(0.5, 1.7, lat_v=-1.5)).ego_at_fault
+    # ego moving left into the other
+    assert fault.classify(_party(0, 0, lat_v=1.0), _party(0.5, 1.7)).ego_at_fault
+
+
+def test_crossing_contact_follows_right_of_way():
+    ego, cross = _party(0, 0, prio=True), _party(3.0, 2.0, yaw=-math.pi / 2, prio=False)
+    assert fault.classify(ego, cross).kind == "crossing"
+    assert not fault.classify(ego, cross).ego_at_fault
+    ego_minor, cross_major = _party(0, 0, prio=False), _party(3.0, 2.0, yaw=-math.pi / 2, prio=True)
+    assert fault.classify(ego_minor, cross_major).ego_at_fault
+
+
+# ------------------------------------------------------------------ one short SUMO run, both arms
+def test_short_sumo_run_both_arms(capsys):
+    pytest.importorskip("libsumo", reason="SUMO (libsumo) is not installed")
+    pytest.importorskip("sumolib", reason="SUMO (sumolib) is not installed")
+    from hub.experiments.cli import main
+
+    # seed 8: the scripted aggressive traffic hits the unrevised ego within the first 30 s
+    assert main(["sumo", "--runs", "1", "--seed", "8", "--duration-s", "30", "--json", "--no-progress"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["runs"] == 1
+    keys = {"accident_runs", "at_fault_runs", "collisions", "at_fault_collisions", "reached_goal_runs",
+            "mean_distance_m", "revised_step_share", "fallback_step_share", "mean_offroad_s"}
+    for arm in ("with_revision", "without_revision"):
+        assert keys <= set(doc[arm]), arm
+    runs = {r["revision"]: r for r in doc["per_run"]}
+    for r in runs.values():
+        assert r["distance_m"] > 200.0, "the ego drove along the route"
+        assert r["revision_errors"] == 0
+    without, with_ = doc["without_revision"], doc["with_revision"]
+    assert without["accident_runs"] == 1, "aggressive traffic produces an ego conflict without revision"
+    assert runs[True]["revised_steps"] + runs[True]["fallback_steps"] > 0, "the revision acted"
+    assert with_["at_fault_runs"] == 0
+    assert with_["accident_runs"] <= without["accident_runs"]
+
+
+def test_fixed_seed_is_deterministic():
+    pytest.importorskip("libsumo", reason="SUMO (libsumo) is not installed")
+    from hub.experiments.sumo_run import RunConfig, run_once
+
+    a = run_once(RunConfig(seed=3, revision=False, duration_s=10.0))
+    b = run_once(RunConfig(seed=3, revision=False, duration_s=10.0))
+    assert a.to_json() == {**b.to_json(), "wall_s": a.wall_s}
