@@ -26,11 +26,12 @@ Mode "off" returns the nominal command untouched (status ``passthrough``) with t
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from revision_worker.barrier import barrier_values, obstacle_terms
+from revision_worker.barrier import ObstacleTerms, barrier_values, obstacle_terms
 from revision_worker.qp import QpSolver
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
 from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms
@@ -75,80 +76,108 @@ def revise(request: dict[str, Any]) -> dict[str, Any]:
     return revise_parsed(inp)
 
 
+@dataclass(frozen=True)
+class RevisionQp:
+    """The QP of eq. (whole cbf) in named pieces: ``min (u-u0)' Q (u-u0)  s.t.  G u <= b, lo <= u <= hi``.
+
+    Rows are ordered: ``n_cbf`` collision rows (eq. (d cbf)), then the feasibility rows (eq. (ob fs cons))
+    up to ``n_obstacle``, then the road rows (eq. (road cons)).
+    """
+
+    u0: np.ndarray
+    q_diag: tuple[float, float]
+    G: np.ndarray
+    b: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    names: list[str]
+    n_cbf: int
+    n_obstacle: int
+
+
+def build_qp(inp: RevisionInput, terms: ObstacleTerms | None, road: RoadTerms | None) -> RevisionQp:
+    """Assemble eq. (whole cbf) from the obstacle and road terms (risky obstacles only)."""
+    lim, prm = inp.limits, inp.params
+    blocks_G, blocks_b, names = [], [], []
+    n_cbf = 0
+    if terms is not None and inp.mode != "off":
+        closing_fast = (terms.h_dot < 0.0) & (terms.h <= -terms.h_dot * prm.risk_time_s)
+        risky = (terms.h <= prm.risk_h_max) | closing_fast
+        idx = np.flatnonzero(risky)
+        if idx.size:
+            n_cbf = int(idx.size)
+            blocks_G.append(terms.cbf_G[idx])
+            blocks_b.append(terms.cbf_b[idx])
+            names += [f"obstacle:{i}" for i in idx.tolist()]
+            if prm.feasibility:
+                blocks_G.append(terms.fs_G[idx])
+                blocks_b.append(terms.fs_b[idx])
+                names += [f"feasibility:{i}" for i in idx.tolist()]
+    n_obstacle = len(names)
+    if road is not None and inp.mode == "full":
+        blocks_G.append(road.G)
+        blocks_b.append(road.b)
+        names += ["road:right", "road:left"]
+    t_max = math.tan(lim.steer_max_rad)
+    return RevisionQp(
+        u0=inp.nominal, q_diag=(prm.q_accel, prm.q_steer),
+        G=np.concatenate(blocks_G) if len(blocks_G) > 1 else blocks_G[0] if blocks_G else _EMPTY_G,
+        b=np.concatenate(blocks_b) if len(blocks_b) > 1 else blocks_b[0] if blocks_b else _EMPTY_B,
+        u_min=np.array([lim.accel_min_mps2, -t_max]), u_max=np.array([lim.accel_max_mps2, t_max]),
+        names=names, n_cbf=n_cbf, n_obstacle=n_obstacle)
+
+
 def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
     ego, lim, prm = inp.ego, inp.limits, inp.params
-    x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m = (float(v) for v in ego)
-    margin_m = prm.margin_ratio * length_m
+    x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m = ego.tolist()
     obs = inp.obstacles
-    alpha1, alpha2 = class_k_gains(prm, lim.accel_min_mps2, speed_mps)
 
+    terms: ObstacleTerms | None = None
     if obs.shape[0]:
-        h_all, hdot_all = barrier_values(ego, obs, margin_m)
-    else:
-        h_all = hdot_all = _EMPTY_B
+        alpha1, alpha2 = class_k_gains(prm, lim.accel_min_mps2, speed_mps)
+        terms = obstacle_terms(ego, obs, accel_min_mps2=lim.accel_min_mps2, accel_max_mps2=lim.accel_max_mps2,
+                               alpha1=alpha1, alpha2=alpha2, beta=prm.beta,
+                               margin_m=prm.margin_ratio * length_m)
     road: RoadTerms | None = None
     if inp.road is not None:
         road = road_terms(inp.road.path, inp.road.left_m, inp.road.right_m, x_m, y_m, yaw_rad, speed_mps,
                           length_m, width_m, wheelbase_m, prm.gamma)
     response: dict[str, Any] = {
-        "barriers": h_all.tolist(),
+        "barriers": terms.h.tolist() if terms is not None else [],
         "road_barriers": list(road.h) if road is not None else [],
-        "min_h": float(h_all.min()) if h_all.size else None,
+        "min_h": float(terms.h.min()) if terms is not None else None,
     }
-    if inp.mode == "off":
-        response.update(accel_mps2=float(inp.nominal[0]), steer_rad=inp.nominal_steer_rad,
-                        status="passthrough", active=[])
-        return response
-
-    # --- rows of eq. (whole cbf)
-    blocks_G, blocks_b, names = [], [], []
-    if obs.shape[0]:
-        closing = hdot_all < 0.0
-        risky = (h_all <= prm.risk_h_max) | (closing & (h_all <= -hdot_all * prm.risk_time_s))
-        idx = np.flatnonzero(risky)
-        if idx.size:
-            terms = obstacle_terms(ego, obs[idx], accel_min_mps2=lim.accel_min_mps2,
-                                   accel_max_mps2=lim.accel_max_mps2, alpha1=alpha1,
-                                   alpha2=alpha2, beta=prm.beta, margin_m=margin_m)
-            blocks_G.append(terms.cbf_G)
-            blocks_b.append(terms.cbf_b)
-            names += [f"obstacle:{i}" for i in idx]
-            if prm.feasibility:
-                blocks_G.append(terms.fs_G)
-                blocks_b.append(terms.fs_b)
-                names += [f"feasibility:{i}" for i in idx]
-    n_cbf_rows = len(idx) if obs.shape[0] and idx.size else 0
-    n_obstacle_rows = len(names)
-    if road is not None and inp.mode == "full":
-        blocks_G.append(road.G)
-        blocks_b.append(road.b)
-        names += ["road:right", "road:left"]
-    G = np.concatenate(blocks_G) if blocks_G else _EMPTY_G
-    b = np.concatenate(blocks_b) if blocks_b else _EMPTY_B
-
-    t_max = math.tan(lim.steer_max_rad)
-    u_min = np.array([lim.accel_min_mps2, -t_max])
-    u_max = np.array([lim.accel_max_mps2, t_max])
     u0 = inp.nominal
-    in_bounds = bool(np.all(u0 >= u_min) and np.all(u0 <= u_max))
-    if in_bounds and _satisfied(G, b, u0, prm.tolerance):
+    if inp.mode == "off":
         response.update(accel_mps2=float(u0[0]), steer_rad=inp.nominal_steer_rad, status="passthrough",
                         active=[])
         return response
 
-    q_diag = (prm.q_accel, prm.q_steer)
-    u, status = _SOLVER.solve(u0, q_diag, G, b, u_min, u_max)
-    if u is not None and _satisfied(G, b, u, 1e-5):
-        response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="revised",
-                        active=_active(G, b, u, names))
+    qp = build_qp(inp, terms, road)
+    a0, t0 = u0.tolist()
+    in_bounds = qp.u_min[0] <= a0 <= qp.u_max[0] and qp.u_min[1] <= t0 <= qp.u_max[1]
+    if in_bounds and _satisfied(qp.G, qp.b, u0, prm.tolerance):
+        response.update(accel_mps2=a0, steer_rad=inp.nominal_steer_rad, status="passthrough", active=[])
         return response
 
-    reason = f"QP infeasible or unsolved (PIQP status {status})"
-    # (a) without the feasibility rows: collision rows (first n_cbf_rows) and road rows stay.
-    if n_obstacle_rows > n_cbf_rows:
-        keep = np.r_[0:n_cbf_rows, n_obstacle_rows:G.shape[0]]
+    u, status = _SOLVER.solve(u0, qp.q_diag, qp.G, qp.b, qp.u_min, qp.u_max)
+    if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
+        response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="revised",
+                        active=_active(qp.G, qp.b, u, qp.names))
+        return response
+    return _fallback(inp, qp, road, response, f"QP infeasible or unsolved (PIQP status {status})")
+
+
+def _fallback(inp: RevisionInput, qp: RevisionQp, road: RoadTerms | None, response: dict[str, Any],
+              reason: str) -> dict[str, Any]:
+    """Stages (a)-(c) of the module docstring."""
+    lim = inp.limits
+    G, b, names = qp.G, qp.b, qp.names
+    # (a) without the feasibility rows: collision rows and road rows stay.
+    if qp.n_obstacle > qp.n_cbf:
+        keep = np.r_[0:qp.n_cbf, qp.n_obstacle:G.shape[0]]
         G_a, b_a = G[keep], b[keep]
-        u, _ = _SOLVER.solve(u0, q_diag, G_a, b_a, u_min, u_max)
+        u, _ = _SOLVER.solve(qp.u0, qp.q_diag, G_a, b_a, qp.u_min, qp.u_max)
         if u is not None and _satisfied(G_a, b_a, u, 1e-5):
             response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
                             reason=f"{reason}; feasibility constraints relaxed",
@@ -156,19 +185,20 @@ def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
             return response
     steer_brake = 0.0
     if road is not None and inp.road is not None:
-        steer_brake = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, width_m, speed_mps,
-                                             wheelbase_m, lim.steer_max_rad)
+        ego = inp.ego
+        steer_brake = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]),
+                                             float(ego[3]), float(ego[6]), lim.steer_max_rad)
     # (b) collision rows only, as close as possible to braking hard along the road.
-    if n_cbf_rows:
+    if qp.n_cbf:
         u_brake = np.array([lim.accel_min_mps2, math.tan(steer_brake)])
-        G_b, b_b = G[:n_cbf_rows], b[:n_cbf_rows]
-        u, _ = _SOLVER.solve(u_brake, q_diag, G_b, b_b, u_min, u_max)
+        G_b, b_b = G[:qp.n_cbf], b[:qp.n_cbf]
+        u, _ = _SOLVER.solve(u_brake, qp.q_diag, G_b, b_b, qp.u_min, qp.u_max)
         if u is not None and _satisfied(G_b, b_b, u, 1e-5):
-            relaxed = "feasibility and road constraints" if road is not None and inp.mode == "full" \
-                else "feasibility constraints"
+            relaxed = ("feasibility and road constraints" if road is not None and inp.mode == "full"
+                       else "feasibility constraints")
             response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
-                            reason=f"{reason}; {relaxed} relaxed, braking", active=_active(G_b, b_b, u,
-                                                                                        names[:n_cbf_rows]))
+                            reason=f"{reason}; {relaxed} relaxed, braking",
+                            active=_active(G_b, b_b, u, names[:qp.n_cbf]))
             return response
     # (c) the defined safe command.
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",

@@ -10,6 +10,12 @@ each segment, and the heading is interpolated the same way so that ``mu = phi - 
 
 A path whose first and last points coincide is closed (a loop): arc length then wraps.
 Everything here is pure numpy; a :class:`Path` is immutable after construction.
+
+Projection is on the hot path of every revision, so a path keeps a uniform grid of cells of size ``c``
+listing every segment that comes within ``c`` of the cell. For a query point, the nearest of its cell's
+segments is the nearest of all whenever it lies within ``c``: any closer segment would be within ``c`` of
+the point, so within ``c`` of its cell, so listed. Otherwise (a point far from the road) the exact
+search over all segments runs. Either way the answer is the global nearest segment.
 """
 
 from __future__ import annotations
@@ -42,8 +48,11 @@ class Path:
     """A polyline reference path with smoothed heading and curvature."""
 
     __slots__ = (
+        "_cell_m",
+        "_grid",
         "_heading_v",
         "_kappa_v",
+        "_scalars",
         "_seg_dir",
         "_seg_len",
         "_seg_start",
@@ -103,37 +112,76 @@ class Path:
             kappa_v[-1] = kappa_v[-2] if n_seg >= 2 else 0.0
         self._heading_v = heading_v
         self._kappa_v = kappa_v
+        # Python floats per segment for scalar work (numpy scalar indexing costs ~100x a list lookup).
+        self._scalars = list(zip(self._seg_start[:, 0].tolist(), self._seg_start[:, 1].tolist(),
+                                 self._seg_dir[:, 0].tolist(), self._seg_dir[:, 1].tolist(),
+                                 self._seg_len.tolist(), heading_v[:-1].tolist(), heading_v[1:].tolist(),
+                                 kappa_v[:-1].tolist(), kappa_v[1:].tolist(), self.cum_s_m[:-1].tolist(),
+                                 strict=True))
+        self._cell_m, self._grid = self._build_grid()
+
+    def _build_grid(self) -> tuple[float, dict[tuple[int, int], tuple[int, ...]]]:
+        cell = max(2.0 * float(np.median(self._seg_len)), 1e-3)
+        ends = self.points_m
+        lo = np.minimum(ends[:-1], ends[1:]) - cell
+        hi = np.maximum(ends[:-1], ends[1:]) + cell
+        ilo = np.floor(lo / cell).astype(np.int64)
+        ihi = np.floor(hi / cell).astype(np.int64)
+        if int(np.max((ihi - ilo + 1).prod(axis=1))) > 4096:  # a very long segment: index not worth it
+            return cell, {}
+        grid: dict[tuple[int, int], list[int]] = {}
+        for k in range(len(ilo)):
+            for ix in range(int(ilo[k, 0]), int(ihi[k, 0]) + 1):
+                for iy in range(int(ilo[k, 1]), int(ihi[k, 1]) + 1):
+                    grid.setdefault((ix, iy), []).append(k)
+        return cell, {key: tuple(v) for key, v in grid.items()}
 
     # ------------------------------------------------------------------ queries
     def project(self, x_m: float, y_m: float) -> Projection:
         """Closest point on the polyline and the smoothed Frenet quantities there."""
+        x_m, y_m = float(x_m), float(y_m)
+        cell = self._cell_m
+        candidates = self._grid.get((math.floor(x_m / cell), math.floor(y_m / cell)))
+        if candidates:
+            best, best_d2 = -1, math.inf
+            scal = self._scalars
+            for k in candidates:
+                sx, sy, ux, uy, seg_len = scal[k][:5]
+                rx, ry = x_m - sx, y_m - sy
+                t = rx * ux + ry * uy
+                t = 0.0 if t < 0.0 else seg_len if t > seg_len else t
+                dx, dy = rx - t * ux, ry - t * uy
+                d2 = dx * dx + dy * dy
+                if d2 < best_d2:
+                    best, best_d2 = k, d2
+            if best_d2 <= cell * cell:
+                return self._frenet_on_segment(best, x_m, y_m)
+        return self._frenet_on_segment(self._nearest_segment_exhaustive(x_m, y_m), x_m, y_m)
+
+    def _nearest_segment_exhaustive(self, x_m: float, y_m: float) -> int:
         rel_x = x_m - self._seg_start[:, 0]
         rel_y = y_m - self._seg_start[:, 1]
         along = rel_x * self._seg_dir[:, 0] + rel_y * self._seg_dir[:, 1]
         np.clip(along, 0.0, self._seg_len, out=along)
         dx = rel_x - along * self._seg_dir[:, 0]
         dy = rel_y - along * self._seg_dir[:, 1]
-        i = int(np.argmin(dx * dx + dy * dy))
-        return self._frenet_on_segment(i, x_m, y_m)
+        return int(np.argmin(dx * dx + dy * dy))
 
     def _frenet_on_segment(self, i: int, x_m: float, y_m: float) -> Projection:
-        ux, uy = self._seg_dir[i]
-        sx, sy = self._seg_start[i]
-        seg_len = float(self._seg_len[i])
+        sx, sy, ux, uy, seg_len, h0, h1, k0, k1, s0 = self._scalars[i]
         along = (x_m - sx) * ux + (y_m - sy) * uy
         along_c = min(max(along, 0.0), seg_len)
         # Signed offset: the cross product with the segment direction (left positive). Beyond the ends
         # of an open path the offset is still measured perpendicular to the end segment.
         d = -(x_m - sx) * uy + (y_m - sy) * ux
         f = along_c / seg_len
-        heading = self._heading_v[i] + f * (self._heading_v[i + 1] - self._heading_v[i])
-        kappa = self._kappa_v[i] + f * (self._kappa_v[i + 1] - self._kappa_v[i])
+        heading = h0 + f * (h1 - h0)
+        kappa = k0 + f * (k1 - k0)
         # Past an open path's ends, s keeps counting (negative before the start) so callers can tell.
         extrapolate = not self.closed and (
-            (i == 0 and along < 0.0) or (i == len(self._seg_len) - 1 and along > seg_len))
-        s = float(self.cum_s_m[i] + (along if extrapolate else along_c))
-        return Projection(s_m=s, d_m=float(d), heading_rad=wrap_angle(float(heading)),
-                          curvature_1pm=float(kappa), segment=i)
+            (i == 0 and along < 0.0) or (i == len(self._scalars) - 1 and along > seg_len))
+        s = s0 + (along if extrapolate else along_c)
+        return Projection(s_m=s, d_m=d, heading_rad=wrap_angle(heading), curvature_1pm=kappa, segment=i)
 
     def pose_at(self, s_m: float, d_m: float = 0.0) -> tuple[float, float, float]:
         """World ``(x_m, y_m, heading_rad)`` of the Frenet point ``(s, d)``; ``s`` wraps on a loop."""

@@ -91,3 +91,20 @@ def test_bad_centerlines_rejected():
         Path([[0.0, 0.0], [float("nan"), 1.0]])
     with pytest.raises(ValueError, match="shape"):
         Path([1.0, 2.0, 3.0])
+
+
+@settings(max_examples=300, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), x=st.floats(-80, 80), y=st.floats(-80, 80))
+def test_indexed_projection_equals_exhaustive_search(seed, x, y):
+    """The grid index is an accelerator only: same nearest segment and distance as a full search."""
+    rng = np.random.default_rng(seed)
+    pts = np.cumsum(rng.normal(size=(60, 2)) * rng.uniform(0.2, 5.0), axis=0)
+    p = Path(pts)
+    fast = p.project(x, y)
+    i = p._nearest_segment_exhaustive(x, y)
+    slow = p._frenet_on_segment(i, x, y)
+    def dist(pr):
+        sx, sy, ux, uy, seg_len = p._scalars[pr.segment][:5]
+        t = min(max((x - sx) * ux + (y - sy) * uy, 0.0), seg_len)
+        return math.hypot(x - sx - t * ux, y - sy - t * uy)
+    assert dist(fast) == pytest.approx(dist(slow), abs=1e-9)
