@@ -1,0 +1,267 @@
+"""`revisor scenario`: list, run and tabulate the paper's section-IV scenarios, in-process.
+
+Consumes the scenario files of :mod:`hub.scenario`; runs them with :func:`hub.closed_loop.run`; produces a
+table on stdout (or JSON with ``--json``) and, for the suite, ``results.json``, ``results.md`` and one PNG per
+scenario (trajectories on the road per mode, and the lateral offset over time per mode as in the paper's
+figure) under ``--out``.
+
+    revisor scenario list
+    revisor scenario run NAME --mode off|obstacles|full [--json] [--no-supplementary] [--short]
+    revisor scenario suite [--json] [--out DIR] [--short] [--only NAME ...]
+
+The suite runs every scenario in every mode; a scenario with an occupancy grid is run once more in mode
+``full`` without supplementary boxes (the paper's ablation of the perception conversion).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path as FilePath
+from typing import Any
+
+from hub import scenario as scenario_mod
+from hub.closed_loop import MODES, RunResult, run
+
+# Columns of the printed table: (header, metric key, format).
+_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("collision", "collision", ""),
+    ("min dist [m]", "min_distance_m", ".2f"),
+    ("min h", "min_h", ".3f"),
+    ("max lat [m]", "max_lateral_offset_m", ".2f"),
+    ("departure [m]", "road_departure_depth_m", ".2f"),
+    ("mean|Δa| [m/s²]", "mean_abs_delta_accel_mps2", ".2f"),
+    ("mean|Δδ| [rad]", "mean_abs_delta_steer_rad", ".3f"),
+    ("fallbacks", "fallbacks", "d"),
+    ("ms/step", "revise_ms_mean", ".2f"),
+)
+
+
+def _cell(summary: dict[str, Any], key: str, fmt: str) -> str:
+    value = summary.get(key)
+    if key == "collision":
+        if not value:
+            return "no"
+        return f"YES {summary['collision_time_s']:.2f} s ({summary['collision_with']})"
+    if value is None:
+        return "-"
+    return format(value, fmt)
+
+
+def _mode_label(summary: dict[str, Any], has_grid: bool) -> str:
+    if not has_grid:
+        return summary["mode"]
+    return f"{summary['mode']} ({'with' if summary['supplementary'] else 'no'} suppl.)"
+
+
+def table_rows(summaries: list[dict[str, Any]], grids: dict[str, bool]) -> list[list[str]]:
+    header = ["scenario", "mode"] + [c[0] for c in _COLUMNS]
+    rows = [header]
+    for s in summaries:
+        rows.append([s["scenario"], _mode_label(s, grids.get(s["scenario"], False))]
+                    + [_cell(s, key, fmt) for _, key, fmt in _COLUMNS])
+    return rows
+
+
+def format_table(rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def markdown_table(rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(rows[0]) + " |", "|" + "|".join("---" for _ in rows[0]) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows[1:]]
+    return "\n".join(lines)
+
+
+def _jsonable(summary: dict[str, Any]) -> dict[str, Any]:
+    """Floats rounded so that committed results diff cleanly (timings still vary run to run)."""
+    out = {}
+    for k, v in summary.items():
+        if isinstance(v, float):
+            out[k] = round(v, 4) if math.isfinite(v) else None
+        else:
+            out[k] = v
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Plots
+# ----------------------------------------------------------------------------------------------------------
+
+_MODE_STYLE = {
+    ("off", True): ("tab:red", "off"),
+    ("obstacles", True): ("tab:orange", "obstacles only"),
+    ("full", True): ("tab:green", "full (obstacles + road)"),
+    ("full", False): ("tab:purple", "full, no supplementary boxes"),
+}
+
+
+def plot_scenario(sc: scenario_mod.Scenario, results: list[RunResult], path: FilePath) -> None:
+    """Two panels: the trajectories per mode on the road (Frenet frame of the road: arc length along,
+    offset across, so curved roads read like straight ones), and the lateral offset over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from revision_worker.frenet import Path
+
+    road = Path(sc.road.centerline_m)
+
+    def frenet(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pr = [road.project(float(x), float(y)) for x, y in xy]
+        return np.array([p.s_m for p in pr]), np.array([p.d_m for p in pr])
+
+    fig, (ax_road, ax_lat) = plt.subplots(2, 1, figsize=(10, 7), gridspec_kw={"height_ratios": [1.1, 1]})
+    s_lo, s_hi = math.inf, -math.inf
+    d_lo, d_hi = sc.road.right_m, sc.road.left_m
+    for r in results:
+        color, label = _MODE_STYLE[(r.mode, r.supplementary)]
+        s, d = frenet(np.column_stack([r.trace["x_m"], r.trace["y_m"]]))
+        s_lo, s_hi = min(s_lo, s.min()), max(s_hi, s.max())
+        d_lo, d_hi = min(d_lo, d.min()), max(d_hi, d.max())
+        ax_road.plot(s, d, color=color, lw=2, label=label)
+        if r.metrics["collision"]:
+            ax_road.plot(s[-1], d[-1], "x", color=color, ms=12, mew=3)
+        ax_lat.plot(r.trace["t_s"], r.trace["lateral_offset_m"], color=color, lw=2,
+                    label=f"{label}: max {r.metrics['max_lateral_offset_m']:.2f} m"
+                          + (" (collision)" if r.metrics["collision"] else ""))
+    longest = max(results, key=lambda r: len(r.trace["t_s"]))
+    for v in sc.vehicles:
+        s, d = frenet(longest.trace[f"xy:{v.id}"])
+        s_lo, s_hi = min(s_lo, s.min()), max(s_hi, s.max())
+        ax_road.plot(s, d, color="0.45", lw=1.2, ls="--")
+        ax_road.annotate(v.id, (s[0], d[0]), fontsize=8, color="0.3")
+    ax_road.axhline(sc.road.left_m, color="k", lw=1.5)
+    ax_road.axhline(sc.road.right_m, color="k", lw=1.5)
+    for line in sc.road.lane_lines_m:
+        ax_road.axhline(line, color="0.6", lw=1, ls=(0, (6, 6)))
+    pad = 0.15 * (sc.road.left_m - sc.road.right_m)
+    ax_road.set_ylim(min(d_lo, sc.road.right_m - 2 * pad) - pad, max(d_hi, sc.road.left_m + 2 * pad) + pad)
+    ax_road.set_xlim(s_lo - 2 * pad, s_hi + 2 * pad)
+    ax_road.set_xlabel("arc length along the road s [m]")
+    ax_road.set_ylabel("offset d [m] (left +)")
+    ax_road.set_title(f"{sc.title}: trajectories (drivable edges black, background vehicles dashed)",
+                      fontsize=10)
+    ax_road.legend(fontsize=8, loc="best")
+    ax_lat.axhline(0.0, color="0.6", lw=1)
+    ax_lat.set_xlabel("time [s]")
+    ax_lat.set_ylabel("lateral offset from the ego's lane [m]")
+    ax_lat.set_title("lateral offset during the revision", fontsize=10)
+    ax_lat.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Commands
+# ----------------------------------------------------------------------------------------------------------
+
+
+def suite_runs(sc: scenario_mod.Scenario) -> list[tuple[str, bool]]:
+    """(mode, supplementary) pairs the suite runs for one scenario."""
+    runs = [(m, True) for m in MODES]
+    if sc.grid is not None:
+        runs.append(("full", False))
+    return runs
+
+
+def _cmd_list(_: argparse.Namespace) -> int:
+    names = scenario_mod.list_names()
+    width = max((len(n) for n in names), default=0)
+    for name in names:
+        sc = scenario_mod.load(name)
+        print(f"{name.ljust(width)}  {sc.title}")
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    sc = scenario_mod.load(args.name)
+    if args.short:
+        sc = sc.shortened()
+    result = run(sc, args.mode, supplementary=not args.no_supplementary)
+    summary = _jsonable(result.summary())
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_table(table_rows([summary], {sc.name: sc.grid is not None})))
+    return 0
+
+
+def run_suite(names: list[str], *, short: bool = False, out: FilePath | None = None,
+              progress: bool = True) -> list[dict[str, Any]]:
+    summaries: list[dict[str, Any]] = []
+    for name in names:
+        sc = scenario_mod.load(name)
+        if short:
+            sc = sc.shortened()
+        results = []
+        for mode, sup in suite_runs(sc):
+            if progress:
+                print(f"  {name} {mode}{'' if sup else ' (no supplementary)'} ...", file=sys.stderr)
+            results.append(run(sc, mode, supplementary=sup))
+        summaries += [_jsonable(r.summary()) for r in results]
+        if out is not None:
+            plot_scenario(sc, results, out / f"{name}.png")
+    return summaries
+
+
+def _cmd_suite(args: argparse.Namespace) -> int:
+    names = args.only or scenario_mod.list_names()
+    out = FilePath(args.out) if args.out else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    summaries = run_suite(names, short=args.short, out=out, progress=not args.json)
+    grids = {n: scenario_mod.load(n).grid is not None for n in names}
+    rows = table_rows(summaries, grids)
+    if out is not None:
+        (out / "results.json").write_text(json.dumps({"runs": summaries}, indent=2) + "\n", encoding="utf-8")
+        (out / "results.md").write_text(markdown_table(rows) + "\n", encoding="utf-8")
+    if args.json:
+        print(json.dumps({"runs": summaries}, indent=2))
+    else:
+        print(format_table(rows))
+        if out is not None:
+            print(f"\nwrote {out / 'results.json'}, {out / 'results.md'} and one PNG per scenario")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="revisor scenario", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="list the scenario files").set_defaults(func=_cmd_list)
+    p_run = sub.add_parser("run", help="run one scenario in one mode")
+    p_run.add_argument("name")
+    p_run.add_argument("--mode", choices=MODES, default="full")
+    p_run.add_argument("--json", action="store_true", help="machine-readable result on stdout")
+    p_run.add_argument("--no-supplementary", action="store_true",
+                       help="leave out the supplementary boxes from the occupancy grid (ablation)")
+    p_run.add_argument("--short", action="store_true", help="the short (CI) form of the scenario")
+    p_run.set_defaults(func=_cmd_run)
+    p_suite = sub.add_parser("suite", help="every scenario in every mode: table, JSON, plots")
+    p_suite.add_argument("--json", action="store_true", help='{"runs": [...]} on stdout')
+    p_suite.add_argument("--out", help="directory for results.json, results.md and the PNG plots")
+    p_suite.add_argument("--short", action="store_true", help="the short (CI) forms")
+    p_suite.add_argument("--only", nargs="+", metavar="NAME", help="only these scenarios")
+    p_suite.set_defaults(func=_cmd_suite)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return int(args.func(args))
+    except ValueError as exc:
+        print(f"revisor scenario: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,204 @@
+"""The paper's section-IV scenarios in their short (CI) forms: the outcomes the paper reports, as laws.
+
+- every scenario collides without revision (``off``) and none collides with the full revision;
+- on the cut-in and ramp scenarios the full revision stays inside the drivable area and moves less
+  sideways than the obstacles-only revision (the paper: 5.95 m -> 2.84 m);
+- the irregular obstacle is hit without supplementary boxes and avoided with them (the ablation);
+- scenario files are validated: unknown keys are rejected with the key's path.
+
+Real closed loops (shared vehicle model, planners, perception conversion and revision core), no mocks.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import json
+import re
+from contextlib import redirect_stdout
+from functools import cache
+
+import numpy as np
+import pytest
+import shapely
+
+from hub import closed_loop, scenario, scenario_cli
+
+ALL = scenario.list_names()
+LATERAL = ["cut_in_right", "cut_in_curve", "ramp_left", "ramp_behind", "mcct_cut_in"]
+
+
+@cache
+def _short(name: str) -> scenario.Scenario:
+    return scenario.load(name).shortened()
+
+
+@cache
+def _run(name: str, mode: str, supplementary: bool = True) -> closed_loop.RunResult:
+    return closed_loop.run(_short(name), mode, supplementary=supplementary)
+
+
+def test_the_paper_scenarios_are_all_there():
+    assert set(ALL) >= {"leader_brake", "cut_in_right", "ramp_behind", "ramp_left", "cut_in_curve",
+                        "irregular_load", "mcct_cut_in"}
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_without_revision_every_scenario_collides(name):
+    m = _run(name, "off").metrics
+    assert m["collision"], f"{name}: off did not collide (min distance {m['min_distance_m']:.2f} m)"
+    assert m["min_distance_m"] == 0.0
+    assert m["mean_abs_delta_accel_mps2"] == 0.0 and m["mean_abs_delta_steer_rad"] == 0.0
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_the_full_revision_never_collides(name):
+    m = _run(name, "full").metrics
+    assert not m["collision"], (
+        f"{name}: full collided at {m['collision_time_s']} s with {m['collision_with']}")
+    assert m["min_distance_m"] > 0.0
+    # The run went the whole short duration (a collision would have ended it).
+    assert m["simulated_s"] == pytest.approx(_short(name).duration_s)
+
+
+@pytest.mark.parametrize("name", LATERAL)
+def test_full_stays_on_the_road_and_moves_less_sideways_than_obstacles_only(name):
+    full = _run(name, "full").metrics
+    obst = _run(name, "obstacles").metrics
+    assert not full["road_departure"], f"{name}: full left the road by {full['road_departure_depth_m']:.3f} m"
+    assert full["max_lateral_offset_m"] < obst["max_lateral_offset_m"], (
+        f"{name}: full {full['max_lateral_offset_m']:.2f} m, obstacles {obst['max_lateral_offset_m']:.2f} m")
+
+
+@pytest.mark.parametrize("name", LATERAL)
+def test_obstacles_only_escapes_by_leaving_the_road(name):
+    """The physical reason the road rows matter here: the obstacle-only escape crosses the edge."""
+    assert _run(name, "obstacles").metrics["road_departure"]
+
+
+def test_irregular_load_is_hit_without_supplementary_boxes_and_avoided_with_them():
+    without = _run("irregular_load", "full", False).metrics
+    with_ = _run("irregular_load", "full", True).metrics
+    assert without["collision"] and without["collision_with"].startswith("truck:load")
+    assert not with_["collision"]
+
+
+def test_the_load_only_shows_up_as_a_supplementary_box_covering_it():
+    sc = _short("irregular_load")
+    road = closed_loop.Path(sc.road.centerline_m)
+    ego = closed_loop._initial_state(road, sc.ego)
+    # Move the ego close enough for the load to be inside the grid window.
+    truck_spec = sc.vehicles[0]
+    truck = closed_loop._initial_state(road, truck_spec)
+    ego = closed_loop.VehicleState(x_m=truck.x_m - 15.0, y_m=ego.y_m, yaw_rad=ego.yaw_rad,
+                                   speed_mps=ego.speed_mps)
+    without, n0 = closed_loop.perceive(sc, ego, [truck], supplementary=False)
+    with_, n1 = closed_loop.perceive(sc, ego, [truck], supplementary=True)
+    assert n0 == 0 and len(without) == 1
+    assert n1 >= 1 and len(with_) == 1 + n1
+    load = closed_loop.load_polygons(truck, truck_spec)[0]
+    boxes = [shapely.Polygon(closed_loop.footprint(o["x_m"], o["y_m"], o["yaw_rad"], o["length_m"],
+                                                   o["width_m"])) for o in with_[1:]]
+    assert shapely.union_all(boxes).buffer(1e-9).covers(load)
+    assert all(o["vx_mps"] == 0.0 and o["vy_mps"] == 0.0 for o in with_[1:])
+
+
+def test_a_run_is_reproducible():
+    """No randomness and no wall clock in the loop. (Not bit-identical: the core keeps PIQP solver objects
+    between calls, which can move a solution by an ulp depending on the previous call.)"""
+    a = closed_loop.run(_short("ramp_left"), "full")
+    b = closed_loop.run(_short("ramp_left"), "full")
+    assert a.metrics["collision"] == b.metrics["collision"]
+    for key in ("x_m", "y_m", "accel_mps2", "steer_rad"):
+        np.testing.assert_allclose(a.trace[key], b.trace[key], rtol=1e-9, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------- validation
+def _raw(name: str) -> dict:
+    return json.loads((scenario.SCENARIO_DIR / f"{name}.json").read_text())
+
+
+@pytest.mark.parametrize(("edit", "path"), [
+    (lambda d: d["vehicles"][0]["behaviour"].update(kynd="cut_in"), "vehicles[0].behaviour.kynd"),
+    (lambda d: d.update(colour="red"), "colour"),
+    (lambda d: d["road"].update(width_m=3.0), "road.width_m"),
+    (lambda d: d["ego"]["vehicle"].update(mass_kg=1200), "ego.vehicle.mass_kg"),
+    (lambda d: d["ego"]["planner"].update(politeness=0.5), "ego.planner.politeness"),
+    (lambda d: d["road"]["centerline"]["segments"][1].update(radius=100),
+     "road.centerline.segments[1].radius"),
+])
+def test_unknown_keys_are_rejected_with_their_path(edit, path):
+    data = _raw("cut_in_curve")
+    edit(data)
+    with pytest.raises(ValueError, match=re.escape(path) + ": unknown key"):
+        scenario.parse(data)
+
+
+def test_unknown_key_deep_in_a_list_names_its_index():
+    data = _raw("cut_in_right")
+    data["vehicles"] += [copy.deepcopy(data["vehicles"][0]) for _ in range(2)]
+    for i, v in enumerate(data["vehicles"]):
+        v["id"] = f"bv{i}"
+    data["vehicles"][2]["behaviour"]["jerk"] = 1.0
+    with pytest.raises(ValueError, match=r"vehicles\[2\]\.behaviour\.jerk: unknown key"):
+        scenario.parse(data)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda d: d["vehicles"][0]["behaviour"].update(kind="teleport"),
+     r"vehicles\[0\]\.behaviour\.kind: must be one of"),
+    (lambda d: d.update(dt_s=0.5), r"dt_s: must be <= 0.1"),
+    (lambda d: d["ego"].update(speed_mps="fast"), r"ego\.speed_mps: must be a finite number"),
+    (lambda d: d["ego"].update(speed_mps=True), r"ego\.speed_mps: must be a finite number"),
+    (lambda d: d["road"].update(right_m=1.0), r"road\.right_m: must be <="),
+    (lambda d: d["ego"].pop("planner"), r"ego\.planner: missing"),
+    (lambda d: d["vehicles"][0].update(id="ego"), r"vehicles\[0\]\.id"),
+    (lambda d: d["vehicles"].append(copy.deepcopy(d["vehicles"][0])), r"vehicles: ids must be unique"),
+    (lambda d: d.update(vehicles={}), r"vehicles: must be a list"),
+])
+def test_bad_values_are_clear_errors(edit, message):
+    data = _raw("cut_in_right")
+    edit(data)
+    with pytest.raises(ValueError, match=message):
+        scenario.parse(data)
+
+
+def test_load_names_the_file_and_lists_known_scenarios():
+    with pytest.raises(ValueError, match=r"no scenario 'nope'.*leader_brake"):
+        scenario.load("nope")
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+def _cli(argv: list[str]) -> tuple[int, str]:
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        rc = scenario_cli.main(argv)
+    return rc, buf.getvalue()
+
+
+def test_cli_list_and_run_json():
+    rc, out = _cli(["list"])
+    assert rc == 0 and all(name in out for name in ALL)
+    rc, out = _cli(["run", "irregular_load", "--mode", "full", "--no-supplementary", "--short", "--json"])
+    result = json.loads(out)
+    assert rc == 0 and result["scenario"] == "irregular_load" and result["mode"] == "full"
+    assert result["supplementary"] is False and result["collision"] is True
+
+
+def test_cli_suite_writes_json_table_and_plots(tmp_path):
+    rc, out = _cli(["suite", "--json", "--short", "--only", "mcct_cut_in", "--out", str(tmp_path)])
+    assert rc == 0
+    runs = json.loads(out)["runs"]
+    assert [r["mode"] for r in runs] == ["off", "obstacles", "full"]
+    for r in runs:
+        assert {"scenario", "mode", "collision", "min_distance_m", "min_h", "max_lateral_offset_m",
+                "road_departure", "road_departure_depth_m", "mean_abs_delta_accel_mps2", "fallbacks",
+                "runtime_s"} <= set(r)
+    assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
+    assert (tmp_path / "results.md").read_text().startswith("| scenario | mode |")
+    assert (tmp_path / "mcct_cut_in.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_unknown_scenario_is_an_error_not_a_traceback(capsys):
+    assert scenario_cli.main(["run", "nope"]) == 2
+    assert "no scenario 'nope'" in capsys.readouterr().err
