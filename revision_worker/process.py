@@ -1,0 +1,405 @@
+"""`revisor worker`: the revision worker as a Zenoh process (the paper's QP for every vehicle).
+
+Consumes ``revisor/vehicle/*/state`` (the ego states), ``revisor/vehicle/*/cmd/nominal`` (the planners'
+commands), ``revisor/scene/obstacles`` (the hub's fused scene), ``revisor/control/worker/mode``
+(``{"mode": "off"|"obstacles"|"full"}``, switchable at run time) and the road map (from the hub).
+Produces ``revisor/vehicle/{id}/cmd/revised`` (JSON: the core's response ``accel_mps2, steer_rad, status,
+barriers, road_barriers, reason, min_h, active`` + envelope ``id, stamp_ns, seq, schema`` + ``mode,
+solve_us, perception_stamp_ns, scene_seq, nominal_seq, nominal_stamp_ns, nominal {accel_mps2, steer_rad},
+worker``), ``revisor/status/worker/mode`` (its mode, on change and every second) and the liveliness token
+``revisor/alive/worker/{shard}``.
+
+Cycle: once per fused scene frame (the scene triggers it, so no timer adds latency), or after one period
+(``--rate-hz``, 20 Hz) without a scene. Every vehicle of this shard with a fresh nominal command gets one
+revised command per cycle. Commands go out with ``CongestionControl.BLOCK``, ``Priority.REAL_TIME``,
+``express=True``.
+
+Staleness (``--stale-ms``, default **200 ms**, the vehicles' watchdog time): in modes ``obstacles``/``full``
+an ego state or a scene older than that gives the core's fallback command (maximum braking, steering along
+the road) with reason ``stale ...``: a revision on old data would be a guess. A nominal command older than
+that gets no command at all: the planner is gone and the vehicle's own watchdog brakes. Mode ``off`` is
+the unrevised baseline: the nominal passes whatever the perception.
+
+Bad input never stops the worker: a malformed or NaN message on any key is rejected with a logged reason
+(once per vehicle and reason); a rejected nominal answers with a fallback command whose reason says why,
+while every other vehicle is served as usual. A nominal from a vehicle without any state is logged once and
+skipped. Subscriber callbacks only store the newest bytes; all parsing happens on the cycle thread.
+
+Sharding: ``--shard i/n`` serves the vehicles whose crc32(id) % n == i, so n workers on n cores split the
+fleet; they all read the same fused scene and the same mode switch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from hub import contract
+from hub.map_client import fetch_map
+from hub.maps import RoadMap
+from hub.zenoh_config import add_connect_flag, client_config, connect_endpoints
+from revision_worker import fallback_command, revise
+from revision_worker.requests import (
+    EgoState,
+    Nominal,
+    RoadWindows,
+    SceneArrays,
+    build_request,
+    obstacles_for,
+    parse_nominal,
+    parse_scene,
+    parse_state,
+    shard_of,
+)
+
+log = logging.getLogger("revisor.worker")
+
+MODES = ("full", "obstacles", "off")
+STALE_MS = 200.0
+
+
+@dataclass
+class Slot:
+    """What the worker knows about one vehicle."""
+
+    vehicle_id: str
+    state: EgoState | None = None
+    state_rx_ns: int = 0
+    nominal: Nominal | None = None
+    nominal_rx_ns: int = 0
+    nominal_error: str | None = None  # the newest nominal was rejected (why)
+    seq: int = 0
+    publisher: Any = None
+    warned: set[str] = field(default_factory=set)
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"i/n"`` -> (i, n) with 0 <= i < n."""
+    try:
+        i_s, n_s = text.split("/")
+        i, n = int(i_s), int(n_s)
+    except ValueError:
+        raise ValueError(f"--shard must be i/n, got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard i/n needs 0 <= i < n, got {text!r}")
+    return i, n
+
+
+class Worker:
+    """The revision worker on a Zenoh session; ``run(stop)`` is the cycle loop, ``close()`` undeclares."""
+
+    def __init__(self, session: zenoh.Session, road_map: RoadMap, *, mode: str = "full",
+                 stale_ms: float = STALE_MS, shard: tuple[int, int] = (0, 1), rate_hz: float = 20.0) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        self.session = session
+        self.mode = mode
+        self.stale_ns = int(stale_ms * 1e6)
+        self.shard = shard
+        self.shard_name = f"{shard[0]}of{shard[1]}"
+        self.period_s = 1.0 / rate_hz
+        self.roads = RoadWindows(road_map)
+        v = road_map.vehicle
+        self.default_size = (v.length_m, v.width_m, v.wheelbase_m)
+        self.slots: dict[str, Slot] = {}
+        self.scene: SceneArrays | None = None
+        self.stats = {"cycles": 0, "commands": 0, "rejected": 0, "fallback": 0, "last_cycle_us": 0}
+        self._warned: set[str] = set()
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._new_states: dict[str, tuple[bytes, int]] = {}
+        self._new_nominals: dict[str, tuple[bytes, int]] = {}
+        self._new_scene: tuple[bytes, int] | None = None
+        self._new_mode: bytes | None = None
+        self._status_pub = session.declare_publisher(contract.key_worker_status(),
+                                                     congestion_control=zenoh.CongestionControl.DROP,
+                                                     priority=zenoh.Priority.DATA_LOW)
+        self._subs = [
+            session.declare_subscriber(contract.ALL_STATES, self._on_state),
+            session.declare_subscriber(contract.ALL_NOMINAL, self._on_nominal),
+            session.declare_subscriber(contract.key_scene(), self._on_scene),
+            session.declare_subscriber(contract.key_worker_mode(), self._on_mode),
+        ]
+        self._token = session.liveliness().declare_token(contract.key_alive("worker", self.shard_name))
+        self._last_status = 0.0
+
+    # ------------------------------------------------------------------ callbacks: store the newest bytes
+    def _mine(self, key: str) -> str | None:
+        try:
+            vid = contract.vehicle_id_of(key)
+        except ValueError:
+            return None
+        return vid if shard_of(vid, self.shard[1]) == self.shard[0] else None
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        vid = self._mine(str(sample.key_expr))
+        if vid is not None:
+            payload = sample.payload.to_bytes()
+            with self._lock:
+                self._new_states[vid] = (payload, time.time_ns())
+
+    def _on_nominal(self, sample: zenoh.Sample) -> None:
+        vid = self._mine(str(sample.key_expr))
+        if vid is not None:
+            payload = sample.payload.to_bytes()
+            with self._lock:
+                self._new_nominals[vid] = (payload, time.time_ns())
+
+    def _on_scene(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            self._new_scene = (payload, time.time_ns())
+        self._wake.set()
+
+    def _on_mode(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            self._new_mode = payload
+        self._wake.set()
+
+    # ------------------------------------------------------------------ intake (cycle thread)
+    def _warn_once(self, key: str, message: str, slot: Slot | None = None) -> None:
+        seen = slot.warned if slot is not None else self._warned
+        if key not in seen:
+            seen.add(key)
+            log.warning("%s", message)
+
+    def _slot(self, vid: str) -> Slot:
+        slot = self.slots.get(vid)
+        if slot is None:
+            slot = self.slots[vid] = Slot(vid)
+        return slot
+
+    def _intake(self) -> None:
+        with self._lock:
+            states, self._new_states = self._new_states, {}
+            nominals, self._new_nominals = self._new_nominals, {}
+            scene, self._new_scene = self._new_scene, None
+            mode, self._new_mode = self._new_mode, None
+        if mode is not None:
+            self._apply_mode(mode)
+        if scene is not None:
+            try:
+                arr, header = contract.decode_array(scene[0])
+                self.scene = parse_scene(arr, header)
+            except (contract.MessageError, ValueError) as exc:
+                self.stats["rejected"] += 1
+                self._warn_once(f"scene:{exc}", f"rejected scene: {exc}")
+        for vid, (payload, rx_ns) in states.items():
+            slot = self._slot(vid)
+            try:
+                slot.state = parse_state(contract.decode_json(payload), vid, self.default_size)
+                slot.state_rx_ns = rx_ns
+            except (contract.MessageError, ValueError) as exc:
+                # Keep the previous good state: it ages into "stale" if no good one follows.
+                self.stats["rejected"] += 1
+                self._warn_once(f"state:{exc}", f"rejected state of {vid}: {exc}", slot)
+        for vid, (payload, rx_ns) in nominals.items():
+            slot = self._slot(vid)
+            slot.nominal_rx_ns = rx_ns
+            try:
+                slot.nominal = parse_nominal(contract.decode_json(payload), vid)
+                slot.nominal_error = None
+            except (contract.MessageError, ValueError) as exc:
+                slot.nominal = None
+                slot.nominal_error = str(exc)
+                self.stats["rejected"] += 1
+                self._warn_once(f"nominal:{exc}", f"rejected nominal of {vid}: {exc}", slot)
+
+    def _apply_mode(self, payload: bytes) -> None:
+        try:
+            msg = contract.decode_json(payload)
+            mode = msg.get("mode")
+            if mode not in MODES:
+                raise contract.MessageError(f"mode must be one of {MODES}, got {mode!r}")
+        except contract.MessageError as exc:
+            self.stats["rejected"] += 1
+            log.warning("rejected mode switch: %s", exc)
+            return
+        if mode != self.mode:
+            log.info("mode %s -> %s", self.mode, mode)
+            self.mode = mode
+        self._publish_status()
+
+    # ------------------------------------------------------------------ the revision cycle
+    def _publisher(self, slot: Slot) -> Any:
+        if slot.publisher is None:
+            slot.publisher = self.session.declare_publisher(
+                contract.key_revised(slot.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.REAL_TIME, express=True)
+        return slot.publisher
+
+    def _age_ns(self, stamp_ns: int | None, rx_ns: int, now_ns: int) -> int:
+        return now_ns - (stamp_ns if stamp_ns is not None else rx_ns)
+
+    def revise_one(self, slot: Slot, now_ns: int) -> dict[str, Any] | None:
+        """The revised command for one vehicle (None = nothing to send)."""
+        ego = slot.state
+        if slot.nominal is None and slot.nominal_error is None:
+            return None
+        if now_ns - slot.nominal_rx_ns > self.stale_ns and (
+                slot.nominal is None or self._age_ns(slot.nominal.stamp_ns, slot.nominal_rx_ns, now_ns)
+                > self.stale_ns):
+            return None  # the planner is silent: the vehicle's watchdog brakes
+        if ego is None:
+            self._warn_once("unknown", f"nominal for unknown vehicle {slot.vehicle_id} (no state yet): "
+                            "skipped", slot)
+            return None
+        nominal = slot.nominal
+        mode = self.mode
+        scene = self.scene
+        reason = None
+        if nominal is None:
+            reason = f"rejected nominal: {slot.nominal_error}"
+            nominal = Nominal(0.0, 0.0, None, None)
+        elif mode != "off":
+            state_age = self._age_ns(ego.stamp_ns, slot.state_rx_ns, now_ns)
+            if state_age > self.stale_ns:
+                reason = f"stale ego state ({state_age / 1e6:.0f} ms > {self.stale_ns / 1e6:.0f} ms)"
+            elif scene is None:
+                reason = "stale perception (no scene received)"
+            elif now_ns - scene.stamp_ns > self.stale_ns:
+                reason = (f"stale perception ({(now_ns - scene.stamp_ns) / 1e6:.0f} ms > "
+                          f"{self.stale_ns / 1e6:.0f} ms)")
+        try:
+            road = self.roads.road_for(ego.x_m, ego.y_m)
+        except Exception as exc:  # a map problem must not cost the vehicle its command
+            self._warn_once(f"road:{exc}", f"no road for {slot.vehicle_id}: {exc}", slot)
+            road = None
+        use_scene = scene is not None and reason is None and mode != "off"
+        obstacles = obstacles_for(ego, scene, now_ns=now_ns) if use_scene else SceneArrays.empty(0).obstacles
+        request = build_request(ego, nominal, obstacles, road, mode)
+        t0 = time.perf_counter_ns()
+        try:
+            resp = revise(request) if reason is None else fallback_command(request, reason)
+        except ValueError as exc:
+            # The request the worker built from validated messages was refused: say so, and brake.
+            self._warn_once(f"revise:{exc}", f"revise refused the request of {slot.vehicle_id}: {exc}", slot)
+            request.pop("limits", None)
+            resp = fallback_command(request, f"invalid request: {exc}")
+        solve_us = (time.perf_counter_ns() - t0) / 1e3
+        if resp.get("status") == "fallback":
+            self.stats["fallback"] += 1
+        slot.seq += 1
+        resp.update(mode=mode, solve_us=round(solve_us, 1),
+                    perception_stamp_ns=scene.stamp_ns if scene is not None else None,
+                    scene_seq=scene.seq if scene is not None else None,
+                    nominal_seq=slot.nominal.seq if slot.nominal else None,
+                    nominal_stamp_ns=slot.nominal.stamp_ns if slot.nominal else None,
+                    nominal={"accel_mps2": nominal.accel_mps2, "steer_rad": nominal.steer_rad},
+                    worker=self.shard_name)
+        return contract.stamp(resp, slot.seq, slot.vehicle_id)
+
+    def cycle(self) -> int:
+        """One revision cycle over every vehicle of this shard; returns how many commands went out."""
+        self._intake()
+        t0 = time.perf_counter_ns()
+        now_ns = time.time_ns()
+        sent = 0
+        for slot in list(self.slots.values()):
+            try:
+                msg = self.revise_one(slot, now_ns)
+                if msg is None:
+                    continue
+                payload = contract.encode_json(msg)
+            except Exception as exc:  # one vehicle's problem never stops the others
+                self._warn_once(f"cycle:{type(exc).__name__}", f"vehicle {slot.vehicle_id}: {exc!r}", slot)
+                log.debug("cycle failure", exc_info=True)
+                continue
+            self._publisher(slot).put(payload)
+            sent += 1
+        self.stats["cycles"] += 1
+        self.stats["commands"] += sent
+        self.stats["last_cycle_us"] = (time.perf_counter_ns() - t0) // 1000
+        return sent
+
+    def _publish_status(self) -> None:
+        self._last_status = time.monotonic()
+        msg = contract.stamp({"mode": self.mode, "shard": f"{self.shard[0]}/{self.shard[1]}",
+                              "stale_ms": self.stale_ns / 1e6, "vehicles": len(self.slots), **self.stats}, 0)
+        with contextlib.suppress(Exception):
+            self._status_pub.put(contract.encode_json(msg))
+
+    def run(self, stop: threading.Event) -> None:
+        self._publish_status()
+        while not stop.is_set():
+            self._wake.wait(self.period_s)
+            self._wake.clear()
+            if stop.is_set():
+                break
+            try:
+                self.cycle()
+            except Exception:
+                log.exception("revision cycle failed")
+            if time.monotonic() - self._last_status >= 1.0:
+                self._publish_status()
+
+    def close(self) -> None:
+        entities = [*self._subs, self._token, self._status_pub]
+        entities += [s.publisher for s in self.slots.values() if s.publisher is not None]
+        for entity in entities:
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="revisor worker", description=__doc__.split("\n\n")[0])
+    add_connect_flag(p)
+    p.add_argument("--mode", choices=MODES, default="full", help="initial revision mode (default full)")
+    p.add_argument("--stale-ms", type=float, default=STALE_MS,
+                   help=f"perception / ego state older than this gives a stale fallback (ms, default "
+                        f"{STALE_MS:g})")
+    p.add_argument("--shard", default="0/1", help="i/n: serve the vehicles with crc32(id) %% n == i")
+    p.add_argument("--rate-hz", type=float, default=20.0,
+                   help="cycle rate when no scene arrives (default 20; scenes trigger cycles themselves)")
+    p.add_argument("--map", default=None, help="use this local map instead of asking the hub")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        shard = parse_shard(args.shard)
+        if not (args.stale_ms > 0 and args.rate_hz > 0 and math.isfinite(args.stale_ms + args.rate_hz)):
+            raise ValueError("--stale-ms and --rate-hz must be positive")
+    except ValueError as exc:
+        print(f"revisor worker: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    endpoints = connect_endpoints(args)
+    try:
+        session = zenoh.open(client_config(endpoints))
+    except zenoh.ZError as exc:
+        print(f"revisor worker: cannot connect to {endpoints}: {exc}", file=sys.stderr)
+        return 1
+    worker = None
+    try:
+        road_map = fetch_map(session, args.map)
+        worker = Worker(session, road_map, mode=args.mode, stale_ms=args.stale_ms, shard=shard,
+                        rate_hz=args.rate_hz)
+        print(f"worker: shard {shard[0]}/{shard[1]} mode={args.mode} stale={args.stale_ms:g} ms "
+              f"map={road_map.name}, connected to {' '.join(endpoints)}", flush=True)
+        worker.run(stop)
+    finally:
+        if worker is not None:
+            worker.close()
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

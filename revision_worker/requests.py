@@ -1,0 +1,319 @@
+"""Building one vehicle's revise request from the fleet's messages (pure: no middleware, no clock).
+
+Consumes a vehicle's state message, its nominal command message, the fused scene (``revisor/scene/obstacles``
+as arrays) and the road map. Produces the request dict of :func:`revision_worker.revise`:
+
+* ``ego``: the state's pose, speed and size; ``limits`` from the state (the vehicle knows its actuators).
+* ``obstacles``: the scene **minus the ego itself**: rows labelled with the ego's id, and unlabelled rows
+  lying mostly (``own_frac``, default half of their area) inside the ego's own footprint grown by a margin.
+  The footprint is the body rectangle plus the ``extras`` polygons the ego's state declares (its own opened
+  door or protruding load: a vehicle knows its own shape), so neither the ego's missed body nor its door
+  becomes its obstacle. The margin covers a grid cell or two and the distance the ego moved since the
+  perception frame. Rows that cannot come near the ego within ``horizon_s`` at the current speeds are left
+  out: they add barrier evaluations and telemetry but no active row. Obstacles are passed as an (K, 7)
+  array in ``OBSTACLE_FIELDS`` order, not as dicts.
+* ``road``: a local window of the centerline of the road the ego is on (``hub.maps.RoadMap.road_at``),
+  as a :class:`revision_worker.frenet.Path` prebuilt once per road and window (:class:`RoadWindows`), with
+  the drivable ``left_m``/``right_m`` at the ego's arc length (zones such as the virtual boundary apply).
+
+Messages are validated here: :class:`RequestError` (a ``ValueError``) names the field.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+
+from hub.contract import BOX_COLUMNS
+from hub.maps import Road, RoadMap
+from revision_worker.frenet import Path
+
+__all__ = ["EgoState", "Nominal", "RequestError", "RoadWindows", "SceneArrays", "build_request",
+           "obstacles_for", "parse_nominal", "parse_scene", "parse_state", "shard_of"]
+
+# Box columns -> the core's obstacle order (x, y, yaw, length, width, vx, vy).
+_TO_OBSTACLE = [BOX_COLUMNS.index(c) for c in ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "vx_mps",
+                                               "vy_mps")]
+
+
+class RequestError(ValueError):
+    """A message that cannot make a request (names the field)."""
+
+
+def _num(msg: Mapping[str, Any], name: str, where: str) -> float:
+    if name not in msg:
+        raise RequestError(f"{where}: missing field {name!r}")
+    v = msg[name]
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise RequestError(f"{where}: field {name!r} must be a number, got {type(v).__name__}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise RequestError(f"{where}: field {name!r} is not finite ({v})")
+    return v
+
+
+def _stamp(msg: Mapping[str, Any], where: str) -> int | None:
+    s = msg.get("stamp_ns")
+    if s is None:
+        return None
+    if isinstance(s, bool) or not isinstance(s, int):
+        raise RequestError(f"{where}: stamp_ns must be an integer (ns), got {s!r}")
+    return s
+
+
+@dataclass(frozen=True)
+class EgoState:
+    vehicle_id: str
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float
+    length_m: float
+    width_m: float
+    wheelbase_m: float
+    stamp_ns: int | None
+    limits: dict[str, float] | None
+    extras: tuple[NDArray[np.float64], ...]
+
+    def ego_dict(self) -> dict[str, float]:
+        return {"x_m": self.x_m, "y_m": self.y_m, "yaw_rad": self.yaw_rad, "speed_mps": self.speed_mps,
+                "length_m": self.length_m, "width_m": self.width_m, "wheelbase_m": self.wheelbase_m}
+
+
+@dataclass(frozen=True)
+class Nominal:
+    accel_mps2: float
+    steer_rad: float
+    stamp_ns: int | None
+    seq: int | None
+
+
+def parse_state(msg: Mapping[str, Any], vehicle_id: str,
+                default_size: tuple[float, float, float] | None = None) -> EgoState:
+    """A state message as an :class:`EgoState`; ``default_size`` = (length, width, wheelbase) if absent."""
+    where = f"state of {vehicle_id}"
+    x, y, yaw, v = (_num(msg, k, where) for k in ("x_m", "y_m", "yaw_rad", "speed_mps"))
+    if "length_m" in msg or default_size is None:
+        size = tuple(_num(msg, k, where) for k in ("length_m", "width_m", "wheelbase_m"))
+    else:
+        size = default_size
+    if min(size) <= 0:
+        raise RequestError(f"{where}: length_m, width_m and wheelbase_m must be positive, got {size}")
+    limits = None
+    raw_lim = msg.get("limits")
+    if raw_lim is not None:
+        if not isinstance(raw_lim, dict):
+            raise RequestError(f"{where}: limits must be an object")
+        limits = {k: _num(raw_lim, k, f"{where}.limits")
+                  for k in ("accel_min_mps2", "accel_max_mps2", "steer_max_rad") if k in raw_lim}
+    extras: list[NDArray[np.float64]] = []
+    raw_extras = msg.get("extras")
+    if raw_extras is not None:
+        if not isinstance(raw_extras, list):
+            raise RequestError(f"{where}: extras must be a list of polygons")
+        for i, poly in enumerate(raw_extras):
+            try:
+                arr = np.asarray(poly, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise RequestError(f"{where}: extras[{i}] is not a list of [x, y]") from None
+            if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.isfinite(arr).all():
+                raise RequestError(f"{where}: extras[{i}] must be >= 3 finite [x, y] points")
+            extras.append(arr)
+    return EgoState(vehicle_id, x, y, yaw, v, size[0], size[1], size[2], _stamp(msg, where), limits or None,
+                    tuple(extras))
+
+
+def parse_nominal(msg: Mapping[str, Any], vehicle_id: str) -> Nominal:
+    """A nominal command message; ``RequestError`` for missing, non-numeric, NaN or absurd fields."""
+    where = f"nominal of {vehicle_id}"
+    accel = _num(msg, "accel_mps2", where)
+    steer = _num(msg, "steer_rad", where)
+    if abs(steer) >= 0.5 * math.pi:
+        raise RequestError(f"{where}: steer_rad must be within (-pi/2, pi/2), got {steer}")
+    seq = msg.get("seq")
+    if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int)):
+        raise RequestError(f"{where}: seq must be an integer")
+    return Nominal(accel, steer, _stamp(msg, where), seq)
+
+
+# ------------------------------------------------------------------------------------------ scene
+@dataclass(frozen=True)
+class SceneArrays:
+    """The fused scene, prepared once per frame for every vehicle's request."""
+
+    obstacles: NDArray[np.float64]  # (M, 7) in the core's OBSTACLE_FIELDS order
+    labels: NDArray[np.object_]  # (M,) vehicle id or ""
+    unlabelled: NDArray[np.bool_]  # (M,)
+    reach_m: NDArray[np.float64]  # (M,) half diagonal: no part of the box is farther from its centre
+    speed_mps: NDArray[np.float64]  # (M,)
+    stamp_ns: int
+    seq: int | None
+    resolution_m: float | None = None
+
+    @staticmethod
+    def empty(stamp_ns: int) -> SceneArrays:
+        return SceneArrays(np.empty((0, 7)), np.empty(0, dtype=object), np.empty(0, dtype=bool), np.empty(0),
+                           np.empty(0), stamp_ns, None)
+
+
+def parse_scene(arr: NDArray[Any], header: Mapping[str, Any]) -> SceneArrays:
+    """A decoded ``revisor/scene/obstacles`` message as :class:`SceneArrays` (``RequestError`` if bad)."""
+    if arr.ndim != 2 or arr.shape[1] != len(BOX_COLUMNS):
+        raise RequestError(f"scene: expected (M, {len(BOX_COLUMNS)}) boxes, got shape {arr.shape}")
+    boxes = np.asarray(arr, dtype=np.float64)
+    if not np.isfinite(boxes).all():
+        raise RequestError("scene: non-finite box values")
+    if (boxes[:, 2:4] < 0).any():
+        raise RequestError("scene: negative box size")
+    labels = header.get("labels", [""] * len(boxes))
+    if (not isinstance(labels, list) or len(labels) != len(boxes)
+            or not all(isinstance(x, str) for x in labels)):
+        raise RequestError("scene: labels must be a list of strings, one per row")
+    stamp = header.get("stamp_ns")
+    if isinstance(stamp, bool) or not isinstance(stamp, int):
+        raise RequestError("scene: stamp_ns must be an integer")
+    obs = boxes[:, _TO_OBSTACLE]
+    # The core wants positive sizes; a one-cell-thin grid box may have width 0: give it a hair.
+    np.maximum(obs[:, 3:5], 1e-6, out=obs[:, 3:5])
+    lab = np.asarray(labels, dtype=object)
+    return SceneArrays(obstacles=obs, labels=lab, unlabelled=lab == "",
+                       reach_m=0.5 * np.hypot(obs[:, 3], obs[:, 4]), speed_mps=np.hypot(obs[:, 5], obs[:, 6]),
+                       stamp_ns=stamp, seq=header.get("seq") if isinstance(header.get("seq"), int) else None)
+
+
+def _footprint(ego: EgoState, grow_m: float) -> shapely.Geometry:
+    c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
+    hl, hw = 0.5 * ego.length_m, 0.5 * ego.width_m
+    parts = [np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]]), *ego.extras]
+    rot = np.array([[c, s], [-s, c]])
+    geom = shapely.union_all([shapely.Polygon(p @ rot + (ego.x_m, ego.y_m)) for p in parts])
+    return geom.buffer(grow_m, join_style="mitre") if grow_m > 0 else geom
+
+
+def _box_polygons(obs: NDArray[np.float64]) -> NDArray[np.object_]:
+    c, s = np.cos(obs[:, 2]), np.sin(obs[:, 2])
+    hl, hw = 0.5 * obs[:, 3], 0.5 * obs[:, 4]
+    sx = np.array([1.0, -1.0, -1.0, 1.0])
+    sy = np.array([1.0, 1.0, -1.0, -1.0])
+    x = obs[:, 0:1] + c[:, None] * sx * hl[:, None] - s[:, None] * sy * hw[:, None]
+    y = obs[:, 1:2] + s[:, None] * sx * hl[:, None] + c[:, None] * sy * hw[:, None]
+    return shapely.polygons(np.stack([x, y], axis=2))
+
+
+def obstacles_for(ego: EgoState, scene: SceneArrays, *, now_ns: int | None = None, horizon_s: float = 2.0,
+                  own_frac: float = 0.5, own_margin_m: float | None = None) -> NDArray[np.float64]:
+    """The scene's obstacles for ``ego``: without the ego itself, within reach (see the module docstring).
+
+    ``own_margin_m``: growth of the ego's footprint for the own-part test; default two grid cells (or 4 %
+    of the ego length without a grid resolution) plus the distance driven since the perception frame.
+    """
+    obs = scene.obstacles
+    if obs.shape[0] == 0:
+        return obs
+    extras_reach = max((float(np.hypot(p[:, 0], p[:, 1]).max()) for p in ego.extras), default=0.0)
+    ego_reach = max(0.5 * math.hypot(ego.length_m, ego.width_m), extras_reach)
+    if own_margin_m is None:
+        cell = scene.resolution_m if scene.resolution_m else 0.02 * ego.length_m
+        lag_s = max(0.0, (now_ns - scene.stamp_ns) * 1e-9) if now_ns is not None else 0.0
+        own_margin_m = 2.0 * cell + abs(ego.speed_mps) * lag_s
+    dist = np.hypot(obs[:, 0] - ego.x_m, obs[:, 1] - ego.y_m)
+    reach = ego_reach + scene.reach_m + (abs(ego.speed_mps) + scene.speed_mps) * horizon_s
+    keep = (dist <= reach + own_margin_m) & (scene.labels != ego.vehicle_id)
+    # Unlabelled rows touching the ego's footprint may be the ego's own body or parts.
+    near = keep & scene.unlabelled & (dist <= ego_reach + scene.reach_m + own_margin_m)
+    if near.any():
+        idx = np.flatnonzero(near)
+        foot = _footprint(ego, own_margin_m)
+        polys = _box_polygons(obs[idx])
+        areas = np.maximum(shapely.area(polys), 1e-12)
+        inside = shapely.area(shapely.intersection(polys, foot)) / areas
+        keep[idx[inside >= own_frac]] = False
+    return obs[keep]
+
+
+# ------------------------------------------------------------------------------------------ roads
+class RoadWindows:
+    """Every road's centerline cut into overlapping local windows, each a prebuilt :class:`Path`.
+
+    A window starts every ``stride_m`` and spans ``[start, start + stride_m + back_m + ahead_m]``; the
+    ego at arc length ``s`` gets the window with ``s - back_m`` in its first stride, so it always has at
+    least ``back_m`` of road behind and ``ahead_m`` ahead. Defaults scale with the map's vehicle: 5 and 12
+    vehicle lengths (2.25 m / 5.4 m in the sandbox), stride 2 lengths.
+    """
+
+    def __init__(self, road_map: RoadMap, *, back_m: float | None = None, ahead_m: float | None = None,
+                 stride_m: float | None = None) -> None:
+        length = road_map.vehicle.length_m
+        self.back_m = 5.0 * length if back_m is None else back_m
+        self.ahead_m = 12.0 * length if ahead_m is None else ahead_m
+        self.stride_m = 2.0 * length if stride_m is None else stride_m
+        self.road_map = road_map
+        self._windows: dict[str, list[Path]] = {rid: self._cut(road) for rid, road in road_map.roads.items()}
+
+    def _cut(self, road: Road) -> list[Path]:
+        path = road.path
+        span = self.back_m + self.ahead_m + self.stride_m
+        if path.length_m <= span:
+            return [path]  # short road: the whole road is the window
+        pts, cum, total = path.points_m, path.cum_s_m, path.length_m
+        if path.closed:  # unroll the loop once on either side so windows may cross the seam
+            pts = np.vstack([pts[:-1], pts[:-1], pts])
+            cum = np.concatenate([cum[:-1] - total, cum[:-1], cum + total])
+        n = math.ceil(total / self.stride_m)
+        out = []
+        for k in range(n):
+            a = k * self.stride_m
+            b = a + span
+            if not path.closed:
+                a, b = min(a, max(total - span, 0.0)), min(b, total)
+            i0 = max(int(np.searchsorted(cum, a, side="right")) - 1, 0)
+            i1 = min(int(np.searchsorted(cum, b, side="left")), len(cum) - 1)
+            out.append(Path(pts[i0:i1 + 1], closed=False))
+        return out
+
+    def windows(self, road_id: str) -> list[Path]:
+        return self._windows[road_id]
+
+    def road_for(self, x_m: float, y_m: float) -> dict[str, Any]:
+        """The request's ``road`` for a vehicle at (x, y): a local window + the offsets at its arc length."""
+        road, s_m, _ = self.road_map.road_at(x_m, y_m)
+        left, right = road.offsets_at(s_m)
+        wins = self._windows[road.id]
+        if len(wins) == 1:
+            win = wins[0]
+        else:
+            s0 = s_m - self.back_m
+            if road.path.closed:
+                s0 %= road.path.length_m
+            k = min(max(math.floor(s0 / self.stride_m), 0), len(wins) - 1)
+            win = wins[k]
+        return {"centerline": win, "left_m": left, "right_m": right, "road_id": road.id}
+
+
+def build_request(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64],
+                  road: Mapping[str, Any] | None, mode: str,
+                  params: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The revise request (see ``revision_worker.revise``)."""
+    req: dict[str, Any] = {"ego": ego.ego_dict(),
+                           "nominal": {"accel_mps2": nominal.accel_mps2, "steer_rad": nominal.steer_rad},
+                           "obstacles": obstacles, "mode": mode}
+    if road is not None:
+        req["road"] = {"centerline": road["centerline"], "left_m": road["left_m"], "right_m": road["right_m"]}
+    if ego.limits and len(ego.limits) == 3:
+        req["limits"] = dict(ego.limits)
+    if params:
+        req["params"] = dict(params)
+    return req
+
+
+def shard_of(vehicle_id: str, n_shards: int) -> int:
+    """Stable shard of a vehicle id (crc32, the same in every process and run)."""
+    return zlib.crc32(vehicle_id.encode()) % n_shards if n_shards > 1 else 0
+
