@@ -56,6 +56,7 @@ __all__ = [
 
 _N_COLS = len(BOX_COLUMNS)
 _EPS = 1e-9
+_NO_CELLS = (np.empty(0, np.intp), np.empty(0, np.intp))
 
 
 @dataclass(frozen=True)
@@ -162,58 +163,66 @@ def _convex(poly: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def polygon_cells(poly_xy_m: NDArray[np.float64], shape: tuple[int, int], resolution_m: float,
-                  origin_xy_m: tuple[float, float]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+                  origin_xy_m: tuple[float, float], *, convex: bool = False
+                  ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Rows and columns of the grid cells a convex polygon overlaps with positive area (exact SAT).
 
-    Cells outside ``shape`` are left out (the object is clipped to the field of view).
+    Cells outside ``shape`` are left out (the object is clipped to the field of view). ``convex=True``
+    promises the polygon is convex (a rectangle) and skips the hull.
     """
-    poly = _convex(np.asarray(poly_xy_m, dtype=np.float64).reshape(-1, 2))
+    poly = np.asarray(poly_xy_m, dtype=np.float64).reshape(-1, 2)
+    if not convex:
+        poly = _convex(poly)
     res = resolution_m
     x0, y0 = origin_xy_m
     # Work in cell units relative to the grid origin: cell (r, c) is the square [c, c+1) x [r, r+1).
     p = (poly - (x0, y0)) / res
     n_rows, n_cols = shape
+    (px_lo, py_lo), (px_hi, py_hi) = p.min(axis=0).tolist(), p.max(axis=0).tolist()
     # _EPS (in cells): a contact of zero area that rounding makes a hair positive does not count.
-    c_lo = max(math.floor(p[:, 0].min() + _EPS), 0)
-    c_hi = min(math.ceil(p[:, 0].max() - _EPS), n_cols)
-    r_lo = max(math.floor(p[:, 1].min() + _EPS), 0)
-    r_hi = min(math.ceil(p[:, 1].max() - _EPS), n_rows)
-    if c_lo >= c_hi or r_lo >= r_hi:
-        return np.empty(0, np.intp), np.empty(0, np.intp)
-    # Zero-width polygons along x or y (a segment on a cell line) have no area: nothing is occupied.
-    if p[:, 0].max() - p[:, 0].min() <= 0 or p[:, 1].max() - p[:, 1].min() <= 0:
-        return np.empty(0, np.intp), np.empty(0, np.intp)
-    cols = np.arange(c_lo, c_hi)
-    rows = np.arange(r_lo, r_hi)
-    cx = cols[None, :] + 0.5  # cell centres
-    cy = rows[:, None] + 0.5
-    keep = np.ones((len(rows), len(cols)), dtype=bool)
-    # The bounding-box range above already separates on the x and y axes; test the edge normals.
+    c_lo = max(math.floor(px_lo + _EPS), 0)
+    c_hi = min(math.ceil(px_hi - _EPS), n_cols)
+    r_lo = max(math.floor(py_lo + _EPS), 0)
+    r_hi = min(math.ceil(py_hi - _EPS), n_rows)
+    # Out of view, or of zero width along x or y (a segment on a cell line has no area): no cells.
+    if c_lo >= c_hi or r_lo >= r_hi or px_hi - px_lo <= 0 or py_hi - py_lo <= 0:
+        return _NO_CELLS
+    cx = np.arange(c_lo, c_hi, dtype=np.float64)[None, :] + 0.5  # cell centres
+    cy = np.arange(r_lo, r_hi, dtype=np.float64)[:, None] + 0.5
+    keep = None
+    # The bounding-box range above already separates on the x and y axes; test the edge normals (once
+    # per direction: a rectangle's opposite edges give the same axis).
     edges = np.roll(p, -1, axis=0) - p
-    lengths = np.hypot(edges[:, 0], edges[:, 1])
-    for (ex, ey), length in zip(edges, lengths, strict=True):
+    done: list[tuple[float, float]] = []
+    for ex, ey in edges.tolist():
+        length = math.hypot(ex, ey)
         if length <= 1e-12:
             continue
         nx, ny = -ey / length, ex / length
         if abs(nx) < 1e-12 or abs(ny) < 1e-12:
             continue  # axis-aligned edge: covered by the bounding-box range
+        if any(abs(nx * ux + ny * uy) > 1.0 - 1e-12 for ux, uy in done):
+            continue
+        done.append((nx, ny))
         proj = p @ (nx, ny)
-        pmin, pmax = proj.min(), proj.max()
-        centre = cx * nx + cy * ny
+        pmin, pmax = float(proj.min()), float(proj.max())
         half = 0.5 * (abs(nx) + abs(ny))
-        keep &= (centre + half > pmin + _EPS) & (centre - half < pmax - _EPS)
+        centre = cx * nx + cy * ny
+        ok = (centre > pmin + _EPS - half) & (centre < pmax - _EPS + half)
+        keep = ok if keep is None else keep & ok
+    if keep is None:
+        rr, cc = np.mgrid[r_lo:r_hi, c_lo:c_hi]
+        return rr.ravel(), cc.ravel()
     rr, cc = np.nonzero(keep)
     return rr + r_lo, cc + c_lo
 
 
 def rasterise(grid: NDArray[np.uint8], polygons: Iterable[NDArray[np.float64]], resolution_m: float,
-              origin_xy_m: tuple[float, float]) -> int:
-    """Mark every cell any of the polygons overlaps; returns how many cells were newly marked."""
-    before = int(grid.sum())
+              origin_xy_m: tuple[float, float]) -> None:
+    """Mark every cell any of the polygons overlaps (in place)."""
     for poly in polygons:
         rr, cc = polygon_cells(poly, grid.shape, resolution_m, origin_xy_m)
         grid[rr, cc] = 1
-    return int(grid.sum()) - before
 
 
 # ------------------------------------------------------------------------------------------ cameras
@@ -255,8 +264,16 @@ def render_frame(camera: CameraSpec, objects: Sequence[ObjectTruth],
     grid = np.zeros(shape, dtype=np.uint8)
     rows: list[list[float]] = []
     labels: list[str] = []
+    # Cull by a circle around each object first: most of a big map's fleet is out of any one view.
+    fx0, fy0, fx1, fy1 = camera.x_min_m, camera.y_min_m, camera.x_max_m, camera.y_max_m
     for obj in objects:
-        rr, cc = polygon_cells(obj.body_world(), shape, res, origin)
+        reach = 0.5 * math.hypot(obj.length_m, obj.width_m)
+        for poly in obj.extras:
+            reach = max(reach, float(np.hypot(poly[:, 0], poly[:, 1]).max()))
+        if (obj.x_m + reach <= fx0 or obj.x_m - reach >= fx1 or obj.y_m + reach <= fy0
+                or obj.y_m - reach >= fy1):
+            continue
+        rr, cc = polygon_cells(obj.body_world(), shape, res, origin, convex=True)
         extras = obj.extras_world()
         if rr.size == 0 and not extras:
             continue  # out of view
