@@ -17,9 +17,11 @@ Per step of ``step_s`` (SUMO and our loop run in lock-step through libsumo, in-p
 3. **Revision** ``revision_worker.revise`` with mode ``full`` (obstacles and road); the road is the ego's
    current edge: centerline of its current lane and signed offsets to the outer borders of the edge
    (on junction-internal lanes: the internal lane and the layout of the edge it leads to). Obstacles are
-   the perceived boxes within ``obstacle_range_m``, except those behind the ego's rear bumper that do
-   not close in faster than ``follower_closing_mps`` (a queue standing behind a stopped ego is no threat
-   it could act on, and its overlapping barriers would otherwise pin the ego in the fallback).
+   the perceived boxes within ``obstacle_range_m``; a box whose centre is behind the ego's rear bumper is
+   passed only as an imminent rear threat: closing in faster than ``follower_closing_mps`` and reaching
+   the ego within ``follower_ttc_s``. Keeping a gap is the follower's duty (the fault rule says the same);
+   without this filter a queue standing behind a stopped ego pins it in the fallback (overlapping
+   barriers), and a tailgater makes the revision swerve the ego into its neighbours.
    The arm "without revision" applies the nominal command.
 4. **Ego motion** by ``vehicle_agents.dynamics.step`` (kinematic bicycle, actuator lag), written back
    into SUMO with ``moveToXY(keepRoute=2)`` and ``setSpeed`` so SUMO's traffic reacts to the ego.
@@ -76,6 +78,7 @@ class RunConfig:
     perception_range_m: float = 40.0
     obstacle_range_m: float = 30.0  # obstacles passed to the revision
     follower_closing_mps: float = 0.5  # obstacles behind the ego are passed only when closing faster
+    follower_ttc_s: float = 1.5  # ... and would reach the ego within this time
     grid_half_m: float = 24.0
     grid_res_m: float = 0.4
     miss_prob: float = 0.1
@@ -458,10 +461,13 @@ class SumoRun:
             dx, dy = o["x_m"] - ego.x_m, o["y_m"] - ego.y_m
             if dx * dx + dy * dy > r2:
                 continue
-            behind = dx * c + dy * s < -0.5 * cfg.ego.length_m
-            closing = o["vx_mps"] * c + o["vy_mps"] * s - ego.speed_mps
-            if behind and closing <= cfg.follower_closing_mps:
-                continue  # behind the ego and not closing in: no threat the ego could act on
+            d_lon = dx * c + dy * s
+            if d_lon < -0.5 * cfg.ego.length_m:
+                # behind the ego: passed only as an imminent rear threat (closing in, contact soon)
+                closing = o["vx_mps"] * c + o["vy_mps"] * s - ego.speed_mps
+                gap = -d_lon - 0.5 * (cfg.ego.length_m + o["length_m"])
+                if closing <= cfg.follower_closing_mps or gap > closing * cfg.follower_ttc_s:
+                    continue
             out.append(o)
         return out
 
