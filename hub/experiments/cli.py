@@ -94,6 +94,10 @@ def markdown(doc: dict[str, Any]) -> str:
         "",
         "Paper (Table I): w/o revision 10/10 accidents, 3/10 at fault; with revision 4/10 and 0/10.",
         "",
+        f"Wall time {doc['wall_s']} s for {2 * n} runs. Code: commit "
+        f"{(doc.get('provenance') or {}).get('commit')}, uncommitted: "
+        f"{(doc.get('provenance') or {}).get('uncommitted')}.",
+        "",
         "## Fault rule",
         "",
         (fault.__doc__ or "").split("\n\n", 1)[1].strip(),
@@ -156,6 +160,22 @@ def _route_length(net_file: Path) -> float:
     return sum(net.getEdge(e).getLength() for e in EGO_ROUTE) + 20.0  # + the junction internals
 
 
+def provenance() -> dict[str, Any]:
+    """Commit of the tree and the modules with uncommitted changes that the results depend on."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "hub/experiments", "revision_worker",
+                                "vehicle_agents", "perception_bridge"], cwd=root, capture_output=True,
+                               text=True, check=True).stdout.split("\n")
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": None, "uncommitted": None}
+    return {"commit": head, "uncommitted": sorted(line[3:] for line in dirty if line.strip())}
+
+
 def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work: Path,
                    show_progress: bool = True) -> dict[str, Any]:
     from hub.experiments.network import build_network
@@ -180,6 +200,7 @@ def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work:
     doc: dict[str, Any] = {
         "runs": runs, "seed": seed, "duration_s": duration_s, "step_s": step_s,
         "route_length_m": round(_route_length(net), 1), "wall_s": round(time.perf_counter() - t0, 1),
+        "provenance": provenance(),
     }
     for key, _ in ARMS:
         doc[key] = summarise(results[key])
