@@ -12,7 +12,8 @@ Consumes (``hub.contract``): ``revisor/perception/*/boxes`` (N, 8) with meta ``l
 ``resolution_m``). A camera frame is complete when its boxes and supplementary boxes of one ``seq`` are in.
 Produces ``revisor/scene/obstacles``: (M, 8) float64 ``BOX_COLUMNS`` with meta ``labels``, ``stamp_ns`` =
 the oldest camera frame used (a consumer judging staleness by it is never optimistic), ``camera_stamps``
-{camera: stamp_ns}, ``dropped`` (stale cameras), ``seq``, ``fused_ns`` (when the fusion published).
+{camera: stamp_ns}, ``dropped`` (stale cameras), ``seq``, ``fused_ns`` (when the fusion published),
+``resolution_m`` (the coarsest camera grid: consumers size their margins by it).
 
 Timing: event-driven, not on a timer, because a timer would add up to a whole period of latency between a
 camera frame and the revised command. A fusion runs as soon as every recently active camera has a new
@@ -66,6 +67,7 @@ class FusionService:
         self._fused_seq: dict[str, int] = {}
         self._frames: dict[str, CameraObservation] = {}
         self._warned: set[tuple[str, str]] = set()
+        self._resolution_m = 0.0  # the coarsest grid cell seen (m)
         self.seq = 0
         self.fused_count = 0
         self._pub = session.declare_publisher(contract.key_scene(),
@@ -126,7 +128,7 @@ class FusionService:
                                         np.empty((0, 5)))
                 res = hs.get("resolution_m")
                 if isinstance(res, int | float) and not isinstance(res, bool):
-                    self._resolution_m = max(getattr(self, "_resolution_m", 0.0), float(res))
+                    self._resolution_m = max(self._resolution_m, float(res))
             except (contract.MessageError, ValueError, TypeError) as exc:
                 self._warn(cam, str(exc))
                 with self._lock:  # do not decode the same bad payload again
@@ -146,7 +148,7 @@ class FusionService:
     def _params_now(self) -> FusionParams:
         # The absorption margin must cover a grid cell or two whatever the scale (0.02 m sandbox cells,
         # 0.2 m full-size cells): take at least two cells of the coarsest grid seen.
-        res = getattr(self, "_resolution_m", 0.0)
+        res = self._resolution_m
         if 2.0 * res > self.params.absorb_margin_m:
             return dataclasses.replace(self.params, absorb_margin_m=2.0 * res)
         return self.params
@@ -159,7 +161,8 @@ class FusionService:
         self.seq += 1
         payload = contract.encode_array(
             scene.obstacles, stamp_ns=scene.stamp_ns, seq=self.seq, labels=scene.labels,
-            camera_stamps=scene.camera_stamps, dropped=scene.dropped, fused_ns=time.time_ns())
+            camera_stamps=scene.camera_stamps, dropped=scene.dropped, fused_ns=time.time_ns(),
+            resolution_m=self._resolution_m or None)
         self._pub.put(payload)
         self.fused_count += 1
         return True

@@ -42,6 +42,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from hub import contract
@@ -55,7 +56,7 @@ from revision_worker.requests import (
     RoadWindows,
     SceneArrays,
     build_request,
-    obstacles_for,
+    obstacles_for_all,
     parse_nominal,
     parse_scene,
     parse_state,
@@ -66,6 +67,7 @@ log = logging.getLogger("revisor.worker")
 
 MODES = ("full", "obstacles", "off")
 STALE_MS = 200.0
+_NO_OBSTACLES = np.empty((0, 7))
 
 
 @dataclass
@@ -242,42 +244,45 @@ class Worker:
     def _age_ns(self, stamp_ns: int | None, rx_ns: int, now_ns: int) -> int:
         return now_ns - (stamp_ns if stamp_ns is not None else rx_ns)
 
-    def revise_one(self, slot: Slot, now_ns: int) -> dict[str, Any] | None:
-        """The revised command for one vehicle (None = nothing to send)."""
-        ego = slot.state
+    def plan(self, slot: Slot, now_ns: int) -> tuple[Nominal, str | None] | None:
+        """Whether and how to answer one vehicle: (nominal, fallback reason or None) or None = no command."""
         if slot.nominal is None and slot.nominal_error is None:
             return None
         if now_ns - slot.nominal_rx_ns > self.stale_ns and (
                 slot.nominal is None or self._age_ns(slot.nominal.stamp_ns, slot.nominal_rx_ns, now_ns)
                 > self.stale_ns):
             return None  # the planner is silent: the vehicle's watchdog brakes
+        ego = slot.state
         if ego is None:
             self._warn_once("unknown", f"nominal for unknown vehicle {slot.vehicle_id} (no state yet): "
                             "skipped", slot)
             return None
-        nominal = slot.nominal
-        mode = self.mode
+        if slot.nominal is None:
+            return Nominal(0.0, 0.0, None, None), f"rejected nominal: {slot.nominal_error}"
+        if self.mode == "off":
+            return slot.nominal, None
+        state_age = self._age_ns(ego.stamp_ns, slot.state_rx_ns, now_ns)
+        if state_age > self.stale_ns:
+            return slot.nominal, f"stale ego state ({state_age / 1e6:.0f} ms > {self.stale_ns / 1e6:.0f} ms)"
         scene = self.scene
-        reason = None
-        if nominal is None:
-            reason = f"rejected nominal: {slot.nominal_error}"
-            nominal = Nominal(0.0, 0.0, None, None)
-        elif mode != "off":
-            state_age = self._age_ns(ego.stamp_ns, slot.state_rx_ns, now_ns)
-            if state_age > self.stale_ns:
-                reason = f"stale ego state ({state_age / 1e6:.0f} ms > {self.stale_ns / 1e6:.0f} ms)"
-            elif scene is None:
-                reason = "stale perception (no scene received)"
-            elif now_ns - scene.stamp_ns > self.stale_ns:
-                reason = (f"stale perception ({(now_ns - scene.stamp_ns) / 1e6:.0f} ms > "
-                          f"{self.stale_ns / 1e6:.0f} ms)")
+        if scene is None:
+            return slot.nominal, "stale perception (no scene received)"
+        if now_ns - scene.stamp_ns > self.stale_ns:
+            return slot.nominal, (f"stale perception ({(now_ns - scene.stamp_ns) / 1e6:.0f} ms > "
+                                  f"{self.stale_ns / 1e6:.0f} ms)")
+        return slot.nominal, None
+
+    def revise_one(self, slot: Slot, nominal: Nominal, reason: str | None, obstacles: np.ndarray
+                   ) -> dict[str, Any]:
+        """The revised command message for one vehicle (before the envelope's stamp)."""
+        ego = slot.state
+        assert ego is not None
+        mode = self.mode
         try:
             road = self.roads.road_for(ego.x_m, ego.y_m)
         except Exception as exc:  # a map problem must not cost the vehicle its command
             self._warn_once(f"road:{exc}", f"no road for {slot.vehicle_id}: {exc}", slot)
             road = None
-        use_scene = scene is not None and reason is None and mode != "off"
-        obstacles = obstacles_for(ego, scene, now_ns=now_ns) if use_scene else SceneArrays.empty(0).obstacles
         request = build_request(ego, nominal, obstacles, road, mode)
         t0 = time.perf_counter_ns()
         try:
@@ -290,6 +295,7 @@ class Worker:
         solve_us = (time.perf_counter_ns() - t0) / 1e3
         if resp.get("status") == "fallback":
             self.stats["fallback"] += 1
+        scene = self.scene
         slot.seq += 1
         resp.update(mode=mode, solve_us=round(solve_us, 1),
                     perception_stamp_ns=scene.stamp_ns if scene is not None else None,
@@ -305,13 +311,26 @@ class Worker:
         self._intake()
         t0 = time.perf_counter_ns()
         now_ns = time.time_ns()
-        sent = 0
+        todo: list[tuple[Slot, Nominal, str | None]] = []
         for slot in list(self.slots.values()):
             try:
-                msg = self.revise_one(slot, now_ns)
-                if msg is None:
-                    continue
-                payload = contract.encode_json(msg)
+                planned = self.plan(slot, now_ns)
+            except Exception as exc:
+                self._warn_once(f"plan:{type(exc).__name__}", f"vehicle {slot.vehicle_id}: {exc!r}", slot)
+                continue
+            if planned is not None:
+                todo.append((slot, *planned))
+        # The scene minus each ego, for all egos at once (one distance pass).
+        revising = [i for i, (_, _, reason) in enumerate(todo) if reason is None and self.mode != "off"]
+        obstacles: list[np.ndarray] = [_NO_OBSTACLES] * len(todo)
+        if revising and self.scene is not None:
+            egos = [todo[i][0].state for i in revising]
+            for i, obs in zip(revising, obstacles_for_all(egos, self.scene, now_ns=now_ns), strict=True):
+                obstacles[i] = obs
+        sent = 0
+        for (slot, nominal, reason), obs in zip(todo, obstacles, strict=True):
+            try:
+                payload = contract.encode_json(self.revise_one(slot, nominal, reason, obs))
             except Exception as exc:  # one vehicle's problem never stops the others
                 self._warn_once(f"cycle:{type(exc).__name__}", f"vehicle {slot.vehicle_id}: {exc!r}", slot)
                 log.debug("cycle failure", exc_info=True)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import zlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,7 +36,7 @@ from hub.maps import Road, RoadMap
 from revision_worker.frenet import Path
 
 __all__ = ["EgoState", "Nominal", "RequestError", "RoadWindows", "SceneArrays", "build_request",
-           "obstacles_for", "parse_nominal", "parse_scene", "parse_state", "shard_of"]
+           "obstacles_for", "obstacles_for_all", "parse_nominal", "parse_scene", "parse_state", "shard_of"]
 
 # Box columns -> the core's obstacle order (x, y, yaw, length, width, vx, vy).
 _TO_OBSTACLE = [BOX_COLUMNS.index(c) for c in ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "vx_mps",
@@ -185,7 +185,13 @@ def parse_scene(arr: NDArray[Any], header: Mapping[str, Any]) -> SceneArrays:
     lab = np.asarray(labels, dtype=object)
     return SceneArrays(obstacles=obs, labels=lab, unlabelled=lab == "",
                        reach_m=0.5 * np.hypot(obs[:, 3], obs[:, 4]), speed_mps=np.hypot(obs[:, 5], obs[:, 6]),
-                       stamp_ns=stamp, seq=header.get("seq") if isinstance(header.get("seq"), int) else None)
+                       stamp_ns=stamp, seq=header.get("seq") if isinstance(header.get("seq"), int) else None,
+                       resolution_m=_positive(header.get("resolution_m")))
+
+
+def _positive(value: Any) -> float | None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+    return float(value) if ok else None
 
 
 def _footprint(ego: EgoState, grow_m: float) -> shapely.Geometry:
@@ -214,28 +220,53 @@ def obstacles_for(ego: EgoState, scene: SceneArrays, *, now_ns: int | None = Non
     ``own_margin_m``: growth of the ego's footprint for the own-part test; default two grid cells (or 4 %
     of the ego length without a grid resolution) plus the distance driven since the perception frame.
     """
+    return obstacles_for_all([ego], scene, now_ns=now_ns, horizon_s=horizon_s, own_frac=own_frac,
+                             own_margin_m=own_margin_m)[0]
+
+
+def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: int | None = None,
+                      horizon_s: float = 2.0, own_frac: float = 0.5, own_margin_m: float | None = None
+                      ) -> list[NDArray[np.float64]]:
+    """:func:`obstacles_for` for many egos at once: one (V, M) distance pass instead of V small ones."""
     obs = scene.obstacles
-    if obs.shape[0] == 0:
-        return obs
-    extras_reach = max((float(np.hypot(p[:, 0], p[:, 1]).max()) for p in ego.extras), default=0.0)
-    ego_reach = max(0.5 * math.hypot(ego.length_m, ego.width_m), extras_reach)
+    if obs.shape[0] == 0 or not egos:
+        return [obs[:0] for _ in egos]
+    ex = np.array([e.x_m for e in egos])
+    ey = np.array([e.y_m for e in egos])
+    speed = np.abs(np.array([e.speed_mps for e in egos]))
+    reach_e = np.array([max(0.5 * math.hypot(e.length_m, e.width_m),
+                            max((float(np.hypot(p[:, 0], p[:, 1]).max()) for p in e.extras), default=0.0))
+                        for e in egos])
     if own_margin_m is None:
-        cell = scene.resolution_m if scene.resolution_m else 0.02 * ego.length_m
         lag_s = max(0.0, (now_ns - scene.stamp_ns) * 1e-9) if now_ns is not None else 0.0
-        own_margin_m = 2.0 * cell + abs(ego.speed_mps) * lag_s
-    dist = np.hypot(obs[:, 0] - ego.x_m, obs[:, 1] - ego.y_m)
-    reach = ego_reach + scene.reach_m + (abs(ego.speed_mps) + scene.speed_mps) * horizon_s
-    keep = (dist <= reach + own_margin_m) & (scene.labels != ego.vehicle_id)
-    # Unlabelled rows touching the ego's footprint may be the ego's own body or parts.
-    near = keep & scene.unlabelled & (dist <= ego_reach + scene.reach_m + own_margin_m)
-    if near.any():
-        idx = np.flatnonzero(near)
-        foot = _footprint(ego, own_margin_m)
+        if scene.resolution_m:
+            cell = np.full(len(egos), scene.resolution_m)
+        else:
+            cell = 0.02 * np.array([e.length_m for e in egos])
+        margin = 2.0 * cell + speed * lag_s
+    else:
+        margin = np.full(len(egos), float(own_margin_m))
+    dist = np.hypot(obs[None, :, 0] - ex[:, None], obs[None, :, 1] - ey[:, None])
+    touch = reach_e[:, None] + scene.reach_m[None, :] + margin[:, None]
+    keep = dist <= touch + (speed[:, None] + scene.speed_mps[None, :]) * horizon_s
+    rows_of: dict[str, list[int]] = {}
+    for j, lab in enumerate(scene.labels.tolist()):
+        if lab:
+            rows_of.setdefault(lab, []).append(j)
+    for i, e in enumerate(egos):
+        own = rows_of.get(e.vehicle_id)
+        if own:
+            keep[i, own] = False
+    # Unlabelled rows touching an ego's footprint may be the ego's own body or parts.
+    near = keep & scene.unlabelled[None, :] & (dist <= touch)
+    for i in np.flatnonzero(near.any(axis=1)).tolist():
+        idx = np.flatnonzero(near[i])
+        foot = _footprint(egos[i], float(margin[i]))
         polys = _box_polygons(obs[idx])
         areas = np.maximum(shapely.area(polys), 1e-12)
         inside = shapely.area(shapely.intersection(polys, foot)) / areas
-        keep[idx[inside >= own_frac]] = False
-    return obs[keep]
+        keep[i, idx[inside >= own_frac]] = False
+    return [obs[k] for k in keep]
 
 
 # ------------------------------------------------------------------------------------------ roads
