@@ -36,7 +36,8 @@ Every row is returned as ``G u <= b`` for the QP of eq. (whole cbf).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -54,8 +55,7 @@ def ellipse_axes(ego_length_m: float, ego_width_m: float, obs_length_m: np.ndarr
     return SQRT2 * half_lon + margin_m, SQRT2 * half_lat + margin_m
 
 
-@dataclass(frozen=True)
-class ObstacleTerms:
+class ObstacleTerms(NamedTuple):
     """Barrier values and QP rows for N obstacles (all arrays of length N, rows (N, 2))."""
 
     h: np.ndarray  # eq. (bf)
@@ -73,7 +73,7 @@ def frame_quantities(x_m: float, y_m: float, yaw_rad: float, speed_mps: float, o
 
     ``obs`` columns: x_m, y_m, yaw_rad, length_m, width_m, vx_mps, vy_mps.
     """
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     rx = obs[:, 0] - x_m
     ry = obs[:, 1] - y_m
     d_lon = c * rx + s * ry
@@ -83,37 +83,62 @@ def frame_quantities(x_m: float, y_m: float, yaw_rad: float, speed_mps: float, o
     return d_lon, d_lat, w_lon, w_lat
 
 
-def barrier_values(ego: np.ndarray, obs: np.ndarray, margin_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(h, h_dot)`` per obstacle.
+class BarrierState(NamedTuple):
+    """Eq. (bf) for N obstacles with the intermediates the constraint rows reuse."""
 
-    ``ego`` = [x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m].
-    """
-    d_lon, d_lat, w_lon, w_lat = frame_quantities(ego[0], ego[1], ego[2], ego[3], obs)
-    l_lon, l_lat = ellipse_axes(ego[4], ego[5], obs[:, 3], obs[:, 4], obs[:, 2] - ego[2], margin_m)
+    h: np.ndarray
+    h_dot: np.ndarray
+    d1: np.ndarray  # d_lon
+    d2: np.ndarray  # d_lat
+    w1: np.ndarray  # w_lon
+    w2: np.ndarray  # w_lat
+    a_: np.ndarray  # 1 / l_lon^2
+    b_: np.ndarray  # 1 / l_lat^2
+    inv_q: np.ndarray
+    m1: np.ndarray
+
+
+def barrier_state(ego: np.ndarray | list, obs: np.ndarray, margin_m: float) -> BarrierState:
+    """Eq. (bf) and ``h_dot`` per obstacle. ``ego`` = EGO_FIELDS (x, y, yaw, v, length, width, L)."""
+    x_m, y_m, yaw_rad, speed_mps, length_m, width_m = (float(v) for v in ego[:6])
+    d1, d2, w1, w2 = frame_quantities(x_m, y_m, yaw_rad, speed_mps, obs)
+    l_lon, l_lat = ellipse_axes(length_m, width_m, obs[:, 3], obs[:, 4], obs[:, 2] - yaw_rad, margin_m)
     a_ = 1.0 / (l_lon * l_lon)
     b_ = 1.0 / (l_lat * l_lat)
-    q = np.maximum(np.sqrt(a_ * d_lon * d_lon + b_ * d_lat * d_lat), _Q_MIN)
-    return q - 1.0, (a_ * d_lon * w_lon + b_ * d_lat * w_lat) / q
+    q = np.maximum(np.sqrt(a_ * d1 * d1 + b_ * d2 * d2), _Q_MIN)
+    inv_q = 1.0 / q
+    m1 = a_ * d1 * w1 + b_ * d2 * w2
+    return BarrierState(h=q - 1.0, h_dot=m1 * inv_q, d1=d1, d2=d2, w1=w1, w2=w2, a_=a_, b_=b_,
+                        inv_q=inv_q, m1=m1)
+
+
+def barrier_values(ego: np.ndarray, obs: np.ndarray, margin_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(h, h_dot)`` per obstacle."""
+    st = barrier_state(ego, obs, margin_m)
+    return st.h, st.h_dot
 
 
 def obstacle_terms(ego: np.ndarray, obs: np.ndarray, *, accel_min_mps2: float, accel_max_mps2: float,
                    alpha1: float, alpha2: float, beta: float, margin_m: float) -> ObstacleTerms:
     """Barrier values and the rows of eqs. (d cbf) and (ob fs cons) for every obstacle in ``obs``."""
-    speed, wheelbase = float(ego[3]), float(ego[6])
-    d1, d2, w1, w2 = frame_quantities(ego[0], ego[1], ego[2], speed, obs)
-    l_lon, l_lat = ellipse_axes(ego[4], ego[5], obs[:, 3], obs[:, 4], obs[:, 2] - ego[2], margin_m)
-    a_ = 1.0 / (l_lon * l_lon)
-    b_ = 1.0 / (l_lat * l_lat)
-    q = np.maximum(np.sqrt(a_ * d1 * d1 + b_ * d2 * d2), _Q_MIN)
-    inv_q = 1.0 / q
-    h = q - 1.0
-    m1 = a_ * d1 * w1 + b_ * d2 * w2
+    return constraint_rows(barrier_state(ego, obs, margin_m), float(ego[3]), float(ego[6]),
+                           accel_min_mps2=accel_min_mps2, accel_max_mps2=accel_max_mps2, alpha1=alpha1,
+                           alpha2=alpha2, beta=beta)
+
+
+def constraint_rows(st: BarrierState, speed: float, wheelbase: float, *, accel_min_mps2: float,
+                    accel_max_mps2: float, alpha1: float, alpha2: float, beta: float) -> ObstacleTerms:
+    """Rows of eqs. (d cbf) and (ob fs cons) from a :class:`BarrierState` (see the module docstring)."""
+    d1, d2, w1, w2, a_, b_, inv_q, m1 = st.d1, st.d2, st.w1, st.w2, st.a_, st.b_, st.inv_q, st.m1
+    h, h_dot = st.h, st.h_dot
     m2 = a_ * w1 * w1 + b_ * w2 * w2
-    h_dot = m1 * inv_q
-    h_ddot0 = m2 * inv_q - m1 * m1 * inv_q**3
+    inv_q2 = inv_q * inv_q
+    h_ddot0 = m2 * inv_q - m1 * m1 * inv_q2 * inv_q
     v2_over_l = speed * speed / wheelbase
-    g_a = -a_ * d1 * inv_q
-    g_t = -v2_over_l * b_ * d2 * inv_q
+    q_d1 = a_ * d1 * inv_q
+    q_d2 = b_ * d2 * inv_q
+    g_a = -q_d1
+    g_t = -v2_over_l * q_d2
     k1 = alpha1 + alpha2
     k0 = alpha1 * alpha2
 
@@ -126,8 +151,6 @@ def obstacle_terms(ego: np.ndarray, obs: np.ndarray, *, accel_min_mps2: float, a
     h_f = h_ddot0 + g_a * a_star + k1 * h_dot + k0 * h
 
     # Gradients of h_F with respect to the frame position d and relative velocity w (a* held fixed).
-    q_d1 = a_ * d1 * inv_q
-    q_d2 = b_ * d2 * inv_q
     m1_d1, m1_d2 = a_ * w1, b_ * w2
     m1_w1, m1_w2 = a_ * d1, b_ * d2
     inv_q2 = inv_q * inv_q

@@ -26,12 +26,17 @@ Mode "off" returns the nominal command untouched (status ``passthrough``) with t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from revision_worker.barrier import ObstacleTerms, barrier_values, obstacle_terms
+from revision_worker.barrier import (
+    BarrierState,
+    ObstacleTerms,
+    barrier_state,
+    barrier_values,
+    constraint_rows,
+)
 from revision_worker.qp import QpSolver
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
 from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms
@@ -41,17 +46,27 @@ _EMPTY_G = np.zeros((0, 2))
 _EMPTY_B = np.zeros(0)
 
 
+_SMALL_ROWS = 16  # below this, plain Python beats numpy's per-call overhead
+
+
 def _satisfied(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
-    if G.shape[0] == 0:
+    """Every row ``G u <= b`` holds to ``tol`` (relative to ``max(1, |b|)``)."""
+    rows = G.shape[0]
+    if rows == 0:
         return True
+    if rows <= _SMALL_ROWS:
+        u0, u1 = u.tolist()
+        return all(g0 * u0 + g1 * u1 <= bb + tol * max(1.0, abs(bb))
+                   for (g0, g1), bb in zip(G.tolist(), b.tolist(), strict=True))
     return bool(np.all(G @ u <= b + tol * np.maximum(1.0, np.abs(b))))
 
 
 def _active(G: np.ndarray, b: np.ndarray, u: np.ndarray, names: list[str]) -> list[str]:
+    """Names of the rows that bind at ``u`` (slack within 1e-6 relative)."""
     if G.shape[0] == 0:
         return []
-    slack = b - G @ u
-    return [n for n, s, bb in zip(names, slack, b, strict=True) if s <= 1e-6 * max(1.0, abs(bb))]
+    slack = (b - G @ u).tolist()
+    return [n for n, s, bb in zip(names, slack, b.tolist(), strict=True) if s <= 1e-6 * max(1.0, abs(bb))]
 
 
 def class_k_gains(prm: RevisionParams, accel_min_mps2: float, speed_mps: float) -> tuple[float, float]:
@@ -76,8 +91,7 @@ def revise(request: dict[str, Any]) -> dict[str, Any]:
     return revise_parsed(inp)
 
 
-@dataclass(frozen=True)
-class RevisionQp:
+class RevisionQp(NamedTuple):
     """The QP of eq. (whole cbf) in named pieces: ``min (u-u0)' Q (u-u0)  s.t.  G u <= b, lo <= u <= hi``.
 
     Rows are ordered: ``n_cbf`` collision rows (eq. (d cbf)), then the feasibility rows (eq. (ob fs cons))
@@ -95,14 +109,18 @@ class RevisionQp:
     n_obstacle: int
 
 
-def build_qp(inp: RevisionInput, terms: ObstacleTerms | None, road: RoadTerms | None) -> RevisionQp:
-    """Assemble eq. (whole cbf) from the obstacle and road terms (risky obstacles only)."""
+def risky_obstacles(h: np.ndarray, h_dot: np.ndarray, prm: RevisionParams) -> np.ndarray:
+    """The rule of step 3: near (``h <= risk_h_max``) or closing in to ``h = 0`` within ``risk_time_s``."""
+    return (h <= prm.risk_h_max) | ((h_dot < 0.0) & (h <= -h_dot * prm.risk_time_s))
+
+
+def build_qp(inp: RevisionInput, terms: ObstacleTerms | None, risky: np.ndarray | None,
+             road: RoadTerms | None) -> RevisionQp:
+    """Assemble eq. (whole cbf) from the obstacle rows (risky obstacles only) and the road rows."""
     lim, prm = inp.limits, inp.params
     blocks_G, blocks_b, names = [], [], []
     n_cbf = 0
-    if terms is not None and inp.mode != "off":
-        closing_fast = (terms.h_dot < 0.0) & (terms.h <= -terms.h_dot * prm.risk_time_s)
-        risky = (terms.h <= prm.risk_h_max) | closing_fast
+    if terms is not None and risky is not None and inp.mode != "off":
         idx = np.flatnonzero(risky)
         if idx.size:
             n_cbf = int(idx.size)
@@ -127,36 +145,59 @@ def build_qp(inp: RevisionInput, terms: ObstacleTerms | None, road: RoadTerms | 
         names=names, n_cbf=n_cbf, n_obstacle=n_obstacle)
 
 
-def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
+class Assembled(NamedTuple):
+    """Everything one revision computes before deciding: barrier values, road terms and the QP."""
+
+    barrier: BarrierState | None
+    road: RoadTerms | None
+    qp: RevisionQp | None  # None in mode "off"
+
+
+def assemble(inp: RevisionInput) -> Assembled:
+    """Steps 2-4 of the module docstring."""
     ego, lim, prm = inp.ego, inp.limits, inp.params
     x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m = ego.tolist()
     obs = inp.obstacles
 
     terms: ObstacleTerms | None = None
+    barrier: BarrierState | None = None
+    risky = None
     if obs.shape[0]:
-        alpha1, alpha2 = class_k_gains(prm, lim.accel_min_mps2, speed_mps)
-        terms = obstacle_terms(ego, obs, accel_min_mps2=lim.accel_min_mps2, accel_max_mps2=lim.accel_max_mps2,
-                               alpha1=alpha1, alpha2=alpha2, beta=prm.beta,
-                               margin_m=prm.margin_ratio * length_m)
+        barrier = barrier_state(ego, obs, prm.margin_ratio * length_m)
+        risky = risky_obstacles(barrier.h, barrier.h_dot, prm)
+        # Rows are computed (for all obstacles at once: numpy's cost is flat in N here) only when some
+        # obstacle is risky; far, receding traffic costs just the barrier values.
+        if inp.mode != "off" and risky.any():
+            alpha1, alpha2 = class_k_gains(prm, lim.accel_min_mps2, speed_mps)
+            terms = constraint_rows(barrier, speed_mps, wheelbase_m, accel_min_mps2=lim.accel_min_mps2,
+                                    accel_max_mps2=lim.accel_max_mps2, alpha1=alpha1, alpha2=alpha2,
+                                    beta=prm.beta)
     road: RoadTerms | None = None
     if inp.road is not None:
         road = road_terms(inp.road.path, inp.road.left_m, inp.road.right_m, x_m, y_m, yaw_rad, speed_mps,
                           length_m, width_m, wheelbase_m, prm.gamma)
+    qp = build_qp(inp, terms, risky, road) if inp.mode != "off" else None
+    return Assembled(barrier=barrier, road=road, qp=qp)
+
+
+def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
+    """Steps 2-6 for a validated request."""
+    parts = assemble(inp)
+    barrier, road, qp = parts.barrier, parts.road, parts.qp
     response: dict[str, Any] = {
-        "barriers": terms.h.tolist() if terms is not None else [],
+        "barriers": barrier.h.tolist() if barrier is not None else [],
         "road_barriers": list(road.h) if road is not None else [],
-        "min_h": float(terms.h.min()) if terms is not None else None,
+        "min_h": float(barrier.h.min()) if barrier is not None else None,
     }
     u0 = inp.nominal
-    if inp.mode == "off":
+    if qp is None:  # mode "off"
         response.update(accel_mps2=float(u0[0]), steer_rad=inp.nominal_steer_rad, status="passthrough",
                         active=[])
         return response
 
-    qp = build_qp(inp, terms, road)
     a0, t0 = u0.tolist()
     in_bounds = qp.u_min[0] <= a0 <= qp.u_max[0] and qp.u_min[1] <= t0 <= qp.u_max[1]
-    if in_bounds and _satisfied(qp.G, qp.b, u0, prm.tolerance):
+    if in_bounds and _satisfied(qp.G, qp.b, u0, inp.params.tolerance):
         response.update(accel_mps2=a0, steer_rad=inp.nominal_steer_rad, status="passthrough", active=[])
         return response
 

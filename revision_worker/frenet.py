@@ -21,7 +21,7 @@ search over all segments runs. Either way the answer is the global nearest segme
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -33,8 +33,7 @@ def wrap_angle(angle_rad: float) -> float:
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@dataclass(frozen=True)
-class Projection:
+class Projection(NamedTuple):
     """Frenet coordinates of one point on a :class:`Path` (eq. (frenet system))."""
 
     s_m: float  # arc length of the closest point

@@ -52,15 +52,15 @@ class QpSolver:
             raise ValueError(f"QP shapes do not match: G {G.shape}, b {b.shape}, u0 {u0.shape}")
         if rows == 0:  # Q is diagonal, so the box-constrained minimiser is the clipped nominal
             return np.clip(u0, u_min, u_max), int(piqp.PIQP_SOLVED)
-        G_f = np.asfortranarray(G, dtype=np.float64)
-        h_u = np.ascontiguousarray(b, dtype=np.float64)
-        c = np.array([-2.0 * q_diag[0] * u0[0], -2.0 * q_diag[1] * u0[1]])
+        G_f = np.asfortranarray(G)  # float64 already (built by numpy from floats); PIQP wants F order
+        a0, t0 = u0.tolist()
+        c = np.array([-2.0 * q_diag[0] * a0, -2.0 * q_diag[1] * t0])
         try:
-            solver, fresh = self._solver(rows, q_diag, G_f, h_u, c, u_min, u_max)
+            solver, fresh = self._solver(rows, q_diag, G_f, b, c, u_min, u_max)
         except Exception:  # a failed setup must never be solved (segfault): drop it
             return None, piqp.PIQP_INVALID_SETTINGS
         if not fresh:
-            solver.update(c=c, G=G_f, h_u=h_u, x_l=u_min, x_u=u_max)
+            solver.update(c=c, G=G_f, h_u=b, x_l=u_min, x_u=u_max)
         status = solver.solve()
         if status != piqp.PIQP_SOLVED:
             return None, int(status)

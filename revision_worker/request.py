@@ -8,8 +8,8 @@ falls back to field-by-field checks to name the culprit when something is wrong.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -54,15 +54,13 @@ class RevisionParams:
     tolerance: float = 1e-7  # row slack accepted as satisfied (passthrough and solution checks)
 
 
-@dataclass(frozen=True)
-class Road:
+class Road(NamedTuple):
     path: Path
     left_m: float
     right_m: float
 
 
-@dataclass(frozen=True)
-class RevisionInput:
+class RevisionInput(NamedTuple):
     ego: np.ndarray  # EGO_FIELDS
     nominal: np.ndarray  # [accel_mps2, tan(steer)]
     nominal_steer_rad: float
@@ -70,7 +68,7 @@ class RevisionInput:
     road: Road | None
     limits: Limits
     mode: str
-    params: RevisionParams = field(default_factory=RevisionParams)
+    params: RevisionParams = RevisionParams()
 
 
 def _number(value: Any, name: str) -> float:

@@ -23,7 +23,7 @@ ego frame. Eq. (road cons) with
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,8 +32,7 @@ from revision_worker.frenet import Path, wrap_angle
 _MIN_METRIC = 0.1  # 1 - d kappa: the ego is never near the road's centre of curvature; keep finite
 
 
-@dataclass(frozen=True)
-class RoadTerms:
+class RoadTerms(NamedTuple):
     """Frenet state of the ego and the two rows of eq. (road cons)."""
 
     s_m: float
