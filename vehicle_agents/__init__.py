@@ -1,1 +1,15 @@
-"""TODO"""
+"""vehicle_agents: the simulated mini-vehicles and their planning backbones.
+
+Consumes: each vehicle's revised command (``revisor/vehicle/{id}/cmd/revised``), the fleet's states (what
+a vehicle's own planner sees of its neighbours), simulation control (pause, disturbances).
+Produces: each vehicle's true state (``.../state``, ~50 Hz) and its planner's nominal command
+(``.../cmd/nominal``, 20 Hz).
+
+- ``dynamics.py``  the one vehicle model: the paper's kinematic bicycle with actuator lag and limits
+- ``planners.py``  the one set of planners: IDM-like lane following blind to cut-ins, pure pursuit
+- ``agent.py``     one vehicle: planner, scripted disturbances, command intake, 200 ms watchdog (pure)
+- ``process.py``   ``revisor vehicles``: a group of agents in one process over Zenoh
+
+Parameters: ``dynamics.VehicleParams`` (shape, actuator limits, lag; ``.scaled()`` for 1:10 minis) and
+``planners.IdmParams``; the fleet scenario file chooses them per vehicle.
+"""
