@@ -6,7 +6,7 @@ Starts, each as its own subprocess in its own process group (``revisor ROLE ...`
    ``hub: listening on ...`` line (so ``tcp/127.0.0.1:0`` works: the real port is read from it);
 2. the perception bridges (``revisor perception``): the map's four cameras with overlapping fields of view,
    split over ``--bridges`` processes (default 2);
-3. the revision worker (``revisor worker``), when ``revision_worker/process.py`` exists;
+3. the revision worker (``revisor worker``; ``--workers N`` shards the vehicles over N processes);
 4. the vehicles (``revisor vehicles``): one process per group of up to ``vehicles_per_process`` vehicles
    of the scenario (default scenario: 5 per process, so the default 10 vehicles run in 2 processes);
 5. the dashboard (``revisor dashboard --port``) unless ``--no-dashboard`` or ``dashboard/app.py`` is absent.
@@ -153,6 +153,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--state-hz", type=float, default=50.0, help="vehicle state publication rate (default 50)")
     p.add_argument("--no-perception", action="store_true", help="do not start the perception bridges")
     p.add_argument("--no-worker", action="store_true", help="do not start the revision worker")
+    p.add_argument("--workers", type=int, default=1, help="revision worker processes (vehicles sharded)")
     p.add_argument("--vehicle-stats-dir", default="", help="vehicle processes write stats JSON here at exit")
     return p
 
@@ -202,8 +203,11 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
     elif not role_available("revision_worker.process"):
         layout.append("worker: revision_worker/process.py not there yet: skipped (vehicles will hold still)")
     else:
-        launcher.spawn("worker", ["worker", *connect])
-        layout.append("worker: 1 process")
+        n_workers = max(1, args.workers)
+        for i in range(n_workers):
+            shard = ["--shard", f"{i}/{n_workers}"] if n_workers > 1 else []
+            launcher.spawn("worker", ["worker", *connect, *shard])
+        layout.append(f"worker: {n_workers} process(es)" + (" sharded by crc32(id)" if n_workers > 1 else ""))
     k = args.vehicles_per_process or scenario.vehicles_per_process
     ids = [v.id for v in scenario.vehicles]
     for g, start in enumerate(range(0, len(ids), k)):

@@ -90,7 +90,8 @@ class VehicleAgent:
 
     def neighbour_radius_m(self) -> float:
         """Only vehicles this close can be the planner's leader (keeps the leader search cheap)."""
-        return max(20.0 * self.params.length_m, 4.0 * self.spec.planner.desired_speed_mps)
+        # IDM's interaction term (s*/gap)^2 is small beyond ~3 s* (s* ~ min gap + headway x speed).
+        return max(10.0 * self.params.length_m, 3.5 * self.spec.planner.desired_speed_mps)
 
     def _advance_lane(self) -> None:
         """At the end of an open lane (the on-ramp) continue on the lane it leads into."""

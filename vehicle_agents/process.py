@@ -63,11 +63,13 @@ class VehicleStats:
         self.watchdog_ticks = 0
         self.first_rx_s: float | None = None
         self.last_rx_s: float | None = None
+        self.rx_s: list[float] = []  # arrival times (monotonic), for missed-cycle counts
 
     def as_dict(self) -> dict[str, Any]:
         return {"received": self.received, "rejected": self.rejected, "e2e_ms": self.e2e_ms,
                 "nominal_to_revised_ms": self.nominal_ms, "watchdog_ticks": self.watchdog_ticks,
-                "first_rx_s": self.first_rx_s, "last_rx_s": self.last_rx_s}
+                "first_rx_s": self.first_rx_s, "last_rx_s": self.last_rx_s,
+                "rx_s": [round(t, 4) for t in self.rx_s]}
 
 
 class FleetProcess:
@@ -75,13 +77,14 @@ class FleetProcess:
 
     def __init__(self, session: zenoh.Session, scenario: FleetScenario, ids: list[str], name: str,
                  physics_hz: float = 50.0, state_hz: float = 50.0, nominal_hz: float = 20.0,
-                 watchdog_s: float = WATCHDOG_S) -> None:
+                 watchdog_s: float = WATCHDOG_S, stats_warmup_s: float = 0.0) -> None:
         self.session = session
         self.scenario = scenario
         self.physics_dt_s = 1.0 / physics_hz
         self.state_period_s = 1.0 / state_hz
         self.nominal_period_s = 1.0 / nominal_hz
         now = time.monotonic()
+        self.stats_from_s = now + stats_warmup_s  # samples before this are not counted (start-up)
         self.agents = {vid: VehicleAgent(scenario.vehicle(vid), scenario.road_map, now, watchdog_s=watchdog_s)
                        for vid in ids}
         self.stats = {vid: VehicleStats() for vid in ids}
@@ -119,16 +122,19 @@ class FleetProcess:
                 stats.rejected += 1
                 self._warn(vid, f"{vid}: rejected revised command: {exc}")
                 return
+            self._inbox[vid] = (msg, rx_s)
+            if rx_s < self.stats_from_s:
+                return
             stats.received += 1
             stats.first_rx_s = stats.first_rx_s or rx_s
             stats.last_rx_s = rx_s
+            stats.rx_s.append(rx_s)
             frame_ns = _first_int(msg, PERCEPTION_STAMP_FIELDS)
             if frame_ns is not None:
                 stats.e2e_ms.append((rx_ns - frame_ns) * 1e-6)
             nominal_ns = _first_int(msg, NOMINAL_STAMP_FIELDS)
             if nominal_ns is not None:
                 stats.nominal_ms.append((rx_ns - nominal_ns) * 1e-6)
-            self._inbox[vid] = (msg, rx_s)
 
         return on_revised
 
@@ -197,12 +203,18 @@ class FleetProcess:
 
     def _neighbours(self, agent: VehicleAgent, rows: np.ndarray, local: list[Neighbour],
                     local_ids: list[str]) -> list[Neighbour]:
+        """Vehicles the planner may follow: within its radius and not behind it (the leader search
+        projects each candidate on the lane, the planner's main cost)."""
         r = agent.neighbour_radius_m()
         x, y = agent.state.x_m, agent.state.y_m
+        c, s = math.cos(agent.state.yaw_rad), math.sin(agent.state.yaw_rad)
+        back = -agent.params.length_m
         out = [n for n, vid in zip(local, local_ids, strict=True)
-               if vid != agent.id and abs(n.x_m - x) < r and abs(n.y_m - y) < r]
+               if vid != agent.id and abs(n.x_m - x) < r and abs(n.y_m - y) < r
+               and (n.x_m - x) * c + (n.y_m - y) * s > back]
         if len(rows):
-            near = (np.abs(rows[:, 0] - x) < r) & (np.abs(rows[:, 1] - y) < r)
+            dx, dy = rows[:, 0] - x, rows[:, 1] - y
+            near = (np.abs(dx) < r) & (np.abs(dy) < r) & (dx * c + dy * s > back)
             for row in rows[near]:
                 # Columns: x, y, length, width, yaw, vx, vy, kind (hub.contract.BOX_COLUMNS).
                 out.append(Neighbour(float(row[0]), float(row[1]), float(row[4]), math.hypot(row[5], row[6]),
@@ -292,6 +304,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--seed", type=int, default=0, help="accepted for symmetry with `revisor up` (unused)")
     p.add_argument("--stats-out", default="", help="write per-vehicle revised-command statistics (JSON)")
+    p.add_argument("--stats-warmup", type=float, default=0.0, help="do not count the first S seconds")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -319,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"revisor vehicles: cannot reach the hub at {endpoints}: {exc}", file=sys.stderr)
         return 1
     fleet = FleetProcess(session, scenario, ids, args.name or f"grp-{ids[0]}", args.physics_hz, args.state_hz,
-                         args.nominal_hz, args.watchdog_ms * 1e-3)
+                         args.nominal_hz, args.watchdog_ms * 1e-3, args.stats_warmup)
     print(f"vehicles: running {','.join(ids)} ({scenario.name}) via {' '.join(endpoints)}", flush=True)
     try:
         fleet.run(stop, args.duration)

@@ -1,0 +1,232 @@
+"""Fleet benchmark: end-to-end latency and missed cycles for 10, 50, 100, 200 vehicles at 20 Hz.
+
+One run per fleet size, all real processes on this machine over the loopback router:
+hub (router + fusion) -> perception bridge (4 cameras) -> worker(s) -> vehicle processes (50 per process).
+Scenario ``bench_long`` (full-size cars on the 2 x 1.8 km ``long_loop``, generated evenly), vehicle states at
+20 Hz, grid resolution ``--resolution-m`` (default 1 m: the long loop at 0.2 m would be a 4.7 M-cell grid).
+
+Measured at the vehicles (``revisor vehicles --stats-out``), after a warm-up:
+
+* **e2e**: perception frame stamped (the camera frame's ``stamp_ns``, carried through the fused scene as its
+  oldest frame and reported by the worker as ``perception_stamp_ns``) -> revised command received by the
+  vehicle process; p50 / p99 over all vehicles and cycles;
+* **nominal->revised**: the nominal's ``stamp_ns`` -> its revised command received;
+* **missed cycles**: per vehicle, gaps between revised commands longer than 1.5 periods count
+  ``round(gap / period) - 1`` missed cycles; reported as a share of the expected cycles;
+* **floor**: the raw Zenoh hop (client -> router -> client, 400 B, 200 Hz) measured alongside under the same
+  load, and the ratio e2e / floor.
+
+Usage: ``python benchmarks/bench_fleet.py [--sizes 10,50,100,200] [--measure 10] [--workers 1]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import contextlib
+
+from hub.zenoh_config import client_config  # noqa: E402
+
+PERIOD_S = 0.05
+
+
+class Group:
+    """Subprocesses in their own process groups, stopped (TERM, then KILL) by :meth:`close`."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: list[tuple[str, subprocess.Popen, Path]] = []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        log = self.log_dir / f"{name}-{len(self.procs)}.log"
+        with open(log, "w") as fh:
+            p = subprocess.Popen([sys.executable, "-m", "hub.cli", *args], cwd=REPO, stdout=fh,
+                                 stderr=subprocess.STDOUT, start_new_session=True,
+                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.procs.append((name, p, log))
+        return p
+
+    def wait_line(self, proc: subprocess.Popen, prefix: str, timeout_s: float = 30.0) -> str:
+        log = next(lg for _, p, lg in self.procs if p is proc)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in log.read_text(errors="replace").splitlines():
+                if line.startswith(prefix):
+                    return line
+            if proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise RuntimeError(f"no {prefix!r} from {proc.args}:\n{log.read_text(errors='replace')[-3000:]}")
+
+    def close(self) -> None:
+        for _, p, _ in self.procs:
+            _killpg(p.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 5.0
+        for _, p, _ in self.procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            _killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def _killpg(pgid: int, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(pgid, sig)
+
+
+class HopProbe:
+    """The floor: one-way latency of a 400 B message client -> router -> client, at ``rate_hz``."""
+
+    def __init__(self, endpoint: str, rate_hz: float = 200.0) -> None:
+        self.tx = zenoh.open(client_config(endpoint))
+        self.rx = zenoh.open(client_config(endpoint))
+        self.samples_ms: list[float] = []
+        self.recording = False
+        self._sub = self.rx.declare_subscriber("bench/hop", self._on)
+        self._pub = self.tx.declare_publisher("bench/hop", congestion_control=zenoh.CongestionControl.DROP,
+                                              priority=zenoh.Priority.REAL_TIME, express=True)
+        self._stop = threading.Event()
+        self._period = 1.0 / rate_hz
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        now = time.time_ns()
+        if self.recording:
+            sent = int(bytes(sample.payload.to_bytes())[:19])
+            self.samples_ms.append((now - sent) * 1e-6)
+
+    def _run(self) -> None:
+        pad = b" " * 381
+        while not self._stop.wait(self._period):
+            self._pub.put(str(time.time_ns()).encode() + pad)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self._sub.undeclare()
+        self._pub.undeclare()
+        self.tx.close()
+        self.rx.close()
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
+    out = work / f"n{n}"
+    out.mkdir()
+    group = Group(out)
+    probe = None
+    try:
+        hub = group.start("hub", "hub", "--listen", "tcp/127.0.0.1:0", "--map", "long_loop")
+        endpoint = group.wait_line(hub, "hub: listening on ").split()[3]
+        connect = ["--connect", endpoint]
+        group.start("perception", "perception", *connect, "--resolution-m", str(args.resolution_m),
+                    "--seed", "0", "--miss-prob", "0")
+        for i in range(args.workers):
+            group.start("worker", "worker", *connect, "--shard", f"{i}/{args.workers}")
+        from hub.fleet_scenario import load_scenario
+
+        ids = [v.id for v in load_scenario("bench_long", vehicles=n).vehicles]
+        total_s = args.warmup + args.measure
+        vehicle_procs = []
+        for g, start in enumerate(range(0, n, args.per_process)):
+            vehicle_procs.append(group.start(
+                "vehicles", "vehicles", *connect, "--scenario", "bench_long", "--vehicles", str(n),
+                "--ids", ",".join(ids[start:start + args.per_process]), "--name", f"g{g}",
+                "--state-hz", "20", "--duration", str(total_s), "--stats-warmup", str(args.warmup),
+                "--stats-out", str(out / f"g{g}.json")))
+        probe = HopProbe(endpoint)
+        time.sleep(args.warmup)
+        probe.recording = True
+        t_a = time.monotonic()  # CLOCK_MONOTONIC is shared by all processes: compares with the vehicles' rx_s
+        time.sleep(args.measure)
+        t_b = time.monotonic()
+        probe.recording = False
+        for p in vehicle_procs:
+            p.wait(timeout=60)
+        stats: dict[str, dict] = {}
+        for g in range(len(vehicle_procs)):
+            stats.update(json.loads((out / f"g{g}.json").read_text()))
+    finally:
+        if probe is not None:
+            probe.close()
+        group.close()
+    e2e = [x for s in stats.values() for x in s["e2e_ms"]]
+    nom = [x for s in stats.values() for x in s["nominal_to_revised_ms"]]
+    expected = missed = 0
+    received = 0
+    for s in stats.values():
+        rx = [t for t in s["rx_s"] if t_a <= t <= t_b]
+        received += len(rx)
+        expected += round((t_b - t_a) / PERIOD_S)
+        # Silence at the window's edges counts too: the edges are part of the gaps.
+        gaps = np.diff([t_a, *rx, t_b])
+        long_gaps = gaps[gaps > 1.5 * PERIOD_S]
+        missed += int(np.sum(np.maximum(np.round(long_gaps / PERIOD_S) - 1, 0)))
+    floor = probe.samples_ms if probe else []
+    res = {
+        "vehicles": n, "workers": args.workers,
+        "e2e_p50_ms": _pct(e2e, 50), "e2e_p99_ms": _pct(e2e, 99), "e2e_max_ms": _pct(e2e, 100),
+        "nominal_p50_ms": _pct(nom, 50), "nominal_p99_ms": _pct(nom, 99),
+        "floor_p50_ms": _pct(floor, 50), "floor_p99_ms": _pct(floor, 99),
+        "received_hz_per_vehicle": received / max(1, len(stats)) / (t_b - t_a),
+        "missed_cycles": missed, "expected_cycles": expected,
+        "missed_pct": 100.0 * missed / max(1, expected),
+    }
+    res["e2e_over_floor_p50"] = res["e2e_p50_ms"] / res["floor_p50_ms"] if floor else float("nan")
+    res["e2e_over_floor_p99"] = res["e2e_p99_ms"] / res["floor_p99_ms"] if floor else float("nan")
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sizes", default="10,50,100,200")
+    p.add_argument("--measure", type=float, default=10.0, help="seconds measured per size")
+    p.add_argument("--warmup", type=float, default=6.0, help="seconds before measuring (start-up)")
+    p.add_argument("--workers", type=int, default=1, help="worker shards (crc32(id) %% n)")
+    p.add_argument("--per-process", type=int, default=50, help="vehicles per vehicle process")
+    p.add_argument("--resolution-m", type=float, default=1.0, help="perception grid cell side (m)")
+    p.add_argument("--json", default="", help="also write the results here")
+    args = p.parse_args(argv)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench_fleet_") as tmp:
+        for n in (int(x) for x in args.sizes.split(",")):
+            r = run_size(n, args, Path(tmp))
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+    print()
+    print("| vehicles | e2e p50 / p99 (ms) | nominal->revised p50 / p99 (ms) | floor p50 / p99 (ms) "
+          "| e2e/floor p50 / p99 | revised Hz/vehicle | missed cycles |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['vehicles']} | {r['e2e_p50_ms']:.1f} / {r['e2e_p99_ms']:.1f} "
+              f"| {r['nominal_p50_ms']:.1f} / {r['nominal_p99_ms']:.1f} "
+              f"| {r['floor_p50_ms']:.2f} / {r['floor_p99_ms']:.2f} "
+              f"| {r['e2e_over_floor_p50']:.0f}x / {r['e2e_over_floor_p99']:.0f}x "
+              f"| {r['received_hz_per_vehicle']:.1f} | {r['missed_cycles']} / {r['expected_cycles']} "
+              f"({r['missed_pct']:.1f} %) |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
