@@ -6,6 +6,7 @@ supplementary boxes from the occupancy grid) and the road. Produces the revised 
 The core is pure and needs no network:
 
 - ``revise(request) -> response``              (``core.py``: the QP of eq. (whole cbf), fail-safe rules)
+- ``revise_many(requests) -> responses``       (``batch.py``: the same for a whole fleet, one numpy pass)
 - ``barrier.py``  eq. (bf), (d cbf), (fs cbf), (ob fs cons): obstacle barrier and rows
 - ``road.py``     eq. (frenet system), (road boundary), (road cons): road-edge rows on curved roads
 - ``frenet.py``   polyline reference paths with smoothed heading and curvature
@@ -15,7 +16,8 @@ The core is pure and needs no network:
 ``process.py`` is the thin Zenoh process around it (``revisor worker``).
 """
 
+from revision_worker.batch import revise_many
 from revision_worker.core import fallback_command, revise
 from revision_worker.request import Limits, RevisionParams
 
-__all__ = ["Limits", "RevisionParams", "fallback_command", "revise"]
+__all__ = ["Limits", "RevisionParams", "fallback_command", "revise", "revise_many"]

@@ -83,6 +83,15 @@ def frame_quantities(x_m: float, y_m: float, yaw_rad: float, speed_mps: float, o
     return d_lon, d_lat, w_lon, w_lat
 
 
+def _frame_rows(x_m, y_m, yaw_rad, speed_mps, obs):
+    """:func:`frame_quantities` with one ego per obstacle row (all arguments arrays of length N)."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    rx = obs[:, 0] - x_m
+    ry = obs[:, 1] - y_m
+    return (c * rx + s * ry, c * ry - s * rx, c * obs[:, 5] + s * obs[:, 6] - speed_mps,
+            c * obs[:, 6] - s * obs[:, 5])
+
+
 class BarrierState(NamedTuple):
     """Eq. (bf) for N obstacles with the intermediates the constraint rows reuse."""
 
@@ -98,10 +107,18 @@ class BarrierState(NamedTuple):
     m1: np.ndarray
 
 
-def barrier_state(ego: np.ndarray | list, obs: np.ndarray, margin_m: float) -> BarrierState:
-    """Eq. (bf) and ``h_dot`` per obstacle. ``ego`` = EGO_FIELDS (x, y, yaw, v, length, width, L)."""
-    x_m, y_m, yaw_rad, speed_mps, length_m, width_m = (float(v) for v in ego[:6])
-    d1, d2, w1, w2 = frame_quantities(x_m, y_m, yaw_rad, speed_mps, obs)
+def barrier_state(ego: np.ndarray | list, obs: np.ndarray, margin_m: float | np.ndarray) -> BarrierState:
+    """Eq. (bf) and ``h_dot`` per obstacle. ``ego`` = EGO_FIELDS (x, y, yaw, v, length, width, L).
+
+    ``ego`` is one vehicle (shape (7,)) or one row per obstacle (shape (N, 7), each obstacle seen from its
+    own ego, for many vehicles in one pass); ``margin_m`` is a scalar or per row.
+    """
+    if np.ndim(ego) == 2:
+        x_m, y_m, yaw_rad, speed_mps, length_m, width_m = (ego[:, k] for k in range(6))
+        d1, d2, w1, w2 = _frame_rows(x_m, y_m, yaw_rad, speed_mps, obs)
+    else:
+        x_m, y_m, yaw_rad, speed_mps, length_m, width_m = (float(v) for v in ego[:6])
+        d1, d2, w1, w2 = frame_quantities(x_m, y_m, yaw_rad, speed_mps, obs)
     l_lon, l_lat = ellipse_axes(length_m, width_m, obs[:, 3], obs[:, 4], obs[:, 2] - yaw_rad, margin_m)
     a_ = 1.0 / (l_lon * l_lon)
     b_ = 1.0 / (l_lat * l_lat)

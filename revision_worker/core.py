@@ -182,7 +182,11 @@ def assemble(inp: RevisionInput) -> Assembled:
 
 def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
     """Steps 2-6 for a validated request."""
-    parts = assemble(inp)
+    return decide(inp, assemble(inp))
+
+
+def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
+    """Steps 5-6: passthrough, solve, or fall back, from the assembled pieces."""
     barrier, road, qp = parts.barrier, parts.road, parts.qp
     response: dict[str, Any] = {
         "barriers": barrier.h.tolist() if barrier is not None else [],

@@ -231,3 +231,36 @@ def test_revised_command_respects_bounds_and_is_never_raw_unsafe_nominal(seed, n
     if out["status"] == "passthrough":
         assert (out["accel_mps2"], out["steer_rad"]) == (nominal["accel_mps2"], nominal["steer_rad"])
     parse_request(req)  # the request itself stays valid (revise does not mutate it)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), vehicles=st.integers(1, 8))
+def test_revise_many_equals_revise_one_by_one(seed, vehicles):
+    from revision_worker import revise_many
+    rng = np.random.default_rng(seed)
+    reqs = []
+    for _ in range(vehicles):
+        n = int(rng.integers(0, 6))
+        obs = [car(float(rng.uniform(-20, 50)), float(rng.uniform(-6, 6)), float(rng.uniform(-5, 15)),
+                   float(rng.uniform(-2, 2)), float(rng.uniform(-0.5, 0.5))) for _ in range(n)]
+        ego = {**request()["ego"], "x_m": float(rng.uniform(-5, 5)), "speed_mps": float(rng.uniform(0, 20)),
+               "yaw_rad": float(rng.uniform(-0.3, 0.3))}
+        reqs.append(request(ego=ego, obstacles=obs, mode=str(rng.choice(["off", "obstacles", "full"])),
+                            nominal={"accel_mps2": float(rng.uniform(-6, 3)),
+                                     "steer_rad": float(rng.uniform(-0.4, 0.4))},
+                            params={"alpha1": 1.5, "alpha2": 1.5} if rng.random() < 0.3 else None))
+    many = revise_many(reqs)
+    one = [revise(r) for r in reqs]
+    for a, b in zip(many, one, strict=True):
+        assert a["status"] == b["status"] and a.get("reason") == b.get("reason")
+        assert a["barriers"] == pytest.approx(b["barriers"], rel=1e-12, abs=1e-12)
+        assert a["accel_mps2"] == pytest.approx(b["accel_mps2"], abs=1e-6)
+        assert a["steer_rad"] == pytest.approx(b["steer_rad"], abs=1e-6)
+
+
+def test_revise_many_names_the_bad_request():
+    from revision_worker import revise_many
+    bad = request()
+    bad["ego"]["speed_mps"] = float("nan")
+    with pytest.raises(ValueError, match=r"requests\[1\]: ego\.speed_mps"):
+        revise_many([request(), bad])
