@@ -8,7 +8,8 @@ Starts, each as its own subprocess in its own process group (``revisor ROLE ...`
    split over ``--bridges`` processes (default 2);
 3. the revision worker (``revisor worker``; ``--workers N`` shards the vehicles over N processes);
 4. the vehicles (``revisor vehicles``): one process per group of up to ``vehicles_per_process`` vehicles
-   of the scenario (default scenario: 5 per process, so the default 10 vehicles run in 2 processes);
+   of the scenario (default scenario: 5 per process, so the default 10 vehicles run in 2 processes), at
+   most ``--max-vehicle-processes`` (4) processes: 50 vehicles run as 4 groups of 13;
 5. the dashboard (``revisor dashboard --port``) unless ``--no-dashboard`` or ``dashboard/app.py`` is absent.
 
 Prints the endpoint, the process layout and the dashboard URL. A child that dies unexpectedly is logged.
@@ -22,6 +23,7 @@ import argparse
 import contextlib
 import ctypes
 import importlib.util
+import math
 import os
 import signal
 import subprocess
@@ -150,6 +152,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="perception bridge processes, the cameras split among them (default 2)")
     p.add_argument("--vehicles-per-process", type=int, default=None,
                    help="override the scenario's vehicles per vehicle process")
+    p.add_argument("--max-vehicle-processes", type=int, default=4,
+                   help="at most this many vehicle processes; larger fleets get larger groups (default 4)")
     p.add_argument("--state-hz", type=float, default=50.0, help="vehicle state publication rate (default 50)")
     p.add_argument("--no-perception", action="store_true", help="do not start the perception bridges")
     p.add_argument("--no-worker", action="store_true", help="do not start the revision worker")
@@ -208,8 +212,11 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
             shard = ["--shard", f"{i}/{n_workers}"] if n_workers > 1 else []
             launcher.spawn("worker", ["worker", *connect, *shard])
         layout.append(f"worker: {n_workers} process(es)" + (" sharded by crc32(id)" if n_workers > 1 else ""))
-    k = args.vehicles_per_process or scenario.vehicles_per_process
     ids = [v.id for v in scenario.vehicles]
+    k = args.vehicles_per_process or scenario.vehicles_per_process
+    # Each Python process costs a share of the CPU even when idle: beyond --max-vehicle-processes groups,
+    # the groups grow instead of multiplying.
+    k = max(k, math.ceil(len(ids) / max(1, args.max_vehicle_processes)))
     for g, start in enumerate(range(0, len(ids), k)):
         group = ids[start:start + k]
         vargs = ["vehicles", *connect, "--scenario", args.scenario, "--ids", ",".join(group),
