@@ -14,7 +14,8 @@ and the map's static objects (debris: world-frame polygons). Produces, per camer
   out of a truck) and debris. Rasterisation is exact: a cell is occupied iff an object overlaps the cell's
   square with positive area (separating-axis test), the same convention as
   :func:`perception_bridge.conversion.supplement` uses to delete covered cells, so a noise-free box deletes
-  exactly the cells of its body.
+  exactly the cells of its body. :func:`supplement_frame` runs the paper's conversion on a frame with the
+  detector boxes grown by their noise for the deletion of covered cells (see :func:`cover_boxes`).
 
 Grid layout (as in ``conversion``): cell ``(row, col)`` covers ``x in [x0 + col*res, x0 + (col+1)*res)``,
 ``y in [y0 + row*res, y0 + (row+1)*res)``, ``(x0, y0) = origin_xy_m`` = the camera's field-of-view corner.
@@ -46,11 +47,13 @@ __all__ = [
     "CameraSpec",
     "DetectorNoise",
     "ObjectTruth",
+    "cover_boxes",
     "default_cameras",
     "polygon_cells",
     "rasterise",
     "rectangle_corners",
     "render_frame",
+    "supplement_frame",
     "vehicle_truth_from_state",
 ]
 
@@ -295,6 +298,30 @@ def render_frame(camera: CameraSpec, objects: Sequence[ObjectTruth],
     rasterise(grid, static_polygons, res, origin)
     boxes = np.array(rows, dtype=np.float64).reshape(-1, _N_COLS)
     return CameraFrame(camera.name, boxes, labels, grid, res, origin)
+
+
+def cover_boxes(boxes: NDArray[np.float64], noise: DetectorNoise, sigmas: float = 2.0) -> NDArray[np.float64]:
+    """Detector boxes ``[x, y, length, width, yaw]`` grown by their own uncertainty, for deleting cells.
+
+    A noisy box misses a strip of its vehicle's cells (a few mm at 2 cm cells is a whole row), which the
+    paper's conversion would turn into thin supplementary boxes along every car; such a strip can also join
+    an opened door into one large box. Each side grows by ``sigmas`` standard deviations of the corner
+    position: ``pos_sigma_m + 0.5 * length * yaw_sigma_rad``. The obstacle boxes themselves stay as
+    detected; only the deletion of covered cells uses the grown ones.
+    """
+    b = np.array(boxes[:, :5], dtype=np.float64, copy=True)
+    if len(b) == 0 or (noise.pos_sigma_m == 0 and noise.yaw_sigma_rad == 0):
+        return b
+    grow = sigmas * (noise.pos_sigma_m + 0.5 * b[:, 2] * noise.yaw_sigma_rad)
+    b[:, 2:4] += 2.0 * grow[:, None]
+    return b
+
+
+def supplement_frame(frame: CameraFrame, noise: DetectorNoise) -> NDArray[np.float64]:
+    """The paper's supplementary boxes of one frame (cells covered by the grown detector boxes removed)."""
+    from perception_bridge.conversion import supplement
+
+    return supplement(cover_boxes(frame.boxes, noise), frame.grid, frame.resolution_m, frame.origin_xy_m)
 
 
 # ------------------------------------------------------------------------------------------ parsing

@@ -6,7 +6,8 @@ for the cameras' fields of view and the static objects such as debris). Produces
 
 * ``revisor/perception/{camera}/boxes``         (N, 8) float64 ``BOX_COLUMNS``, meta ``labels``
 * ``revisor/perception/{camera}/supplementary`` (K, 5) float64, ``perception_bridge.supplement`` of this
-  frame's boxes and grid (run once per frame, not per vehicle)
+  frame's boxes and grid (run once per frame, not per vehicle; covered cells are deleted with the boxes
+  grown by the detector's noise, :func:`perception_bridge.camera.cover_boxes`)
 * ``revisor/perception/{camera}/grid``          (H, W) uint8 occupancy, meta ``resolution_m``,
   ``origin_xy_m``
 
@@ -41,7 +42,6 @@ from hub import contract
 from hub.map_client import fetch_map
 from hub.maps import RoadMap
 from hub.zenoh_config import add_connect_flag, client_config, connect_endpoints
-from perception_bridge import supplement
 from perception_bridge.camera import (
     CameraSpec,
     DetectorNoise,
@@ -49,6 +49,7 @@ from perception_bridge.camera import (
     default_cameras,
     parse_polygons,
     render_frame,
+    supplement_frame,
     vehicle_truth_from_state,
 )
 
@@ -168,7 +169,7 @@ class PerceptionBridge:
         for cam, rng in zip(self.cameras, self.rngs, strict=True):
             f = render_frame(cam, truths, self.static_polygons, noise=self.noise, rng=rng)
             try:
-                sup = supplement(f.boxes[:, :5], f.grid, f.resolution_m, f.origin_xy_m)
+                sup = supplement_frame(f, self.noise)
             except ValueError as exc:
                 # Skip the whole camera frame: a frame without its supplementary boxes would hide what
                 # the grid shows; a missing frame makes the camera visibly stale instead.

@@ -6,12 +6,12 @@ as arrays) and the road map. Produces the request dict of :func:`revision_worker
 * ``ego``: the state's pose, speed and size; ``limits`` from the state (the vehicle knows its actuators).
 * ``obstacles``: the scene **minus the ego itself**: rows labelled with the ego's id, and unlabelled rows
   lying mostly (``own_frac``, default half of their area) inside the ego's own footprint grown by a margin.
-  The footprint is the body rectangle plus the ``extras`` polygons the ego's state declares (its own opened
-  door or protruding load: a vehicle knows its own shape), so neither the ego's missed body nor its door
-  becomes its obstacle. The margin covers a grid cell or two and the distance the ego moved since the
-  perception frame. Rows that cannot come near the ego within ``horizon_s`` at the current speeds are left
-  out: they add barrier evaluations and telemetry but no active row. Obstacles are passed as an (K, 7)
-  array in ``OBSTACLE_FIELDS`` order, not as dicts.
+  The footprint is the convex hull of the body rectangle and the ``extras`` polygons the ego's state
+  declares (its own opened door or protruding load: a vehicle knows its own shape), so neither the ego's
+  missed body nor its door becomes its obstacle. The margin covers a grid cell or two and the distance
+  the ego moved since the perception frame. Rows that cannot come near the ego within ``horizon_s`` at
+  the current speeds are left out: they add barrier evaluations and telemetry but no active row.
+  Obstacles are passed as an (K, 7) array in ``OBSTACLE_FIELDS`` order, not as dicts.
 * ``road``: a local window of the centerline of the road the ego is on (``hub.maps.RoadMap.road_at``),
   as a :class:`revision_worker.frenet.Path` prebuilt once per road and window (:class:`RoadWindows`), with
   the drivable ``left_m``/``right_m`` at the ego's arc length (zones such as the virtual boundary apply).
@@ -199,7 +199,10 @@ def _footprint(ego: EgoState, grow_m: float) -> shapely.Geometry:
     hl, hw = 0.5 * ego.length_m, 0.5 * ego.width_m
     parts = [np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]]), *ego.extras]
     rot = np.array([[c, s], [-s, c]])
-    geom = shapely.union_all([shapely.Polygon(p @ rot + (ego.x_m, ego.y_m)) for p in parts])
+    # The convex hull, not the union: a grid cluster of the ego's door often joins a strip of its body
+    # side, and the rectangle around that cluster fills the corner between door and side.
+    pts = np.vstack([p @ rot + (ego.x_m, ego.y_m) for p in parts])
+    geom = shapely.convex_hull(shapely.multipoints(pts))
     return geom.buffer(grow_m, join_style="mitre") if grow_m > 0 else geom
 
 

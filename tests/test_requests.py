@@ -1,0 +1,180 @@
+"""Laws of the worker's request building (pure, no network): the ego is never its own obstacle, others are."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from hub.fusion import CameraObservation, fuse
+from hub.maps import load_map
+from perception_bridge.camera import (
+    DetectorNoise,
+    ObjectTruth,
+    default_cameras,
+    render_frame,
+    supplement_frame,
+)
+from revision_worker import revise
+from revision_worker.requests import (
+    RequestError,
+    RoadWindows,
+    build_request,
+    obstacles_for,
+    obstacles_for_all,
+    parse_nominal,
+    parse_scene,
+    parse_state,
+    shard_of,
+)
+
+SANDBOX = load_map("mcct_sandbox")
+CAMS = default_cameras((0.0, 0.0, 4.0, 3.0), overlap_m=1.0)
+NOW_NS = 10**18
+DOOR = [[0.12, 0.09], [0.13, 0.09], [0.13, 0.21], [0.12, 0.21]]  # front-left door, opened
+
+
+def _state(vid: str, x: float, y: float, yaw: float, extras=None) -> dict:
+    msg = {"x_m": x, "y_m": y, "yaw_rad": yaw, "speed_mps": 0.5, "length_m": 0.45, "width_m": 0.18,
+           "wheelbase_m": 0.27, "stamp_ns": NOW_NS}
+    if extras:
+        msg["extras"] = extras
+    return msg
+
+
+def _scene(truths, miss_prob: float, seed: int, static=()):
+    """The fused scene as the worker receives it (cameras -> supplement -> fusion -> array message)."""
+    obs = []
+    for k, cam in enumerate(CAMS):
+        noise = DetectorNoise(0.005, 0.01, miss_prob)
+        f = render_frame(cam, truths, static, noise=noise, rng=np.random.default_rng([seed, k]))
+        sup = supplement_frame(f, noise)
+        obs.append(CameraObservation(cam.name, NOW_NS, f.boxes, f.labels, sup))
+    scene = fuse(obs, NOW_NS)
+    return parse_scene(scene.obstacles, {"labels": scene.labels, "stamp_ns": NOW_NS, "resolution_m": 0.02})
+
+
+def _truth(vid, x, y, yaw, extras=()):
+    return ObjectTruth(vid, x, y, yaw, 0.45, 0.18, 0.5 * math.cos(yaw), 0.5 * math.sin(yaw),
+                       tuple(np.asarray(e, dtype=float) for e in extras))
+
+
+pose = st.tuples(st.floats(1.2, 2.8), st.floats(0.8, 2.2), st.floats(-math.pi, math.pi))
+
+
+@settings(max_examples=40, deadline=None)
+@given(p=pose, miss=st.sampled_from([0.0, 0.5, 1.0]), door=st.booleans(), seed=st.integers(0, 1000))
+def test_the_ego_is_never_its_own_obstacle_missed_or_with_an_open_door(p, miss, door, seed):
+    extras = [DOOR] if door else None
+    ego = parse_state(_state("ego", *p, extras=extras), "ego")
+    scene = _scene([_truth("ego", *p, extras or ())], miss, seed)
+    assert len(scene.obstacles) >= 1  # the cameras did see it (labelled, or only in the grids)
+    assert len(obstacles_for(ego, scene, now_ns=NOW_NS)) == 0
+
+
+@settings(max_examples=40, deadline=None)
+@given(p=pose, gap=st.floats(0.05, 0.6), door=st.booleans(), seed=st.integers(0, 1000))
+def test_another_vehicle_ahead_and_its_door_stay_obstacles(p, gap, door, seed):
+    x, y, yaw = p
+    ego = parse_state(_state("ego", x, y, yaw), "ego")
+    d = 0.45 + gap
+    other = _truth("b", x + d * math.cos(yaw), y + d * math.sin(yaw), yaw, [DOOR] if door else ())
+    pts = np.vstack([other.body_world(), *other.extras_world()])
+    assume(pts.min() > 0.05 and pts[:, 0].max() < 3.95 and pts[:, 1].max() < 2.95)  # in the cameras' view
+    scene = _scene([_truth("ego", x, y, yaw), other], 0.0, seed)
+    obs = obstacles_for(ego, scene, now_ns=NOW_NS)
+    # The other car, whatever else: its centre lies in one of the ego's obstacles.
+    hits = [o for o in obs if math.hypot(o[0] - other.x_m, o[1] - other.y_m) < 0.05]
+    assert len(hits) == 1
+    if door:  # its door too: a separate box beside it, left for the ego
+        assert len(obs) == 2
+
+
+def test_debris_touching_the_ego_is_kept_unless_the_ego_declares_it():
+    ego = parse_state(_state("ego", 2.0, 1.5, 0.0), "ego")
+    rock = np.array([[2.24, 1.45], [2.40, 1.45], [2.40, 1.55], [2.24, 1.55]])  # 1.5 cm ahead of the bumper
+    scene = _scene([_truth("ego", 2.0, 1.5, 0.0)], 0.0, 0, static=[rock])
+    obs = obstacles_for(ego, scene, now_ns=NOW_NS)
+    assert len(obs) == 1 and obs[0][0] > 2.2
+    assert obs[0][3] > 0.1  # the rock's own box (x, y, yaw, length...), kept whole
+
+
+def test_far_obstacles_are_left_out_and_the_batch_equals_one_by_one():
+    rows = np.array([[2.0, 1.5, 0.45, 0.18, 0.0, 0.0, 0.0, 0.0], [3.0, 1.5, 0.45, 0.18, 0.0, 0.0, 0.0, 0.0],
+                     [30.0, 1.5, 0.45, 0.18, 0.0, 0.0, 0.0, 0.0], [2.0, 2.0, 0.3, 0.1, 0.0, 0.0, 0.0, 1.0]])
+    scene = parse_scene(rows, {"labels": ["a", "b", "c", ""], "stamp_ns": NOW_NS})
+    egos = [parse_state(_state(v, x, 1.5, 0.0), v) for v, x in (("a", 2.0), ("b", 3.0), ("c", 30.0))]
+    batch = obstacles_for_all(egos, scene, now_ns=NOW_NS)
+    for ego, got in zip(egos, batch, strict=True):
+        np.testing.assert_array_equal(got, obstacles_for(ego, scene, now_ns=NOW_NS))
+    assert len(batch[0]) == 2 and len(batch[1]) == 2 and len(batch[2]) == 0
+    # Obstacle rows are in the core's order: x, y, yaw, length, width, vx, vy.
+    np.testing.assert_array_equal(batch[0][0], [3.0, 1.5, 0.0, 0.45, 0.18, 0.0, 0.0])
+
+
+def test_road_windows_are_local_prebuilt_and_carry_the_zone_offsets():
+    windows = RoadWindows(SANDBOX)
+    road = SANDBOX.roads["loop"]
+    seen = set()
+    for s in np.linspace(0.0, road.path.length_m, 200, endpoint=False):
+        x, y, _ = road.path.pose_at(s, -0.2)
+        r = windows.road_for(x, y)
+        win = r["centerline"]
+        seen.add(id(win))
+        assert win in windows.windows("loop")  # prebuilt, never built per call
+        assert win.length_m < 0.5 * road.path.length_m
+        pr = win.project(x, y)
+        assert pr.s_m >= windows.back_m - 1e-6 and win.length_m - pr.s_m >= windows.ahead_m - 0.05
+        assert (r["left_m"], r["right_m"]) == road.offsets_at(road.path.project(x, y).s_m)
+    assert len(seen) > 10
+    vb = next(z for z in road.zones if z.kind == "virtual_boundary")
+    x, y, _ = road.path.pose_at(0.5 * (vb.s_from_m + vb.s_to_m), -0.2)
+    assert windows.road_for(x, y)["right_m"] == vb.right_m
+
+
+def test_a_built_request_is_accepted_by_the_core():
+    x, y, yaw = SANDBOX.roads["loop"].path.pose_at(2.0, -0.2)
+    ego = parse_state(_state("ego", x, y, yaw), "ego")
+    rows = np.array([[x + 0.8, y, 0.45, 0.18, yaw, 0.0, 0.0, 0.0]])
+    obs = obstacles_for(ego, parse_scene(rows, {"labels": ["b"], "stamp_ns": NOW_NS}), now_ns=NOW_NS)
+    req = build_request(ego, parse_nominal({"accel_mps2": 1.5, "steer_rad": 0.0}, "ego"), obs,
+                        RoadWindows(SANDBOX).road_for(x, y), "full")
+    resp = revise(req)
+    assert resp["status"] in ("revised", "fallback") and resp["accel_mps2"] < 1.5
+    assert len(resp["barriers"]) == 1 and len(resp["road_barriers"]) == 2
+
+
+@pytest.mark.parametrize("msg", [
+    {"accel_mps2": float("nan"), "steer_rad": 0.0}, {"accel_mps2": 1.0}, {"accel_mps2": True, "steer_rad": 0},
+    {"accel_mps2": 1.0, "steer_rad": 2.0}, {"accel_mps2": 1.0, "steer_rad": 0.0, "stamp_ns": "now"},
+])
+def test_bad_nominals_are_rejected_naming_the_field(msg):
+    with pytest.raises(RequestError, match="nominal of v1"):
+        parse_nominal(msg, "v1")
+
+
+@pytest.mark.parametrize("change", [{"x_m": float("inf")}, {"length_m": 0.0}, {"extras": [[[0, 0]]]},
+                                    {"limits": "fast"}, {"stamp_ns": 1.5}])
+def test_bad_states_are_rejected(change):
+    with pytest.raises(RequestError):
+        parse_state({**_state("v1", 0.0, 0.0, 0.0), **change}, "v1")
+
+
+def test_bad_scenes_are_rejected():
+    good = np.zeros((1, 8))
+    good[0, 2:4] = 1.0
+    for arr, header in [(np.zeros((1, 5)), {"labels": [""], "stamp_ns": 1}),
+                        (np.full((1, 8), np.nan), {"labels": [""], "stamp_ns": 1}),
+                        (good, {"labels": [], "stamp_ns": 1}), (good, {"labels": [""]})]:
+        with pytest.raises(RequestError):
+            parse_scene(arr, header)
+
+
+def test_shards_split_the_fleet_stably():
+    ids = [f"v{i}" for i in range(200)]
+    parts = [[v for v in ids if shard_of(v, 2) == k] for k in (0, 1)]
+    assert sorted(parts[0] + parts[1]) == sorted(ids) and 60 < len(parts[0]) < 140
+    assert all(shard_of(v, 1) == 0 for v in ids)
