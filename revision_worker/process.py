@@ -49,7 +49,9 @@ from hub import contract
 from hub.map_client import fetch_map
 from hub.maps import RoadMap
 from hub.zenoh_config import add_connect_flag, client_config, connect_endpoints
-from revision_worker import fallback_command, revise
+from revision_worker import fallback_command, revise_many
+from revision_worker.core import revise_parsed
+from revision_worker.request import parse_request
 from revision_worker.requests import (
     EgoState,
     Nominal,
@@ -272,32 +274,32 @@ class Worker:
                                   f"{self.stale_ns / 1e6:.0f} ms)")
         return slot.nominal, None
 
-    def revise_one(self, slot: Slot, nominal: Nominal, reason: str | None, obstacles: np.ndarray
-                   ) -> dict[str, Any]:
-        """The revised command message for one vehicle (before the envelope's stamp)."""
+    def _request(self, slot: Slot, nominal: Nominal, obstacles: np.ndarray) -> dict[str, Any]:
         ego = slot.state
         assert ego is not None
-        mode = self.mode
         try:
             road = self.roads.road_for(ego.x_m, ego.y_m)
         except Exception as exc:  # a map problem must not cost the vehicle its command
             self._warn_once(f"road:{exc}", f"no road for {slot.vehicle_id}: {exc}", slot)
             road = None
-        request = build_request(ego, nominal, obstacles, road, mode)
-        t0 = time.perf_counter_ns()
+        return build_request(ego, nominal, obstacles, road, self.mode)
+
+    def _fallback(self, slot: Slot, request: dict[str, Any], reason: str) -> dict[str, Any]:
         try:
-            resp = revise(request) if reason is None else fallback_command(request, reason)
+            return fallback_command(request, reason)
         except ValueError as exc:
             # The request the worker built from validated messages was refused: say so, and brake.
             self._warn_once(f"revise:{exc}", f"revise refused the request of {slot.vehicle_id}: {exc}", slot)
             request.pop("limits", None)
-            resp = fallback_command(request, f"invalid request: {exc}")
-        solve_us = (time.perf_counter_ns() - t0) / 1e3
+            return fallback_command(request, f"invalid request: {exc}")
+
+    def _message(self, slot: Slot, nominal: Nominal, resp: dict[str, Any], solve_us: float) -> dict[str, Any]:
+        """The revised command message: the core's response + telemetry + envelope."""
         if resp.get("status") == "fallback":
             self.stats["fallback"] += 1
         scene = self.scene
         slot.seq += 1
-        resp.update(mode=mode, solve_us=round(solve_us, 1),
+        resp.update(mode=self.mode, solve_us=round(solve_us, 1),
                     perception_stamp_ns=scene.stamp_ns if scene is not None else None,
                     scene_seq=scene.seq if scene is not None else None,
                     nominal_seq=slot.nominal.seq if slot.nominal else None,
@@ -307,7 +309,12 @@ class Worker:
         return contract.stamp(resp, slot.seq, slot.vehicle_id)
 
     def cycle(self) -> int:
-        """One revision cycle over every vehicle of this shard; returns how many commands went out."""
+        """One revision cycle over every vehicle of this shard; returns how many commands went out.
+
+        All vehicles to revise go through one ``revise_many`` call (the core's vectorised batch): at fleet
+        sizes the per-call overhead of ``revise`` dominates. ``solve_us`` is then each vehicle's share of
+        the batch; fallbacks are timed one by one.
+        """
         self._intake()
         t0 = time.perf_counter_ns()
         now_ns = time.time_ns()
@@ -327,13 +334,48 @@ class Worker:
             egos = [todo[i][0].state for i in revising]
             for i, obs in zip(revising, obstacles_for_all(egos, self.scene, now_ns=now_ns), strict=True):
                 obstacles[i] = obs
-        sent = 0
+        out: list[tuple[Slot, dict[str, Any]]] = []
+        batch: list[tuple[Slot, Nominal, Any]] = []
         for (slot, nominal, reason), obs in zip(todo, obstacles, strict=True):
             try:
-                payload = contract.encode_json(self.revise_one(slot, nominal, reason, obs))
+                request = self._request(slot, nominal, obs)
+                if reason is None:
+                    try:
+                        batch.append((slot, nominal, parse_request(request)))
+                        continue
+                    except ValueError as exc:
+                        self._warn_once(f"revise:{exc}", f"invalid request for {slot.vehicle_id}: {exc}",
+                                        slot)
+                        reason = f"invalid request: {exc}"
+                t1 = time.perf_counter_ns()
+                resp = self._fallback(slot, request, reason)
+                out.append((slot, self._message(slot, nominal, resp, (time.perf_counter_ns() - t1) / 1e3)))
             except Exception as exc:  # one vehicle's problem never stops the others
                 self._warn_once(f"cycle:{type(exc).__name__}", f"vehicle {slot.vehicle_id}: {exc!r}", slot)
-                log.debug("cycle failure", exc_info=True)
+        if batch:
+            t1 = time.perf_counter_ns()
+            try:
+                responses = revise_many([inp for _, _, inp in batch])
+            except Exception as exc:  # never expected (inputs are parsed): serve one by one
+                log.error("revise_many failed (%r); revising one by one", exc)
+                responses = []
+                for _, _, inp in batch:
+                    try:
+                        responses.append(revise_parsed(inp))
+                    except Exception as exc1:
+                        responses.append({"accel_mps2": float(inp.limits.accel_min_mps2),
+                                          "steer_rad": 0.0, "status": "fallback",
+                                          "reason": f"revision failed: {exc1!r}", "barriers": [],
+                                          "road_barriers": [], "min_h": None, "active": []})
+            share_us = (time.perf_counter_ns() - t1) / 1e3 / len(batch)
+            for (slot, nominal, _), resp in zip(batch, responses, strict=True):
+                out.append((slot, self._message(slot, nominal, resp, share_us)))
+        sent = 0
+        for slot, msg in out:
+            try:
+                payload = contract.encode_json(msg)
+            except ValueError as exc:  # e.g. a NaN in a response: never on the wire
+                self._warn_once(f"encode:{exc}", f"vehicle {slot.vehicle_id}: bad response {exc}", slot)
                 continue
             self._publisher(slot).put(payload)
             sent += 1
