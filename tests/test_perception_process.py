@@ -1,0 +1,116 @@
+"""The perception bridge and the hub's fusion as real processes on a free loopback port.
+
+The test publishes vehicle states (one with an opened door, one vehicle in the cameras' overlap, and
+garbage) and checks what the cameras publish and what the hub fuses.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import defaultdict
+
+import pytest
+import zenoh
+
+from hub import contract
+from hub.maps import load_map
+from hub.zenoh_config import client_config
+from tests.test_worker_process import _kill, _start
+
+SANDBOX = load_map("mcct_sandbox")
+DOOR = [[0.12, 0.09], [0.13, 0.09], [0.13, 0.21], [0.12, 0.21]]
+# (x, y, yaw): v0 in the middle (all four fields of view overlap there), v1 with its door open in one view.
+VEHICLES = {"v0": (0.0, -0.6, 0.0), "v1": (-5.0, -2.7, 0.0)}
+
+
+@pytest.fixture(scope="module")
+def bridge():
+    procs = []
+    session = None
+    stop = threading.Event()
+    got: dict[str, list[tuple[dict, object]]] = defaultdict(list)
+    try:
+        hub, line = _start(["hub", "--listen", "tcp/127.0.0.1:0"], "hub: listening on")
+        procs.append(hub)
+        endpoint = line.split("listening on ")[1].split()[0]
+        per, _ = _start(["perception", "--connect", endpoint, "--seed", "3", "--miss-prob", "0"],
+                        "perception:")
+        procs.append(per)
+        session = zenoh.open(client_config(endpoint))
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            arr, header = contract.decode_array(sample.payload.to_bytes())
+            got[str(sample.key_expr)].append((header, arr))
+
+        subs = [session.declare_subscriber("revisor/perception/**", on_sample),
+                session.declare_subscriber(contract.key_scene(), on_sample)]
+
+        def publish() -> None:
+            seq = 0
+            while not stop.is_set():
+                seq += 1
+                for vid, (x, y, yaw) in VEHICLES.items():
+                    msg = {"x_m": x, "y_m": y, "yaw_rad": yaw, "speed_mps": 0.5, "length_m": 0.45,
+                           "width_m": 0.18, "wheelbase_m": 0.27}
+                    if vid == "v1":
+                        msg["extras"] = [DOOR]
+                    session.put(contract.key_state(vid), contract.encode_json(contract.stamp(msg, seq, vid)))
+                session.put(contract.key_state("bad"), b'{"x_m": NaN, "y_m": 0}')
+                session.put(contract.key_state("worse"), b"\xff\xfe not json")
+                time.sleep(0.05)
+
+        thread = threading.Thread(target=publish, daemon=True)
+        thread.start()
+        time.sleep(2.0)
+        yield got, per
+        stop.set()
+        thread.join(timeout=2)
+        for s in subs:
+            s.undeclare()
+    finally:
+        stop.set()
+        if session is not None:
+            session.close()
+        for p in reversed(procs):
+            _kill(p)
+
+
+def test_every_camera_publishes_boxes_supplementary_and_grid_at_the_rate(bridge):
+    got, per = bridge
+    assert per.poll() is None, "perception died on the garbage states"
+    for cam in ("cam0", "cam1", "cam2", "cam3"):
+        for key in (contract.key_boxes(cam), contract.key_supplementary(cam), contract.key_grid(cam)):
+            frames = got[key]
+            assert len(frames) >= 25, (key, len(frames))  # ~2 s at 20 Hz, minus start-up
+            header = frames[-1][0]
+            assert header["camera"] == cam and isinstance(header["stamp_ns"], int)
+        header, grid = got[contract.key_grid(cam)][-1]
+        assert header["resolution_m"] == pytest.approx(0.02) and len(header["origin_xy_m"]) == 2
+        assert grid.dtype.name == "uint8" and grid.max() == 1
+    # v0 sits where all four views overlap: every camera detects it, labelled by its id.
+    for cam in ("cam0", "cam1", "cam2", "cam3"):
+        header, boxes = got[contract.key_boxes(cam)][-1]
+        assert "v0" in header["labels"] and boxes.shape[1] == len(contract.BOX_COLUMNS)
+        i = header["labels"].index("v0")
+        assert math.hypot(boxes[i, 0] - 0.0, boxes[i, 1] + 0.6) < 0.03
+        assert boxes[i, 5] == pytest.approx(0.5)
+
+
+def test_the_hub_fuses_one_obstacle_per_vehicle_plus_the_door(bridge):
+    got, _ = bridge
+    scenes = got[contract.key_scene()]
+    assert len(scenes) >= 25
+    header, obstacles = scenes[-1]
+    labels = header["labels"]
+    # Seen by four cameras, v0 is one obstacle; v1 one more; its door (and the map's debris) unlabelled.
+    assert labels.count("v0") == 1 and labels.count("v1") == 1
+    unlabelled = [o for o, lab in zip(obstacles, labels, strict=True) if lab == ""]
+    door = [o for o in unlabelled if math.hypot(o[0] - (-5.0 + 0.125), o[1] - (-2.7 + 0.15)) < 0.05]
+    assert len(door) == 1 and door[0][7] == contract.KIND_SUPPLEMENTARY
+    debris = SANDBOX.static_objects
+    assert len(unlabelled) == 1 + len(debris)
+    # The scene's stamp is the oldest camera frame it used.
+    assert header["stamp_ns"] == min(header["camera_stamps"].values())
+    assert set(header["camera_stamps"]) == {"cam0", "cam1", "cam2", "cam3"}
