@@ -165,7 +165,7 @@ class FleetProcess:
                 self.paused = False
             elif cmd == "disturb":
                 vid = msg.get("vehicle")
-                if vid not in self.agents:
+                if not isinstance(vid, str) or vid not in self.agents:
                     continue  # another process's vehicle (or unknown): not ours to answer
                 reason = self.agents[vid].disturb(str(msg.get("kind")), now_s)
                 if reason:
@@ -192,13 +192,15 @@ class FleetProcess:
         try:
             arr, header = contract.decode_array(scene[0])
             labels = header.get("labels") or [""] * len(arr)
+            if not isinstance(labels, list):
+                raise contract.MessageError(f"scene labels must be a list, got {type(labels).__name__}")
             if arr.ndim != 2 or arr.shape[1] < 7 or len(labels) != len(arr) or not np.isfinite(arr).all():
                 raise contract.MessageError(f"scene rows of shape {arr.shape} with {len(labels)} labels")
         except contract.MessageError as exc:
             self._warn("scene", f"ignoring malformed scene: {exc}")
             self._scene = None
             return np.zeros((0, 8)), []
-        keep = [i for i, lb in enumerate(labels) if lb not in self.agents]
+        keep = [i for i, lb in enumerate(labels) if not (isinstance(lb, str) and lb in self.agents)]
         return arr[keep], [labels[i] for i in keep]
 
     def _neighbours(self, agent: VehicleAgent, rows: np.ndarray, local: list[Neighbour],
@@ -228,7 +230,11 @@ class FleetProcess:
         for vid, agent in self.agents.items():
             if agent.spec.external:
                 continue
-            cmd = agent.nominal(now_s, self._neighbours(agent, rows, local, local_ids))
+            try:
+                cmd = agent.nominal(now_s, self._neighbours(agent, rows, local, local_ids))
+            except (ValueError, ArithmeticError) as exc:  # never let one bad input stop the fleet
+                self._warn(f"plan-{vid}", f"{vid}: planner failed ({exc}); no nominal this cycle")
+                continue
             if cmd is None or vid not in self._nominal_pub:
                 continue
             if not agent.spec.revised:
