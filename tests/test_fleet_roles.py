@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import time
 
+import numpy as np
 import pytest
 
 from hub import contract
@@ -64,6 +65,10 @@ def test_vehicle_process_survives_garbage_and_obeys_sim_control(vehicles) -> Non
     for payload in (b"{oops", b"[]", b'{"accel_mps2": NaN, "steer_rad": 0}', b"\x00\xff"):
         s.put(contract.key_revised("v0"), payload)
         s.put(contract.key_sim_control(), payload)
+    s.put(contract.key_scene(), b"RVA1garbage")
+    s.put(contract.key_scene(), contract.encode_array(np.full((2, 8), np.nan), labels=["x", "y"]))
+    s.put(contract.key_scene(), contract.encode_array(np.zeros((2, 8)), labels=7))
+    s.put(contract.key_sim_control(), contract.encode_json({"command": "disturb", "vehicle": ["v0"]}))
     s.put(contract.key_sim_control(), contract.encode_json({"command": "warp"}))
     s.put(contract.key_sim_control(), contract.encode_json({"command": "disturb", "vehicle": "nobody",
                                                             "kind": "brake"}))
