@@ -22,6 +22,7 @@ Usage: ``python benchmarks/bench_fleet.py [--sizes 10,50,100,200] [--measure 10]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -37,8 +38,6 @@ import zenoh
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-
-import contextlib
 
 from hub.zenoh_config import client_config  # noqa: E402
 
@@ -138,8 +137,11 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
         hub = group.start("hub", "hub", "--listen", "tcp/127.0.0.1:0", "--map", "long_loop")
         endpoint = group.wait_line(hub, "hub: listening on ").split()[3]
         connect = ["--connect", endpoint]
-        group.start("perception", "perception", *connect, "--resolution-m", str(args.resolution_m),
-                    "--seed", "0", "--miss-prob", "0")
+        cams = ["cam0", "cam1", "cam2", "cam3"]
+        for b in range(args.bridges):
+            group.start("perception", "perception", *connect, "--resolution-m", str(args.resolution_m),
+                        "--seed", str(b), "--miss-prob", "0", "--cameras", ",".join(cams[b::args.bridges]),
+                        "--name", f"bridge{b}")
         for i in range(args.workers):
             group.start("worker", "worker", *connect, "--shard", f"{i}/{args.workers}")
         from hub.fleet_scenario import load_scenario
@@ -183,7 +185,8 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
         missed += int(np.sum(np.maximum(np.round(long_gaps / PERIOD_S) - 1, 0)))
     floor = probe.samples_ms if probe else []
     res = {
-        "vehicles": n, "workers": args.workers,
+        "vehicles": n, "workers": args.workers, "bridges": args.bridges,
+        "load_avg_1min": os.getloadavg()[0],
         "e2e_p50_ms": _pct(e2e, 50), "e2e_p99_ms": _pct(e2e, 99), "e2e_max_ms": _pct(e2e, 100),
         "nominal_p50_ms": _pct(nom, 50), "nominal_p99_ms": _pct(nom, 99),
         "floor_p50_ms": _pct(floor, 50), "floor_p99_ms": _pct(floor, 99),
@@ -203,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=float, default=6.0, help="seconds before measuring (start-up)")
     p.add_argument("--workers", type=int, default=1, help="worker shards (crc32(id) %% n)")
     p.add_argument("--per-process", type=int, default=50, help="vehicles per vehicle process")
+    p.add_argument("--bridges", type=int, default=1, help="perception processes (the 4 cameras split)")
     p.add_argument("--resolution-m", type=float, default=1.0, help="perception grid cell side (m)")
     p.add_argument("--json", default="", help="also write the results here")
     args = p.parse_args(argv)
@@ -214,15 +218,15 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(r), flush=True)
     print()
     print("| vehicles | e2e p50 / p99 (ms) | nominal->revised p50 / p99 (ms) | floor p50 / p99 (ms) "
-          "| e2e/floor p50 / p99 | revised Hz/vehicle | missed cycles |")
-    print("|---|---|---|---|---|---|---|")
+          "| e2e/floor p50 / p99 | revised Hz/vehicle | missed cycles | load avg |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['vehicles']} | {r['e2e_p50_ms']:.1f} / {r['e2e_p99_ms']:.1f} "
               f"| {r['nominal_p50_ms']:.1f} / {r['nominal_p99_ms']:.1f} "
               f"| {r['floor_p50_ms']:.2f} / {r['floor_p99_ms']:.2f} "
               f"| {r['e2e_over_floor_p50']:.0f}x / {r['e2e_over_floor_p99']:.0f}x "
               f"| {r['received_hz_per_vehicle']:.1f} | {r['missed_cycles']} / {r['expected_cycles']} "
-              f"({r['missed_pct']:.1f} %) |")
+              f"({r['missed_pct']:.1f} %) | {r['load_avg_1min']:.1f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
