@@ -18,7 +18,7 @@ real-time priority: the only things it publishes besides its liveliness token):
 as one self-contained HTML file (viser's scene serializer) under ``--replay-dir``.
 
 Parameters (``revisor dashboard --help``): ``--connect ENDPOINT``, ``--host`` (127.0.0.1), ``--port``
-(8080; 0 = any free port), ``--rate-hz`` (20, scene updates), ``--grid-hz`` (4, grid textures),
+(8080; 0 = any free port), ``--rate-hz`` (20, scene updates), ``--grid-hz`` (5, grid textures),
 ``--replay-dir`` (./replays), ``--select ID``, ``--duration S``. The model's ``stale_s`` (1 s: older
 states are hidden, older commands shown as "no command") and ``window_s`` (5 s: rates and latency p99).
 

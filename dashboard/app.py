@@ -30,7 +30,7 @@ import zenoh
 
 from dashboard.barrier_outline import barrier_ellipses, polylines_to_segments
 from dashboard.model import FleetModel, Frame, Grid, MapGeometry
-from dashboard.render import Controls, Panels, SceneLayer
+from dashboard.render import Controls, Panels, SceneLayer, top_down_camera
 from hub import contract
 from hub.zenoh_config import add_connect_flag, connect_endpoints, open_client
 
@@ -159,7 +159,7 @@ class Dashboard:
     """The render loop: inbox -> model -> viser, at ``rate_hz``; grids and panels at lower rates."""
 
     def __init__(self, server: viser.ViserServer, link: FleetLink | None, inbox: Inbox, *,
-                 rate_hz: float = 20.0, grid_hz: float = 4.0, panel_hz: float = 4.0,
+                 rate_hz: float = 20.0, grid_hz: float = 5.0, panel_hz: float = 4.0,
                  replay_dir: Path = Path("replays"), replay_max_s: float = 120.0,
                  select: str | None = None) -> None:
         self.server = server
@@ -183,7 +183,6 @@ class Dashboard:
         self._tick_ms: deque[float] = deque(maxlen=200)
         self.frames = 0
         self._initial_select = select
-        self._camera_fitted: set[int] = set()
         self.scene = SceneLayer(server, MapGeometry(), vehicle_width_m=0.2)
         self.panels = Panels(server, Controls(self._set_mode, self._pause, self._resume, self._disturb,
                                               self.save_replay), self.scene)
@@ -209,27 +208,21 @@ class Dashboard:
                                       {"command": "disturb", "vehicle": vehicle_id, "kind": kind})
 
     # ------------------------------------------------------------ camera
-    def _fit_view(self, client: viser.ClientHandle) -> None:
+    def _bounds(self) -> tuple[float, float, float, float] | None:
         rm = self.model.road_map
-        bounds = rm.bounds_m if rm is not None else self.model.map.bounds_m()
+        return rm.bounds_m if rm is not None else self.model.map.bounds_m()
+
+    def _fit_view(self, client: viser.ClientHandle) -> None:
+        bounds = self._bounds()
         if bounds is None:
             return
-        x0, y0, x1, y1 = bounds
-        cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-        fov = float(client.camera.fov) or 1.0  # vertical
-        width_px = float(client.camera.image_width) or 1280.0
-        height_px = float(client.camera.image_height) or 800.0
-        # The control panel covers ~PANEL_PX on the right: fit the map into the rest, with a margin.
-        usable_px = max(0.4 * width_px, width_px - PANEL_PX)
-        px_per_m = min(usable_px / (1.06 * max(x1 - x0, 1e-3)), height_px / (1.12 * max(y1 - y0, 1e-3)))
-        height = height_px / px_per_m / (2.0 * math.tan(0.5 * fov))
-        look_x = cx + 0.5 * (width_px - usable_px) / px_per_m
+        position, look_at = top_down_camera(bounds, float(client.camera.image_width) or 1280.0,
+                                            float(client.camera.image_height) or 800.0,
+                                            float(client.camera.fov) or 1.0, PANEL_PX)
         with client.atomic():
             client.camera.up_direction = (0.0, 0.0, 1.0)
-            # Exactly overhead is degenerate in viser (rotated view): tilt by a hair.
-            client.camera.position = (look_x, cy - 1e-3 * height, height)
-            client.camera.look_at = (look_x, cy, 0.0)
-        self._camera_fitted.add(client.client_id)
+            client.camera.position = position
+            client.camera.look_at = look_at
 
     def _on_client(self, client: viser.ClientHandle) -> None:
         self._fit_view(client)
@@ -302,6 +295,11 @@ class Dashboard:
             self.scene.width_m = rm.vehicle.width_m
             self.scene.box_height_m = 0.5 * rm.vehicle.width_m
         self.scene.set_map(self.model.map)
+        bounds = self._bounds()
+        if bounds is not None:  # also what the viewer's "reset view" returns to
+            cam = self.server.initial_camera
+            cam.position, cam.look_at = top_down_camera(bounds, 1280.0, 800.0, cam.fov, PANEL_PX)
+            cam.up = (0.0, 0.0, 1.0)
         for client in self.server.get_clients().values():
             self._fit_view(client)
         g = self.model.map
@@ -400,7 +398,8 @@ class Dashboard:
             raise ValueError("nothing recorded yet")
         horizon = items[-1].t_ns - int(seconds * 1e9)
         items = [it for it in items if it.t_ns >= horizon]
-        html = build_replay_html(items, self.model.map, self.scene.width_m, dict(self.scene.visible))
+        html = build_replay_html(items, self.model.map, self.scene.width_m, dict(self.scene.visible),
+                                 self._bounds())
         self.replay_dir.mkdir(parents=True, exist_ok=True)
         path = (self.replay_dir / time.strftime("revisor-replay-%Y%m%d-%H%M%S.html")).resolve()
         path.write_text(html)
@@ -409,10 +408,14 @@ class Dashboard:
 
 
 def build_replay_html(items: list[_ReplayItem], geometry: MapGeometry, vehicle_width_m: float,
-                      layers: dict[str, bool]) -> str:
+                      layers: dict[str, bool], bounds_m: tuple[float, float, float, float] | None) -> str:
     """Replay frames into a client-less viser server's scene serializer -> one self-contained HTML page."""
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
+        if bounds_m is not None:  # the replay opens on the same top-down view (no panel there)
+            cam = server.initial_camera
+            cam.position, cam.look_at = top_down_camera(bounds_m, 1280.0, 800.0, cam.fov)
+            cam.up = (0.0, 0.0, 1.0)
         layer = SceneLayer(server, geometry, vehicle_width_m)
         layer.visible.update(layers)
         layer.set_map(geometry)
@@ -437,7 +440,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to serve the page on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080; 0 = any free port)")
     p.add_argument("--rate-hz", type=float, default=20.0, help="scene updates per second (default 20)")
-    p.add_argument("--grid-hz", type=float, default=4.0, help="occupancy grid texture updates per second")
+    p.add_argument("--grid-hz", type=float, default=5.0, help="occupancy grid texture updates per second")
     p.add_argument("--replay-dir", default="replays", help="where 'Save replay' writes (default ./replays)")
     p.add_argument("--select", default=None, metavar="ID", help="vehicle selected at start")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = run until Ctrl-C)")

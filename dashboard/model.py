@@ -93,6 +93,9 @@ class CommandView:
     reason: str = ""
     solve_time_ms: float = math.nan
     latency_ms: float = math.nan
+    # The nominal command the worker revised (its telemetry echoes it), NaN when not given.
+    nominal_accel_mps2: float = math.nan
+    nominal_steer_rad: float = math.nan
 
 
 def decode_state(vehicle_id: str, payload: bytes, *, default_length_m: float = 0.45,
@@ -135,10 +138,9 @@ def _float_tuple(value: Any) -> tuple[float, ...]:
 def _solve_time_ms(msg: dict[str, Any]) -> float:
     # The worker's telemetry field name is its own; accept the obvious unit-suffixed spellings.
     for name, scale in (("solve_time_ms", 1.0), ("solve_ms", 1.0), ("solve_time_s", 1e3), ("solve_s", 1e3),
-                        ("solve_time_us", 1e-3)):
-        if name in msg:
-            value = _finite_or(msg, name, math.nan)
-            return value * scale
+                        ("solve_time_us", 1e-3), ("solve_us", 1e-3)):
+        if msg.get(name) is not None:
+            return _finite_or(msg, name, math.nan) * scale
     return math.nan
 
 
@@ -167,6 +169,8 @@ def decode_command(payload: bytes, arrival_ns: int) -> CommandView:
         raise MessageError(f"status must be a string, got {type(status).__name__}")
     active = msg.get("active", ())
     stamp_ns = msg.get("stamp_ns")
+    echoed = msg.get("nominal")
+    echoed = echoed if isinstance(echoed, dict) else {}
     return CommandView(
         accel_mps2=require_number(msg, "accel_mps2"),
         steer_rad=require_number(msg, "steer_rad"),
@@ -179,6 +183,8 @@ def decode_command(payload: bytes, arrival_ns: int) -> CommandView:
         reason=str(msg.get("reason", "") or ""),
         solve_time_ms=_solve_time_ms(msg),
         latency_ms=_latency_ms(msg, arrival_ns),
+        nominal_accel_mps2=_finite_or(echoed, "accel_mps2", math.nan),
+        nominal_steer_rad=_finite_or(echoed, "steer_rad", math.nan),
     )
 
 
@@ -486,13 +492,12 @@ class FleetModel:
         if entry is None:
             return False
         entry.revised = cmd
+        # Plot the nominal this very command revised when the worker echoes it, else the latest one seen.
         nominal = entry.nominal
-        entry.history.append((
-            self._t_s(arrival_ns),
-            nominal.accel_mps2 if nominal else math.nan, cmd.accel_mps2,
-            nominal.steer_rad if nominal else math.nan, cmd.steer_rad,
-            cmd.min_h,
-        ))
+        a_nom, d_nom = cmd.nominal_accel_mps2, cmd.nominal_steer_rad
+        if not math.isfinite(a_nom) and nominal is not None:
+            a_nom, d_nom = nominal.accel_mps2, nominal.steer_rad
+        entry.history.append((self._t_s(arrival_ns), a_nom, cmd.accel_mps2, d_nom, cmd.steer_rad, cmd.min_h))
         return True
 
     def _ingest_rows(self, what: str, payload: bytes, min_cols: int) -> tuple[np.ndarray, dict] | None:

@@ -20,8 +20,13 @@ import viser
 import viser.uplot
 
 from dashboard.model import (
+    FALLBACK,
     MODES,
+    NO_COMMAND,
+    PASSTHROUGH,
+    REVISED,
     STATUS_COLORS_RGB,
+    WATCHDOG,
     CommandView,
     FleetModel,
     FleetStats,
@@ -44,7 +49,7 @@ NOMINAL_RGB = (150, 150, 150)
 REVISED_RGB = (20, 20, 20)
 BARRIER_RGB = (160, 0, 70)
 SELECTED_RGB = (0, 0, 0)
-GRID_RGBA = (40, 40, 130, 120)
+GRID_RGBA = (60, 60, 150, 70)
 
 LAYERS = ("Road", "Vehicle ids", "Detector boxes", "Supplementary boxes", "Occupancy grid", "Commands",
           "Barrier outline", "Camera views")
@@ -68,6 +73,27 @@ _TONE_OUT = np.array([0, 38, 69, 93, 113, 129, 143, 154, 163, 172, 179, 185, 190
 def screen_to_material_rgb(rgb: np.ndarray) -> np.ndarray:
     """On-screen colour (channels <= 208 reachable) -> the material colour that renders as it."""
     return np.interp(np.asarray(rgb, dtype=np.float64), _TONE_OUT, _TONE_IN).round().astype(np.uint8)
+
+
+# Material colours that render exactly (±3) as the status colours, calibrated in headless Chromium by
+# iterating on the curve's inverse (channels interact in the tone mapping, so the inverse alone is off by
+# up to ~25 per channel).
+STATUS_MATERIAL_RGB: dict[str, tuple[int, int, int]] = {
+    PASSTHROUGH: (12, 117, 25),
+    REVISED: (219, 83, 1),
+    FALLBACK: (211, 13, 9),
+    WATCHDOG: (84, 24, 189),
+    NO_COMMAND: (100, 100, 100),
+}
+
+
+def fleet_material_rgb(frame: Frame) -> np.ndarray:
+    """(N, 3) material colours of the fleet's boxes, from each vehicle's status."""
+    out = screen_to_material_rgb(frame.colors)
+    for i, status in enumerate(frame.statuses):
+        if status in STATUS_MATERIAL_RGB:
+            out[i] = STATUS_MATERIAL_RGB[status]
+    return out
 
 
 def yaw_to_wxyz(yaw_rad: np.ndarray) -> np.ndarray:
@@ -111,6 +137,21 @@ def _to3(segs2d: np.ndarray, z_m: float) -> np.ndarray:
     out[:, :, :2] = segs2d
     out[:, :, 2] = z_m
     return out
+
+
+def top_down_camera(bounds_m: tuple[float, float, float, float], width_px: float, height_px: float,
+                    fov_rad: float, panel_px: float = 0.0) -> tuple[tuple[float, float, float],
+                                                                   tuple[float, float, float]]:
+    """(position, look_at) of a camera looking straight down that fits ``bounds_m`` into the view left of a
+    ``panel_px`` wide panel (+x right, +y up). Exactly overhead is degenerate in viser (the view turns
+    90 degrees), so the camera sits a hair towards -y."""
+    x0, y0, x1, y1 = bounds_m
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    usable_px = max(0.4 * width_px, width_px - panel_px)
+    px_per_m = min(usable_px / (1.06 * max(x1 - x0, 1e-3)), height_px / (1.12 * max(y1 - y0, 1e-3)))
+    height_m = height_px / px_per_m / (2.0 * math.tan(0.5 * fov_rad))
+    look_x = cx + 0.5 * (width_px - usable_px) / px_per_m
+    return (look_x, cy - 1e-3 * height_m, height_m), (look_x, cy, 0.0)
 
 
 @dataclass
@@ -216,7 +257,7 @@ class SceneLayer:
             self._fleet = self.scene.add_batched_meshes_simple(
                 "/fleet", _UNIT_BOX_VERTICES, _UNIT_BOX_FACES, batched_wxyzs=wxyz,
                 batched_positions=positions, batched_scales=scales,
-                batched_colors=screen_to_material_rgb(frame.colors), flat_shading=True, cast_shadow=False,
+                batched_colors=fleet_material_rgb(frame), flat_shading=True, cast_shadow=False,
                 receive_shadow=False, lod="off")
             self._fleet_n = n
             self.on_fleet_created(self._fleet)
@@ -225,7 +266,7 @@ class SceneLayer:
         fleet.batched_positions = positions
         fleet.batched_wxyzs = wxyz
         fleet.batched_scales = scales
-        fleet.batched_colors = screen_to_material_rgb(frame.colors)
+        fleet.batched_colors = fleet_material_rgb(frame)
         if not fleet.visible:
             fleet.visible = True
 
@@ -381,7 +422,7 @@ class Panels:
         with gui.add_folder("Layers", expand_by_default=False):
             self.layer_boxes = {name: gui.add_checkbox(name, initial_value=True) for name in LAYERS}
 
-        with gui.add_folder("Replay", expand_by_default=False):
+        with gui.add_folder("Replay"):
             self.replay_s = gui.add_number("Seconds", initial_value=20.0, min=1.0, max=120.0, step=1.0)
             self.replay_btn = gui.add_button("Save replay", icon=viser.Icon.DEVICE_FLOPPY)
             self.replay_md = gui.add_markdown("")

@@ -243,6 +243,16 @@ def test_history_rows_pair_nominal_with_revised(model):
     assert t[-1] == pytest.approx(10.0)
 
 
+def test_history_prefers_the_nominal_the_worker_echoes(model):
+    model.ingest_state("v0", state("v0", 0.0, 0.0))
+    model.ingest_nominal("v0", nominal(1.0, 0.1), T0)  # a newer nominal than the one revised below
+    model.ingest_revised("v0", revised(REVISED, accel=-1.0, nominal={"accel_mps2": 0.7, "steer_rad": 0.02},
+                                       solve_time_ms=None, solve_us=250.0), T0)
+    _, a_nom, _, d_nom, _, _ = model.history("v0")
+    assert (a_nom[-1], d_nom[-1]) == (0.7, 0.02)
+    assert model.vehicles["v0"].revised.solve_time_ms == pytest.approx(0.25)
+
+
 def test_ring_buffer_keeps_the_newest_in_order():
     ring = RingBuffer(4, 2)
     for i in range(10):
