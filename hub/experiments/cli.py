@@ -127,8 +127,9 @@ def plot_network(net_file: Path, png: Path, trajectories: dict[str, list[list[fl
     net = sumolib.net.readNet(str(net_file), withInternal=True)
     fig, ax = plt.subplots(figsize=(7, 7))
     for edge in net.getEdges(withInternal=True):
-        on_route = edge.getID() in EGO_ROUTE
         for lane in edge.getLanes():
+            nxt = [c.getToLane().getEdge().getID() for c in lane.getOutgoing()] if edge.isSpecial() else []
+            on_route = edge.getID() in EGO_ROUTE or any(e in EGO_ROUTE for e in nxt)
             xs, ys = zip(*lane.getShape(), strict=True)
             ax.plot(xs, ys, color="#f2c200" if on_route else "#999999", lw=4 if on_route else 2.5,
                     solid_capstyle="butt", zorder=1)
@@ -145,7 +146,8 @@ def plot_network(net_file: Path, png: Path, trajectories: dict[str, list[list[fl
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title("Revisor SUMO network: ego route (yellow)")
-    ax.legend(loc="lower right", fontsize=8)
+    if any(trajectories.values()):
+        ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
     plt.close(fig)
