@@ -235,7 +235,7 @@ def run(scenario: Scenario, mode: str, *, supplementary: bool = True) -> RunResu
             depth = max(depth, d - scenario.road.left_m, scenario.road.right_m - d)
         lateral = road.project(ego.x_m, ego.y_m).d_m - ego_spec.lane_offset_m
         for i, s in enumerate(others):
-            others_xy[i].append((s.x_m, s.y_m))
+            others_xy[i].append((s.x_m, s.y_m, s.yaw_rad))
         if hit is not None:
             collision = (t, hit)
         if collision is not None or k == n_steps:
@@ -289,7 +289,7 @@ def run(scenario: Scenario, mode: str, *, supplementary: bool = True) -> RunResu
 
     trace = {k: np.asarray(v, dtype=np.float64) for k, v in tr.items()}
     for i, v in enumerate(scenario.vehicles):
-        trace[f"xy:{v.id}"] = np.asarray(others_xy[i], dtype=np.float64)
+        trace[f"pose:{v.id}"] = np.asarray(others_xy[i], dtype=np.float64)  # (steps, [x_m, y_m, yaw_rad])
     acc_delta = np.abs(trace["accel_mps2"] - trace["accel0_mps2"])
     steer_delta = np.abs(trace["steer_rad"] - trace["steer0_rad"])
     max_depth = float(np.max(trace["departure_m"]))

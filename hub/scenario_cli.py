@@ -109,8 +109,10 @@ def plot_scenario(sc: scenario_mod.Scenario, results: list[RunResult], path: Fil
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.patches import Polygon
 
     from revision_worker.frenet import Path
+    from vehicle_agents.dynamics import footprint
 
     road = Path(sc.road.centerline_m)
 
@@ -133,11 +135,26 @@ def plot_scenario(sc: scenario_mod.Scenario, results: list[RunResult], path: Fil
                     label=f"{label}: max {r.metrics['max_lateral_offset_m']:.2f} m"
                           + (" (collision)" if r.metrics["collision"] else ""))
     longest = max(results, key=lambda r: len(r.trace["t_s"]))
+    # The background vehicles at the moment the unrevised ego hit one (the threat), else at the end.
+    off = next((r for r in results if r.mode == "off"), longest)
+    k_show = len(off.trace["t_s"]) - 1
     for v in sc.vehicles:
-        s, d = frenet(longest.trace[f"xy:{v.id}"])
+        pose = longest.trace[f"pose:{v.id}"]
+        s, d = frenet(pose[:, :2])
         s_lo, s_hi = min(s_lo, s.min()), max(s_hi, s.max())
         ax_road.plot(s, d, color="0.45", lw=1.2, ls="--")
-        ax_road.annotate(v.id, (s[0], d[0]), fontsize=8, color="0.3")
+        x, y, yaw = off.trace[f"pose:{v.id}"][k_show]
+        parts = [(footprint(x, y, yaw, v.params.length_m, v.params.width_m), "0.75", None)]
+        for part in v.load:
+            cx = x + math.cos(yaw) * part.x_m - math.sin(yaw) * part.y_m
+            cy = y + math.sin(yaw) * part.x_m + math.cos(yaw) * part.y_m
+            parts.append((footprint(cx, cy, yaw, part.length_m, part.width_m), "tab:brown", "//"))
+        for corners, face, hatch in parts:
+            ps, pd = frenet(np.asarray(corners))
+            ax_road.add_patch(Polygon(np.column_stack([ps, pd]), closed=True, facecolor=face, edgecolor="0.3",
+                                      hatch=hatch, alpha=0.8))
+        ax_road.annotate(f"{v.id} (t = {off.trace['t_s'][k_show]:.2f} s)", (s.min(), d[0]), fontsize=8,
+                         color="0.3", xytext=(0, 6), textcoords="offset points")
     ax_road.axhline(sc.road.left_m, color="k", lw=1.5)
     ax_road.axhline(sc.road.right_m, color="k", lw=1.5)
     for line in sc.road.lane_lines_m:
@@ -147,8 +164,8 @@ def plot_scenario(sc: scenario_mod.Scenario, results: list[RunResult], path: Fil
     ax_road.set_xlim(s_lo - 2 * pad, s_hi + 2 * pad)
     ax_road.set_xlabel("arc length along the road s [m]")
     ax_road.set_ylabel("offset d [m] (left +)")
-    ax_road.set_title(f"{sc.title}: trajectories (drivable edges black, background vehicles dashed)",
-                      fontsize=10)
+    ax_road.set_title(f"{sc.title}\nego per mode; drivable edges black, lane lines grey; background "
+                      "vehicles dashed, drawn where the unrevised ego hit", fontsize=9)
     ax_road.legend(fontsize=8, loc="best")
     ax_lat.axhline(0.0, color="0.6", lw=1)
     ax_lat.set_xlabel("time [s]")
