@@ -51,6 +51,7 @@ __all__ = [
     "default_cameras",
     "polygon_cells",
     "rasterise",
+    "rectangle_cells",
     "rectangle_corners",
     "render_frame",
     "supplement_frame",
@@ -187,8 +188,12 @@ def polygon_cells(poly_xy_m: NDArray[np.float64], shape: tuple[int, int], resolu
     c_hi = min(math.ceil(px_hi - _EPS), n_cols)
     r_lo = max(math.floor(py_lo + _EPS), 0)
     r_hi = min(math.ceil(py_hi - _EPS), n_rows)
-    # Out of view, or of zero width along x or y (a segment on a cell line has no area): no cells.
-    if c_lo >= c_hi or r_lo >= r_hi or px_hi - px_lo <= 0 or py_hi - py_lo <= 0:
+    if c_lo >= c_hi or r_lo >= r_hi:
+        return _NO_CELLS  # out of view
+    # No area (a segment or a point), nothing occupied: an object is a region, and a cell is occupied
+    # only by an overlap of positive area.
+    q = p - p[0]
+    if 0.5 * abs(float(np.dot(q[:-1, 0], q[1:, 1]) - np.dot(q[1:, 0], q[:-1, 1]))) <= _EPS:
         return _NO_CELLS
     cx = np.arange(c_lo, c_hi, dtype=np.float64)[None, :] + 0.5  # cell centres
     cy = np.arange(r_lo, r_hi, dtype=np.float64)[:, None] + 0.5
@@ -256,6 +261,52 @@ def default_cameras(extent_xy_m: Sequence[float], *, n_x: int = 2, n_y: int = 2,
     return cams
 
 
+def rectangle_cells(boxes: NDArray[np.float64], shape: tuple[int, int], resolution_m: float,
+                    origin_xy_m: tuple[float, float]
+                    ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """:func:`polygon_cells` for many rectangles ``[x, y, length, width, yaw]`` in one vectorised pass.
+
+    Returns ``(owner, rows, cols)``: cell (rows[k], cols[k]) is overlapped by rectangle owner[k]. Same
+    exact SAT test as :func:`polygon_cells` (bounding box for the grid axes, then the two box axes).
+    """
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    if len(b) == 0:
+        return np.empty(0, np.intp), *_NO_CELLS
+    res = resolution_m
+    x0, y0 = origin_xy_m
+    n_rows, n_cols = shape
+    cx, cy = (b[:, 0] - x0) / res, (b[:, 1] - y0) / res  # cell units
+    hl, hw = 0.5 * b[:, 2] / res, 0.5 * b[:, 3] / res
+    ux, uy = np.cos(b[:, 4]), np.sin(b[:, 4])
+    ext_x = np.abs(ux) * hl + np.abs(uy) * hw  # half extent of the rectangle along the grid axes
+    ext_y = np.abs(uy) * hl + np.abs(ux) * hw
+    c_lo = np.maximum(np.floor(cx - ext_x + _EPS), 0).astype(np.intp)
+    c_hi = np.minimum(np.ceil(cx + ext_x - _EPS), n_cols).astype(np.intp)
+    r_lo = np.maximum(np.floor(cy - ext_y + _EPS), 0).astype(np.intp)
+    r_hi = np.minimum(np.ceil(cy + ext_y - _EPS), n_rows).astype(np.intp)
+    ok = (c_lo < c_hi) & (r_lo < r_hi) & (4.0 * hl * hw > _EPS)  # no area (cells^2), no cells
+    if not ok.any():
+        return np.empty(0, np.intp), *_NO_CELLS
+    idx = np.flatnonzero(ok)
+    h_max = int((r_hi - r_lo)[idx].max())
+    w_max = int((c_hi - c_lo)[idx].max())
+    rr = r_lo[idx, None, None] + np.arange(h_max)[None, :, None]  # (K, H, 1)
+    cc = c_lo[idx, None, None] + np.arange(w_max)[None, None, :]  # (K, 1, W)
+    keep = (rr < r_hi[idx, None, None]) & (cc < c_hi[idx, None, None])
+    # Cell centres relative to each rectangle's centre, projected on its length (u) and width (v) axes;
+    # a cell square's half extent along a unit axis (nx, ny) is 0.5 (|nx| + |ny|).
+    dx = cc + 0.5 - cx[idx, None, None]
+    dy = rr + 0.5 - cy[idx, None, None]
+    for (ax, ay), half_len in (((ux, uy), hl), ((-uy, ux), hw)):
+        axk, ayk = ax[idx, None, None], ay[idx, None, None]
+        centre = dx * axk + dy * ayk
+        half = 0.5 * (np.abs(axk) + np.abs(ayk))
+        reach = half_len[idx, None, None] - _EPS + half
+        keep &= (centre > -reach) & (centre < reach)
+    k, i, j = np.nonzero(keep)
+    return idx[k], (r_lo[idx][k] + i), (c_lo[idx][k] + j)
+
+
 def render_frame(camera: CameraSpec, objects: Sequence[ObjectTruth],
                  static_polygons: Sequence[NDArray[np.float64]] = (), *,
                  noise: DetectorNoise = DetectorNoise(),
@@ -265,38 +316,43 @@ def render_frame(camera: CameraSpec, objects: Sequence[ObjectTruth],
     shape = camera.shape
     res, origin = camera.resolution_m, camera.origin_xy_m
     grid = np.zeros(shape, dtype=np.uint8)
-    rows: list[list[float]] = []
-    labels: list[str] = []
     # Cull by a circle around each object first: most of a big map's fleet is out of any one view.
     fx0, fy0, fx1, fy1 = camera.x_min_m, camera.y_min_m, camera.x_max_m, camera.y_max_m
+    near: list[ObjectTruth] = []
     for obj in objects:
         reach = 0.5 * math.hypot(obj.length_m, obj.width_m)
         for poly in obj.extras:
             reach = max(reach, float(np.hypot(poly[:, 0], poly[:, 1]).max()))
-        if (obj.x_m + reach <= fx0 or obj.x_m - reach >= fx1 or obj.y_m + reach <= fy0
+        if not (obj.x_m + reach <= fx0 or obj.x_m - reach >= fx1 or obj.y_m + reach <= fy0
                 or obj.y_m - reach >= fy1):
-            continue
-        rr, cc = polygon_cells(obj.body_world(), shape, res, origin, convex=True)
-        extras = obj.extras_world()
-        if rr.size == 0 and not extras:
-            continue  # out of view
-        grid[rr, cc] = 1
-        rasterise(grid, extras, res, origin)
-        if rr.size == 0:
-            continue  # only an extra part reaches into view: the grid has it, the detector does not
-        # Draw the noise whether or not the vehicle is missed so one vehicle's miss does not shift the
-        # random stream of the others (reproducible runs compare like with like).
-        dx, dy = rng.normal(0.0, noise.pos_sigma_m, 2) if noise.pos_sigma_m > 0 else (0.0, 0.0)
-        dyaw = rng.normal(0.0, noise.yaw_sigma_rad) if noise.yaw_sigma_rad > 0 else 0.0
-        missed = noise.miss_prob > 0 and rng.random() < noise.miss_prob
-        if missed:
-            continue
-        yaw = math.remainder(obj.yaw_rad + dyaw, math.tau)
-        rows.append([obj.x_m + dx, obj.y_m + dy, obj.length_m, obj.width_m, yaw, obj.vx_mps, obj.vy_mps,
-                     KIND_DETECTED])
-        labels.append(obj.label)
+            near.append(obj)
+    bodies = np.array([[o.x_m, o.y_m, o.length_m, o.width_m, o.yaw_rad] for o in near]).reshape(-1, 5)
+    owner, rr, cc = rectangle_cells(bodies, shape, res, origin)
+    grid[rr, cc] = 1
+    for obj in near:
+        if obj.extras:
+            rasterise(grid, obj.extras_world(), res, origin)
     rasterise(grid, static_polygons, res, origin)
-    boxes = np.array(rows, dtype=np.float64).reshape(-1, _N_COLS)
+    # The detector sees the vehicles whose body is in view (an extra part alone is only in the grid).
+    seen = np.zeros(len(near), dtype=bool)
+    seen[owner] = True
+    vis = np.flatnonzero(seen)
+    n = len(vis)
+    # Noise is drawn for every vehicle in view, missed or not, so one vehicle's miss does not shift the
+    # random stream of the others (reproducible runs compare like with like).
+    d_pos = rng.normal(0.0, noise.pos_sigma_m, (n, 2)) if noise.pos_sigma_m > 0 else np.zeros((n, 2))
+    d_yaw = rng.normal(0.0, noise.yaw_sigma_rad, n) if noise.yaw_sigma_rad > 0 else np.zeros(n)
+    hit = rng.random(n) >= noise.miss_prob if noise.miss_prob > 0 else np.ones(n, dtype=bool)
+    vis, d_pos, d_yaw = vis[hit], d_pos[hit], d_yaw[hit]
+    boxes = np.empty((len(vis), _N_COLS))
+    if len(vis):
+        boxes[:, 0:2] = bodies[vis, 0:2] + d_pos
+        boxes[:, 2:4] = bodies[vis, 2:4]
+        boxes[:, 4] = np.remainder(bodies[vis, 4] + d_yaw + math.pi, math.tau) - math.pi
+        boxes[:, 5] = [near[i].vx_mps for i in vis]
+        boxes[:, 6] = [near[i].vy_mps for i in vis]
+        boxes[:, 7] = KIND_DETECTED
+    labels = [near[i].label for i in vis]
     return CameraFrame(camera.name, boxes, labels, grid, res, origin)
 
 

@@ -18,6 +18,7 @@ from perception_bridge.camera import (
     ObjectTruth,
     default_cameras,
     polygon_cells,
+    rectangle_cells,
     rectangle_corners,
     render_frame,
     vehicle_truth_from_state,
@@ -60,6 +61,20 @@ def test_rasterisation_is_exact_any_overlap_marks_the_cell(x, y, yaw, length, wi
         assert shapely.Polygon(poly).intersection(cell).area < 1e-6 * 0.02**2
 
 
+@settings(max_examples=30, deadline=None)
+@given(boxes=st.lists(st.tuples(st.floats(-0.3, 2.3), st.floats(-0.3, 1.8), st.floats(0.0, 0.5),
+                                st.floats(0.0, 0.3), angle), min_size=1, max_size=8))
+def test_the_vectorised_rectangle_rasteriser_equals_the_polygon_one(boxes):
+    arr = np.array(boxes)
+    owner, rr, cc = rectangle_cells(arr, CAM.shape, CAM.resolution_m, CAM.origin_xy_m)
+    for k, (x, y, length, width, yaw) in enumerate(boxes):
+        r1, c1 = polygon_cells(rectangle_corners(x, y, length, width, yaw), CAM.shape, CAM.resolution_m,
+                               CAM.origin_xy_m, convex=True)
+        mine = owner == k
+        assert set(zip(rr[mine].tolist(), cc[mine].tolist(), strict=True)) == set(
+            zip(r1.tolist(), c1.tolist(), strict=True))
+
+
 def test_axis_aligned_rectangle_on_cell_lines_occupies_exactly_its_cells():
     poly = rectangle_corners(0.5, 0.5, 0.2, 0.1, 0.0)  # x in [0.4, 0.6], y in [0.45, 0.55]
     rr, cc = polygon_cells(poly, CAM.shape, 0.02, (0.0, 0.0))
@@ -86,8 +101,8 @@ def test_an_open_door_is_in_the_grid_not_in_the_box_and_supplement_finds_it(x, y
     car = ObjectTruth("v1", x, y, yaw, 0.45, 0.18, extras=(door_poly,))
     frame = render_frame(CAM, [car], noise=NO_NOISE)
     assert frame.boxes.shape == (1, len(BOX_COLUMNS))
-    np.testing.assert_allclose(frame.boxes[0, :5], [x, y, 0.45, 0.18, math.remainder(yaw, math.tau)],
-                               atol=1e-12)
+    np.testing.assert_allclose(frame.boxes[0, :4], [x, y, 0.45, 0.18], atol=1e-12)
+    assert abs(math.remainder(frame.boxes[0, 4] - yaw, math.tau)) < 1e-12
     sup = supplement(frame.boxes[:, :5], frame.grid, frame.resolution_m, frame.origin_xy_m)
     assert len(sup) == 1
     # The supplementary box contains the door's outer end.
