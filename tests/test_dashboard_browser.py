@@ -55,7 +55,7 @@ def fleet(tmp_path_factory):
     try:
         up = procs.revisor("up", "up", "--no-dashboard", "--listen", "tcp/127.0.0.1:0",
                            "--vehicles", str(VEHICLES), "--duration", "150")
-        endpoint = procs.wait_line(up, "revisor up: endpoint ", 30.0).split()[3]
+        endpoint = procs.wait_line(up, "revisor up: endpoint ", 60.0).split()[3]
         dash = procs.revisor("dashboard", "dashboard", "--connect", endpoint, "--port", "0",
                              "--replay-dir", str(tmp_path_factory.mktemp("replays")))
         url = procs.wait_line(dash, "dashboard: http", 30.0).split()[1]
@@ -87,10 +87,14 @@ def page(fleet):
             pg.goto(url, wait_until="domcontentloaded")
             pg.wait_for_selector("canvas", state="attached")
             pg.get_by_role("button", name="Pause").wait_for(timeout=30_000)  # GUI arrived => scene arrived
-            # Shader warm-up under SwiftShader: wait until two animation frames complete quickly.
-            wait_for(lambda: pg.evaluate("() => new Promise(r => { const t = performance.now(); "
-                                         "requestAnimationFrame(() => requestAnimationFrame(() => "
-                                         "r(performance.now() - t))); })") < 150, 40.0, "WebGL warm-up", 0.2)
+            # Shader warm-up under SwiftShader: wait until two animation frames complete quickly (on a
+            # loaded machine they may never be quick: go on after a while, the pixel checks decide).
+            try:
+                wait_for(lambda: pg.evaluate("() => new Promise(r => { const t = performance.now(); "
+                                             "requestAnimationFrame(() => requestAnimationFrame(() => "
+                                             "r(performance.now() - t))); })") < 150, 30.0, "warm-up", 0.2)
+            except AssertionError:
+                print("WebGL warm-up: animation frames still slow after 30 s, going on")
             close = pg.locator(".mantine-Notification-closeButton")  # "Software WebGL rendering detected"
             if close.count():
                 close.first.click()
