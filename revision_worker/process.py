@@ -10,9 +10,10 @@ worker``), ``revisor/status/worker/mode`` (its mode, on change and every second)
 ``revisor/alive/worker/{shard}``.
 
 Cycle: once per fused scene frame (the scene triggers it, so no timer adds latency), or after one period
-(``--rate-hz``, 20 Hz) without a scene. Every vehicle of this shard with a fresh nominal command gets one
-revised command per cycle. Commands go out with ``CongestionControl.BLOCK``, ``Priority.REAL_TIME``,
-``express=True``.
+(``--rate-hz``, 20 Hz) without a scene. States and nominals are parsed as they arrive (every 5 ms), not at
+the start of the cycle, so the scene-to-command path does only the revision. Every vehicle of this shard
+with a fresh nominal command gets one revised command per cycle. Commands go out with
+``CongestionControl.BLOCK``, ``Priority.REAL_TIME``, ``express=True``.
 
 Staleness (``--stale-ms``, default **200 ms**, the vehicles' watchdog time): in modes ``obstacles``/``full``
 an ego state or a scene older than that gives the core's fallback command (maximum braking, steering along
@@ -70,6 +71,7 @@ log = logging.getLogger("revisor.worker")
 MODES = ("full", "obstacles", "off")
 STALE_MS = 200.0
 _NO_OBSTACLES = np.empty((0, 7))
+_INTAKE_S = 0.005  # between scenes, parse incoming states and nominals this often
 
 
 @dataclass
@@ -184,7 +186,9 @@ class Worker:
             slot = self.slots[vid] = Slot(vid)
         return slot
 
-    def _intake(self) -> None:
+    def _intake(self) -> bool:
+        """Parse what arrived since the last intake; True if a new good scene came in."""
+        new_scene = False
         with self._lock:
             states, self._new_states = self._new_states, {}
             nominals, self._new_nominals = self._new_nominals, {}
@@ -196,6 +200,7 @@ class Worker:
             try:
                 arr, header = contract.decode_array(scene[0])
                 self.scene = parse_scene(arr, header)
+                new_scene = True
             except (contract.MessageError, ValueError) as exc:
                 self.stats["rejected"] += 1
                 self._warn_once(f"scene:{exc}", f"rejected scene: {exc}")
@@ -219,6 +224,7 @@ class Worker:
                 slot.nominal_error = str(exc)
                 self.stats["rejected"] += 1
                 self._warn_once(f"nominal:{exc}", f"rejected nominal of {vid}: {exc}", slot)
+        return new_scene
 
     def _apply_mode(self, payload: bytes) -> None:
         try:
@@ -392,14 +398,19 @@ class Worker:
             self._status_pub.put(contract.encode_json(msg))
 
     def run(self, stop: threading.Event) -> None:
+        """Cycle on every new scene (or after a period without one). Between scenes the thread wakes every
+        few ms to parse states and nominals as they come, so a cycle starts with little left to parse."""
         self._publish_status()
+        last_cycle = time.monotonic()
         while not stop.is_set():
-            self._wake.wait(self.period_s)
+            self._wake.wait(_INTAKE_S)
             self._wake.clear()
             if stop.is_set():
                 break
             try:
-                self.cycle()
+                if self._intake() or time.monotonic() - last_cycle >= self.period_s:
+                    last_cycle = time.monotonic()
+                    self.cycle()
             except Exception:
                 log.exception("revision cycle failed")
             if time.monotonic() - self._last_status >= 1.0:
