@@ -89,18 +89,24 @@ class StateTable:
         self.default_size_m = default_size_m
         self.timeout_ns = int(timeout_s * 1e9)
         self._raw: dict[str, tuple[bytes, int]] = {}
+        self._lock = threading.Lock()  # store() runs on zenoh's callback thread, truths() on the frame thread
         self._parsed: dict[str, tuple[bytes, ObjectTruth]] = {}
         self._warned: set[tuple[str, str]] = set()
         self.rejected = 0
 
     def store(self, key: str, payload: bytes, now_ns: int) -> None:
-        self._raw[key] = (payload, now_ns)
+        with self._lock:
+            self._raw[key] = (payload, now_ns)
 
     def truths(self, now_ns: int) -> list[ObjectTruth]:
         out = []
-        for key, (payload, seen_ns) in list(self._raw.items()):
+        with self._lock:
+            raw = list(self._raw.items())
+        for key, (payload, seen_ns) in raw:
             if now_ns - seen_ns > self.timeout_ns:
-                del self._raw[key]
+                with self._lock:
+                    if self._raw.get(key, (None, 0))[1] == seen_ns:
+                        del self._raw[key]
                 self._parsed.pop(key, None)
                 log.info("vehicle state %s timed out: dropped from the cameras", key)
                 continue
@@ -143,7 +149,6 @@ class PerceptionBridge:
                 log.warning("static object skipped: %s", exc)
         v = road_map.vehicle
         self.states = StateTable((v.length_m, v.width_m), state_timeout_s)
-        self._lock = threading.Lock()
         self.seq = 0
         qos: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.DROP,
                                "priority": zenoh.Priority.DATA}
@@ -156,15 +161,14 @@ class PerceptionBridge:
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         # Short: store the bytes; parsing happens on the frame thread, only for the newest state.
-        payload = sample.payload.to_bytes()
-        with self._lock:
-            self.states.store(str(sample.key_expr), payload, time.time_ns())
+        self.states.store(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
 
     def frame(self) -> None:
         """Take one frame with every camera and publish it."""
+        truths = self.states.truths(time.time_ns())
+        # Stamped after parsing the states: the frame shows the newest states received up to this instant
+        # (the parsing is bookkeeping of the simulation, not latency of a camera).
         stamp_ns = time.time_ns()
-        with self._lock:
-            truths = self.states.truths(stamp_ns)
         self.seq += 1
         for cam, rng in zip(self.cameras, self.rngs, strict=True):
             f = render_frame(cam, truths, self.static_polygons, noise=self.noise, rng=rng)
