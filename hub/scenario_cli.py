@@ -8,6 +8,7 @@ figure) under ``--out``.
     revisor scenario list
     revisor scenario run NAME --mode off|obstacles|full [--json] [--no-supplementary] [--short]
     revisor scenario suite [--json] [--out DIR] [--short] [--only NAME ...]
+    revisor scenario perturb NAME [--params JSON] [--json]   (how robust the outcome is)
 
 The suite runs every scenario in every mode; a scenario with an occupancy grid is run once more in mode
 ``full`` without supplementary boxes (the paper's ablation of the perception conversion).
@@ -182,6 +183,16 @@ def plot_scenario(sc: scenario_mod.Scenario, results: list[RunResult], path: Fil
 # ----------------------------------------------------------------------------------------------------------
 
 
+#: The paper's order (section IV-B scenes 1-4, the curve, the ablation, the MCCT check); others follow.
+PAPER_ORDER = ("leader_brake", "cut_in_right", "ramp_behind", "ramp_left", "cut_in_curve", "irregular_load",
+               "mcct_cut_in")
+
+
+def ordered_names() -> list[str]:
+    names = scenario_mod.list_names()
+    return [n for n in PAPER_ORDER if n in names] + [n for n in names if n not in PAPER_ORDER]
+
+
 def suite_runs(sc: scenario_mod.Scenario) -> list[tuple[str, bool]]:
     """(mode, supplementary) pairs the suite runs for one scenario."""
     runs = [(m, True) for m in MODES]
@@ -191,7 +202,7 @@ def suite_runs(sc: scenario_mod.Scenario) -> list[tuple[str, bool]]:
 
 
 def _cmd_list(_: argparse.Namespace) -> int:
-    names = scenario_mod.list_names()
+    names = ordered_names()
     width = max((len(n) for n in names), default=0)
     for name in names:
         sc = scenario_mod.load(name)
@@ -231,7 +242,7 @@ def run_suite(names: list[str], *, short: bool = False, out: FilePath | None = N
 
 
 def _cmd_suite(args: argparse.Namespace) -> int:
-    names = args.only or scenario_mod.list_names()
+    names = args.only or ordered_names()
     out = FilePath(args.out) if args.out else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -247,6 +258,63 @@ def _cmd_suite(args: argparse.Namespace) -> int:
         print(format_table(rows))
         if out is not None:
             print(f"\nwrote {out / 'results.json'}, {out / 'results.md'} and one PNG per scenario")
+    return 0
+
+
+# The perturbation grid of `revisor scenario perturb`: the first background vehicle's start (along the road)
+# and speed, the start of its behaviour, and the ego's speed; lengths and speeds scaled for mini-vehicles.
+_PERTURB = {"ds_m": (-1.0, 0.0, 1.0), "dv_mps": (-0.5, 0.0, 0.5), "dt_s": (-0.2, 0.0, 0.2),
+            "dv_ego_mps": (-0.5, 0.0, 0.5)}
+
+
+def perturbed(data: dict[str, Any], ds_m: float, dv_mps: float, dt_s: float, dv_ego_mps: float,
+              scale: float) -> dict[str, Any]:
+    d = json.loads(json.dumps(data))
+    v = d["vehicles"][0]
+    v["s_m"] = max(0.0, v["s_m"] + ds_m * scale)
+    v["speed_mps"] = max(0.0, v["speed_mps"] + dv_mps * scale)
+    if "at_s" in v.get("behaviour", {}):
+        v["behaviour"]["at_s"] = max(0.0, v["behaviour"]["at_s"] + dt_s)
+    d["ego"]["speed_mps"] = max(0.0, d["ego"]["speed_mps"] + dv_ego_mps * scale)
+    return d
+
+
+def _cmd_perturb(args: argparse.Namespace) -> int:
+    """How robust a scenario's outcome is: the full revision over a grid of small perturbations, counted
+    among the perturbations in which the unrevised ego collides (the others test nothing)."""
+    import itertools
+
+    scenario_mod.load(args.name)  # validates, and names the known scenarios if there is no such file
+    path = scenario_mod.SCENARIO_DIR / f"{args.name}.json"
+    base = json.loads(path.read_text(encoding="utf-8"))
+    if args.params:
+        base["revision"] = {"params": json.loads(args.params)}
+    sc0 = scenario_mod.parse(base, where=path.name)
+    scale = 0.1 if sc0.ego.params.length_m < 1.0 else 1.0
+    counts = {"perturbations": 0, "off_collides": 0, "full_collides": 0, "full_leaves_road": 0,
+              "full_lateral_not_below_obstacles": 0}
+    if sc0.grid is not None:
+        counts["full_without_supplementary_collides"] = 0
+    for combo in itertools.product(*_PERTURB.values()):
+        sc = scenario_mod.parse(perturbed(base, *combo, scale=scale), where=path.name)
+        counts["perturbations"] += 1
+        if not run(sc, "off").metrics["collision"]:
+            continue
+        counts["off_collides"] += 1
+        full = run(sc, "full").metrics
+        obst = run(sc, "obstacles").metrics
+        counts["full_collides"] += full["collision"]
+        counts["full_leaves_road"] += full["road_departure"]
+        counts["full_lateral_not_below_obstacles"] += (
+            full["max_lateral_offset_m"] >= obst["max_lateral_offset_m"])
+        if sc.grid is not None:
+            counts["full_without_supplementary_collides"] += run(sc, "full", supplementary=False).metrics[
+                "collision"]
+    result = {"scenario": args.name, "grid": {k: list(v) for k, v in _PERTURB.items()}, **counts}
+    if args.params:
+        result["params"] = json.loads(args.params)
+    print(json.dumps(result, indent=2) if args.json else
+          "\n".join(f"{k}: {v}" for k, v in result.items() if k != "grid"))
     return 0
 
 
@@ -268,6 +336,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_suite.add_argument("--short", action="store_true", help="the short (CI) forms")
     p_suite.add_argument("--only", nargs="+", metavar="NAME", help="only these scenarios")
     p_suite.set_defaults(func=_cmd_suite)
+    p_pert = sub.add_parser("perturb", help="robustness: the full revision over 81 small perturbations")
+    p_pert.add_argument("name")
+    p_pert.add_argument("--params", help='revision params as JSON, e.g. \'{"alpha1": 2, "alpha2": 2}\'')
+    p_pert.add_argument("--json", action="store_true")
+    p_pert.set_defaults(func=_cmd_perturb)
     return parser
 
 
