@@ -183,6 +183,7 @@ def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work:
     from hub.experiments.network import build_network
     from hub.experiments.sumo_run import RunConfig, run_once
 
+    prov = provenance()  # before the runs: the code that is imported is the code of now
     net = build_network(work)
     results: dict[str, list] = {k: [] for k, _ in ARMS}
     bar = _progress(2 * runs, "sumo") if show_progress else None
@@ -202,7 +203,7 @@ def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work:
     doc: dict[str, Any] = {
         "runs": runs, "seed": seed, "duration_s": duration_s, "step_s": step_s,
         "route_length_m": round(_route_length(net), 1), "wall_s": round(time.perf_counter() - t0, 1),
-        "provenance": provenance(),
+        "provenance": prov,
     }
     for key, _ in ARMS:
         doc[key] = summarise(results[key])
