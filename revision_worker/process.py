@@ -334,9 +334,11 @@ class Worker:
             if planned is not None:
                 todo.append((slot, *planned))
         # The scene minus each ego, for all egos at once (one distance pass).
-        revising = [i for i, (_, _, reason) in enumerate(todo) if reason is None and self.mode != "off"]
+        # Also in mode "off": the unrevised baseline still reports its barriers (min_h) for the dashboard.
+        revising = [i for i, (_, _, reason) in enumerate(todo) if reason is None]
         obstacles: list[np.ndarray] = [_NO_OBSTACLES] * len(todo)
-        if revising and self.scene is not None:
+        fresh = self.scene is not None and now_ns - self.scene.stamp_ns <= self.stale_ns
+        if revising and fresh:
             egos = [todo[i][0].state for i in revising]
             for i, obs in zip(revising, obstacles_for_all(egos, self.scene, now_ns=now_ns), strict=True):
                 obstacles[i] = obs

@@ -211,8 +211,9 @@ def test_mode_switches_at_run_time_and_is_observable(fleet):
     try:
         session.put(contract.key_worker_mode(), contract.encode_json({"mode": "off"}))
         m1 = fleet.wait_for("v1", lambda m: m["mode"] == "off")
-        # Off: the unrevised baseline, full throttle passes.
+        # Off: the unrevised baseline, full throttle passes; the barriers are still reported.
         assert m1["status"] == "passthrough" and m1["accel_mps2"] == 1.5
+        assert m1["barriers"] and m1["min_h"] < 1.0
         deadline = time.monotonic() + 3
         while time.monotonic() < deadline and fleet.status[-1]["mode"] != "off":
             time.sleep(0.05)
