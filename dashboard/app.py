@@ -181,6 +181,7 @@ class Dashboard:
         self._last_collision_ns = 0
         self._tick_times: deque[float] = deque(maxlen=200)
         self._tick_ms: deque[float] = deque(maxlen=200)
+        self._tick_cpu_ms: deque[float] = deque(maxlen=200)  # the render thread's own CPU time
         self.frames = 0
         self._initial_select = select
         self.scene = SceneLayer(server, MapGeometry(), vehicle_width_m=0.2)
@@ -322,6 +323,7 @@ class Dashboard:
 
     def tick(self) -> None:
         t_start = time.perf_counter()
+        cpu_start = time.thread_time()
         now_ns = time.time_ns()
         self._ingest(now_ns)
         m = self.model
@@ -346,13 +348,14 @@ class Dashboard:
         if now_ns - self._last_panel_ns >= self.panel_period_ns:
             self._last_panel_ns = now_ns
             self.panels.set_vehicle_ids(frame.ids)
-            self.panels.update_fleet(m.stats(now_ns), self.display_hz(), self.tick_ms())
+            self.panels.update_fleet(m.stats(now_ns), self.display_hz(), self.tick_ms(), self.tick_cpu_ms())
             self.panels.update_vehicle(m, now_ns)
             self.panels.update_plots(m)
         self._remember(_ReplayItem(now_ns, frame, self.panels.selected, barrier, grids_changed))
         self.frames += 1
         self._tick_times.append(time.perf_counter())
         self._tick_ms.append((time.perf_counter() - t_start) * 1e3)
+        self._tick_cpu_ms.append((time.thread_time() - cpu_start) * 1e3)
 
     def display_hz(self) -> float:
         if len(self._tick_times) < 2:
@@ -361,6 +364,9 @@ class Dashboard:
 
     def tick_ms(self) -> float:
         return float(np.mean(self._tick_ms)) if self._tick_ms else 0.0
+
+    def tick_cpu_ms(self) -> float:
+        return float(np.mean(self._tick_cpu_ms)) if self._tick_cpu_ms else 0.0
 
     def run(self) -> None:
         period = 1.0 / self.rate_hz
@@ -477,8 +483,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         dash.stop()
         thread.join(timeout=5.0)
-        print(f"dashboard: {dash.frames} frames, {dash.display_hz():.1f} Hz, {dash.tick_ms():.2f} ms/frame",
-              flush=True)
+        print(f"dashboard: {dash.frames} frames, {dash.display_hz():.1f} Hz, {dash.tick_ms():.2f} ms/frame "
+              f"({dash.tick_cpu_ms():.2f} ms CPU)", flush=True)
         link.close()
         server.stop()
     return 0

@@ -506,15 +506,15 @@ class Panels:
             finally:
                 self._suppress_mode_update = False
 
-    def update_fleet(self, stats: FleetStats, display_hz: float, tick_ms: float) -> None:
+    def update_fleet(self, stats: FleetStats, display_hz: float, tick_ms: float, cpu_ms: float) -> None:
         self.fleet_md.content = (
             f"**Fleet** — {stats.vehicles} vehicles · worker mode **{stats.worker_mode}**\n\n"
             f"| | |\n|---|---|\n"
             f"| revisions/s | {stats.revisions_per_s:.1f} (of {stats.commands_per_s:.0f} commands/s) |\n"
             f"| fallbacks | {stats.fallbacks_total} total, {stats.fallback_now} now |\n"
             f"| collisions | {stats.collisions_now} now, {stats.collisions_total} total |\n"
-            f"| latency p99 | {_fmt(stats.latency_p99_ms, 1, ' ms')} |\n"
-            f"| display | {display_hz:.1f} Hz, {tick_ms:.1f} ms/frame |\n"
+            f"| latency p99 (perception → command) | {_fmt(stats.latency_p99_ms, 1, ' ms')} |\n"
+            f"| display | {display_hz:.1f} Hz, {tick_ms:.1f} ms/frame ({cpu_ms:.1f} ms CPU) |\n"
             f"| rejected msgs | {stats.rejected} |")
 
     def update_vehicle(self, model: FleetModel, now_ns: int) -> None:

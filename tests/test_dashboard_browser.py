@@ -10,6 +10,7 @@ teardown, also when a test fails. Artifacts (screenshots) go to ``test-artifacts
 
 from __future__ import annotations
 
+import contextlib
 import re
 import tempfile
 import time
@@ -43,38 +44,23 @@ def wait_for(predicate, timeout_s: float, what: str, step_s: float = 0.05):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-@pytest.fixture(scope="module")
-def fleet(tmp_path_factory):
-    """(endpoint, dashboard url, zenoh session, procs) of a running fleet + dashboard."""
-    import zenoh
-
-    from hub.zenoh_config import client_config
-
-    procs = Procs(tmp_path_factory.mktemp("fleet"))
-    session = None
-    try:
-        up = procs.revisor("up", "up", "--no-dashboard", "--listen", "tcp/127.0.0.1:0",
-                           "--vehicles", str(VEHICLES), "--duration", "150")
-        endpoint = procs.wait_line(up, "revisor up: endpoint ", 60.0).split()[3]
-        dash = procs.revisor("dashboard", "dashboard", "--connect", endpoint, "--port", "0",
-                             "--replay-dir", str(tmp_path_factory.mktemp("replays")))
-        url = procs.wait_line(dash, "dashboard: http", 30.0).split()[1]
-        session = zenoh.open(client_config(endpoint))
-        yield endpoint, url, session, procs
-    except BaseException:
-        procs.dump_logs()
-        raise
-    finally:
-        if session is not None:
-            session.close()
-        procs.close()
+def start_fleet(procs: Procs, vehicles: int, replay_dir: Path) -> tuple[str, str]:
+    """``revisor up`` without dashboard + ``revisor dashboard``: (endpoint, dashboard url)."""
+    up = procs.revisor("up", "up", "--no-dashboard", "--listen", "tcp/127.0.0.1:0",
+                       "--vehicles", str(vehicles), "--duration", "150")
+    endpoint = procs.wait_line(up, "revisor up: endpoint ", 60.0).split()[3]
+    dash = procs.revisor("dashboard", "dashboard", "--connect", endpoint, "--port", "0",
+                         "--replay-dir", str(replay_dir))
+    url = procs.wait_line(dash, "dashboard: http", 30.0).split()[1]
+    return endpoint, url
 
 
-@pytest.fixture(scope="module")
-def page(fleet):
+@contextlib.contextmanager
+def browser_page(url: str):
+    """A headless Chromium page on the dashboard, warmed up; ``page.ws_frames`` = arrival times of the
+    websocket frames the page received (scene updates)."""
     from playwright.sync_api import sync_playwright
 
-    _, url, _, _ = fleet
     with sync_playwright() as p:
         ctx = p.chromium.launch_persistent_context(tempfile.mkdtemp(), executable_path=str(CHROMIUM),
                                                    headless=True, args=ARGS,
@@ -101,6 +87,56 @@ def page(fleet):
             yield pg
         finally:
             ctx.close()
+
+
+def test_fifty_vehicles_reach_the_browser_at_ten_hz_or_more(procs, tmp_path):
+    """Issue 4: 50 vehicles at >= 10 Hz display updates. Runs first, on its own fleet, torn down before the
+    module's 6-vehicle fleet starts."""
+    _, url = start_fleet(procs, 50, tmp_path)
+    with browser_page(url) as pg:
+        wait_for(lambda: pg.get_by_text(re.compile(r"— 50 vehicles")).count() > 0, 30.0, "50 vehicles shown")
+        pg.wait_for_timeout(1000)
+        t0 = time.time()
+        pg.evaluate("() => { window.__raf = 0; const f = () => { window.__raf++; requestAnimationFrame(f); };"
+                    " requestAnimationFrame(f); }")
+        pg.wait_for_timeout(5000)  # (playwright delivers its events only while it is called)
+        t1 = time.time()
+        paints = pg.evaluate("() => window.__raf") / (t1 - t0)
+        updates = sum(1 for t in pg.ws_frames if t0 <= t <= t1) / (t1 - t0)  # type: ignore[attr-defined]
+        text = pg.get_by_text(re.compile(r"\d+\.\d Hz, \d+\.\d ms/frame")).first.inner_text()
+        screenshot(pg, "dashboard-50-vehicles.png")
+    print(f"50 vehicles: {updates:.1f} scene updates/s received by the browser; dashboard says '{text}'; "
+          f"software-WebGL paints {paints:.1f} frames/s")
+    assert updates >= 10.0, f"only {updates:.1f} updates/s reached the browser ({text})"
+    assert float(text.split()[0]) >= 10.0, text
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    """(endpoint, dashboard url, zenoh session, procs) of a running fleet + dashboard."""
+    import zenoh
+
+    from hub.zenoh_config import client_config
+
+    procs = Procs(tmp_path_factory.mktemp("fleet"))
+    session = None
+    try:
+        endpoint, url = start_fleet(procs, VEHICLES, tmp_path_factory.mktemp("replays"))
+        session = zenoh.open(client_config(endpoint))
+        yield endpoint, url, session, procs
+    except BaseException:
+        procs.dump_logs()
+        raise
+    finally:
+        if session is not None:
+            session.close()
+        procs.close()
+
+
+@pytest.fixture(scope="module")
+def page(fleet):
+    with browser_page(fleet[1]) as pg:
+        yield pg
 
 
 def choose(page, label: str, option: str) -> None:
