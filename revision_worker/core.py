@@ -15,8 +15,11 @@
 
    a. drop the feasibility rows (eq. (ob fs cons) only helps keep the QP feasible; with linear class-K
       gains it can itself become infeasible at speed) -- keep collision and road rows;
-   b. drop the road rows too (collision avoidance outranks lane keeping) and aim at *maximum braking
-      along the road* instead of the nominal, so the escape is as short as the obstacle rows allow;
+   b. keep the collision rows hard but make the road rows *soft*: one slack variable with a heavy
+      penalty (``road_slack_weight``). Collision avoidance outranks lane keeping, and the slack makes
+      the QP pick the command that violates the road least -- which, for a car already off the road,
+      is the one that drives back (a dropped road row, or braking, would leave it standing there: at
+      standstill the wheel has no authority and braking keeps it stopped for good);
    c. maximum braking with a steer that follows the road at the current offset (on a curve, braking with
       the wheel straight drives off the road; without a road the wheel is held straight).
 
@@ -46,6 +49,7 @@ _EMPTY_G = np.zeros((0, 2))
 _EMPTY_B = np.zeros(0)
 
 
+_SLACK_MAX = 1e6  # an upper bound PIQP can live with (inf bounds make it warn)
 _SMALL_ROWS = 16  # below this, plain Python beats numpy's per-call overhead
 
 
@@ -54,7 +58,7 @@ def _satisfied(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
     rows = G.shape[0]
     if rows == 0:
         return True
-    if rows <= _SMALL_ROWS:
+    if rows <= _SMALL_ROWS and u.shape[0] == 2:
         u0, u1 = u.tolist()
         return all(g0 * u0 + g1 * u1 <= bb + tol * max(1.0, abs(bb))
                    for (g0, g1), bb in zip(G.tolist(), b.tolist(), strict=True))
@@ -233,17 +237,26 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, road: RoadTerms | None, respon
         ego = inp.ego
         steer_brake = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]),
                                              float(ego[3]), float(ego[6]), lim.steer_max_rad)
-    # (b) collision rows only, as close as possible to braking hard along the road.
-    if qp.n_cbf:
-        u_brake = np.array([lim.accel_min_mps2, math.tan(steer_brake)])
-        G_b, b_b = G[:qp.n_cbf], b[:qp.n_cbf]
-        u, _ = _SOLVER.solve(u_brake, qp.q_diag, G_b, b_b, qp.u_min, qp.u_max)
-        if u is not None and _satisfied(G_b, b_b, u, 1e-5):
-            relaxed = ("feasibility and road constraints" if road is not None and inp.mode == "full"
-                       else "feasibility constraints")
+    # (b) collision rows hard, road rows softened by one slack s >= 0:  G_road u - s <= b_road.
+    n_rows = G.shape[0]
+    if n_rows > qp.n_obstacle:
+        G_c, b_c = G[:qp.n_cbf], b[:qp.n_cbf]
+        G_r, b_r = G[qp.n_obstacle:], b[qp.n_obstacle:]
+        G_s = np.zeros((G_c.shape[0] + G_r.shape[0], 3))
+        G_s[:G_c.shape[0], :2] = G_c
+        G_s[G_c.shape[0]:, :2] = G_r
+        G_s[G_c.shape[0]:, 2] = -1.0
+        b_s = np.concatenate([b_c, b_r])
+        w = inp.params.road_slack_weight
+        sol, _ = _SOLVER.solve(np.array([qp.u0[0], qp.u0[1], 0.0]), (qp.q_diag[0], qp.q_diag[1], w), G_s,
+                               b_s, np.array([qp.u_min[0], qp.u_min[1], 0.0]),
+                               np.array([qp.u_max[0], qp.u_max[1], _SLACK_MAX]))
+        if sol is not None and _satisfied(G_s, b_s, sol, 1e-5):
+            u = sol[:2]
             response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
-                            reason=f"{reason}; {relaxed} relaxed, braking",
-                            active=_active(G_b, b_b, u, names[:qp.n_cbf]))
+                            reason=f"{reason}; feasibility constraints relaxed, road constraints softened "
+                                   f"(slack {sol[2]:.3g})",
+                            active=_active(G_c, b_c, u, names[:qp.n_cbf]))
             return response
     # (c) the defined safe command.
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",

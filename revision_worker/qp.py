@@ -27,7 +27,7 @@ class QpSolver:
     def __init__(self) -> None:
         self._local = threading.local()
 
-    def _solver(self, rows: int, q_diag: tuple[float, float], G: np.ndarray, h_u: np.ndarray,
+    def _solver(self, rows: int, q_diag: tuple[float, ...], G: np.ndarray, h_u: np.ndarray,
                 c: np.ndarray, x_l: np.ndarray, x_u: np.ndarray) -> tuple[piqp.DenseSolver, bool]:
         cache = getattr(self._local, "solvers", None)
         if cache is None:
@@ -39,22 +39,25 @@ class QpSolver:
         solver = piqp.DenseSolver()
         solver.settings.verbose = False
         solver.settings.compute_timings = False
-        P = np.asfortranarray(np.diag([2.0 * q_diag[0], 2.0 * q_diag[1]]))
+        P = np.asfortranarray(np.diag([2.0 * q for q in q_diag]))
         solver.setup(P=P, c=c, G=G, h_u=h_u, x_l=x_l, x_u=x_u)
         cache[key] = solver
         return solver, True
 
-    def solve(self, u0: np.ndarray, q_diag: tuple[float, float], G: np.ndarray, b: np.ndarray,
+    def solve(self, u0: np.ndarray, q_diag: tuple[float, ...], G: np.ndarray, b: np.ndarray,
               u_min: np.ndarray, u_max: np.ndarray) -> tuple[np.ndarray | None, int]:
-        """Solve; returns ``(u, status)`` with ``u = None`` unless PIQP reports solved."""
-        rows = G.shape[0]
-        if G.shape != (rows, 2) or b.shape != (rows,) or u0.shape != (2,):
-            raise ValueError(f"QP shapes do not match: G {G.shape}, b {b.shape}, u0 {u0.shape}")
+        """Solve ``min (u-u0)' diag(q) (u-u0)  s.t.  G u <= b, u_min <= u <= u_max``.
+
+        Returns ``(u, status)`` with ``u = None`` unless PIQP reports solved.
+        """
+        rows, n = G.shape[0], len(q_diag)
+        if G.shape != (rows, n) or b.shape != (rows,) or u0.shape != (n,) or u_min.shape != (n,) \
+                or u_max.shape != (n,):
+            raise ValueError(f"QP shapes do not match: G {G.shape}, b {b.shape}, u0 {u0.shape}, n {n}")
         if rows == 0:  # Q is diagonal, so the box-constrained minimiser is the clipped nominal
             return np.clip(u0, u_min, u_max), int(piqp.PIQP_SOLVED)
         G_f = np.asfortranarray(G)  # float64 already (built by numpy from floats); PIQP wants F order
-        a0, t0 = u0.tolist()
-        c = np.array([-2.0 * q_diag[0] * a0, -2.0 * q_diag[1] * t0])
+        c = -2.0 * np.asarray(q_diag) * u0
         try:
             solver, fresh = self._solver(rows, q_diag, G_f, b, c, u_min, u_max)
         except Exception:  # a failed setup must never be solved (segfault): drop it

@@ -147,3 +147,33 @@ def test_road_rows_keep_the_ego_inside_the_road(make):
     assert obstacles_only["road_departure"]
     assert not full["road_departure"]
     assert full["max_offset"] <= obstacles_only["max_offset"] + 1e-9
+
+
+def test_stopped_off_the_road_drives_back_instead_of_standing_still():
+    """Regression (SUMO experiment): an ego at standstill beyond the road edge, with traffic passing on
+    the road, once got "full braking" forever (the violated road row is infeasible at v = 0, where the
+    wheel has no authority). The softened road rows must let it drive back onto the road."""
+    lane = straight()
+    road = {"centerline": lane.points_m.tolist(), "left_m": 1.75, "right_m": -1.75}
+    passing = Scripted(lane, s_m=-20.0, speed_mps=8.0, d_of_t=lambda t: 3.5, accel_of_t=lambda t: 0.0)
+    planner = LaneFollower(lane=lane, idm=IdmParams(desired_speed_mps=5.0))
+    ego = VehicleState(0.0, -3.0, 0.0, 0.0)  # 3 m right of the centre: beyond the right edge
+    path = Path(road["centerline"])
+    statuses, t = set(), 0.0
+    while t < 15.0:
+        ox, oy, oyaw = passing.pose(t)
+        obstacle = {"x_m": ox, "y_m": oy, "yaw_rad": oyaw, "length_m": 4.5, "width_m": 1.8,
+                    "vx_mps": passing.speed_mps, "vy_mps": 0.0}
+        accel, steer = planner.command(ego, EGO, [])
+        pose = {"x_m": ego.x_m, "y_m": ego.y_m, "yaw_rad": ego.yaw_rad, "speed_mps": ego.speed_mps}
+        out = revise({"ego": {**pose, "length_m": 4.5, "width_m": 1.8, "wheelbase_m": 2.7},
+                      "nominal": {"accel_mps2": accel, "steer_rad": steer}, "obstacles": [obstacle],
+                      "road": road, "mode": "full"})
+        statuses.add(out["status"])
+        ego = step(ego, EGO, out["accel_mps2"], out["steer_rad"], DT_S)
+        passing.advance(t)
+        t += DT_S
+    corners = [path.project(x, y).d_m for x, y in footprint(ego.x_m, ego.y_m, ego.yaw_rad, 4.5, 1.8)]
+    assert "fallback" in statuses  # it did start outside the road's safe set
+    assert ego.speed_mps > 1.0 and ego.x_m > 10.0
+    assert min(corners) >= -1.75 - 1e-6 and max(corners) <= 1.75 + 1e-6
