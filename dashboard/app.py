@@ -235,8 +235,12 @@ class Dashboard:
         x, y, _ = frame.poses[frame.ids.index(sel)]
         height = 14.0 * float(frame.sizes_m[frame.ids.index(sel)][0])
         for client in self.server.get_clients().values():
-            client.camera.position = (float(x), float(y) - 1e-3 * height, height)
-            client.camera.look_at = (float(x), float(y), 0.0)
+            # Keep the vehicle in the middle of the part of the view the panel leaves free.
+            m_per_px = 2.0 * height * math.tan(0.5 * (float(client.camera.fov) or 1.0)) / (
+                float(client.camera.image_height) or 800.0)
+            look_x = float(x) + 0.5 * PANEL_PX * m_per_px
+            client.camera.position = (look_x, float(y) - 1e-3 * height, height)
+            client.camera.look_at = (look_x, float(y), 0.0)
 
     def _wire_fleet_click(self, handle: viser.BatchedMeshHandle) -> None:
         @handle.on_click

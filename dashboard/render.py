@@ -51,6 +51,8 @@ BARRIER_RGB = (160, 0, 70)
 SELECTED_RGB = (0, 0, 0)
 GRID_RGBA = (60, 60, 150, 70)
 
+LABEL_PERIOD_S = 0.1  # vehicle id labels follow their boxes at 10 Hz (see _set_labels)
+
 LAYERS = ("Road", "Vehicle ids", "Detector boxes", "Supplementary boxes", "Occupancy grid", "Commands",
           "Barrier outline", "Camera views")
 
@@ -177,6 +179,7 @@ class SceneLayer:
         self._fleet_n = -1
         self._labels: dict[str, viser.LabelHandle] = {}
         self._label_pos: dict[str, tuple[float, float]] = {}
+        self._labels_moved_t_s = -math.inf
         self._lines: dict[str, viser.LineSegmentsHandle] = {}
         self._arrows: dict[str, viser.ArrowsHandle] = {}
         self._grids: dict[str, tuple[viser.ImageHandle, int, tuple]] = {}
@@ -280,7 +283,11 @@ class SceneLayer:
             self._labels.pop(vid).remove()
             self._label_pos.pop(vid, None)
         z = self.box_height_m * 1.5
-        # Only labels that moved visibly are re-sent: a parked fleet costs no messages.
+        # Labels are one message each (the fleet's boxes are one for all), and each costs the browser a
+        # re-layout: move them at most every LABEL_PERIOD_S, and only those that moved visibly.
+        move = frame.t_s - self._labels_moved_t_s >= LABEL_PERIOD_S
+        if move:
+            self._labels_moved_t_s = frame.t_s
         min_move = 0.05 * self.width_m
         for vid, (x, y, _) in zip(frame.ids, frame.poses, strict=True):
             handle = self._labels.get(vid)
@@ -291,7 +298,7 @@ class SceneLayer:
                 self._label_pos[vid] = (float(x), float(y))
                 continue
             px, py = self._label_pos[vid]
-            if abs(px - x) > min_move or abs(py - y) > min_move:
+            if move and (abs(px - x) > min_move or abs(py - y) > min_move):
                 handle.position = (float(x), float(y), z)
                 self._label_pos[vid] = (float(x), float(y))
             if handle.visible != show:

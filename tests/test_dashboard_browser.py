@@ -11,6 +11,7 @@ teardown, also when a test fails. Artifacts (screenshots) go to ``test-artifacts
 from __future__ import annotations
 
 import contextlib
+import math
 import re
 import tempfile
 import time
@@ -250,12 +251,20 @@ def test_disturbance_trigger_makes_the_chosen_vehicle_brake(fleet, page):
     states = Recorder(session, contract.ALL_STATES)
     controls = Recorder(session, contract.key_sim_control())
     try:
-        # The fastest vehicle not already braking hard.
+        # A moving vehicle, not braking already, with the most room behind it: the revision answers for
+        # every obstacle, so with a follower close behind it may (rightly) soften a hard brake.
         def candidate():
             s = latest_states(states)
-            fast = [(m["speed_mps"], vid) for vid, m in s.items() if m["speed_mps"] > 0.3
-                    and m.get("accel_mps2", 0.0) > -0.5 and not m.get("disturbance")]
-            return max(fast)[1] if fast else None
+
+            def room_behind(vid: str) -> float:
+                m = s[vid]
+                c, sn = math.cos(m["yaw_rad"]), math.sin(m["yaw_rad"])
+                behind = [math.hypot(o["x_m"] - m["x_m"], o["y_m"] - m["y_m"]) for k, o in s.items()
+                          if k != vid and c * (o["x_m"] - m["x_m"]) + sn * (o["y_m"] - m["y_m"]) < 0]
+                return min(behind, default=math.inf)
+            ok = [(room_behind(vid), vid) for vid, m in s.items() if m["speed_mps"] > 0.3
+                  and m.get("accel_mps2", 0.0) > -0.5 and not m.get("disturbance")]
+            return max(ok)[1] if ok else None
         vid = wait_for(candidate, 15.0, "a vehicle driving at > 0.3 m/s")
         choose(page, "Vehicle", vid)
         choose(page, "Disturbance", "brake")
