@@ -13,7 +13,13 @@ Cycle: once per fused scene frame (the scene triggers it, so no timer adds laten
 (``--rate-hz``, 20 Hz) without a scene. States and nominals are parsed as they arrive (every 5 ms), not at
 the start of the cycle, so the scene-to-command path does only the revision. Every vehicle of this shard
 with a fresh nominal command gets one revised command per cycle. Commands go out with
-``CongestionControl.BLOCK``, ``Priority.REAL_TIME``, ``express=True``.
+``Priority.REAL_TIME``, ``express=True`` and, by default, ``CongestionControl.DROP`` (``--command-cc block``
+for BLOCK). Why not BLOCK: a revised command is a latest-value message (the next cycle's supersedes it,
+and the vehicle's watchdog covers a lost one), while with BLOCK any slow subscriber of
+``revisor/vehicle/*/cmd/revised`` (the dashboard, a logger, one loaded vehicle process) pushes back through
+the router into the worker's ``put()`` and stalls the commands of the whole fleet. Measured with 200
+vehicles and one slow Python subscriber: BLOCK stretched a 57 ms cycle to 1 s; DROP kept the rate. DROP only
+drops when a queue is full, which a healthy consumer never sees.
 
 Staleness (``--stale-ms``, default **200 ms**, the vehicles' watchdog time): in modes ``obstacles``/``full``
 an ego state or a scene older than that gives the core's fallback command (maximum braking, steering along
@@ -105,11 +111,16 @@ class Worker:
     """The revision worker on a Zenoh session; ``run(stop)`` is the cycle loop, ``close()`` undeclares."""
 
     def __init__(self, session: zenoh.Session, road_map: RoadMap, *, mode: str = "full",
-                 stale_ms: float = STALE_MS, shard: tuple[int, int] = (0, 1), rate_hz: float = 20.0) -> None:
+                 stale_ms: float = STALE_MS, shard: tuple[int, int] = (0, 1), rate_hz: float = 20.0,
+                 command_cc: str = "drop") -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         self.session = session
         self.mode = mode
+        if command_cc not in ("drop", "block"):
+            raise ValueError(f"command_cc must be 'drop' or 'block', got {command_cc!r}")
+        self.command_cc = (zenoh.CongestionControl.BLOCK if command_cc == "block"
+                           else zenoh.CongestionControl.DROP)
         self.stale_ns = int(stale_ms * 1e6)
         self.shard = shard
         self.shard_name = f"{shard[0]}of{shard[1]}"
@@ -245,7 +256,7 @@ class Worker:
     def _publisher(self, slot: Slot) -> Any:
         if slot.publisher is None:
             slot.publisher = self.session.declare_publisher(
-                contract.key_revised(slot.vehicle_id), congestion_control=zenoh.CongestionControl.BLOCK,
+                contract.key_revised(slot.vehicle_id), congestion_control=self.command_cc,
                 priority=zenoh.Priority.REAL_TIME, express=True)
         return slot.publisher
 
@@ -395,7 +406,9 @@ class Worker:
     def _publish_status(self) -> None:
         self._last_status = time.monotonic()
         msg = contract.stamp({"mode": self.mode, "shard": f"{self.shard[0]}/{self.shard[1]}",
-                              "stale_ms": self.stale_ns / 1e6, "vehicles": len(self.slots), **self.stats}, 0)
+                              "stale_ms": self.stale_ns / 1e6, "vehicles": len(self.slots),
+                              "command_cc": "block" if self.command_cc == zenoh.CongestionControl.BLOCK else "drop",
+                              **self.stats}, 0)
         with contextlib.suppress(Exception):
             self._status_pub.put(contract.encode_json(msg))
 
@@ -436,6 +449,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--shard", default="0/1", help="i/n: serve the vehicles with crc32(id) %% n == i")
     p.add_argument("--rate-hz", type=float, default=20.0,
                    help="cycle rate when no scene arrives (default 20; scenes trigger cycles themselves)")
+    p.add_argument("--command-cc", choices=("drop", "block"), default="drop",
+                   help="congestion control of the revised commands (default drop; see the module docstring)")
     p.add_argument("--map", default=None, help="use this local map instead of asking the hub")
     p.add_argument("--log-level", default="INFO")
     return p
@@ -464,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         road_map = fetch_map(session, args.map)
         worker = Worker(session, road_map, mode=args.mode, stale_ms=args.stale_ms, shard=shard,
-                        rate_hz=args.rate_hz)
+                        rate_hz=args.rate_hz, command_cc=args.command_cc)
         print(f"worker: shard {shard[0]}/{shard[1]} mode={args.mode} stale={args.stale_ms:g} ms "
               f"map={road_map.name}, connected to {' '.join(endpoints)}", flush=True)
         worker.run(stop)
