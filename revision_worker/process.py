@@ -405,9 +405,9 @@ class Worker:
 
     def _publish_status(self) -> None:
         self._last_status = time.monotonic()
+        cc = "block" if self.command_cc == zenoh.CongestionControl.BLOCK else "drop"
         msg = contract.stamp({"mode": self.mode, "shard": f"{self.shard[0]}/{self.shard[1]}",
-                              "stale_ms": self.stale_ns / 1e6, "vehicles": len(self.slots),
-                              "command_cc": "block" if self.command_cc == zenoh.CongestionControl.BLOCK else "drop",
+                              "stale_ms": self.stale_ns / 1e6, "vehicles": len(self.slots), "command_cc": cc,
                               **self.stats}, 0)
         with contextlib.suppress(Exception):
             self._status_pub.put(contract.encode_json(msg))
