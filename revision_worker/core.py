@@ -15,11 +15,12 @@
 
    a. drop the feasibility rows (eq. (ob fs cons) only helps keep the QP feasible; with linear class-K
       gains it can itself become infeasible at speed) -- keep collision and road rows;
-   b. keep the collision rows hard but make the road rows *soft*: one slack variable with a heavy
-      penalty (``road_slack_weight``). Collision avoidance outranks lane keeping, and the slack makes
-      the QP pick the command that violates the road least -- which, for a car already off the road,
-      is the one that drives back (a dropped road row, or braking, would leave it standing there: at
-      standstill the wheel has no authority and braking keeps it stopped for good);
+   b. keep the collision rows hard but make the road rows *soft*: one slack variable ``s >= 0`` with a
+      *linear* penalty ``road_slack_weight * s`` (an exact penalty: the pull back to the road does not
+      grow with how far off it the car already is, so it never swamps the nominal). Collision avoidance
+      outranks lane keeping, and a car already off the road drives back rather than standing there (at
+      standstill the wheel has no authority, and braking, or a quadratic slack whose gradient grows with
+      the violation, kept cars stopped off the road for good in the SUMO experiment);
    c. maximum braking with a steer that follows the road at the current offset (on a curve, braking with
       the wheel straight drives off the road; without a road the wheel is held straight).
 
@@ -50,6 +51,7 @@ _EMPTY_B = np.zeros(0)
 
 
 _SLACK_MAX = 1e6  # an upper bound PIQP can live with (inf bounds make it warn)
+_SLACK_Q = 1e-3  # tiny quadratic weight that turns the slack's penalty into a (nearly) linear one
 _SMALL_ROWS = 16  # below this, plain Python beats numpy's per-call overhead
 
 
@@ -247,9 +249,10 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, road: RoadTerms | None, respon
         G_s[G_c.shape[0]:, :2] = G_r
         G_s[G_c.shape[0]:, 2] = -1.0
         b_s = np.concatenate([b_c, b_r])
-        w = inp.params.road_slack_weight
-        sol, _ = _SOLVER.solve(np.array([qp.u0[0], qp.u0[1], 0.0]), (qp.q_diag[0], qp.q_diag[1], w), G_s,
-                               b_s, np.array([qp.u_min[0], qp.u_min[1], 0.0]),
+        # Linear penalty w*s as q_s (s - s0)^2 with a tiny q_s and s0 = -w / (2 q_s): gradient w at s = 0.
+        s0 = -inp.params.road_slack_weight / (2.0 * _SLACK_Q)
+        sol, _ = _SOLVER.solve(np.array([qp.u0[0], qp.u0[1], s0]), (qp.q_diag[0], qp.q_diag[1], _SLACK_Q),
+                               G_s, b_s, np.array([qp.u_min[0], qp.u_min[1], 0.0]),
                                np.array([qp.u_max[0], qp.u_max[1], _SLACK_MAX]))
         if sol is not None and _satisfied(G_s, b_s, sol, 1e-5):
             u = sol[:2]
