@@ -25,7 +25,7 @@ from pathlib import Path as FsPath
 import numpy as np
 import piqp
 
-from revision_worker import revise
+from revision_worker import revise, revise_many
 from revision_worker.core import assemble
 from revision_worker.request import parse_request
 
@@ -147,6 +147,24 @@ def main(argv: list[str] | None = None) -> int:
                   f"{out['status']}")
             rows.append((name, t, ratio, out["status"], qp.G.shape[0]))
 
+    # The fleet path: one revise_many per frame. Per-vehicle cost against the bare PIQP solves the
+    # same vehicles need (only the revising ones solve).
+    print("\n# revise_many: a frame of 100 vehicles, each its own scene (µs per vehicle, median of frames)")
+    batch_rows = []
+    for n in (8, 32):
+        reqs = [scene(n, unsafe=(k % 4 == 0), seed=k) for k in range(100)]
+        qps = [same_qp(r) for r in reqs]
+        statuses = [o["status"] for o in revise_many(reqs)]
+        solvers = [bare_piqp(q) for q, st in zip(qps, statuses, strict=True) if st == "revised"]
+        t = interleaved({"many": lambda reqs=reqs: revise_many(reqs),
+                         "loop": lambda reqs=reqs: [revise(r) for r in reqs],
+                         "piqp": lambda solvers=solvers: [f() for f in solvers]}, max(args.repeats // 60, 20))
+        per = {k: np.median(v) / len(reqs) for k, v in t.items()}
+        print(f"{n:2d} obstacles: revise_many {per['many']:6.1f}  revise loop {per['loop']:6.1f}  "
+              f"bare PIQP of the {len(solvers)} revising vehicles {per['piqp']:6.1f}  "
+              f"ratio many/PIQP {per['many'] / per['piqp']:.2f}")
+        batch_rows.append((n, per, len(solvers)))
+
     boxes, grid = bench_supplement.build_scene()
     res, origin = bench_supplement.RES_M, bench_supplement.ORIGIN_XY_M
     from perception_bridge import supplement
@@ -165,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
             return f"{np.median(tt[k]):.0f} / {np.percentile(tt[k], 99):.0f}" if k in tt else "—"
         print(f"| {name} | {cell('revise')} | {cell('piqp')} | {cell('cvxpy')} | "
               f"{'—' if math.isnan(ratio) else f'{ratio:.2f}'} | {nrows} | {status} |")
+    for n, per, n_solve in batch_rows:
+        print(f"| revise_many, 100 vehicles × {n} obstacles ({n_solve} revising), per vehicle | "
+              f"{per['many']:.0f} | {per['piqp']:.0f} | | {per['many'] / per['piqp']:.2f} | | |")
     sup = t["supplement"]
     print(f"| supplement 500×500 | {np.median(sup):.0f} / {np.percentile(sup, 99):.0f}"
           f" | scipy linkage {np.median(t['scipy']):.0f} | | "
