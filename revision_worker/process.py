@@ -9,10 +9,10 @@ solve_us, perception_stamp_ns, scene_seq, nominal_seq, nominal_stamp_ns, nominal
 worker``), ``revisor/status/worker/mode`` (its mode, on change and every second) and the liveliness token
 ``revisor/alive/worker/{shard}``.
 
-Cycle: once per fused scene frame (the scene triggers it, so no timer adds latency), or after one period
-(``--rate-hz``, 20 Hz) without a scene. States and nominals are parsed as they arrive (every 5 ms), not at
-the start of the cycle, so the scene-to-command path does only the revision. Every vehicle of this shard
-with a fresh nominal command gets one revised command per cycle. Commands go out with
+Cycle: once per fused scene frame (the scene triggers it, so no timer adds latency), or after 1.5 periods
+(``1.5 / --rate-hz``, 75 ms) without a scene. States and nominals are parsed as they arrive (every 5 ms),
+not at the start of the cycle, so the scene-to-command path does only the revision. Every vehicle of this
+shard with a fresh nominal command gets one revised command per cycle. Commands go out with
 ``Priority.REAL_TIME``, ``express=True`` and, by default, ``CongestionControl.DROP`` (``--command-cc block``
 for BLOCK). Why not BLOCK: a revised command is a latest-value message (the next cycle's supersedes it,
 and the vehicle's watchdog covers a lost one), while with BLOCK any slow subscriber of
@@ -423,7 +423,9 @@ class Worker:
             if stop.is_set():
                 break
             try:
-                if self._intake() or time.monotonic() - last_cycle >= self.period_s:
+                # Without scenes a cycle still runs every 1.5 periods (so staleness is noticed); not every
+                # period, which would add cycles between slightly late scenes.
+                if self._intake() or time.monotonic() - last_cycle >= 1.5 * self.period_s:
                     last_cycle = time.monotonic()
                     self.cycle()
             except Exception:
