@@ -16,6 +16,9 @@ all with meta ``camera``, ``stamp_ns`` (when the frame was taken: the states it 
 is for the dashboard. Perception data is latest-value: ``CongestionControl.DROP``, ``Priority.DATA``.
 Liveliness token ``revisor/alive/perception/{name}``.
 
+Frames are taken on the shared clock's grid (UNIX time multiples of ``1 / rate_hz``), so several bridges
+(``--cameras`` subsets, on one machine or several) take each frame at the same instant.
+
 Cameras: the map's (``cameras`` in the map file) or, if it has none, four derived from its bounds with
 overlapping fields of view (:func:`perception_bridge.camera.default_cameras`). ``--cameras`` picks a
 subset (a count or names). Grid resolution: ``--resolution-m``, default ``0.2 m x map scale`` (2 cm in the
@@ -190,17 +193,18 @@ class PerceptionBridge:
                                                **meta))
 
     def run(self, stop: threading.Event) -> None:
-        next_t = time.monotonic()
+        """Frames on the shared clock's grid (UNIX time multiples of the period): every bridge, on any
+        machine, takes its frames at the same instants, so the hub's fusion gets all cameras of a frame
+        together instead of waiting for a bridge that runs out of phase. A late frame skips ahead."""
         while not stop.is_set():
+            now = time.time()
+            stop.wait(self.period_s - (now % self.period_s))
+            if stop.is_set():
+                break
             try:
                 self.frame()
             except Exception:  # a bug in one frame must not stop the cameras
                 log.exception("frame failed")
-            next_t += self.period_s
-            now = time.monotonic()
-            if next_t < now:  # overrun: skip the missed frames instead of bursting
-                next_t = now + self.period_s - ((now - next_t) % self.period_s)
-            stop.wait(next_t - now)
 
     def close(self) -> None:
         for entity in (self._sub, self._token, *(p for pubs in self._pubs.values() for p in pubs)):
