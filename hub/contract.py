@@ -34,6 +34,15 @@ Array messages ("array" codec) are compact binary, little-endian::
     rest         the array's bytes in C order
 
 A planner in another language needs only a JSON library and, for arrays, the 6-byte prefix above.
+
+Metadata of the perception arrays: every camera message has ``camera``, ``stamp_ns`` (when the frame was
+taken), ``seq`` (per camera frame; boxes, supplementary and grid of one frame share it), ``published_ns``;
+boxes add ``labels``; supplementary and grid add ``resolution_m``; the grid adds ``origin_xy_m`` (world
+corner of cell (0, 0); rows grow along +y). The scene adds ``camera_stamps`` {camera: stamp_ns} of the
+frames it fused, ``dropped`` (stale cameras), ``fused_ns`` and ``resolution_m``; its ``stamp_ns`` is the
+oldest camera frame used. The revised command adds to the core's response ``mode``, ``solve_us``,
+``perception_stamp_ns`` (the scene's stamp), ``scene_seq``, ``nominal_seq``, ``nominal_stamp_ns``,
+``nominal`` {accel_mps2, steer_rad} and ``worker`` (the shard).
 """
 
 from __future__ import annotations
