@@ -51,7 +51,7 @@ class RevisionParams:
     risk_h_max: float = 3.0  # an obstacle enters the QP when h <= risk_h_max ...
     risk_time_s: float = 4.0  # ... or when it closes in, reaching h = 0 within risk_time_s at h_dot
     feasibility: bool = True  # include eq. (ob fs cons)
-    road_slack_weight: float = 100.0  # linear penalty per unit of road-row slack when rows are softened
+    road_slack_weight: float = 10.0  # linear penalty per unit of road-row slack when rows are softened
     tolerance: float = 1e-7  # row slack accepted as satisfied (passthrough and solution checks)
 
 
