@@ -96,9 +96,11 @@ class FleetProcess:
         self._log_budget: dict[str, float] = {}
         def publisher(key: str, priority: zenoh.Priority) -> zenoh.Publisher:
             # DROP: newest wins, a dropped sample is superseded within 20-50 ms, and a slow subscriber
-            # (dashboard, logger) can never throttle the vehicles (BLOCK would).
+            # (dashboard, logger) can never throttle the vehicles (BLOCK would). Not express: a process
+            # publishes all its vehicles in one burst, and batching that burst costs ~8 us of CPU per put
+            # instead of ~40-65 us (measured on this 2-core box), at a fraction of a millisecond of latency.
             return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
-                                             priority=priority, express=True)
+                                             priority=priority, express=False)
 
         self._state_pub = {vid: publisher(contract.key_state(vid), zenoh.Priority.DATA_HIGH) for vid in ids}
         self._nominal_pub = {vid: publisher(contract.key_nominal(vid), zenoh.Priority.REAL_TIME)
@@ -203,35 +205,38 @@ class FleetProcess:
         keep = [i for i, lb in enumerate(labels) if not (isinstance(lb, str) and lb in self.agents)]
         return arr[keep], [labels[i] for i in keep]
 
-    def _neighbours(self, agent: VehicleAgent, rows: np.ndarray, local: list[Neighbour],
-                    local_ids: list[str]) -> list[Neighbour]:
+    def _candidates(self, now_s: float) -> np.ndarray:
+        """All vehicles a planner may see, one (K, 7) array per cycle: this process's own vehicles
+        (exact) then the fresh fused scene minus them. Columns x, y, length, width, yaw, speed, own-index
+        (-1 for scene rows), so each planner's filter is a few numpy operations."""
+        rows, _ = self._scene_rows(now_s)
+        own = np.array([[a.state.x_m, a.state.y_m, a.params.length_m, a.params.width_m, a.state.yaw_rad,
+                         a.state.speed_mps, i] for i, a in enumerate(self.agents.values())]).reshape(-1, 7)
+        if not len(rows):
+            return own
+        scene = np.column_stack([rows[:, :5], np.hypot(rows[:, 5], rows[:, 6]), np.full(len(rows), -1.0)])
+        return np.vstack([own, scene])
+
+    @staticmethod
+    def _neighbours(agent: VehicleAgent, index: int, cand: np.ndarray) -> list[Neighbour]:
         """Vehicles the planner may follow: within its radius and not behind it (the leader search
         projects each candidate on the lane, the planner's main cost)."""
         r = agent.neighbour_radius_m()
         x, y = agent.state.x_m, agent.state.y_m
         c, s = math.cos(agent.state.yaw_rad), math.sin(agent.state.yaw_rad)
-        back = -agent.params.length_m
-        out = [n for n, vid in zip(local, local_ids, strict=True)
-               if vid != agent.id and abs(n.x_m - x) < r and abs(n.y_m - y) < r
-               and (n.x_m - x) * c + (n.y_m - y) * s > back]
-        if len(rows):
-            dx, dy = rows[:, 0] - x, rows[:, 1] - y
-            near = (np.abs(dx) < r) & (np.abs(dy) < r) & (dx * c + dy * s > back)
-            for row in rows[near]:
-                # Columns: x, y, length, width, yaw, vx, vy, kind (hub.contract.BOX_COLUMNS).
-                out.append(Neighbour(float(row[0]), float(row[1]), float(row[4]), math.hypot(row[5], row[6]),
-                                     float(row[2]), float(row[3])))
-        return out
+        dx, dy = cand[:, 0] - x, cand[:, 1] - y
+        near = ((np.abs(dx) < r) & (np.abs(dy) < r) & (dx * c + dy * s > -agent.params.length_m)
+                & (cand[:, 6] != index))
+        return [Neighbour(float(row[0]), float(row[1]), float(row[4]), float(row[5]), float(row[2]),
+                          float(row[3])) for row in cand[near]]
 
     def _publish_nominal(self, now_s: float) -> None:
-        rows, _ = self._scene_rows(now_s)
-        local_ids = list(self.agents)
-        local = [a.as_neighbour() for a in self.agents.values()]
-        for vid, agent in self.agents.items():
+        cand = self._candidates(now_s)
+        for i, (vid, agent) in enumerate(self.agents.items()):
             if agent.spec.external:
                 continue
             try:
-                cmd = agent.nominal(now_s, self._neighbours(agent, rows, local, local_ids))
+                cmd = agent.nominal(now_s, self._neighbours(agent, i, cand))
             except (ValueError, ArithmeticError) as exc:  # never let one bad input stop the fleet
                 self._warn(f"plan-{vid}", f"{vid}: planner failed ({exc}); no nominal this cycle")
                 continue
