@@ -39,6 +39,7 @@ import zenoh
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from hub import contract  # noqa: E402
 from hub.zenoh_config import client_config  # noqa: E402
 
 PERIOD_S = 0.05
@@ -88,6 +89,33 @@ def _killpg(pgid: int, sig: int) -> None:
         os.killpg(pgid, sig)
 
 
+class SceneProbe:
+    """Where the e2e time goes before the worker: camera stamp -> fused scene published -> received here."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.fusion_ms: list[float] = []  # fused_ns - stamp_ns (cameras + fusion)
+        self.arrive_ms: list[float] = []  # received - stamp_ns (the worker sees the scene about then)
+        self.recording = False
+        self._sub = session.declare_subscriber(contract.key_scene(), self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        now = time.time_ns()
+        if not self.recording:
+            return
+        try:
+            _, header = contract.decode_array(sample.payload.to_bytes())
+        except contract.MessageError:
+            return
+        stamp, fused = header.get("stamp_ns"), header.get("fused_ns")
+        if isinstance(stamp, int):
+            self.arrive_ms.append((now - stamp) * 1e-6)
+            if isinstance(fused, int):
+                self.fusion_ms.append((fused - stamp) * 1e-6)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
 class HopProbe:
     """The floor: one-way latency of a 400 B message client -> router -> client, at ``rate_hz``."""
 
@@ -133,6 +161,7 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
     out.mkdir()
     group = Group(out)
     probe = None
+    scene_probe = None
     try:
         hub = group.start("hub", "hub", "--listen", "tcp/127.0.0.1:0", "--map", "long_loop")
         endpoint = group.wait_line(hub, "hub: listening on ").split()[3]
@@ -156,12 +185,14 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
                 "--state-hz", "20", "--duration", str(total_s), "--stats-warmup", str(args.warmup),
                 "--stats-out", str(out / f"g{g}.json")))
         probe = HopProbe(endpoint)
+        scene_probe = SceneProbe(probe.rx)
         time.sleep(args.warmup)
-        probe.recording = True
+        probe.recording = scene_probe.recording = True
         t_a = time.monotonic()  # CLOCK_MONOTONIC is shared by all processes: compares with the vehicles' rx_s
         time.sleep(args.measure)
         t_b = time.monotonic()
-        probe.recording = False
+        probe.recording = scene_probe.recording = False
+        scene_probe.close()
         for p in vehicle_procs:
             p.wait(timeout=60)
         stats: dict[str, dict] = {}
@@ -190,6 +221,10 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
         "e2e_p50_ms": _pct(e2e, 50), "e2e_p99_ms": _pct(e2e, 99), "e2e_max_ms": _pct(e2e, 100),
         "nominal_p50_ms": _pct(nom, 50), "nominal_p99_ms": _pct(nom, 99),
         "floor_p50_ms": _pct(floor, 50), "floor_p99_ms": _pct(floor, 99),
+        "camera_to_fused_p50_ms": _pct(scene_probe.fusion_ms, 50),
+        "camera_to_fused_p99_ms": _pct(scene_probe.fusion_ms, 99),
+        "camera_to_scene_rx_p50_ms": _pct(scene_probe.arrive_ms, 50),
+        "camera_to_scene_rx_p99_ms": _pct(scene_probe.arrive_ms, 99),
         "received_hz_per_vehicle": received / max(1, len(stats)) / (t_b - t_a),
         "missed_cycles": missed, "expected_cycles": expected,
         "missed_pct": 100.0 * missed / max(1, expected),
@@ -217,11 +252,12 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(r)
             print(json.dumps(r), flush=True)
     print()
-    print("| vehicles | e2e p50 / p99 (ms) | nominal->revised p50 / p99 (ms) | floor p50 / p99 (ms) "
-          "| e2e/floor p50 / p99 | revised Hz/vehicle | missed cycles | load avg |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| vehicles | e2e p50 / p99 (ms) | camera->scene p50 / p99 (ms) | nominal->revised p50 / p99 (ms) "
+          "| floor p50 / p99 (ms) | e2e/floor p50 / p99 | revised Hz/vehicle | missed cycles | load avg |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['vehicles']} | {r['e2e_p50_ms']:.1f} / {r['e2e_p99_ms']:.1f} "
+              f"| {r['camera_to_scene_rx_p50_ms']:.1f} / {r['camera_to_scene_rx_p99_ms']:.1f} "
               f"| {r['nominal_p50_ms']:.1f} / {r['nominal_p99_ms']:.1f} "
               f"| {r['floor_p50_ms']:.2f} / {r['floor_p99_ms']:.2f} "
               f"| {r['e2e_over_floor_p50']:.0f}x / {r['e2e_over_floor_p99']:.0f}x "
