@@ -221,7 +221,8 @@ def obstacles_for(ego: EgoState, scene: SceneArrays, *, now_ns: int | None = Non
     """The scene's obstacles for ``ego``: without the ego itself, within reach (see the module docstring).
 
     ``own_margin_m``: growth of the ego's footprint for the own-part test; default two grid cells (or 4 %
-    of the ego length without a grid resolution) plus the distance driven since the perception frame.
+    of the ego length without a grid resolution) plus the distance driven since the perception frame, at
+    most a quarter of the ego's length.
     """
     return obstacles_for_all([ego], scene, now_ns=now_ns, horizon_s=horizon_s, own_frac=own_frac,
                              own_margin_m=own_margin_m)[0]
@@ -246,7 +247,10 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
             cell = np.full(len(egos), scene.resolution_m)
         else:
             cell = 0.02 * np.array([e.length_m for e in egos])
-        margin = 2.0 * cell + speed * lag_s
+        # Capped at a quarter of the ego's length: on a coarse grid two cells would be a car length, and
+        # a missed car touching the ego could then pass for the ego's own part.
+        lengths = np.array([e.length_m for e in egos])
+        margin = np.minimum(2.0 * cell + speed * lag_s, 0.25 * lengths)
     else:
         margin = np.full(len(egos), float(own_margin_m))
     dist = np.hypot(obs[None, :, 0] - ex[:, None], obs[None, :, 1] - ey[:, None])

@@ -178,3 +178,14 @@ def test_shards_split_the_fleet_stably():
     parts = [[v for v in ids if shard_of(v, 2) == k] for k in (0, 1)]
     assert sorted(parts[0] + parts[1]) == sorted(ids) and 60 < len(parts[0]) < 140
     assert all(shard_of(v, 1) == 0 for v in ids)
+
+
+@pytest.mark.parametrize(("length", "width", "res"), [(0.45, 0.18, 0.02), (4.5, 1.8, 0.2), (4.5, 1.8, 1.0)])
+@pytest.mark.parametrize("gap", [0.0, 0.02, 0.3])
+def test_a_missed_car_just_ahead_is_never_taken_for_the_ego_itself(length, width, res, gap):
+    ego = parse_state({**_state("ego", 0.0, 0.0, 0.0), "length_m": length, "width_m": width,
+                       "speed_mps": 10.0 * length}, "ego")
+    # Only in the grids (unlabelled), a car length and the gap ahead, one perception period old.
+    row = np.array([[length + gap, 0.0, length, width, 0.0, 0.0, 0.0, 1.0]])
+    scene = parse_scene(row, {"labels": [""], "stamp_ns": NOW_NS - 50_000_000, "resolution_m": res})
+    assert len(obstacles_for(ego, scene, now_ns=NOW_NS)) == 1
