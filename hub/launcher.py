@@ -177,7 +177,9 @@ def main(argv: list[str] | None = None) -> int:
         return _run(args, scenario, launcher, stop)
     finally:
         launcher.stop_all()
-        _say("stopped; no process left")
+        alive = [c for c in launcher.children if c.proc.poll() is None]
+        _say("stopped; no process left" if not alive
+             else f"stopped, but {len(alive)} process(es) would not die: {[c.proc.pid for c in alive]}")
 
 
 def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading.Event) -> int:
@@ -238,7 +240,8 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
         layout.append("dashboard: dashboard/app.py not there yet: skipped")
     else:
         launcher.spawn("dashboard", ["dashboard", *connect, "--port", str(args.dashboard_port)])
-        url = f"http://127.0.0.1:{args.dashboard_port}"
+        url = (f"http://127.0.0.1:{args.dashboard_port}" if args.dashboard_port
+               else "(any free port: see the dashboard's own line)")
     for line in layout:
         _say(line)
     _say(f"endpoint {endpoint}" + (f"  dashboard {url}" if url else "")
