@@ -44,10 +44,17 @@ def _say(text: str) -> None:
     print(f"revisor up: {text}", flush=True)
 
 
+try:  # loaded once in the parent: the child, forked from a threaded process, only makes the call
+    _LIBC = ctypes.CDLL("libc.so.6", use_errno=True)
+except OSError:
+    _LIBC = None
+
+
 def _die_with_parent() -> None:
     """preexec: ask Linux to SIGTERM this child when the launcher dies (even by SIGKILL)."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    if _LIBC is not None:
+        with contextlib.suppress(OSError, AttributeError):
+            _LIBC.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
 
 
 @dataclass
