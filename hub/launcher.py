@@ -14,7 +14,7 @@ Starts, each as its own subprocess in its own process group (``revisor ROLE ...`
 
 Prints the endpoint, the process layout and the dashboard URL. A child that dies unexpectedly is logged.
 Stopping: SIGTERM to every process group (clients first, the hub last), wait, then SIGKILL what is left,
-so no process stays behind. Children also get SIGTERM if the launcher itself dies (Linux PDEATHSIG).
+so no process stays behind. Children get SIGKILL if the launcher itself is killed (Linux PDEATHSIG).
 """
 
 from __future__ import annotations
@@ -51,10 +51,12 @@ except OSError:
 
 
 def _die_with_parent() -> None:
-    """preexec: ask Linux to SIGTERM this child when the launcher dies (even by SIGKILL)."""
+    """preexec: ask Linux to SIGKILL this child when the launcher dies without stopping it (it was itself
+    SIGKILLed). KILL, not TERM: nobody is left to escalate, and a role that hangs on SIGTERM once the router
+    is gone would stay behind forever (seen with a perception bridge)."""
     if _LIBC is not None:
         with contextlib.suppress(OSError, AttributeError):
-            _LIBC.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+            _LIBC.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
 
 
 @dataclass

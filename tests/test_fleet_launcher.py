@@ -1,4 +1,5 @@
-"""`revisor up` leaves no process behind: after --duration, after SIGTERM, and it reports a dead child.
+"""`revisor up` leaves no process behind: after --duration, after SIGTERM, after its own SIGKILL (PDEATHSIG),
+and it reports a dead child.
 
 Processes are found by the hub endpoint in their command line (the launcher passes ``--connect EP`` to
 every role, and the hub listens on a port chosen at run time, so nothing else on the machine matches).
@@ -32,6 +33,32 @@ def _processes_with(text: str) -> dict[int, str]:
     return found
 
 
+def _children_of(pid: int) -> set[int]:
+    """Live (non-zombie) processes whose parent is ``pid``."""
+    out = set()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.add(int(d.name))
+    return out
+
+
+def _alive(pids: set[int]) -> set[int]:
+    left = set()
+    for pid in pids:
+        try:
+            if (Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]) != "Z":
+                left.add(pid)
+        except OSError:
+            pass
+    return left
+
+
 def _endpoint(procs: Procs, launcher) -> str:
     line = procs.wait_line(launcher, "revisor up: hub at ", 30.0)
     return line.split()[4]
@@ -54,12 +81,12 @@ def test_up_with_duration_stops_everything(procs: Procs) -> None:
     procs.wait_line(launcher, "revisor up: endpoint ", 30.0)
     time.sleep(1.0)
     running = _processes_with(endpoint)
-    # hub (--listen is port 0, so it is found by the clients' --connect only) + bridge + vehicles (+ worker)
-    assert len(running) >= 2, running
+    children = _children_of(launcher.pid)  # hub, bridge, worker, vehicles
+    assert len(running) >= 2 and len(children) >= 4, (running, children)
     assert launcher.wait(timeout=40) == 0
     assert "stopped; no process left" in procs.log_of(launcher)
     time.sleep(0.3)
-    assert _processes_with(endpoint) == {}
+    assert _processes_with(endpoint) == {} and _alive(children) == set()
 
 
 def test_up_sigterm_stops_everything_and_reports_a_dead_child(procs: Procs) -> None:
@@ -69,6 +96,7 @@ def test_up_sigterm_stops_everything_and_reports_a_dead_child(procs: Procs) -> N
     procs.wait_line(launcher, "revisor up: endpoint ", 30.0)
     time.sleep(2.0)
     running = _processes_with(endpoint)
+    children = _children_of(launcher.pid)
     vehicles = [pid for pid, cmd in running.items() if " vehicles " in cmd]
     assert vehicles, running
     os.killpg(vehicles[0], signal.SIGKILL)  # a child dying on its own is logged, the rest keeps running
@@ -81,6 +109,22 @@ def test_up_sigterm_stops_everything_and_reports_a_dead_child(procs: Procs) -> N
     assert launcher.wait(timeout=30) == 0
     time.sleep(0.3)
     left = _processes_with(endpoint)
-    assert left == {}, left
+    assert left == {} and _alive(children) == set(), left
     for pid in running:
         assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text()
+
+
+def test_a_killed_launcher_takes_its_children_with_it(procs: Procs) -> None:
+    launcher = _up(procs, "--no-dashboard")
+    endpoint = _endpoint(procs, launcher)
+    procs.wait_line(launcher, "revisor up: endpoint ", 30.0)
+    time.sleep(1.5)
+    children = _children_of(launcher.pid)  # the hub too (its command line has port 0, not the endpoint)
+    assert len(children) >= 4 and set(_processes_with(endpoint)) <= children
+    launcher.kill()  # SIGKILL: no chance to stop anything itself; PDEATHSIG must do it
+    launcher.wait(timeout=5)
+    deadline = time.monotonic() + 5.0
+    while _alive(children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _alive(children) == set()
+    assert _processes_with(endpoint) == {}
