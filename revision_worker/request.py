@@ -109,7 +109,7 @@ def _obstacles(raw: Any) -> np.ndarray:
         if arr.dtype.kind not in "fi":
             raise ValueError(f"obstacles array must be numeric, got dtype {arr.dtype}")
         arr = arr.astype(np.float64, copy=False)
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             i, j = np.argwhere(~np.isfinite(arr))[0]
             raise ValueError(f"obstacles[{i}].{OBSTACLE_FIELDS[j]} must be a finite number, got {arr[i, j]}")
     else:
@@ -129,7 +129,7 @@ def _obstacles(raw: Any) -> np.ndarray:
                 _record(o, OBSTACLE_FIELDS, f"obstacles[{i}]")
             raise ValueError("obstacles could not be read")  # pragma: no cover
         arr = arr.astype(np.float64, copy=False)
-    if arr.shape[0] and (np.any(arr[:, 3] <= 0.0) or np.any(arr[:, 4] <= 0.0)):
+    if arr.shape[0] and not (arr[:, 3:5] > 0.0).all():
         i = int(np.argmax((arr[:, 3] <= 0.0) | (arr[:, 4] <= 0.0)))
         raise ValueError(f"obstacles[{i}] length_m and width_m must be positive")
     return arr
@@ -180,7 +180,26 @@ def _limits(raw: Any) -> Limits:
         return _DEFAULT_LIMITS
     if not isinstance(raw, dict):
         raise ValueError(f"limits must be an object, got {type(raw).__name__}")
-    unknown = set(raw) - {f.name for f in fields(Limits)}
+    # A fleet sends the same few limit sets over and over: validate each once (values are part of the key).
+    try:
+        key = tuple((k, type(v), v) for k, v in raw.items())  # type too: True == 1.0 must not hit
+        hit = _LIMITS_CACHE.get(key)
+    except TypeError:  # an unhashable value: let the checks below name it
+        key, hit = None, None
+    if hit is not None:
+        return hit
+    lim = _validated_limits(raw)
+    if key is not None and len(_LIMITS_CACHE) < 1024:
+        _LIMITS_CACHE[key] = lim
+    return lim
+
+
+_LIMITS_CACHE: dict[tuple, Limits] = {}
+_LIMIT_NAMES = frozenset(f.name for f in fields(Limits))
+
+
+def _validated_limits(raw: dict) -> Limits:
+    unknown = set(raw) - _LIMIT_NAMES
     if unknown:
         raise ValueError(f"unknown field limits.{sorted(unknown)[0]}")
     values = {k: _number(v, f"limits.{k}") for k, v in raw.items()}

@@ -264,3 +264,10 @@ def test_revise_many_names_the_bad_request():
     bad["ego"]["speed_mps"] = float("nan")
     with pytest.raises(ValueError, match=r"requests\[1\]: ego\.speed_mps"):
         revise_many([request(), bad])
+
+
+def test_cached_limits_still_reject_a_bool_that_equals_a_cached_number():
+    ok = {"accel_min_mps2": -5.0, "accel_max_mps2": 1.0, "steer_max_rad": 0.4}
+    revise(request(limits=ok))
+    with pytest.raises(ValueError, match=r"limits\.accel_max_mps2"):
+        revise(request(limits={**ok, "accel_max_mps2": True}))
