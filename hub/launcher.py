@@ -38,6 +38,7 @@ from hub.zenoh_config import DEFAULT_ENDPOINT
 
 HUB_READY_TIMEOUT_S = 15.0
 TERM_GRACE_S = 4.0
+DASHBOARD_START_S = 30.0  # time to wait for the dashboard to report the URL it bound
 
 
 def _say(text: str) -> None:
@@ -90,24 +91,33 @@ class Launcher:
         self.children.append(child)
         return child
 
-    def wait_hub(self, hub: Child, timeout_s: float) -> str | None:
-        """Read the hub's stdout until its ``hub: listening on EP`` line; forward the rest."""
+    def wait_line(self, child: Child, prefix: str, timeout_s: float,
+                  abort: threading.Event | None = None) -> str | None:
+        """Forward a captured child's stdout; return its first line starting with ``prefix`` (or None)."""
         found: list[str] = []
         ready = threading.Event()
 
         def pump() -> None:
-            assert hub.proc.stdout is not None
-            for line in hub.proc.stdout:
+            assert child.proc.stdout is not None
+            for line in child.proc.stdout:
                 sys.stdout.write(line)
                 sys.stdout.flush()
-                if not ready.is_set() and line.startswith("hub: listening on "):
-                    found.append(line.split()[3])
+                if not ready.is_set() and line.startswith(prefix):
+                    found.append(line.strip())
                     ready.set()
             ready.set()
 
-        threading.Thread(target=pump, name="hub-stdout", daemon=True).start()
-        ready.wait(timeout_s)
+        threading.Thread(target=pump, name=f"{child.role}-stdout", daemon=True).start()
+        deadline = time.monotonic() + timeout_s
+        while not ready.wait(0.1) and time.monotonic() < deadline:
+            if abort is not None and abort.is_set():  # Ctrl-C / SIGTERM while waiting
+                break
         return found[0] if found else None
+
+    def wait_hub(self, hub: Child, timeout_s: float) -> str | None:
+        """The endpoint from the hub's ``hub: listening on EP`` line."""
+        line = self.wait_line(hub, "hub: listening on ", timeout_s)
+        return line.split()[3] if line else None
 
     def check_children(self) -> None:
         for c in self.children:
@@ -248,11 +258,15 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
     elif not role_available("dashboard.app"):
         layout.append("dashboard: dashboard/app.py not there yet: skipped")
     else:
-        launcher.spawn("dashboard", ["dashboard", *connect, "--port", str(args.dashboard_port)])
-        url = (f"http://127.0.0.1:{args.dashboard_port}" if args.dashboard_port
-               else "(any free port: see the dashboard's own line)")
+        dash = launcher.spawn("dashboard", ["dashboard", *connect, "--port", str(args.dashboard_port)],
+                              capture=True)
     for line in layout:
         _say(line)
+    if not args.no_dashboard and role_available("dashboard.app"):
+        # viser silently takes the next port when the asked one is busy: report the one it bound.
+        line = launcher.wait_line(dash, "dashboard: http", DASHBOARD_START_S, abort=stop)
+        url = line.split(" ", 1)[1] if line else (f"(not up after {DASHBOARD_START_S:g} s; asked for port "
+                                                  f"{args.dashboard_port})")
     _say(f"endpoint {endpoint}" + (f"  dashboard {url}" if url else "")
          + ("" if args.duration is None else f"  (stopping after {args.duration:g} s)") + "; Ctrl-C stops")
     t_end = None if args.duration is None else time.monotonic() + args.duration

@@ -1,7 +1,8 @@
 """vehicle_agents: the simulated mini-vehicles and their planning backbones.
 
-Consumes: each vehicle's revised command (``revisor/vehicle/{id}/cmd/revised``), the fleet's states (what
-a vehicle's own planner sees of its neighbours), simulation control (pause, disturbances).
+Consumes: each vehicle's revised command (``revisor/vehicle/{id}/cmd/revised``), the fused scene and the
+states of the vehicles in the same process (what a built-in planner sees of its neighbours), simulation
+control (pause, disturbances).
 Produces: each vehicle's true state (``.../state``, ~50 Hz) and its planner's nominal command
 (``.../cmd/nominal``, 20 Hz).
 
