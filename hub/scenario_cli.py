@@ -74,9 +74,11 @@ def format_table(rows: list[list[str]]) -> str:
 
 
 def markdown_table(rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(rows[0]) + " |", "|" + "|".join("---" for _ in rows[0]) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows[1:]]
-    return "\n".join(lines)
+    def line(cells: list[str]) -> str:
+        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
+
+    rule = "|" + "|".join("---" for _ in rows[0]) + "|"
+    return "\n".join([line(rows[0]), rule] + [line(r) for r in rows[1:]])
 
 
 def _jsonable(summary: dict[str, Any]) -> dict[str, Any]:
