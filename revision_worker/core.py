@@ -20,9 +20,18 @@
       grow with how far off it the car already is, so it never swamps the nominal). Collision avoidance
       outranks lane keeping, and a car already off the road drives back rather than standing there (at
       standstill the wheel has no authority, and braking, or a quadratic slack whose gradient grows with
-      the violation, kept cars stopped off the road for good in the SUMO experiment);
-   c. maximum braking with a steer that follows the road at the current offset (on a curve, braking with
-      the wheel straight drives off the road; without a road the wheel is held straight).
+      the violation, kept cars stopped off the road for good in the SUMO experiment). What the QP aims at
+      depends on why the road rows had to give: if they cannot be met even on their own (the car is
+      already off the road or about to be), at the nominal, so the planner drives it back; if they only
+      conflict with the collision rows, at *full braking along the road*, so a sideways escape off the
+      road is taken only as far as braking cannot avoid the obstacle;
+   c. if no command meets the collision rows, the one that violates them least (they too get a slack,
+      with a penalty far above the road's), aiming at braking along the road: against a threat ahead that
+      is braking, against one closing in from behind it is pulling away (blind full braking would wait
+      for the hit: seen in the SUMO experiment with a car creeping up on a stopped ego);
+   d. if even that cannot be solved, maximum braking with a steer that follows the road at the current
+      offset (on a curve, braking with the wheel straight drives off the road; without a road the wheel
+      is held straight).
 
 Mode "off" returns the nominal command untouched (status ``passthrough``) with the barriers still reported.
 """
@@ -221,7 +230,7 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
 
 def _fallback(inp: RevisionInput, qp: RevisionQp, road: RoadTerms | None, response: dict[str, Any],
               reason: str) -> dict[str, Any]:
-    """Stages (a)-(c) of the module docstring."""
+    """Stages (a)-(d) of the module docstring."""
     lim = inp.limits
     G, b, names = qp.G, qp.b, qp.names
     # (a) without the feasibility rows: collision rows and road rows stay.
@@ -239,33 +248,74 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, road: RoadTerms | None, respon
         ego = inp.ego
         steer_brake = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]),
                                              float(ego[3]), float(ego[6]), lim.steer_max_rad)
+    G_c, b_c = G[:qp.n_cbf], b[:qp.n_cbf]
+    G_r, b_r = G[qp.n_obstacle:], b[qp.n_obstacle:]
+    brake_target = (lim.accel_min_mps2, math.tan(steer_brake))
+    prm = inp.params
     # (b) collision rows hard, road rows softened by one slack s >= 0:  G_road u - s <= b_road.
-    n_rows = G.shape[0]
-    if n_rows > qp.n_obstacle:
-        G_c, b_c = G[:qp.n_cbf], b[:qp.n_cbf]
-        G_r, b_r = G[qp.n_obstacle:], b[qp.n_obstacle:]
-        G_s = np.zeros((G_c.shape[0] + G_r.shape[0], 3))
-        G_s[:G_c.shape[0], :2] = G_c
-        G_s[G_c.shape[0]:, :2] = G_r
-        G_s[G_c.shape[0]:, 2] = -1.0
-        b_s = np.concatenate([b_c, b_r])
-        # Linear penalty w*s as q_s (s - s0)^2 with a tiny q_s and s0 = -w / (2 q_s): gradient w at s = 0.
-        s0 = -inp.params.road_slack_weight / (2.0 * _SLACK_Q)
-        sol, _ = _SOLVER.solve(np.array([qp.u0[0], qp.u0[1], s0]), (qp.q_diag[0], qp.q_diag[1], _SLACK_Q),
-                               G_s, b_s, np.array([qp.u_min[0], qp.u_min[1], 0.0]),
-                               np.array([qp.u_max[0], qp.u_max[1], _SLACK_MAX]))
-        if sol is not None and _satisfied(G_s, b_s, sol, 1e-5):
-            u = sol[:2]
+    if G_r.shape[0]:
+        road_alone, _ = _SOLVER.solve(qp.u0, qp.q_diag, G_r, b_r, qp.u_min, qp.u_max)
+        recovering = road_alone is None or not _satisfied(G_r, b_r, road_alone, 1e-5)
+        target = (float(qp.u0[0]), float(qp.u0[1])) if recovering else brake_target
+        u, slack = _soft_solve(qp, target, [(G_c, b_c, None), (G_r, b_r, prm.road_slack_weight)])
+        if u is not None:
             response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
                             reason=f"{reason}; feasibility constraints relaxed, road constraints softened "
-                                   f"(slack {sol[2]:.3g})",
+                                   f"(slack {slack[0]:.3g})",
                             active=_active(G_c, b_c, u, names[:qp.n_cbf]))
             return response
-    # (c) the defined safe command.
+    # (c) no command meets the collision rows: the one that violates them least (then the road least),
+    # aiming at braking along the road. Against a threat ahead that is braking; against one closing in
+    # from behind it is pulling away, where blind full braking would wait for the hit.
+    if qp.n_cbf:
+        u, slack = _soft_solve(qp, brake_target, [(G_c, b_c, prm.collision_slack_weight),
+                                                  (G_r, b_r, prm.road_slack_weight)])
+        if u is not None:
+            response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
+                            reason=f"{reason}; collision constraints cannot all be met: least violation "
+                                   f"(collision slack {slack[0]:.3g})",
+                            active=_active(G_c, b_c, u, names[:qp.n_cbf]))
+            return response
+    # (d) the defined safe command, when even that cannot be solved.
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",
                     reason=f"{reason}; maximum braking" + (" along the road" if road is not None else ""),
                     active=[])
     return response
+
+
+def _soft_solve(qp: RevisionQp, target: tuple[float, float],
+                blocks: list[tuple[np.ndarray, np.ndarray, float | None]]
+                ) -> tuple[np.ndarray | None, list[float]]:
+    """``min (u - target)' Q (u - target) + sum_k w_k s_k`` s.t. ``G_k u - s_k <= b_k``, ``s_k >= 0``.
+
+    A block with weight ``None`` is hard (no slack). Linear penalties are exact: the pull of a softened
+    block does not grow with its violation. Written as ``q_s (s - s0)^2`` with a tiny ``q_s`` and
+    ``s0 = -w / (2 q_s)`` (gradient ``w`` at ``s = 0``), so the QP stays a plain diagonal QP for PIQP.
+    Returns ``(u, slacks)`` or ``(None, [])``.
+    """
+    blocks = [(G_k, b_k, w) for G_k, b_k, w in blocks if G_k.shape[0]]
+    soft = [w for _, _, w in blocks if w is not None]
+    n = 2 + len(soft)
+    rows = sum(G_k.shape[0] for G_k, _, _ in blocks)
+    G_s = np.zeros((rows, n))
+    b_s = np.empty(rows)
+    r, k = 0, 2
+    for G_k, b_k, w in blocks:
+        m = G_k.shape[0]
+        G_s[r:r + m, :2] = G_k
+        b_s[r:r + m] = b_k
+        if w is not None:
+            G_s[r:r + m, k] = -1.0
+            k += 1
+        r += m
+    u0 = np.array([target[0], target[1], *(-w / (2.0 * _SLACK_Q) for w in soft)])
+    q = (qp.q_diag[0], qp.q_diag[1], *([_SLACK_Q] * len(soft)))
+    lo = np.array([qp.u_min[0], qp.u_min[1], *([0.0] * len(soft))])
+    hi = np.array([qp.u_max[0], qp.u_max[1], *([_SLACK_MAX] * len(soft))])
+    sol, _ = _SOLVER.solve(u0, q, G_s, b_s, lo, hi)
+    if sol is None or not _satisfied(G_s, b_s, sol, 1e-5):
+        return None, []
+    return sol[:2], sol[2:].tolist()
 
 
 def fallback_command(request: dict[str, Any], reason: str) -> dict[str, Any]:

@@ -81,7 +81,7 @@ def test_infeasible_gives_fallback_braking_never_the_nominal():
                   nominal={"accel_mps2": 2.0, "steer_rad": 0.0})
     out = revise(req)
     assert out["status"] == "fallback" and out["reason"]
-    assert out["accel_mps2"] == -6.0
+    assert out["accel_mps2"] == pytest.approx(-6.0, abs=1e-6)
 
 
 def test_road_rows_relaxed_before_giving_up():

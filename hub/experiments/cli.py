@@ -86,13 +86,18 @@ def markdown(doc: dict[str, Any]) -> str:
     ]
     for key, label in (("without_revision", "w/o control revision"), ("with_revision", "w control revision")):
         s = doc[key]
+        m = n - len(s.get("crashed_seeds", []))  # runs that finished (SUMO crashes are not counted)
         lines.append(
-            f"| {label} | {s['accident_runs']}/{n} | {s['at_fault_runs']}/{n} | {s['reached_goal_runs']}/{n} "
+            f"| {label} | {s['accident_runs']}/{m} | {s['at_fault_runs']}/{m} | {s['reached_goal_runs']}/{m} "
             f"| {s['collisions']} ({s['at_fault_collisions']}) | {s['mean_distance_m']} "
             f"| {s['mean_offroad_s']} | {s['max_road_excursion_m']} |")
     lines += [
         "",
         "Paper (Table I): w/o revision 10/10 accidents, 3/10 at fault; with revision 4/10 and 0/10.",
+        "",
+        *[f"SUMO crashed (segfault) in {label} seeds {doc[key]['crashed_seeds']}: those runs are not counted."
+          for key, label in (("without_revision", "the w/o arm's"), ("with_revision", "the revision arm's"))
+          if doc[key].get("crashed_seeds")],
         "",
         f"Wall time {doc['wall_s']} s for {2 * n} runs. Code: commit "
         f"{(doc.get('provenance') or {}).get('commit')}, uncommitted: "
@@ -181,17 +186,24 @@ def provenance() -> dict[str, Any]:
 def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work: Path,
                    show_progress: bool = True) -> dict[str, Any]:
     from hub.experiments.network import build_network
-    from hub.experiments.sumo_run import RunConfig, run_once
+    from hub.experiments.sumo_run import RunConfig, run_isolated
 
     prov = provenance()  # before the runs: the code that is imported is the code of now
     net = build_network(work)
     results: dict[str, list] = {k: [] for k, _ in ARMS}
+    crashed: dict[str, list[int]] = {k: [] for k, _ in ARMS}
     bar = _progress(2 * runs, "sumo") if show_progress else None
     t0 = time.perf_counter()
     for i in range(runs):
         for key, revision in ARMS:
             cfg = RunConfig(seed=seed + i, revision=revision, duration_s=duration_s, step_s=step_s)
-            results[key].append(run_once(cfg, work))
+            result = run_isolated(cfg, work)
+            if result is None:
+                crashed[key].append(cfg.seed)
+                print(f"revisor experiment sumo: SUMO crashed in seed {cfg.seed} ({key}); run not counted",
+                      file=sys.stderr)
+            else:
+                results[key].append(result)
             if bar is not None:
                 w, r = results["without_revision"], results["with_revision"]
                 bar.set_postfix_str(
@@ -207,8 +219,9 @@ def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work:
     }
     for key, _ in ARMS:
         doc[key] = summarise(results[key])
+        doc[key]["crashed_seeds"] = crashed[key]
     doc["per_run"] = [r.to_json() for key, _ in ARMS for r in results[key]]
-    doc["_trajectories"] = {key: results[key][0].trajectory_xy for key, _ in ARMS} if runs else {}
+    doc["_trajectories"] = {key: results[key][0].trajectory_xy for key, _ in ARMS if results[key]}
     return doc
 
 

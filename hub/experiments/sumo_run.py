@@ -719,6 +719,33 @@ class SumoRun:
                          edge=ego_lane)
 
 
+def run_isolated(cfg: RunConfig, work_dir: FsPath) -> RunResult | None:
+    """:func:`run_once` in a forked child process; ``None`` if SUMO crashed the child.
+
+    libsumo runs SUMO inside the Python process, and SUMO itself can segfault (seen: the ego leaving the
+    network straight out of a junction's internal lane under ``moveToXY(keepRoute=2)``, SUMO 1.28). A
+    crash must cost one run, recorded as crashed, not the whole experiment.
+    """
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")  # the parent never starts SUMO, so forking is safe
+    parent, child = ctx.Pipe(duplex=False)
+
+    def target() -> None:
+        child.send(run_once(cfg, work_dir))
+        child.close()
+
+    proc = ctx.Process(target=target, daemon=True)
+    proc.start()
+    child.close()
+    try:
+        result = parent.recv()
+    except EOFError:  # the child died before sending: a crash
+        result = None
+    proc.join()
+    return result if proc.exitcode == 0 else None
+
+
 def run_once(cfg: RunConfig, work_dir: FsPath | None = None) -> RunResult:
     """One run in ``work_dir`` (a fresh temporary directory if None)."""
     if work_dir is not None:
