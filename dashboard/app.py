@@ -16,7 +16,6 @@ import argparse
 import itertools
 import logging
 import math
-import signal
 import threading
 import time
 from collections import deque
@@ -32,7 +31,7 @@ from dashboard.barrier_outline import barrier_ellipses, polylines_to_segments
 from dashboard.model import FleetModel, Frame, Grid, MapGeometry
 from dashboard.render import Controls, Panels, SceneLayer, top_down_camera
 from hub import contract
-from hub.zenoh_config import add_connect_flag, connect_endpoints, open_client
+from hub.zenoh_config import add_connect_flag, connect_endpoints, open_client, setup_logging, stop_on_signals
 
 log = logging.getLogger("revisor.dashboard")
 
@@ -460,13 +459,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging(args.log_level)
     if not (args.rate_hz > 0 and args.grid_hz > 0):
         print("revisor dashboard: --rate-hz and --grid-hz must be > 0")
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     inbox = Inbox()
     try:
         link = FleetLink(connect_endpoints(args), inbox)

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 from hub.fleet_scenario import DEFAULT_SCENARIO, list_scenarios, load_scenario
 from hub.validate import DataError
-from hub.zenoh_config import DEFAULT_ENDPOINT
+from hub.zenoh_config import DEFAULT_ENDPOINT, stop_on_signals
 
 HUB_READY_TIMEOUT_S = 15.0
 TERM_GRACE_S = 4.0
@@ -188,9 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     except DataError as exc:
         print(f"revisor up: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     launcher = Launcher()
     try:
         return _run(args, scenario, launcher, stop)

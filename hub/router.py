@@ -20,16 +20,14 @@ import contextlib
 import importlib
 import json
 import logging
-import signal
 import sys
-import threading
 from typing import Any
 
 import zenoh
 
 from hub import contract
 from hub.maps import DEFAULT_MAP, DataError, RoadMap, list_maps, load_map
-from hub.zenoh_config import DEFAULT_ENDPOINT, router_config
+from hub.zenoh_config import DEFAULT_ENDPOINT, router_config, setup_logging, stop_on_signals
 
 log = logging.getLogger("revisor.hub")
 
@@ -121,15 +119,13 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging(args.log_level)
     try:
         road_map = load_map(args.map)
     except DataError as exc:
         print(f"revisor hub: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     cameras = [c for c in args.cameras.split(",") if c]
     try:
         hub = Hub(args.listen, road_map, cameras, args.fusion_hz, fusion=not args.no_fusion)

@@ -14,6 +14,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import signal
+import sys
+import threading
 from collections.abc import Iterable
 
 import zenoh
@@ -90,3 +94,29 @@ def connect_endpoints(args: argparse.Namespace) -> list[str]:
 def open_client(connect: str | Iterable[str] = DEFAULT_ENDPOINT, **kwargs) -> zenoh.Session:
     """Open a client session (see :func:`client_config`)."""
     return zenoh.open(client_config(connect, **kwargs))
+
+
+# ---------------------------------------------------------------- what every role's main() does first
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
+
+
+def setup_logging(level: str) -> None:
+    """Log lines of every role in one format, at ``--log-level``."""
+    logging.basicConfig(level=level.upper(), format=LOG_FORMAT)
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM: a role's loop waits on it and then shuts down cleanly."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def open_client_or_report(role: str, endpoints: list[str]) -> zenoh.Session | None:
+    """Open a client session; on failure print ``revisor ROLE: cannot connect to ...`` and return None."""
+    try:
+        return zenoh.open(client_config(endpoints))
+    except zenoh.ZError as exc:
+        print(f"revisor {role}: cannot connect to {endpoints}: {exc}", file=sys.stderr)
+        return None

@@ -32,7 +32,6 @@ import argparse
 import contextlib
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -44,7 +43,13 @@ import zenoh
 from hub import contract
 from hub.map_client import fetch_map
 from hub.maps import RoadMap
-from hub.zenoh_config import add_connect_flag, client_config, connect_endpoints
+from hub.zenoh_config import (
+    add_connect_flag,
+    connect_endpoints,
+    open_client_or_report,
+    setup_logging,
+    stop_on_signals,
+)
 from perception_bridge.camera import (
     CameraSpec,
     DetectorNoise,
@@ -235,18 +240,14 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging(args.log_level)
     if not (args.rate_hz > 0 and math.isfinite(args.rate_hz)):
         print("revisor perception: --rate-hz must be > 0", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     endpoints = connect_endpoints(args)
-    try:
-        session = zenoh.open(client_config(endpoints))
-    except zenoh.ZError as exc:
-        print(f"revisor perception: cannot connect to {endpoints}: {exc}", file=sys.stderr)
+    session = open_client_or_report("perception", endpoints)
+    if session is None:
         return 1
     bridge = None
     try:

@@ -42,7 +42,6 @@ import argparse
 import contextlib
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -55,7 +54,13 @@ import zenoh
 from hub import contract
 from hub.map_client import fetch_map
 from hub.maps import RoadMap
-from hub.zenoh_config import add_connect_flag, client_config, connect_endpoints
+from hub.zenoh_config import (
+    add_connect_flag,
+    connect_endpoints,
+    open_client_or_report,
+    setup_logging,
+    stop_on_signals,
+)
 from revision_worker import fallback_command, revise_many
 from revision_worker.core import revise_parsed
 from revision_worker.request import parse_request
@@ -460,7 +465,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging(args.log_level)
     try:
         shard = parse_shard(args.shard)
         if not (args.stale_ms > 0 and args.rate_hz > 0 and math.isfinite(args.stale_ms + args.rate_hz)):
@@ -468,14 +473,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"revisor worker: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     endpoints = connect_endpoints(args)
-    try:
-        session = zenoh.open(client_config(endpoints))
-    except zenoh.ZError as exc:
-        print(f"revisor worker: cannot connect to {endpoints}: {exc}", file=sys.stderr)
+    session = open_client_or_report("worker", endpoints)
+    if session is None:
         return 1
     worker = None
     try:

@@ -20,7 +20,6 @@ import collections
 import json
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -32,7 +31,13 @@ import zenoh
 from hub import contract
 from hub.fleet_scenario import DEFAULT_SCENARIO, FleetScenario, list_scenarios, load_scenario
 from hub.validate import DataError
-from hub.zenoh_config import add_connect_flag, client_config, connect_endpoints
+from hub.zenoh_config import (
+    add_connect_flag,
+    connect_endpoints,
+    open_client_or_report,
+    setup_logging,
+    stop_on_signals,
+)
 from vehicle_agents.agent import WATCHDOG_S, VehicleAgent
 from vehicle_agents.planners import Neighbour
 
@@ -322,7 +327,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging(args.log_level)
     try:
         scenario = load_scenario(args.scenario, args.vehicles, args.external)
     except DataError as exc:
@@ -333,14 +338,10 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         print(f"revisor vehicles: unknown vehicle ids {unknown} in scenario {scenario.name}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     endpoints = connect_endpoints(args)
-    try:
-        session = zenoh.open(client_config(endpoints))
-    except zenoh.ZError as exc:
-        print(f"revisor vehicles: cannot reach the hub at {endpoints}: {exc}", file=sys.stderr)
+    session = open_client_or_report("vehicles", endpoints)
+    if session is None:
         return 1
     fleet = FleetProcess(session, scenario, ids, args.name or f"grp-{ids[0]}", args.physics_hz, args.state_hz,
                          args.nominal_hz, args.watchdog_ms * 1e-3, args.stats_warmup)
