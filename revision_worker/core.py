@@ -25,13 +25,8 @@
       already off the road or about to be), at the nominal, so the planner drives it back; if they only
       conflict with the collision rows, at *full braking along the road*, so a sideways escape off the
       road is taken only as far as braking cannot avoid the obstacle;
-   c. if no command meets the collision rows, the one that violates them least (they too get a slack,
-      with a penalty far above the road's), aiming at braking along the road: against a threat ahead that
-      is braking, against one closing in from behind it is pulling away (blind full braking would wait
-      for the hit: seen in the SUMO experiment with a car creeping up on a stopped ego);
-   d. if even that cannot be solved, maximum braking with a steer that follows the road at the current
-      offset (on a curve, braking with the wheel straight drives off the road; without a road the wheel
-      is held straight).
+   c. maximum braking with a steer that follows the road at the current offset (on a curve, braking with
+      the wheel straight drives off the road; without a road the wheel is held straight).
 
 Mode "off" returns the nominal command untouched (status ``passthrough``) with the barriers still reported.
 """
@@ -230,7 +225,7 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
 
 def _fallback(inp: RevisionInput, qp: RevisionQp, road: RoadTerms | None, response: dict[str, Any],
               reason: str) -> dict[str, Any]:
-    """Stages (a)-(d) of the module docstring."""
+    """Stages (a)-(c) of the module docstring."""
     lim = inp.limits
     G, b, names = qp.G, qp.b, qp.names
     # (a) without the feasibility rows: collision rows and road rows stay.
@@ -264,19 +259,9 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, road: RoadTerms | None, respon
                                    f"(slack {slack[0]:.3g})",
                             active=_active(G_c, b_c, u, names[:qp.n_cbf]))
             return response
-    # (c) no command meets the collision rows: the one that violates them least (then the road least),
-    # aiming at braking along the road. Against a threat ahead that is braking; against one closing in
-    # from behind it is pulling away, where blind full braking would wait for the hit.
-    if qp.n_cbf:
-        u, slack = _soft_solve(qp, brake_target, [(G_c, b_c, prm.collision_slack_weight),
-                                                  (G_r, b_r, prm.road_slack_weight)])
-        if u is not None:
-            response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
-                            reason=f"{reason}; collision constraints cannot all be met: least violation "
-                                   f"(collision slack {slack[0]:.3g})",
-                            active=_active(G_c, b_c, u, names[:qp.n_cbf]))
-            return response
-    # (d) the defined safe command, when even that cannot be solved.
+    # (c) the defined safe command. A "least violation" stage here (collision rows softened too) was
+    # tried and measured: it pulled a stopped ego away from a car creeping up behind, but it raised the
+    # SUMO experiment's at-fault runs from 3 to 6-8 of 50 (it drove into leaders), so braking it is.
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",
                     reason=f"{reason}; maximum braking" + (" along the road" if road is not None else ""),
                     active=[])

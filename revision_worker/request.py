@@ -52,7 +52,6 @@ class RevisionParams:
     risk_time_s: float = 4.0  # ... or when it closes in, reaching h = 0 within risk_time_s at h_dot
     feasibility: bool = True  # include eq. (ob fs cons)
     road_slack_weight: float = 10.0  # linear penalty per unit of road-row slack when rows are softened
-    collision_slack_weight: float = 1e4  # the same for collision rows, only when they cannot all be met
     tolerance: float = 1e-7  # row slack accepted as satisfied (passthrough and solution checks)
 
 
