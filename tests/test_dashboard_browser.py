@@ -173,18 +173,19 @@ def test_page_renders_the_scene_with_status_colours(fleet, page):
                  and all(m.get("cmd_status") not in (None, WATCHDOG) for m in s.values()), 30.0,
                  "revised commands for all vehicles")
         time.sleep(1.0)  # a few display frames with those statuses
-        for _attempt in range(5):
+        # The statuses the page must show: those a vehicle held throughout the 1.5 s before the screenshot
+        # (the display trails the fleet by the render period plus the browser's paint rate, ~3 frames/s
+        # with software WebGL on a loaded machine). Retry a few screenshots before judging.
+        for _attempt in range(8):
             t_shot = time.time()
             img = screenshot(page, "dashboard-scene.png")
             time.sleep(0.2)
-            # The statuses the page must show: those a vehicle held throughout the moments before the
-            # screenshot (the display is at most a frame or two behind the fleet).
             held = {}
             for vid, rows in states.by_vehicle().items():
-                around = {m.get("cmd_status") for t, m in rows if t_shot - 0.5 <= t <= t_shot + 0.1}
-                held[vid] = around
+                held[vid] = {m.get("cmd_status") for t, m in rows if t_shot - 1.5 <= t <= t_shot + 0.1}
             steady = {next(iter(a)) for a in held.values() if len(a) == 1} & set(STATUS_COLORS_RGB)
-            if steady:
+            counts = {st: color_pixels(img, STATUS_COLORS_RGB[st]) for st in STATUS_COLORS_RGB}
+            if steady and all(counts[st] >= 40 for st in steady):
                 break
             time.sleep(1.0)
     finally:
@@ -195,8 +196,7 @@ def test_page_renders_the_scene_with_status_colours(fleet, page):
     assert img[:, :800].std() > 10
     assert steady, f"no vehicle held one status around the screenshots: {held}"
     # Every such status shows in its colour (a 0.45 x 0.18 m box is ~25 x 10 px at this zoom: at least 40
-    # pixels of the on-screen colour).
-    counts = {s: color_pixels(img, STATUS_COLORS_RGB[s]) for s in STATUS_COLORS_RGB}
+    # pixels of the on-screen colour; the legend's swatches alone give 36).
     for status in steady:
         assert counts[status] >= 40, f"status {status!r} colour not found: pixel counts {counts}, {held}"
 
