@@ -190,6 +190,27 @@ def require_number(msg: dict[str, Any], field: str) -> float:
     return value
 
 
+def parse_polygons(raw: Any, what: str = "polygons") -> tuple[np.ndarray, ...]:
+    """A list of polygons (``extras`` of a state: a load, an open door; debris) as (K, 2) float arrays.
+
+    ``None`` is no polygon; ``MessageError`` naming ``what[i]`` for anything else malformed.
+    """
+    if raw is None:
+        return ()
+    if not isinstance(raw, list):
+        raise MessageError(f"{what} must be a list of polygons")
+    out = []
+    for i, poly in enumerate(raw):
+        try:
+            arr = np.asarray(poly, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise MessageError(f"{what}[{i}] is not a list of [x, y] points") from None
+        if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.isfinite(arr).all():
+            raise MessageError(f"{what}[{i}] must be >= 3 finite [x, y] points, got shape {arr.shape}")
+        out.append(arr)
+    return tuple(out)
+
+
 def age_s(msg: dict[str, Any], now_ns: int | None = None) -> float:
     """Seconds since the message's ``stamp_ns`` (inf when it has none)."""
     stamp_ns = msg.get("stamp_ns")

@@ -27,13 +27,12 @@ down car), ``external`` (nominal commands come from an outside process).
 from __future__ import annotations
 
 import itertools
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path as FsPath
 from typing import Any
 
 from hub.maps import RoadMap, load_map
-from hub.validate import DataError, array, boolean, join, number, obj, points, string
+from hub.validate import DataError, array, boolean, join, number, obj, points, read_data_file, string
 
 SCENARIOS_DIR = FsPath(__file__).resolve().parent / "fleet_scenarios"
 DEFAULT_SCENARIO = "sandbox_fleet"
@@ -175,19 +174,11 @@ def _largest_gap(occupied: list[float], length_m: float, closed: bool) -> tuple[
 def load_scenario(name_or_path: str = DEFAULT_SCENARIO, vehicles: int | None = None,
                   external: tuple[str, ...] | list[str] = ()) -> FleetScenario:
     """Load, validate and resolve a scenario (``--vehicles N``, ``--external ID ...``)."""
-    p = FsPath(name_or_path)
-    if not p.suffix:
-        p = SCENARIOS_DIR / f"{name_or_path}.json"
-    if not p.is_file():
-        raise DataError(f"no fleet scenario {name_or_path!r} (known: {', '.join(list_scenarios())})")
-    try:
-        raw = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{p.name}: malformed JSON: {exc}") from None
+    raw, file_name = read_data_file(name_or_path, SCENARIOS_DIR, "fleet scenario", list_scenarios())
     try:
         return _resolve(raw, vehicles, tuple(external))
     except DataError as exc:
-        raise DataError(f"{p.name}: {exc}") from None
+        raise DataError(f"{file_name}: {exc}") from None
 
 
 def _resolve(raw: Any, n_vehicles: int | None, external: tuple[str, ...]) -> FleetScenario:

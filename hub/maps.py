@@ -35,12 +35,11 @@ Maps are drawn by ``hub/maps/generate.py``.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, fields
 from pathlib import Path as FsPath
 from typing import Any
 
-from hub.validate import DataError, array, boolean, join, number, obj, points, string
+from hub.validate import DataError, array, boolean, join, number, obj, points, read_data_file, string
 from revision_worker.frenet import Path
 from vehicle_agents.dynamics import VehicleParams
 
@@ -241,13 +240,5 @@ def list_maps() -> list[str]:
 
 def load_map(name_or_path: str = DEFAULT_MAP) -> RoadMap:
     """Load a map by name (``hub/maps/{name}.json``) or by file path."""
-    p = FsPath(name_or_path)
-    if not p.suffix:
-        p = MAPS_DIR / f"{name_or_path}.json"
-    if not p.is_file():
-        raise DataError(f"no map {name_or_path!r} (known: {', '.join(list_maps())})")
-    try:
-        data = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{p.name}: malformed JSON: {exc}") from None
-    return parse_map(data, p.name)
+    data, file_name = read_data_file(name_or_path, MAPS_DIR, "map", list_maps())
+    return parse_map(data, file_name)

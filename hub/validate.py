@@ -1,18 +1,34 @@
 """Validation helpers for Revisor's data files (road maps, fleet scenarios).
 
 Data files are checked strictly: an unknown key is an error naming the key's path
-(``roads[1].zones[0].rigth_m``), so a typo never silently falls back to a default. Pure Python, no I/O.
+(``roads[1].zones[0].rigth_m``), so a typo never silently falls back to a default. Pure Python; the only
+I/O is :func:`read_data_file`, which finds and parses a file before validation.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any
 
 
 class DataError(ValueError):
     """A data file that does not follow its schema; the message starts with the offending key's path."""
+
+
+def read_data_file(name_or_path: str, folder: Path, kind: str, known: Iterable[str]) -> tuple[Any, str]:
+    """``(parsed JSON, file name)`` of ``folder/{name}.json`` or of a file path; ``DataError`` otherwise."""
+    p = Path(name_or_path)
+    if not p.suffix:
+        p = folder / f"{name_or_path}.json"
+    if not p.is_file():
+        raise DataError(f"no {kind} {name_or_path!r} (known: {', '.join(known)})")
+    try:
+        return json.loads(p.read_text()), p.name
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{p.name}: malformed JSON: {exc}") from None
 
 
 def obj(value: Any, path: str, required: Iterable[str] = (), optional: Iterable[str] = ()) -> dict:

@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from hub.contract import BOX_COLUMNS, KIND_DETECTED
+from hub.contract import BOX_COLUMNS, KIND_DETECTED, parse_polygons
 
 __all__ = [
     "CameraFrame",
@@ -388,28 +388,6 @@ def _finite(msg: Mapping[str, Any], name: str) -> float:
     return float(value)
 
 
-def _polygons(raw: Any, what: str) -> tuple[NDArray[np.float64], ...]:
-    if raw is None:
-        return ()
-    if not isinstance(raw, list):
-        raise ValueError(f"{what} must be a list of polygons")
-    out = []
-    for i, poly in enumerate(raw):
-        try:
-            arr = np.asarray(poly, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{what}[{i}] is not a list of [x, y] points") from None
-        if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.isfinite(arr).all():
-            raise ValueError(f"{what}[{i}] must be >= 3 finite [x, y] points, got shape {arr.shape}")
-        out.append(arr)
-    return tuple(out)
-
-
-def parse_polygons(raw: Any, what: str = "polygons") -> tuple[NDArray[np.float64], ...]:
-    """A JSON list of polygons (lists of [x, y]) as arrays; ``ValueError`` naming the bad entry."""
-    return _polygons(raw, what)
-
-
 def vehicle_truth_from_state(msg: Mapping[str, Any], vehicle_id: str,
                              default_size_m: tuple[float, float] | None = None) -> ObjectTruth:
     """An :class:`ObjectTruth` from a vehicle state message (``ValueError`` if malformed).
@@ -424,6 +402,6 @@ def vehicle_truth_from_state(msg: Mapping[str, Any], vehicle_id: str,
         length, width = default_size_m
     if length <= 0 or width <= 0:
         raise ValueError(f"vehicle size must be positive, got {length} x {width}")
-    extras = _polygons(msg.get("extras"), "extras")
+    extras = parse_polygons(msg.get("extras"), "extras")
     return ObjectTruth(str(vehicle_id), x, y, yaw, length, width, speed * math.cos(yaw),
                        speed * math.sin(yaw), extras)

@@ -31,7 +31,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from hub.contract import BOX_COLUMNS
+from hub.contract import BOX_COLUMNS, parse_polygons
 from hub.maps import Road, RoadMap
 from revision_worker.frenet import Path
 
@@ -113,19 +113,10 @@ def parse_state(msg: Mapping[str, Any], vehicle_id: str,
             raise RequestError(f"{where}: limits must be an object")
         limits = {k: _num(raw_lim, k, f"{where}.limits")
                   for k in ("accel_min_mps2", "accel_max_mps2", "steer_max_rad") if k in raw_lim}
-    extras: list[NDArray[np.float64]] = []
-    raw_extras = msg.get("extras")
-    if raw_extras is not None:
-        if not isinstance(raw_extras, list):
-            raise RequestError(f"{where}: extras must be a list of polygons")
-        for i, poly in enumerate(raw_extras):
-            try:
-                arr = np.asarray(poly, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise RequestError(f"{where}: extras[{i}] is not a list of [x, y]") from None
-            if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.isfinite(arr).all():
-                raise RequestError(f"{where}: extras[{i}] must be >= 3 finite [x, y] points")
-            extras.append(arr)
+    try:
+        extras = list(parse_polygons(msg.get("extras"), "extras"))
+    except ValueError as exc:
+        raise RequestError(f"{where}: {exc}") from None
     return EgoState(vehicle_id, x, y, yaw, v, size[0], size[1], size[2], _stamp(msg, where), limits or None,
                     tuple(extras))
 
