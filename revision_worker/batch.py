@@ -16,9 +16,8 @@ from typing import Any
 import numpy as np
 
 from revision_worker.barrier import BarrierState, ObstacleTerms, barrier_state, constraint_rows
-from revision_worker.core import Assembled, build_qp, class_k_gains, decide
+from revision_worker.core import Assembled, build_qp, class_k_gains, decide, risky_obstacles, road_terms_of
 from revision_worker.request import RevisionInput, parse_request
-from revision_worker.road import road_terms
 
 
 def _slice(nt, lo: int, hi: int):
@@ -54,9 +53,8 @@ def revise_many(requests: Sequence[dict[str, Any] | RevisionInput]) -> list[dict
         lim = [inputs[i].limits for i in owners]
         barrier = barrier_state(ego_rows, obs, per_row([p.margin_ratio * float(inputs[i].ego[4])
                                                         for p, i in zip(prm, owners, strict=True)]))
-        h, h_dot = barrier.h, barrier.h_dot
-        risky = (h <= per_row([p.risk_h_max for p in prm])) | (
-            (h_dot < 0.0) & (h <= -h_dot * per_row([p.risk_time_s for p in prm])))
+        risky = risky_obstacles(barrier.h, barrier.h_dot, per_row([p.risk_h_max for p in prm]),
+                                per_row([p.risk_time_s for p in prm]))
         if risky.any():
             gains = [class_k_gains(p, lm.accel_min_mps2, float(inputs[i].ego[3]))
                      for p, lm, i in zip(prm, lim, owners, strict=True)]
@@ -73,11 +71,7 @@ def revise_many(requests: Sequence[dict[str, Any] | RevisionInput]) -> list[dict
         r_i = risky[lo:hi] if risky is not None and hi > lo else None
         t_i = _slice(terms, lo, hi) if terms is not None and hi > lo and r_i is not None and r_i.any() \
             else None
-        road = None
-        if inp.road is not None:
-            x, y, yaw, v, length, width, wheelbase = inp.ego.tolist()
-            road = road_terms(inp.road.path, inp.road.left_m, inp.road.right_m, x, y, yaw, v, length, width,
-                              wheelbase, inp.params.gamma)
+        road = road_terms_of(inp)
         qp = build_qp(inp, t_i, r_i, road) if inp.mode != "off" else None
         out.append(decide(inp, Assembled(barrier=b_i, road=road, qp=qp)))
     return out

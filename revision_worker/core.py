@@ -42,7 +42,6 @@ from revision_worker.barrier import (
     BarrierState,
     ObstacleTerms,
     barrier_state,
-    barrier_values,
     constraint_rows,
 )
 from revision_worker.qp import QpSolver
@@ -119,9 +118,40 @@ class RevisionQp(NamedTuple):
     n_obstacle: int
 
 
-def risky_obstacles(h: np.ndarray, h_dot: np.ndarray, prm: RevisionParams) -> np.ndarray:
-    """The rule of step 3: near (``h <= risk_h_max``) or closing in to ``h = 0`` within ``risk_time_s``."""
-    return (h <= prm.risk_h_max) | ((h_dot < 0.0) & (h <= -h_dot * prm.risk_time_s))
+def risky_obstacles(h: np.ndarray, h_dot: np.ndarray, risk_h_max: float | np.ndarray,
+                    risk_time_s: float | np.ndarray) -> np.ndarray:
+    """The rule of step 3: near (``h <= risk_h_max``) or closing in to ``h = 0`` within ``risk_time_s``.
+
+    The thresholds are scalars, or per obstacle row when several vehicles are revised at once.
+    """
+    return (h <= risk_h_max) | ((h_dot < 0.0) & (h <= -h_dot * risk_time_s))
+
+
+def road_terms_of(inp: RevisionInput) -> RoadTerms | None:
+    """Eq. (road cons) terms of a request's ego on its road (None without a road)."""
+    if inp.road is None:
+        return None
+    x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m = inp.ego.tolist()
+    return road_terms(inp.road.path, inp.road.left_m, inp.road.right_m, x_m, y_m, yaw_rad, speed_mps,
+                      length_m, width_m, wheelbase_m, inp.params.gamma)
+
+
+def braking_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float:
+    """The wheel while braking hard: along the road at the current offset, straight without a road."""
+    if road is None or inp.road is None:
+        return 0.0
+    ego = inp.ego
+    return lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]), float(ego[3]),
+                                  float(ego[6]), inp.limits.steer_max_rad)
+
+
+def _telemetry(barrier: BarrierState | None, road: RoadTerms | None) -> dict[str, Any]:
+    """The barrier values every response carries, whatever its status."""
+    return {
+        "barriers": barrier.h.tolist() if barrier is not None else [],
+        "road_barriers": list(road.h) if road is not None else [],
+        "min_h": float(barrier.h.min()) if barrier is not None else None,
+    }
 
 
 def build_qp(inp: RevisionInput, terms: ObstacleTerms | None, risky: np.ndarray | None,
@@ -166,7 +196,7 @@ class Assembled(NamedTuple):
 def assemble(inp: RevisionInput) -> Assembled:
     """Steps 2-4 of the module docstring."""
     ego, lim, prm = inp.ego, inp.limits, inp.params
-    x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m = ego.tolist()
+    length_m, speed_mps, wheelbase_m = float(ego[4]), float(ego[3]), float(ego[6])
     obs = inp.obstacles
 
     terms: ObstacleTerms | None = None
@@ -174,7 +204,7 @@ def assemble(inp: RevisionInput) -> Assembled:
     risky = None
     if obs.shape[0]:
         barrier = barrier_state(ego, obs, prm.margin_ratio * length_m)
-        risky = risky_obstacles(barrier.h, barrier.h_dot, prm)
+        risky = risky_obstacles(barrier.h, barrier.h_dot, prm.risk_h_max, prm.risk_time_s)
         # Rows are computed (for all obstacles at once: numpy's cost is flat in N here) only when some
         # obstacle is risky; far, receding traffic costs just the barrier values.
         if inp.mode != "off" and risky.any():
@@ -182,10 +212,7 @@ def assemble(inp: RevisionInput) -> Assembled:
             terms = constraint_rows(barrier, speed_mps, wheelbase_m, accel_min_mps2=lim.accel_min_mps2,
                                     accel_max_mps2=lim.accel_max_mps2, alpha1=alpha1, alpha2=alpha2,
                                     beta=prm.beta)
-    road: RoadTerms | None = None
-    if inp.road is not None:
-        road = road_terms(inp.road.path, inp.road.left_m, inp.road.right_m, x_m, y_m, yaw_rad, speed_mps,
-                          length_m, width_m, wheelbase_m, prm.gamma)
+    road = road_terms_of(inp)
     qp = build_qp(inp, terms, risky, road) if inp.mode != "off" else None
     return Assembled(barrier=barrier, road=road, qp=qp)
 
@@ -197,12 +224,8 @@ def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
 
 def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
     """Steps 5-6: passthrough, solve, or fall back, from the assembled pieces."""
-    barrier, road, qp = parts.barrier, parts.road, parts.qp
-    response: dict[str, Any] = {
-        "barriers": barrier.h.tolist() if barrier is not None else [],
-        "road_barriers": list(road.h) if road is not None else [],
-        "min_h": float(barrier.h.min()) if barrier is not None else None,
-    }
+    road, qp = parts.road, parts.qp
+    response = _telemetry(parts.barrier, road)
     u0 = inp.nominal
     if qp is None:  # mode "off"
         response.update(accel_mps2=float(u0[0]), steer_rad=inp.nominal_steer_rad, status="passthrough",
@@ -238,11 +261,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, road: RoadTerms | None, respon
                             reason=f"{reason}; feasibility constraints relaxed",
                             active=_active(G_a, b_a, u, [names[i] for i in keep]))
             return response
-    steer_brake = 0.0
-    if road is not None and inp.road is not None:
-        ego = inp.ego
-        steer_brake = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]),
-                                             float(ego[3]), float(ego[6]), lim.steer_max_rad)
+    steer_brake = braking_steer_rad(inp, road)
     G_c, b_c = G[:qp.n_cbf], b[:qp.n_cbf]
     G_r, b_r = G[qp.n_obstacle:], b[qp.n_obstacle:]
     brake_target = (lim.accel_min_mps2, math.tan(steer_brake))
@@ -307,17 +326,8 @@ def fallback_command(request: dict[str, Any], reason: str) -> dict[str, Any]:
     """The defined safe command for a request that cannot be revised normally (e.g. stale inputs):
     maximum braking, steering along the road when there is one. Never raises on a well-formed request."""
     inp = parse_request(request)
-    ego, lim = inp.ego, inp.limits
-    steer = 0.0
-    road_h: list[float] = []
-    if inp.road is not None:
-        terms = road_terms(inp.road.path, inp.road.left_m, inp.road.right_m, *(float(v) for v in ego),
-                           inp.params.gamma)
-        steer = lane_keeping_steer_rad(terms, inp.road.left_m, inp.road.right_m, float(ego[5]),
-                                       float(ego[3]), float(ego[6]), lim.steer_max_rad)
-        road_h = list(terms.h)
-    h = barrier_values(ego, inp.obstacles, inp.params.margin_ratio * float(ego[4]))[0] \
-        if inp.obstacles.shape[0] else _EMPTY_B
-    return {"accel_mps2": lim.accel_min_mps2, "steer_rad": steer, "status": "fallback", "reason": reason,
-            "barriers": h.tolist(), "road_barriers": road_h, "min_h": float(h.min()) if h.size else None,
-            "active": []}
+    road = road_terms_of(inp)
+    barrier = barrier_state(inp.ego, inp.obstacles, inp.params.margin_ratio * float(inp.ego[4])) \
+        if inp.obstacles.shape[0] else None
+    return {"accel_mps2": inp.limits.accel_min_mps2, "steer_rad": braking_steer_rad(inp, road),
+            "status": "fallback", "reason": reason, **_telemetry(barrier, road), "active": []}
