@@ -31,7 +31,6 @@ out-of-range values: every problem is a ``ValueError`` naming the file and the p
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path as FilePath
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from hub.validate import read_data_file
 from vehicle_agents.dynamics import VehicleParams
 
 SCENARIO_DIR = FilePath(__file__).resolve().parent / "scenarios"
@@ -428,18 +428,9 @@ def list_names(directory: FilePath = SCENARIO_DIR) -> list[str]:
 
 def load(name_or_path: str | FilePath, directory: FilePath = SCENARIO_DIR) -> Scenario:
     """Load ``directory/NAME.json`` (or a path to a .json file) and validate it."""
-    path = FilePath(name_or_path)
-    if path.suffix != ".json":
-        path = directory / f"{name_or_path}.json"
-    if not path.is_file():
-        known = ", ".join(list_names(directory)) or "none"
-        raise ValueError(f"no scenario {str(name_or_path)!r} (known: {known})")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path.name}: not valid JSON: {exc}") from None
-    scenario = parse(data, where=path.name)
-    if scenario.name != path.stem:
-        raise ValueError(f"{path.name}: name: must equal the file's stem {path.stem!r}, "
-                         f"got {scenario.name!r}")
+    data, file_name = read_data_file(name_or_path, directory, "scenario", list_names(directory))
+    stem = FilePath(file_name).stem
+    scenario = parse(data, where=file_name)
+    if scenario.name != stem:
+        raise ValueError(f"{file_name}: name: must equal the file's stem {stem!r}, got {scenario.name!r}")
     return scenario

@@ -18,13 +18,15 @@ class DataError(ValueError):
     """A data file that does not follow its schema; the message starts with the offending key's path."""
 
 
-def read_data_file(name_or_path: str, folder: Path, kind: str, known: Iterable[str]) -> tuple[Any, str]:
-    """``(parsed JSON, file name)`` of ``folder/{name}.json`` or of a file path; ``DataError`` otherwise."""
+def read_data_file(name_or_path: str | Path, folder: Path, kind: str, known: Iterable[str]
+                   ) -> tuple[Any, str]:
+    """``(parsed JSON, file name)`` of a ``.json`` path, else of ``folder/{name}.json``; ``DataError``
+    (a ``ValueError``) for a missing file or malformed JSON."""
     p = Path(name_or_path)
-    if not p.suffix:
+    if p.suffix != ".json":
         p = folder / f"{name_or_path}.json"
     if not p.is_file():
-        raise DataError(f"no {kind} {name_or_path!r} (known: {', '.join(known)})")
+        raise DataError(f"no {kind} {str(name_or_path)!r} (known: {', '.join(known) or 'none'})")
     try:
         return json.loads(p.read_text()), p.name
     except json.JSONDecodeError as exc:
