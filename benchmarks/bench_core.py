@@ -20,7 +20,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path as FsPath
+from pathlib import Path
 
 import numpy as np
 import piqp
@@ -29,7 +29,7 @@ from revision_worker import revise, revise_many
 from revision_worker.core import assemble
 from revision_worker.request import parse_request
 
-sys.path.insert(0, str(FsPath(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_supplement
 
 RADIUS_M = 150.0

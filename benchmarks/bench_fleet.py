@@ -39,8 +39,8 @@ import zenoh
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from hub import contract  # noqa: E402
-from hub.zenoh_config import client_config  # noqa: E402
+from revisor import contract  # noqa: E402
+from revisor.transport import client_config  # noqa: E402
 
 PERIOD_S = 0.05
 
@@ -173,7 +173,7 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
                         "--name", f"bridge{b}")
         for i in range(args.workers):
             group.start("worker", "worker", *connect, "--shard", f"{i}/{args.workers}")
-        from hub.fleet_scenario import load_scenario
+        from revisor.fleet_scenarios import load_scenario
 
         ids = [v.id for v in load_scenario("bench_long", vehicles=n).vehicles]
         total_s = args.warmup + args.measure

@@ -30,18 +30,11 @@ from perception_bridge.conversion import (
     _clear_covered,
     covered_mask,
 )
+from revisor.geometry import box_corners
 
 RES_M = 0.1
 SHAPE = (500, 500)
 ORIGIN_XY_M = (-25.0, -25.0)
-
-
-def _box_corners(x: float, y: float, length: float, width: float, yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    u = np.array([c, s]) * length / 2
-    v = np.array([-s, c]) * width / 2
-    ctr = np.array([x, y])
-    return np.array([ctr + u + v, ctr - u + v, ctr - u - v, ctr + u - v])
 
 
 def _fill_world_polygon(grid: np.ndarray, poly_xy_m: np.ndarray) -> None:
@@ -74,7 +67,7 @@ def build_scene(seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
     x, y, length, width, yaw = car_boxes[1]
     back = np.array([x, y]) - (length / 2 - 0.5) * np.array([math.cos(yaw), math.sin(yaw)])
     _fill_world_polygon(
-        grid, _box_corners(*(back - 0.5 * np.array([math.cos(yaw), math.sin(yaw)])), 2.0, 0.5, yaw)
+        grid, box_corners(*(back - 0.5 * np.array([math.cos(yaw), math.sin(yaw)])), 2.0, 0.5, yaw)
     )
     # Debris: a random star-shaped polygon away from cars.
     ang = np.sort(rng.uniform(0.0, 2 * math.pi, size=11))

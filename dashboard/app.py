@@ -30,8 +30,8 @@ import zenoh
 from dashboard.barrier_outline import barrier_ellipses, polylines_to_segments
 from dashboard.model import FleetModel, Frame, Grid, MapGeometry
 from dashboard.render import Controls, Panels, SceneLayer, top_down_camera
-from hub import contract
-from hub.zenoh_config import add_connect_flag, connect_endpoints, open_client, setup_logging, stop_on_signals
+from revisor import contract
+from revisor.transport import add_connect_flag, connect_endpoints, open_client, setup_logging, stop_on_signals
 
 log = logging.getLogger("revisor.dashboard")
 

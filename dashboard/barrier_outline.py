@@ -5,7 +5,8 @@ with ``d`` the obstacle centre. The set ``h = 0`` is therefore the ellipse of se
 ego's heading) and ``l_lat`` centred on the ego: an obstacle whose centre is outside its ellipse has
 ``h > 0``, and ``h >= 0`` guarantees the rectangles do not overlap. The axes depend on both shapes and the
 relative heading, so each obstacle has its own ellipse. They come from the revision core
-(:func:`revision_worker.barrier.ellipse_axes`, with the worker's default margin) so the dashboard draws
+(:func:`revisor.geometry.ellipse_axes`,
+ with the core's default margin ``DEFAULT_MARGIN_RATIO``) so the dashboard draws
 exactly the barrier the QP enforces.
 
 Consumes: the ego pose and size, obstacle rectangles (dicts with x_m, y_m, yaw_rad, length_m, width_m).
@@ -18,24 +19,21 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from revision_worker.barrier import ellipse_axes
-from revision_worker.request import RevisionParams
-
-_DEFAULT_MARGIN_RATIO = RevisionParams().margin_ratio
+from revisor.geometry import DEFAULT_MARGIN_RATIO, ellipse_axes
 
 
 def barrier_ellipses(ego_x_m: float, ego_y_m: float, ego_yaw_rad: float, ego_length_m: float,
                      ego_width_m: float, obstacles: Sequence[dict[str, float]], *, points: int = 48,
-                     margin_ratio: float = _DEFAULT_MARGIN_RATIO) -> tuple[np.ndarray, np.ndarray]:
+                     margin_ratio: float = DEFAULT_MARGIN_RATIO) -> tuple[np.ndarray, np.ndarray]:
     """``(outlines, h)``: (K, points + 1, 2) closed world polylines of h = 0 and eq. (bf)'s h per obstacle."""
     k = len(obstacles)
     if k == 0:
         return np.zeros((0, points + 1, 2)), np.zeros(0)
-    obs = np.array([[o["x_m"], o["y_m"], o["yaw_rad"], o["length_m"], o["width_m"]] for o in obstacles],
+    obs = np.array([[o["x_m"], o["y_m"], o["length_m"], o["width_m"], o["yaw_rad"]] for o in obstacles],
                    dtype=np.float64)
     if not np.all(np.isfinite(obs)) or not all(np.isfinite((ego_x_m, ego_y_m, ego_yaw_rad))):
         raise ValueError("non-finite ego or obstacle pose")
-    l_lon, l_lat = ellipse_axes(ego_length_m, ego_width_m, obs[:, 3], obs[:, 4], obs[:, 2] - ego_yaw_rad,
+    l_lon, l_lat = ellipse_axes(ego_length_m, ego_width_m, obs[:, 2], obs[:, 3], obs[:, 4] - ego_yaw_rad,
                                 margin_ratio * ego_length_m)
     c, s = np.cos(ego_yaw_rad), np.sin(ego_yaw_rad)
     t = np.linspace(0.0, 2.0 * np.pi, points + 1)

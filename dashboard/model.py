@@ -19,17 +19,17 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import shapely
 
-from hub.contract import (
-    KIND_SUPPLEMENTARY,
+from revisor.contract import (
+    MODES,
     MessageError,
     decode_array,
     decode_json,
     require_number,
 )
-from hub.maps import DataError, RoadMap
-from hub.maps import parse_map as parse_road_map
+from revisor.geometry import KIND_SUPPLEMENTARY, box_corners, boxes_corners, overlapping_pairs
+from revisor.maps import DataError, RoadMap
+from revisor.maps import parse_map as parse_road_map
 
 # ---------------------------------------------------------------- statuses and their colours
 PASSTHROUGH = "passthrough"
@@ -49,7 +49,6 @@ STATUS_COLORS_RGB: dict[str, tuple[int, int, int]] = {
     NO_COMMAND: (150, 150, 150),
 }
 
-MODES = ("off", "obstacles", "full")
 
 
 def _finite_or(msg: dict[str, Any], field_name: str, default: float) -> float:
@@ -210,7 +209,7 @@ class MapGeometry:
 
 
 def map_geometry(road_map: RoadMap, step_m: float | None = None) -> MapGeometry:
-    """Drawable polylines of a validated map (:mod:`hub.maps`).
+    """Drawable polylines of a validated map (:mod:`revisor.maps`).
 
     Road edges follow each road's drivable-area offsets along the centerline, including the zones that
     move them (an on-ramp's merge widens the right edge); a ``virtual_boundary`` zone is drawn as its own
@@ -259,16 +258,6 @@ def map_geometry(road_map: RoadMap, step_m: float | None = None) -> MapGeometry:
 
 
 # ---------------------------------------------------------------- geometry helpers (vectorised)
-def rectangle_corners(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, length_m: np.ndarray,
-                      width_m: np.ndarray) -> np.ndarray:
-    """(N, 4, 2) corners of N oriented rectangles, counter-clockwise (same order as dynamics.footprint)."""
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    hl, hw = 0.5 * np.asarray(length_m), 0.5 * np.asarray(width_m)
-    local = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
-    dx = local[None, :, 0] * hl[:, None]
-    dy = local[None, :, 1] * hw[:, None]
-    return np.stack([x_m[:, None] + c[:, None] * dx - s[:, None] * dy,
-                     y_m[:, None] + s[:, None] * dx + c[:, None] * dy], axis=-1)
 
 
 def outline_segments(corners: np.ndarray) -> np.ndarray:
@@ -276,21 +265,6 @@ def outline_segments(corners: np.ndarray) -> np.ndarray:
     if len(corners) == 0:
         return np.zeros((0, 2, 2))
     return np.stack([corners, np.roll(corners, -1, axis=1)], axis=2).reshape(-1, 2, 2)
-
-
-def overlapping_pairs(corners: np.ndarray, min_area_m2: float = 1e-9) -> list[tuple[int, int]]:
-    """Index pairs (i < j) of rectangles whose interiors overlap (touching edges do not count)."""
-    if len(corners) < 2:
-        return []
-    polys = shapely.polygons(corners)
-    tree = shapely.STRtree(polys)
-    left, right = tree.query(polys, predicate="intersects")
-    keep = left < right
-    left, right = left[keep], right[keep]
-    if len(left) == 0:
-        return []
-    areas = shapely.area(shapely.intersection(polys[left], polys[right]))
-    return [(int(i), int(j)) for i, j, a in zip(left, right, areas, strict=True) if a > min_area_m2]
 
 
 def predict_endpoints(x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray, speed_mps: np.ndarray,
@@ -654,10 +628,8 @@ class FleetModel:
             colors=colors,
             nominal_arrows=arrows["nominal"],
             revised_arrows=arrows["revised"],
-            detected_outlines=outline_segments(rectangle_corners(det[:, 0], det[:, 1], det[:, 4], det[:, 2],
-                                                                 det[:, 3])),
-            supplementary_outlines=outline_segments(rectangle_corners(sup[:, 0], sup[:, 1], sup[:, 4],
-                                                                      sup[:, 2], sup[:, 3])),
+            detected_outlines=outline_segments(boxes_corners(det)),
+            supplementary_outlines=outline_segments(boxes_corners(sup)),
         )
 
     def update_collisions(self, now_ns: int) -> int:
@@ -675,8 +647,8 @@ class FleetModel:
         v = np.array([e.state.speed_mps for e in vs])
         x = np.array([e.state.x_m for e in vs]) + v * np.cos(yaw) * dt
         y = np.array([e.state.y_m for e in vs]) + v * np.sin(yaw) * dt
-        corners = rectangle_corners(x, y, yaw, np.array([e.state.length_m for e in vs]),
-                                    np.array([e.state.width_m for e in vs]))
+        corners = box_corners(x, y, np.array([e.state.length_m for e in vs]),
+                              np.array([e.state.width_m for e in vs]), yaw)
         now = {(vs[i].state.id, vs[j].state.id) for i, j in overlapping_pairs(corners)}
         self.collisions_total += len(now - self._overlapping)
         self._overlapping = now

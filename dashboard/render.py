@@ -34,8 +34,8 @@ from dashboard.model import (
     Grid,
     MapGeometry,
     outline_segments,
-    rectangle_corners,
 )
+from revisor.geometry import box_corners
 
 # Layer colours (RGB). Kept away from the status colours so a pixel search for those finds the vehicles.
 EDGE_RGB = (70, 70, 70)
@@ -321,7 +321,7 @@ class SceneLayer:
         if selected in frame.ids:
             i = frame.ids.index(selected)
             pose, size = frame.poses[i], frame.sizes_m[i] + 0.25 * self.width_m
-            sel = outline_segments(rectangle_corners(pose[:1], pose[1:2], pose[2:3], size[:1], size[1:2]))
+            sel = outline_segments(box_corners(pose[:1], pose[1:2], size[:1], size[1:2], pose[2:3]))
         self._set_lines("/selected", sel, SELECTED_RGB, self.box_height_m * 1.02, 3.0, "Road")
 
     def apply_grids(self, grids: dict[str, Grid]) -> None:

@@ -35,11 +35,11 @@ from hub.scenario import Behaviour, GridSpec, Scenario, VehicleSpec
 from perception_bridge import supplement
 from perception_bridge.camera import rasterise
 from revision_worker import revise
-from revision_worker.frenet import Path
-from vehicle_agents.dynamics import VehicleState, footprint, step
+from revisor.contract import MODES
+from revisor.geometry import box_corners
+from revisor.reference_path import ReferencePath
+from vehicle_agents.dynamics import VehicleState, step
 from vehicle_agents.planners import IdmParams, LaneFollower, Neighbour, idm_accel, pure_pursuit_steer
-
-MODES = ("off", "obstacles", "full")
 
 
 @dataclass
@@ -87,7 +87,8 @@ def _idm(spec: VehicleSpec) -> IdmParams:
                      **extra)
 
 
-def bv_command(spec: VehicleSpec, state: VehicleState, road: Path, t_s: float) -> tuple[float, float]:
+def bv_command(spec: VehicleSpec, state: VehicleState, road: ReferencePath, t_s: float) -> tuple[float,
+                                                                                                 float]:
     """(accel_mps2, steer_rad) of a background vehicle at ``t_s``."""
     b: Behaviour = spec.behaviour
     lookahead = max(spec.planner.min_lookahead_m, spec.planner.lookahead_time_s * state.speed_mps)
@@ -109,8 +110,8 @@ def bv_command(spec: VehicleSpec, state: VehicleState, road: Path, t_s: float) -
 
 
 def body_polygon(state: VehicleState, spec: VehicleSpec) -> shapely.Polygon:
-    return shapely.Polygon(footprint(state.x_m, state.y_m, state.yaw_rad, spec.params.length_m,
-                                     spec.params.width_m))
+    return shapely.Polygon(box_corners(state.x_m, state.y_m, spec.params.length_m, spec.params.width_m,
+                                       state.yaw_rad))
 
 
 def load_polygons(state: VehicleState, spec: VehicleSpec) -> list[shapely.Polygon]:
@@ -120,7 +121,7 @@ def load_polygons(state: VehicleState, spec: VehicleSpec) -> list[shapely.Polygo
     for part in spec.load:
         x = state.x_m + c * part.x_m - s * part.y_m
         y = state.y_m + s * part.x_m + c * part.y_m
-        out.append(shapely.Polygon(footprint(x, y, state.yaw_rad, part.length_m, part.width_m)))
+        out.append(shapely.Polygon(box_corners(x, y, part.length_m, part.width_m, state.yaw_rad)))
     return out
 
 
@@ -169,28 +170,28 @@ def perceive(scenario: Scenario, ego: VehicleState, others: list[VehicleState], 
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _initial_state(road: Path, spec: VehicleSpec) -> VehicleState:
+def _initial_state(road: ReferencePath, spec: VehicleSpec) -> VehicleState:
     x, y, yaw = road.pose_at(spec.s_m, spec.lane_offset_m)
     return VehicleState(x_m=x, y_m=y, yaw_rad=yaw, speed_mps=spec.speed_mps)
 
 
-def ego_lane_path(road: Path, spec: VehicleSpec) -> Path:
+def ego_lane_path(road: ReferencePath, spec: VehicleSpec) -> ReferencePath:
     """The lane the ego's planner follows: the road at ``lane_offset_m``, or a smooth merge to another
     offset when the scenario gives a ``lane_change``."""
     lc = spec.lane_change
     if lc is None:
-        return Path(road.offset_polyline(spec.lane_offset_m))
+        return ReferencePath(road.offset_polyline(spec.lane_offset_m))
     s = np.arange(0.0, road.length_m, 0.5)
     d = spec.lane_offset_m + (lc.to_offset_m - spec.lane_offset_m) * np.array(
         [_smoothstep((si - lc.start_s_m) / lc.length_m) for si in s])
-    return Path([road.pose_at(si, di)[:2] for si, di in zip(s, d, strict=True)])
+    return ReferencePath([road.pose_at(si, di)[:2] for si, di in zip(s, d, strict=True)])
 
 
 def run(scenario: Scenario, mode: str, *, supplementary: bool = True) -> RunResult:
     """Run one scenario in one revision mode; deterministic (no randomness, no wall clock in the loop)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-    road = Path(scenario.road.centerline_m)
+    road = ReferencePath(scenario.road.centerline_m)
     ego_spec = scenario.ego
     ego_lane = ego_lane_path(road, ego_spec)
     planner = LaneFollower(lane=ego_lane, idm=_idm(ego_spec),
@@ -228,7 +229,7 @@ def run(scenario: Scenario, mode: str, *, supplementary: bool = True) -> RunResu
                 min_dist = min(min_dist, float(shapely.distance(ego_poly, poly)))
                 if hit is None and ego_poly.intersects(poly):
                     hit = label
-        corners = footprint(ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m)
+        corners = box_corners(ego.x_m, ego.y_m, p.length_m, p.width_m, ego.yaw_rad)
         depth = 0.0
         for cx, cy in corners:
             d = road.project(cx, cy).d_m

@@ -1,7 +1,8 @@
 """Multi-camera fusion: the cameras' boxes and supplementary boxes in, one obstacle list (the scene) out.
 
 Consumes one :class:`CameraObservation` per camera (its latest frame): the detector boxes (N, 8) in
-``hub.contract.BOX_COLUMNS`` order with per-row ``labels`` (vehicle id or ""), and the paper's supplementary
+``revisor.geometry.BOX_COLUMNS`` order with per-row ``labels`` (vehicle id or ""), and the paper's
+supplementary
 boxes (K, 5) ``[x_m, y_m, length_m, width_m, yaw_rad]`` from that camera's occupancy grid.
 Produces a :class:`Scene`: obstacles (M, 8) in ``BOX_COLUMNS`` order, their labels, ``stamp_ns`` = the
 **oldest** camera stamp used (a consumer judging staleness by it is never optimistic) and every used
@@ -40,9 +41,9 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from hub.contract import BOX_COLUMNS, KIND_DETECTED, KIND_SUPPLEMENTARY
+from revisor.geometry import BOX_COLUMNS, KIND_DETECTED, KIND_SUPPLEMENTARY, box_polygons, boxes_corners
 
-__all__ = ["CameraObservation", "FusionParams", "Scene", "box_polygons", "fuse", "min_area_box"]
+__all__ = ["CameraObservation", "FusionParams", "Scene", "fuse", "min_area_box"]
 
 _N = len(BOX_COLUMNS)
 
@@ -99,26 +100,6 @@ class Scene:
 
 
 # ------------------------------------------------------------------------------------------ geometry
-def _corners(boxes: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(N, 4, 2) corners of boxes ``[x, y, length, width, yaw, ...]``."""
-    c, s = np.cos(boxes[:, 4]), np.sin(boxes[:, 4])
-    hl, hw = 0.5 * boxes[:, 2], 0.5 * boxes[:, 3]
-    sx = np.array([1.0, -1.0, -1.0, 1.0])
-    sy = np.array([1.0, 1.0, -1.0, -1.0])
-    dx = sx[None, :] * hl[:, None]
-    dy = sy[None, :] * hw[:, None]
-    x = boxes[:, 0:1] + c[:, None] * dx - s[:, None] * dy
-    y = boxes[:, 1:2] + s[:, None] * dx + c[:, None] * dy
-    return np.stack([x, y], axis=2)
-
-
-def box_polygons(boxes: NDArray[np.float64]) -> NDArray[np.object_]:
-    """Shapely polygons of boxes ``[x, y, length, width, yaw, ...]`` (zero-size boxes get a tiny area)."""
-    b = np.array(boxes[:, :5], dtype=np.float64, copy=True)
-    # A one-cell-thin supplementary box can have width 0 (cells on one line): give it a hair of area so
-    # overlap fractions stay defined.
-    np.maximum(b[:, 2:4], 1e-6, out=b[:, 2:4])
-    return shapely.polygons(_corners(b))
 
 
 def min_area_box(points_xy: NDArray[np.float64]) -> tuple[float, float, float, float, float]:
@@ -222,7 +203,7 @@ def _merge_unlabelled(rows: NDArray[np.float64], cams: NDArray[np.intp], params:
     groups = _components(len(rows), np.stack([a[linked], b[linked]], axis=1))
     if len(groups) == len(rows):
         return rows
-    corners = _corners(rows)
+    corners = boxes_corners(rows)
     out = np.empty((len(groups), _N))
     for i, g in enumerate(groups):
         if len(g) == 1:
@@ -237,7 +218,7 @@ def _merge_unlabelled(rows: NDArray[np.float64], cams: NDArray[np.intp], params:
         others = g_arr[g_arr != anchor]
         keep = _absorb_mask(box[None], rows[others], params)
         if keep.any():
-            box[:5] = min_area_box(np.vstack([_corners(box[None]).reshape(-1, 2),
+            box[:5] = min_area_box(np.vstack([boxes_corners(box[None]).reshape(-1, 2),
                                               corners[others[keep]].reshape(-1, 2)]))
         out[i] = box
         out[i, 5:7] = rows[g_arr, 5:7].mean(axis=0)

@@ -7,7 +7,7 @@ planners read alike; fusing in each worker would repeat the work per shard and c
 different worlds. The router's forwarding runs on zenoh's Rust threads, so the Python fusion in the same
 process does not slow the routing down.
 
-Consumes (``hub.contract``): ``revisor/perception/*/boxes`` (N, 8) with meta ``labels``, ``stamp_ns``,
+Consumes (``revisor.contract``): ``revisor/perception/*/boxes`` (N, 8) with meta ``labels``, ``stamp_ns``,
 ``seq``; ``revisor/perception/*/supplementary`` (K, 5) with the same ``stamp_ns``/``seq`` (and
 ``resolution_m``). A camera frame is complete when its boxes and supplementary boxes of one ``seq`` are in.
 Produces ``revisor/scene/obstacles``: (M, 8) float64 ``BOX_COLUMNS`` with meta ``labels``, ``stamp_ns`` =
@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hub import contract
 from hub.fusion import CameraObservation, FusionParams, fuse
+from revisor import contract
 
 log = logging.getLogger("revisor.fusion")
 

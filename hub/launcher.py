@@ -32,9 +32,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from hub.fleet_scenario import DEFAULT_SCENARIO, list_scenarios, load_scenario
-from hub.validate import DataError
-from hub.zenoh_config import DEFAULT_ENDPOINT, stop_on_signals
+from revisor.datafile import DataError
+from revisor.fleet_scenarios import DEFAULT_SCENARIO, list_scenarios, load_scenario
+from revisor.transport import DEFAULT_ENDPOINT, stop_on_signals
 
 HUB_READY_TIMEOUT_S = 15.0
 TERM_GRACE_S = 4.0

@@ -4,7 +4,7 @@ Runs a Python Zenoh session in ``router`` mode (no external ``zenohd``) listenin
 ``tcp/127.0.0.1:7447``; port 0 picks a free port, reported on stdout and in the admin space), multicast
 scouting off. On top of the router it serves:
 
-* ``revisor/map`` — a queryable answering with the road map JSON (``hub.maps``), for late joiners;
+* ``revisor/map`` — a queryable answering with the road map JSON (``revisor.maps``), for late joiners;
 * the scene fusion (``hub.fusion_service.start_fusion(session, cameras, rate_hz)``), so the cloud fuses the
   cameras into ``revisor/scene/obstacles`` as in MCCT; skipped with a log line if that module is missing;
 * its liveliness token ``revisor/alive/hub/router``.
@@ -25,9 +25,9 @@ from typing import Any
 
 import zenoh
 
-from hub import contract
-from hub.maps import DEFAULT_MAP, DataError, RoadMap, list_maps, load_map
-from hub.zenoh_config import DEFAULT_ENDPOINT, router_config, setup_logging, stop_on_signals
+from revisor import contract
+from revisor.maps import DEFAULT_MAP, DataError, RoadMap, list_maps, load_map
+from revisor.transport import DEFAULT_ENDPOINT, router_config, setup_logging, stop_on_signals
 
 log = logging.getLogger("revisor.hub")
 

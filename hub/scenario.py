@@ -33,15 +33,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields, replace
-from pathlib import Path as FilePath
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hub.validate import read_data_file
-from vehicle_agents.dynamics import VehicleParams
+from revisor.datafile import read_data_file
+from revisor.vehicle import VehicleParams
 
-SCENARIO_DIR = FilePath(__file__).resolve().parent / "scenarios"
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
 #: Vehicle shapes a file can start from; every field can still be overridden in the file.
 PRESETS: dict[str, VehicleParams] = {
@@ -421,15 +421,15 @@ def parse(data: Any, *, where: str = "scenario") -> Scenario:
                     revision_params=params)
 
 
-def list_names(directory: FilePath = SCENARIO_DIR) -> list[str]:
+def list_names(directory: Path = SCENARIO_DIR) -> list[str]:
     """Names of the scenario files, sorted."""
     return sorted(p.stem for p in directory.glob("*.json"))
 
 
-def load(name_or_path: str | FilePath, directory: FilePath = SCENARIO_DIR) -> Scenario:
+def load(name_or_path: str | Path, directory: Path = SCENARIO_DIR) -> Scenario:
     """Load ``directory/NAME.json`` (or a path to a .json file) and validate it."""
     data, file_name = read_data_file(name_or_path, directory, "scenario", list_names(directory))
-    stem = FilePath(file_name).stem
+    stem = Path(file_name).stem
     scenario = parse(data, where=file_name)
     if scenario.name != stem:
         raise ValueError(f"{file_name}: name: must equal the file's stem {stem!r}, got {scenario.name!r}")

@@ -20,11 +20,13 @@ import argparse
 import json
 import math
 import sys
-from pathlib import Path as FilePath
+from pathlib import Path
 from typing import Any
 
 from hub import scenario as scenario_mod
-from hub.closed_loop import MODES, RunResult, run
+from hub.closed_loop import RunResult, run
+from revisor.contract import MODES
+from revisor.geometry import box_corners
 
 # Columns of the printed table: (header, metric key, format).
 _COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -104,7 +106,7 @@ _MODE_STYLE = {
 }
 
 
-def plot_scenario(sc: scenario_mod.Scenario, results: list[RunResult], path: FilePath) -> None:
+def plot_scenario(sc: scenario_mod.Scenario, results: list[RunResult], path: Path) -> None:
     """Two panels: the trajectories per mode on the road (Frenet frame of the road: arc length along,
     offset across, so curved roads read like straight ones), and the lateral offset over time."""
     import matplotlib
@@ -114,10 +116,9 @@ def plot_scenario(sc: scenario_mod.Scenario, results: list[RunResult], path: Fil
     import numpy as np
     from matplotlib.patches import Polygon
 
-    from revision_worker.frenet import Path
-    from vehicle_agents.dynamics import footprint
+    from revisor.reference_path import ReferencePath
 
-    road = Path(sc.road.centerline_m)
+    road = ReferencePath(sc.road.centerline_m)
 
     def frenet(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pr = [road.project(float(x), float(y)) for x, y in xy]
@@ -147,11 +148,11 @@ def plot_scenario(sc: scenario_mod.Scenario, results: list[RunResult], path: Fil
         s_lo, s_hi = min(s_lo, s.min()), max(s_hi, s.max())
         ax_road.plot(s, d, color="0.45", lw=1.2, ls="--")
         x, y, yaw = off.trace[f"pose:{v.id}"][k_show]
-        parts = [(footprint(x, y, yaw, v.params.length_m, v.params.width_m), "0.75", None)]
+        parts = [(box_corners(x, y, v.params.length_m, v.params.width_m, yaw), "0.75", None)]
         for part in v.load:
             cx = x + math.cos(yaw) * part.x_m - math.sin(yaw) * part.y_m
             cy = y + math.sin(yaw) * part.x_m + math.cos(yaw) * part.y_m
-            parts.append((footprint(cx, cy, yaw, part.length_m, part.width_m), "tab:brown", "//"))
+            parts.append((box_corners(cx, cy, part.length_m, part.width_m, yaw), "tab:brown", "//"))
         for corners, face, hatch in parts:
             ps, pd = frenet(np.asarray(corners))
             ax_road.add_patch(Polygon(np.column_stack([ps, pd]), closed=True, facecolor=face, edgecolor="0.3",
@@ -225,7 +226,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_suite(names: list[str], *, short: bool = False, out: FilePath | None = None,
+def run_suite(names: list[str], *, short: bool = False, out: Path | None = None,
               progress: bool = True) -> list[dict[str, Any]]:
     summaries: list[dict[str, Any]] = []
     for name in names:
@@ -245,7 +246,7 @@ def run_suite(names: list[str], *, short: bool = False, out: FilePath | None = N
 
 def _cmd_suite(args: argparse.Namespace) -> int:
     names = args.only or ordered_names()
-    out = FilePath(args.out) if args.out else None
+    out = Path(args.out) if args.out else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     summaries = run_suite(names, short=args.short, out=out, progress=not args.json)

@@ -4,7 +4,7 @@ Consumes the true poses the vehicles publish (:func:`vehicle_truth_from_state` p
 and the map's static objects (debris: world-frame polygons). Produces, per camera and frame, a
 :class:`CameraFrame`:
 
-* ``boxes`` (N, 8) float64 in ``hub.contract.BOX_COLUMNS`` order, ``kind = KIND_DETECTED``: what a BEV
+* ``boxes`` (N, 8) float64 in ``revisor.geometry.BOX_COLUMNS`` order, ``kind = KIND_DETECTED``: what a BEV
   detector + tracker reports, i.e. the **main body only** of every vehicle whose body overlaps the field of
   view (the tracker keeps the full box of a vehicle half out of view). Position noise ``N(0, pos_sigma_m)``
   on x and y, yaw noise ``N(0, yaw_sigma_rad)``, and a vehicle is missed with probability ``miss_prob``.
@@ -40,7 +40,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from hub.contract import BOX_COLUMNS, KIND_DETECTED, parse_polygons
+from revisor.contract import parse_polygons
+from revisor.geometry import BOX_COLUMNS, KIND_DETECTED, box_corners
 
 __all__ = [
     "CameraFrame",
@@ -52,7 +53,6 @@ __all__ = [
     "polygon_cells",
     "rasterise",
     "rectangle_cells",
-    "rectangle_corners",
     "render_frame",
     "supplement_frame",
     "vehicle_truth_from_state",
@@ -125,7 +125,7 @@ class ObjectTruth:
     extras: tuple[NDArray[np.float64], ...] = field(default=())  # each (K, 2) in the vehicle frame
 
     def body_world(self) -> NDArray[np.float64]:
-        return rectangle_corners(self.x_m, self.y_m, self.length_m, self.width_m, self.yaw_rad)
+        return box_corners(self.x_m, self.y_m, self.length_m, self.width_m, self.yaw_rad)
 
     def extras_world(self) -> list[NDArray[np.float64]]:
         c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
@@ -146,13 +146,6 @@ class CameraFrame:
 
 
 # ------------------------------------------------------------------------------------------ geometry
-def rectangle_corners(x_m: float, y_m: float, length_m: float, width_m: float, yaw_rad: float
-                      ) -> NDArray[np.float64]:
-    """(4, 2) corners, counter-clockwise, of a box ``[x, y, length, width, yaw]`` (the box column order)."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    hl, hw = 0.5 * length_m, 0.5 * width_m
-    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
-    return local @ np.array([[c, s], [-s, c]]) + (x_m, y_m)
 
 
 def _convex(poly: NDArray[np.float64]) -> NDArray[np.float64]:

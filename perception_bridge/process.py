@@ -40,16 +40,6 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hub import contract
-from hub.map_client import fetch_map
-from hub.maps import RoadMap
-from hub.zenoh_config import (
-    add_connect_flag,
-    connect_endpoints,
-    open_client_or_report,
-    setup_logging,
-    stop_on_signals,
-)
 from perception_bridge.camera import (
     CameraSpec,
     DetectorNoise,
@@ -59,6 +49,16 @@ from perception_bridge.camera import (
     render_frame,
     supplement_frame,
     vehicle_truth_from_state,
+)
+from revisor import contract
+from revisor.map_client import fetch_map
+from revisor.maps import RoadMap
+from revisor.transport import (
+    add_connect_flag,
+    connect_endpoints,
+    open_client_or_report,
+    setup_logging,
+    stop_on_signals,
 )
 
 log = logging.getLogger("revisor.perception")

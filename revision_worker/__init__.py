@@ -9,15 +9,16 @@ The core is pure and needs no network:
 - ``revise_many(requests) -> responses``       (``batch.py``: the same for a whole fleet, one numpy pass)
 - ``barrier.py``  eq. (bf), (d cbf), (fs cbf), (ob fs cons): obstacle barrier and rows
 - ``road.py``     eq. (frenet system), (road boundary), (road cons): road-edge rows on curved roads
-- ``frenet.py``   polyline reference paths with smoothed heading and curvature
 - ``qp.py``       PIQP dense solver kept per row bucket, set up once and then updated
-- ``request.py``  validation of the request dict; ``Limits`` and ``RevisionParams`` (documented defaults)
+- ``request.py``  validation of the request dict; ``RevisionParams`` (documented defaults;
+  ``Limits`` lives in ``revisor.vehicle``)
 
 ``process.py`` is the thin Zenoh process around it (``revisor worker``).
 """
 
 from revision_worker.batch import revise_many
 from revision_worker.core import fallback_command, revise
-from revision_worker.request import Limits, RevisionParams
+from revision_worker.request import RevisionParams
+from revisor.vehicle import Limits
 
 __all__ = ["Limits", "RevisionParams", "fallback_command", "revise", "revise_many"]

@@ -41,18 +41,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from revisor.geometry import ellipse_axes
+
 SQRT2 = float(np.sqrt(2.0))
 _Q_MIN = 1e-6  # centres coincide: the barrier's gradient is undefined, keep rows finite
-
-
-def ellipse_axes(ego_length_m: float, ego_width_m: float, obs_length_m: np.ndarray, obs_width_m: np.ndarray,
-                 rel_yaw_rad: np.ndarray, margin_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """``(l_lon, l_lat)`` of eq. (bf) such that ``h >= 0`` implies no overlap (plus ``margin_m``)."""
-    c = np.abs(np.cos(rel_yaw_rad))
-    s = np.abs(np.sin(rel_yaw_rad))
-    half_lon = 0.5 * ego_length_m + 0.5 * obs_length_m * c + 0.5 * obs_width_m * s
-    half_lat = 0.5 * ego_width_m + 0.5 * obs_length_m * s + 0.5 * obs_width_m * c
-    return SQRT2 * half_lon + margin_m, SQRT2 * half_lat + margin_m
 
 
 class ObstacleTerms(NamedTuple):
@@ -71,7 +63,7 @@ def frame_quantities(x_m: float, y_m: float, yaw_rad: float, speed_mps: float, o
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Obstacle positions and relative velocities in the ego frame: ``(d_lon, d_lat, w_lon, w_lat)``.
 
-    ``obs`` columns: x_m, y_m, yaw_rad, length_m, width_m, vx_mps, vy_mps.
+    ``obs`` columns: x_m, y_m, length_m, width_m, yaw_rad, vx_mps, vy_mps (``OBSTACLE_COLUMNS``).
     """
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     rx = obs[:, 0] - x_m
@@ -119,7 +111,7 @@ def barrier_state(ego: np.ndarray | list, obs: np.ndarray, margin_m: float | np.
     else:
         x_m, y_m, yaw_rad, speed_mps, length_m, width_m = (float(v) for v in ego[:6])
         d1, d2, w1, w2 = frame_quantities(x_m, y_m, yaw_rad, speed_mps, obs)
-    l_lon, l_lat = ellipse_axes(length_m, width_m, obs[:, 3], obs[:, 4], obs[:, 2] - yaw_rad, margin_m)
+    l_lon, l_lat = ellipse_axes(length_m, width_m, obs[:, 2], obs[:, 3], obs[:, 4] - yaw_rad, margin_m)
     a_ = 1.0 / (l_lon * l_lon)
     b_ = 1.0 / (l_lat * l_lat)
     q = np.maximum(np.sqrt(a_ * d1 * d1 + b_ * d2 * d2), _Q_MIN)

@@ -51,16 +51,6 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hub import contract
-from hub.map_client import fetch_map
-from hub.maps import RoadMap
-from hub.zenoh_config import (
-    add_connect_flag,
-    connect_endpoints,
-    open_client_or_report,
-    setup_logging,
-    stop_on_signals,
-)
 from revision_worker import fallback_command, revise_many
 from revision_worker.core import revise_parsed
 from revision_worker.request import parse_request
@@ -76,10 +66,20 @@ from revision_worker.requests import (
     parse_state,
     shard_of,
 )
+from revisor import contract
+from revisor.contract import MODES
+from revisor.map_client import fetch_map
+from revisor.maps import RoadMap
+from revisor.transport import (
+    add_connect_flag,
+    connect_endpoints,
+    open_client_or_report,
+    setup_logging,
+    stop_on_signals,
+)
 
 log = logging.getLogger("revisor.worker")
 
-MODES = ("full", "obstacles", "off")
 STALE_MS = 200.0
 _NO_OBSTACLES = np.empty((0, 7))
 _INTAKE_S = 0.005  # between scenes, parse incoming states and nominals this often

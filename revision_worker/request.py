@@ -13,21 +13,14 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from revision_worker.frenet import Path
+from revisor.contract import MODES
+from revisor.geometry import DEFAULT_MARGIN_RATIO, OBSTACLE_COLUMNS
+from revisor.reference_path import ReferencePath
+from revisor.vehicle import Limits
 
 EGO_FIELDS = ("x_m", "y_m", "yaw_rad", "speed_mps", "length_m", "width_m", "wheelbase_m")
 NOMINAL_FIELDS = ("accel_mps2", "steer_rad")
-OBSTACLE_FIELDS = ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "vx_mps", "vy_mps")
-MODES = ("full", "obstacles", "off")
-
-
-@dataclass(frozen=True)
-class Limits:
-    """Actuator bounds of the ego (defaults: a full-size passenger car)."""
-
-    accel_min_mps2: float = -6.0
-    accel_max_mps2: float = 3.0
-    steer_max_rad: float = 0.5
+OBSTACLE_FIELDS = OBSTACLE_COLUMNS  # the box column order (revisor.geometry), first seven columns
 
 
 @dataclass(frozen=True)
@@ -45,7 +38,7 @@ class RevisionParams:
     alpha_max: float = 2.0  # [1/s] at low speed the gains saturate here
     beta: float = 1.0  # eq. (ob fs cons)
     gamma: float = 1.5  # eq. (road cons)
-    margin_ratio: float = 0.05  # ellipse margin as a fraction of the ego length (scale-free)
+    margin_ratio: float = DEFAULT_MARGIN_RATIO  # ellipse margin as a fraction of the ego length (scale-free)
     q_accel: float = 1.0  # Q = diag(q_accel, q_steer) on u = [a, tan(delta)]
     q_steer: float = 40.0  # steering is dearer than braking: small lateral escapes, as in the paper
     risk_h_max: float = 3.0  # an obstacle enters the QP when h <= risk_h_max ...
@@ -56,7 +49,7 @@ class RevisionParams:
 
 
 class Road(NamedTuple):
-    path: Path
+    path: ReferencePath
     left_m: float
     right_m: float
 
@@ -129,20 +122,20 @@ def _obstacles(raw: Any) -> np.ndarray:
                 _record(o, OBSTACLE_FIELDS, f"obstacles[{i}]")
             raise ValueError("obstacles could not be read")  # pragma: no cover
         arr = arr.astype(np.float64, copy=False)
-    if arr.shape[0] and not (arr[:, 3:5] > 0.0).all():
-        i = int(np.argmax((arr[:, 3] <= 0.0) | (arr[:, 4] <= 0.0)))
+    if arr.shape[0] and not (arr[:, 2:4] > 0.0).all():
+        i = int(np.argmax((arr[:, 2] <= 0.0) | (arr[:, 3] <= 0.0)))
         raise ValueError(f"obstacles[{i}] length_m and width_m must be positive")
     return arr
 
 
-# Roads are usually the same few centerlines over and over: build each Path once. The cache holds the
+# Roads are usually the same few centerlines over and over: build each ReferencePath once. The cache holds the
 # list object itself, so its id cannot be reused by another list while cached.
-_ROAD_CACHE: dict[int, tuple[Any, int, Path]] = {}
+_ROAD_CACHE: dict[int, tuple[Any, int, ReferencePath]] = {}
 _ROAD_CACHE_MAX = 256
 
 
-def _path(centerline: Any) -> Path:
-    if isinstance(centerline, Path):
+def _path(centerline: Any) -> ReferencePath:
+    if isinstance(centerline, ReferencePath):
         return centerline
     if not isinstance(centerline, list | tuple | np.ndarray):
         raise ValueError(f"road.centerline must be a list of [x_m, y_m], got {type(centerline).__name__}")
@@ -150,7 +143,7 @@ def _path(centerline: Any) -> Path:
     if hit is not None and hit[0] is centerline and hit[1] == len(centerline):
         return hit[2]
     try:
-        path = Path(np.asarray(centerline, dtype=np.float64))
+        path = ReferencePath(np.asarray(centerline, dtype=np.float64))
     except (TypeError, ValueError) as exc:
         raise ValueError(f"road.centerline: {exc}") from None
     if len(_ROAD_CACHE) >= _ROAD_CACHE_MAX:

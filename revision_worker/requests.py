@@ -11,9 +11,10 @@ as arrays) and the road map. Produces the request dict of :func:`revision_worker
   missed body nor its door becomes its obstacle. The margin covers a grid cell or two and the distance
   the ego moved since the perception frame. Rows that cannot come near the ego within ``horizon_s`` at
   the current speeds are left out: they add barrier evaluations and telemetry but no active row.
-  Obstacles are passed as an (K, 7) array in ``OBSTACLE_FIELDS`` order, not as dicts.
-* ``road``: a local window of the centerline of the road the ego is on (``hub.maps.RoadMap.road_at``),
-  as a :class:`revision_worker.frenet.Path` prebuilt once per road and window (:class:`RoadWindows`), with
+  Obstacles are passed as an (K, 7) array in ``OBSTACLE_COLUMNS`` order, not as dicts.
+* ``road``: a local window of the centerline of the road the ego is on (``revisor.maps.RoadMap.road_at``),
+  as a :class:`revisor.reference_path.ReferencePath` prebuilt once per road and window
+  (:class:`RoadWindows`), with
   the drivable ``left_m``/``right_m`` at the ego's arc length (zones such as the virtual boundary apply).
 
 Messages are validated here: :class:`RequestError` (a ``ValueError``) names the field.
@@ -31,16 +32,14 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from hub.contract import BOX_COLUMNS, parse_polygons
-from hub.maps import Road, RoadMap
-from revision_worker.frenet import Path
+from revisor.contract import parse_polygons
+from revisor.geometry import BOX_COLUMNS, OBSTACLE_COLUMNS, box_polygons
+from revisor.maps import Road, RoadMap
+from revisor.reference_path import ReferencePath
 
 __all__ = ["EgoState", "Nominal", "RequestError", "RoadWindows", "SceneArrays", "build_request",
            "obstacles_for", "obstacles_for_all", "parse_nominal", "parse_scene", "parse_state", "shard_of"]
 
-# Box columns -> the core's obstacle order (x, y, yaw, length, width, vx, vy).
-_TO_OBSTACLE = [BOX_COLUMNS.index(c) for c in ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "vx_mps",
-                                               "vy_mps")]
 
 
 class RequestError(ValueError):
@@ -139,7 +138,7 @@ def parse_nominal(msg: Mapping[str, Any], vehicle_id: str) -> Nominal:
 class SceneArrays:
     """The fused scene, prepared once per frame for every vehicle's request."""
 
-    obstacles: NDArray[np.float64]  # (M, 7) in the core's OBSTACLE_FIELDS order
+    obstacles: NDArray[np.float64]  # (M, 7) in the core's OBSTACLE_COLUMNS order
     labels: NDArray[np.object_]  # (M,) vehicle id or ""
     unlabelled: NDArray[np.bool_]  # (M,)
     reach_m: NDArray[np.float64]  # (M,) half diagonal: no part of the box is farther from its centre
@@ -170,12 +169,12 @@ def parse_scene(arr: NDArray[Any], header: Mapping[str, Any]) -> SceneArrays:
     stamp = header.get("stamp_ns")
     if isinstance(stamp, bool) or not isinstance(stamp, int):
         raise RequestError("scene: stamp_ns must be an integer")
-    obs = boxes[:, _TO_OBSTACLE]
+    obs = np.array(boxes[:, :len(OBSTACLE_COLUMNS)])
     # The core wants positive sizes; a one-cell-thin grid box may have width 0: give it a hair.
-    np.maximum(obs[:, 3:5], 1e-6, out=obs[:, 3:5])
+    np.maximum(obs[:, 2:4], 1e-6, out=obs[:, 2:4])
     lab = np.asarray(labels, dtype=object)
     return SceneArrays(obstacles=obs, labels=lab, unlabelled=lab == "",
-                       reach_m=0.5 * np.hypot(obs[:, 3], obs[:, 4]), speed_mps=np.hypot(obs[:, 5], obs[:, 6]),
+                       reach_m=0.5 * np.hypot(obs[:, 2], obs[:, 3]), speed_mps=np.hypot(obs[:, 5], obs[:, 6]),
                        stamp_ns=stamp, seq=header.get("seq") if isinstance(header.get("seq"), int) else None,
                        resolution_m=_positive(header.get("resolution_m")))
 
@@ -195,16 +194,6 @@ def _footprint(ego: EgoState, grow_m: float) -> shapely.Geometry:
     pts = np.vstack([p @ rot + (ego.x_m, ego.y_m) for p in parts])
     geom = shapely.convex_hull(shapely.multipoints(pts))
     return geom.buffer(grow_m, join_style="mitre") if grow_m > 0 else geom
-
-
-def _box_polygons(obs: NDArray[np.float64]) -> NDArray[np.object_]:
-    c, s = np.cos(obs[:, 2]), np.sin(obs[:, 2])
-    hl, hw = 0.5 * obs[:, 3], 0.5 * obs[:, 4]
-    sx = np.array([1.0, -1.0, -1.0, 1.0])
-    sy = np.array([1.0, 1.0, -1.0, -1.0])
-    x = obs[:, 0:1] + c[:, None] * sx * hl[:, None] - s[:, None] * sy * hw[:, None]
-    y = obs[:, 1:2] + s[:, None] * sx * hl[:, None] + c[:, None] * sy * hw[:, None]
-    return shapely.polygons(np.stack([x, y], axis=2))
 
 
 def obstacles_for(ego: EgoState, scene: SceneArrays, *, now_ns: int | None = None, horizon_s: float = 2.0,
@@ -260,7 +249,7 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
     for i in np.flatnonzero(near.any(axis=1)).tolist():
         idx = np.flatnonzero(near[i])
         foot = _footprint(egos[i], float(margin[i]))
-        polys = _box_polygons(obs[idx])
+        polys = box_polygons(obs[idx])
         areas = np.maximum(shapely.area(polys), 1e-12)
         inside = shapely.area(shapely.intersection(polys, foot)) / areas
         keep[i, idx[inside >= own_frac]] = False
@@ -269,7 +258,7 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
 
 # ------------------------------------------------------------------------------------------ roads
 class RoadWindows:
-    """Every road's centerline cut into overlapping local windows, each a prebuilt :class:`Path`.
+    """Every road's centerline cut into overlapping local windows, each a prebuilt :class:`ReferencePath`.
 
     A window starts every ``stride_m`` and spans ``[start, start + stride_m + back_m + ahead_m]``; the
     ego at arc length ``s`` gets the window with ``s - back_m`` in its first stride, so it always has at
@@ -284,9 +273,10 @@ class RoadWindows:
         self.ahead_m = 12.0 * length if ahead_m is None else ahead_m
         self.stride_m = 2.0 * length if stride_m is None else stride_m
         self.road_map = road_map
-        self._windows: dict[str, list[Path]] = {rid: self._cut(road) for rid, road in road_map.roads.items()}
+        self._windows: dict[str, list[ReferencePath]] = {rid: self._cut(road) for rid,
+                                                         road in road_map.roads.items()}
 
-    def _cut(self, road: Road) -> list[Path]:
+    def _cut(self, road: Road) -> list[ReferencePath]:
         path = road.path
         span = self.back_m + self.ahead_m + self.stride_m
         if path.length_m <= span:
@@ -304,10 +294,10 @@ class RoadWindows:
                 a, b = min(a, max(total - span, 0.0)), min(b, total)
             i0 = max(int(np.searchsorted(cum, a, side="right")) - 1, 0)
             i1 = min(int(np.searchsorted(cum, b, side="left")), len(cum) - 1)
-            out.append(Path(pts[i0:i1 + 1], closed=False))
+            out.append(ReferencePath(pts[i0:i1 + 1], closed=False))
         return out
 
-    def windows(self, road_id: str) -> list[Path]:
+    def windows(self, road_id: str) -> list[ReferencePath]:
         return self._windows[road_id]
 
     def road_for(self, x_m: float, y_m: float) -> dict[str, Any]:

@@ -27,7 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from revision_worker.frenet import Path, wrap_angle
+from revisor.reference_path import ReferencePath, wrap_angle
 
 _MIN_METRIC = 0.1  # 1 - d kappa: the ego is never near the road's centre of curvature; keep finite
 
@@ -45,7 +45,7 @@ class RoadTerms(NamedTuple):
     b: np.ndarray  # (2,)
 
 
-def road_terms(path: Path, left_m: float, right_m: float, x_m: float, y_m: float, yaw_rad: float,
+def road_terms(path: ReferencePath, left_m: float, right_m: float, x_m: float, y_m: float, yaw_rad: float,
                speed_mps: float, length_m: float, width_m: float, wheelbase_m: float,
                gamma: float) -> RoadTerms:
     proj = path.project(x_m, y_m)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import pytest
 
+from revisor.geometry import box_corners
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -111,7 +113,7 @@ def hub(procs: Procs) -> str:
 def zsession(hub: str):
     import zenoh
 
-    from hub.zenoh_config import client_config
+    from revisor.transport import client_config
 
     s = zenoh.open(client_config(hub))
     yield s
@@ -168,13 +170,11 @@ def first_overlap(states: dict[str, list[tuple[float, dict]]], step_s: float = 0
     import numpy as np
     import shapely
 
-    from vehicle_agents.dynamics import footprint
-
     tracks = {}
     for vid, rows in states.items():
         rows = sorted(rows, key=lambda r: r[1]["stamp_ns"])
         ts = np.array([r[1]["stamp_ns"] * 1e-9 for r in rows])
-        polys = shapely.polygons([footprint(m["x_m"], m["y_m"], m["yaw_rad"], m["length_m"], m["width_m"])
+        polys = shapely.polygons([box_corners(m["x_m"], m["y_m"], m["length_m"], m["width_m"], m["yaw_rad"])
                                   for _, m in rows])
         tracks[vid] = (ts, polys)
     if len(tracks) < 2:

@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 from shapely.geometry import Polygon
 
 from revision_worker.barrier import barrier_values, ellipse_axes, obstacle_terms
+from revisor.geometry import box_corners
 from tests.cbf_reference import B_of, h_f_of, h_of, time_derivative
-from vehicle_agents.dynamics import footprint
 
 coord = st.floats(-30, 30, allow_nan=False)
 angle = st.floats(-math.pi, math.pi, allow_nan=False)
@@ -23,11 +23,11 @@ size = st.floats(0.2, 12.0, allow_nan=False)
        margin=st.floats(0.0, 0.5))
 def test_nonnegative_barrier_implies_no_overlap(ex, ey, eyaw, el, ew, ox, oy, oyaw, ol, ow, margin):
     ego = np.array([ex, ey, eyaw, 5.0, el, ew, 2.7])
-    obs = np.array([[ox, oy, oyaw, ol, ow, 0.0, 0.0]])
+    obs = np.array([[ox, oy, ol, ow, oyaw, 0.0, 0.0]])
     h, _ = barrier_values(ego, obs, margin)
     if h[0] >= 0.0:
-        a = Polygon(footprint(ex, ey, eyaw, el, ew))
-        b = Polygon(footprint(ox, oy, oyaw, ol, ow))
+        a = Polygon(box_corners(ex, ey, el, ew, eyaw))
+        b = Polygon(box_corners(ox, oy, ol, ow, oyaw))
         assert a.intersection(b).area <= 1e-9 * min(a.area, b.area)
 
 
@@ -64,7 +64,7 @@ def test_rows_agree_with_matrix_form_and_finite_differences():
     for _ in range(500):
         X, shape, u = _random_case(rng)
         ego = np.array([X[0], X[1], X[3], X[2], shape[0], shape[1], L])
-        obs = np.array([[X[4], X[5], shape[4], shape[2], shape[3], X[6], X[7]]])
+        obs = np.array([[X[4], X[5], shape[2], shape[3], shape[4], X[6], X[7]]])
         t = obstacle_terms(ego, obs, accel_min_mps2=a_min, accel_max_mps2=a_max, alpha1=a1, alpha2=a2,
                            beta=beta, margin_m=shape[5])
         phi = X[3]

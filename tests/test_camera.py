@@ -10,7 +10,6 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hub.contract import BOX_COLUMNS, KIND_DETECTED
 from perception_bridge import supplement
 from perception_bridge.camera import (
     CameraSpec,
@@ -19,10 +18,10 @@ from perception_bridge.camera import (
     default_cameras,
     polygon_cells,
     rectangle_cells,
-    rectangle_corners,
     render_frame,
     vehicle_truth_from_state,
 )
+from revisor.geometry import BOX_COLUMNS, KIND_DETECTED, box_corners
 
 NO_NOISE = DetectorNoise(0.0, 0.0, 0.0)
 CAM = CameraSpec("cam0", 0.0, 0.0, 2.0, 1.5, 0.02)
@@ -50,7 +49,7 @@ angle = st.floats(-math.pi, math.pi)
 @settings(max_examples=40, deadline=None)
 @given(x=coord, y=st.floats(0.1, 1.4), yaw=angle, length=small, width=small)
 def test_rasterisation_is_exact_any_overlap_marks_the_cell(x, y, yaw, length, width):
-    poly = rectangle_corners(x, y, length, width, yaw)
+    poly = box_corners(x, y, length, width, yaw)
     rr, cc = polygon_cells(poly, CAM.shape, CAM.resolution_m, CAM.origin_xy_m)
     got = set(zip(rr.tolist(), cc.tolist(), strict=True))
     want = _cells_by_shapely(poly, CAM)
@@ -68,7 +67,7 @@ def test_the_vectorised_rectangle_rasteriser_equals_the_polygon_one(boxes):
     arr = np.array(boxes)
     owner, rr, cc = rectangle_cells(arr, CAM.shape, CAM.resolution_m, CAM.origin_xy_m)
     for k, (x, y, length, width, yaw) in enumerate(boxes):
-        r1, c1 = polygon_cells(rectangle_corners(x, y, length, width, yaw), CAM.shape, CAM.resolution_m,
+        r1, c1 = polygon_cells(box_corners(x, y, length, width, yaw), CAM.shape, CAM.resolution_m,
                                CAM.origin_xy_m, convex=True)
         mine = owner == k
         assert set(zip(rr[mine].tolist(), cc[mine].tolist(), strict=True)) == set(
@@ -76,7 +75,7 @@ def test_the_vectorised_rectangle_rasteriser_equals_the_polygon_one(boxes):
 
 
 def test_axis_aligned_rectangle_on_cell_lines_occupies_exactly_its_cells():
-    poly = rectangle_corners(0.5, 0.5, 0.2, 0.1, 0.0)  # x in [0.4, 0.6], y in [0.45, 0.55]
+    poly = box_corners(0.5, 0.5, 0.2, 0.1, 0.0)  # x in [0.4, 0.6], y in [0.45, 0.55]
     rr, cc = polygon_cells(poly, CAM.shape, 0.02, (0.0, 0.0))
     assert set(cc.tolist()) == set(range(20, 30))
     assert set(rr.tolist()) == set(range(22, 28))  # 0.45 and 0.55 fall inside cells 22 and 27
@@ -108,7 +107,7 @@ def test_an_open_door_is_in_the_grid_not_in_the_box_and_supplement_finds_it(x, y
     # The supplementary box contains the door's outer end.
     tip = np.array([0.125, 0.09 + door - 0.005]) @ np.array(
         [[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]]) + (x, y)
-    box = shapely.Polygon(rectangle_corners(*sup[0]))
+    box = shapely.Polygon(box_corners(*sup[0]))
     assert box.buffer(1e-9).contains(shapely.Point(tip))
 
 

@@ -15,8 +15,9 @@ import pytest
 from shapely.geometry import Polygon
 
 from revision_worker import revise
-from revision_worker.frenet import Path
-from vehicle_agents.dynamics import VehicleParams, VehicleState, footprint, step
+from revisor.geometry import box_corners
+from revisor.reference_path import ReferencePath
+from vehicle_agents.dynamics import VehicleParams, VehicleState, step
 from vehicle_agents.planners import IdmParams, LaneFollower, Neighbour
 
 DT_S = 0.05
@@ -27,7 +28,7 @@ EGO = VehicleParams()
 class Scripted:
     """An obstacle following a speed/lateral-offset script along a path (another lane or a cut-in)."""
 
-    path: Path
+    path: ReferencePath
     s_m: float
     speed_mps: float
     d_of_t: callable
@@ -54,7 +55,7 @@ def simulate(mode, lane, road, obstacles, ego_speed_mps, ego_desired_mps, T_s):
     x, y, yaw = lane.pose_at(0.0)
     ego = VehicleState(x, y, yaw, ego_speed_mps)
     max_offset, min_h, t = 0.0, math.inf, 0.0
-    road_path = Path(road["centerline"])
+    road_path = ReferencePath(road["centerline"])
     while t < T_s:
         poses = [o.pose(t) for o in obstacles]
         rows = []
@@ -75,14 +76,14 @@ def simulate(mode, lane, road, obstacles, ego_speed_mps, ego_desired_mps, T_s):
         for o in obstacles:
             o.advance(t)
         t += DT_S
-        me = Polygon(footprint(ego.x_m, ego.y_m, ego.yaw_rad, EGO.length_m, EGO.width_m))
+        me = Polygon(box_corners(ego.x_m, ego.y_m, EGO.length_m, EGO.width_m, ego.yaw_rad))
         for o in obstacles:
             ox, oy, oyaw = o.pose(t)
-            if me.intersects(Polygon(footprint(ox, oy, oyaw, o.length_m, o.width_m))):
+            if me.intersects(Polygon(box_corners(ox, oy, o.length_m, o.width_m, oyaw))):
                 return {"collision": True, "t": t, "max_offset": max_offset, "min_h": min_h}
         pr = road_path.project(ego.x_m, ego.y_m)
-        corners = [road_path.project(cx, cy).d_m for cx, cy in footprint(ego.x_m, ego.y_m, ego.yaw_rad,
-                                                                          EGO.length_m, EGO.width_m)]
+        corners = [road_path.project(cx, cy).d_m for cx, cy in box_corners(ego.x_m, ego.y_m, EGO.length_m,
+                                                                           EGO.width_m, ego.yaw_rad)]
         max_offset = max(max_offset, abs(pr.d_m))
         if max(corners) > road["left_m"] + 1e-6 or min(corners) < road["right_m"] - 1e-6:
             road_departure = True
@@ -92,7 +93,7 @@ def simulate(mode, lane, road, obstacles, ego_speed_mps, ego_desired_mps, T_s):
 
 
 def straight(length_m=600.0):
-    return Path(np.c_[np.linspace(0, length_m, 601), np.zeros(601)])
+    return ReferencePath(np.c_[np.linspace(0, length_m, 601), np.zeros(601)])
 
 
 def leader_brakes():
@@ -116,7 +117,7 @@ def cut_in_from_right():
 def stopped_on_curve():
     radius = 60.0
     th = np.linspace(0, math.pi, 800)
-    lane = Path(np.c_[radius * np.sin(th), radius - radius * np.cos(th)])
+    lane = ReferencePath(np.c_[radius * np.sin(th), radius - radius * np.cos(th)])
     stopped = Scripted(lane, s_m=42.0, speed_mps=0.0, d_of_t=lambda t: 0.0, accel_of_t=lambda t: 0.0)
     road = {"centerline": lane.points_m.tolist(), "left_m": 1.75, "right_m": -1.75}
     return lane, road, [stopped]
@@ -158,7 +159,7 @@ def test_stopped_off_the_road_drives_back_instead_of_standing_still():
     passing = Scripted(lane, s_m=-20.0, speed_mps=8.0, d_of_t=lambda t: 3.5, accel_of_t=lambda t: 0.0)
     planner = LaneFollower(lane=lane, idm=IdmParams(desired_speed_mps=5.0))
     ego = VehicleState(0.0, -3.0, 0.0, 0.0)  # 3 m right of the centre: beyond the right edge
-    path = Path(road["centerline"])
+    path = ReferencePath(road["centerline"])
     statuses, t = set(), 0.0
     while t < 15.0:
         ox, oy, oyaw = passing.pose(t)
@@ -173,7 +174,7 @@ def test_stopped_off_the_road_drives_back_instead_of_standing_still():
         ego = step(ego, EGO, out["accel_mps2"], out["steer_rad"], DT_S)
         passing.advance(t)
         t += DT_S
-    corners = [path.project(x, y).d_m for x, y in footprint(ego.x_m, ego.y_m, ego.yaw_rad, 4.5, 1.8)]
+    corners = [path.project(x, y).d_m for x, y in box_corners(ego.x_m, ego.y_m, 4.5, 1.8, ego.yaw_rad)]
     assert "fallback" in statuses  # it did start outside the road's safe set
     assert ego.speed_mps > 1.0 and ego.x_m > 10.0
     assert min(corners) >= -1.75 - 1e-6 and max(corners) <= 1.75 + 1e-6

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from dashboard.model import STATUS_COLORS_RGB, WATCHDOG
-from hub import contract
+from revisor import contract
 from tests.conftest import REPO, Procs, Recorder
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -117,7 +117,7 @@ def fleet(tmp_path_factory):
     """(endpoint, dashboard url, zenoh session, procs) of a running fleet + dashboard."""
     import zenoh
 
-    from hub.zenoh_config import client_config
+    from revisor.transport import client_config
 
     procs = Procs(tmp_path_factory.mktemp("fleet"))
     session = None

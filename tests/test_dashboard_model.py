@@ -24,15 +24,13 @@ from dashboard.model import (
     WATCHDOG,
     FleetModel,
     RingBuffer,
-    overlapping_pairs,
     predict_endpoints,
-    rectangle_corners,
 )
-from hub.contract import KIND_SUPPLEMENTARY, encode_array, encode_json
-from hub.maps import MAPS_DIR
 from revision_worker.barrier import barrier_values
 from revision_worker.request import RevisionParams
-from vehicle_agents.dynamics import footprint
+from revisor.contract import encode_array, encode_json
+from revisor.geometry import KIND_SUPPLEMENTARY, box_corners, overlapping_pairs
+from revisor.maps import MAPS_DIR
 
 T0 = 1_700_000_000_000_000_000  # a fixed "now" in ns: the model never reads the clock itself
 MS = 1_000_000
@@ -205,7 +203,7 @@ def test_boxes_supplementary_and_grid(model):
     assert frame.supplementary_outlines.shape == (8, 2, 2)
     # outline corners are the rectangle's corners
     assert {tuple(np.round(p, 6)) for p in frame.detected_outlines[:, 0]} == {
-        tuple(np.round(c, 6)) for c in footprint(0.0, 0.0, 0.0, 0.45, 0.18)}
+        tuple(np.round(c, 6)) for c in box_corners(0.0, 0.0, 0.45, 0.18, 0.0)}
     cells = np.zeros((20, 30), np.uint8)
     cells[5, 7] = 1
     assert model.ingest_grid("cam0", encode_array(cells, stamp_ns=T0, seq=3, resolution_m=0.1,
@@ -266,7 +264,7 @@ def test_ring_buffer_keeps_the_newest_in_order():
 def test_overlap_pairs_agree_with_shapely(poses):
     arr = np.array(poses)
     n = len(arr)
-    corners = rectangle_corners(arr[:, 0], arr[:, 1], arr[:, 2], np.full(n, 1.0), np.full(n, 0.4))
+    corners = box_corners(arr[:, 0], arr[:, 1], np.full(n, 1.0), np.full(n, 0.4), arr[:, 2])
     polys = [shapely.Polygon(c) for c in corners]
     expected = {(i, j) for i in range(len(polys)) for j in range(i + 1, len(polys))
                 if polys[i].intersection(polys[j]).area > 1e-9}
@@ -309,7 +307,7 @@ def test_outline_is_where_the_worker_barrier_is_zero(ego_yaw, obstacle, t):
     ego_arr = np.array([ego["x"], ego["y"], ego["yaw"], 0.0, ego["length"], ego["width"], 0.27])
 
     def worker_h(px: float, py: float) -> float:
-        obs = np.array([[px, py, obstacle["yaw_rad"], obstacle["length_m"], obstacle["width_m"], 0.0, 0.0]])
+        obs = np.array([[px, py, obstacle["length_m"], obstacle["width_m"], obstacle["yaw_rad"], 0.0, 0.0]])
         return float(barrier_values(ego_arr, obs, margin)[0][0])
 
     # every outline vertex, as the obstacle's centre, gives h = 0 in the worker's own barrier
@@ -320,9 +318,9 @@ def test_outline_is_where_the_worker_barrier_is_zero(ego_yaw, obstacle, t):
     # law: an obstacle centred on or outside the outline does not overlap the ego (h >= 0 => no overlap)
     k = int(t / (2 * math.pi) * 64)
     px, py = outlines[0][k]
-    ego_poly = shapely.Polygon(footprint(ego["x"], ego["y"], ego["yaw"], ego["length"], ego["width"]))
-    obs_poly = shapely.Polygon(footprint(px, py, obstacle["yaw_rad"], obstacle["length_m"],
-                                         obstacle["width_m"]))
+    ego_poly = shapely.Polygon(box_corners(ego["x"], ego["y"], ego["length"], ego["width"], ego["yaw"]))
+    obs_poly = shapely.Polygon(box_corners(px, py, obstacle["length_m"], obstacle["width_m"],
+                                           obstacle["yaw_rad"]))
     assert ego_poly.intersection(obs_poly).area < 1e-9
 
 

@@ -16,8 +16,8 @@ import time
 
 import pytest
 
-from hub import contract
-from hub.zenoh_config import client_config
+from revisor import contract
+from revisor.transport import client_config
 from tests.conftest import Procs, Recorder, first_overlap, start_hub
 from vehicle_agents.agent import WATCHDOG_S
 

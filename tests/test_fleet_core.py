@@ -10,10 +10,10 @@ import time
 import pytest
 from shapely.geometry import Polygon
 
-from hub.fleet_scenario import SCENARIOS_DIR, _resolve, list_scenarios, load_scenario
-from hub.maps import MAPS_DIR, DataError, list_maps, load_map, parse_map
+from revisor.fleet_scenarios import SCENARIOS_DIR, _resolve, list_scenarios, load_scenario
+from revisor.geometry import box_corners
+from revisor.maps import MAPS_DIR, DataError, list_maps, load_map, parse_map
 from vehicle_agents.agent import WATCHDOG_S, VehicleAgent
-from vehicle_agents.dynamics import footprint
 
 
 def _fresh(cmd: tuple[float, float]) -> dict:
@@ -97,7 +97,7 @@ def test_generated_fleet_is_deterministic_and_starts_without_overlap() -> None:
     polys = []
     for v in a.vehicles:
         x, y, yaw = a.road_map.lanes[v.lane].path.pose_at(v.s_m)
-        polys.append(Polygon(footprint(x, y, yaw, p.length_m, p.width_m)))
+        polys.append(Polygon(box_corners(x, y, p.length_m, p.width_m, yaw)))
     for i in range(len(polys)):
         for j in range(i + 1, len(polys)):
             assert not polys[i].intersects(polys[j]), (a.vehicles[i].id, a.vehicles[j].id)

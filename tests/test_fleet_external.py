@@ -14,8 +14,8 @@ import time
 
 import pytest
 
-from hub import contract
-from hub.zenoh_config import client_config
+from revisor import contract
+from revisor.transport import client_config
 from tests.conftest import Procs, Recorder, first_overlap, start_hub
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("revision_worker.process") is None,

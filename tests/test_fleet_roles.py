@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from hub import contract
-from hub.map_client import map_from_message
+from revisor import contract
+from revisor.map_client import map_from_message
 from tests.conftest import Procs, Recorder
 
 

@@ -10,10 +10,10 @@ import shapely
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from hub.contract import KIND_DETECTED, KIND_SUPPLEMENTARY
-from hub.fusion import CameraObservation, FusionParams, box_polygons, fuse
+from hub.fusion import CameraObservation, FusionParams, fuse
 from perception_bridge import supplement
 from perception_bridge.camera import DetectorNoise, ObjectTruth, default_cameras, render_frame
+from revisor.geometry import KIND_DETECTED, KIND_SUPPLEMENTARY, box_polygons
 
 # Four cameras over a 4 x 3 m area; neighbours overlap by 1 m: x in [1.5, 2.5] is seen by two columns,
 # y in [1.0, 2.0] by two rows, their crossing by all four.

@@ -14,9 +14,9 @@ from collections import defaultdict
 import pytest
 import zenoh
 
-from hub import contract
-from hub.maps import load_map
-from hub.zenoh_config import client_config
+from revisor import contract, geometry
+from revisor.maps import load_map
+from revisor.transport import client_config
 from tests.test_worker_process import _kill, _start
 
 SANDBOX = load_map("mcct_sandbox")
@@ -92,7 +92,7 @@ def test_every_camera_publishes_boxes_supplementary_and_grid_at_the_rate(bridge)
     # v0 sits where all four views overlap: every camera detects it, labelled by its id.
     for cam in ("cam0", "cam1", "cam2", "cam3"):
         header, boxes = got[contract.key_boxes(cam)][-1]
-        assert "v0" in header["labels"] and boxes.shape[1] == len(contract.BOX_COLUMNS)
+        assert "v0" in header["labels"] and boxes.shape[1] == len(geometry.BOX_COLUMNS)
         i = header["labels"].index("v0")
         assert math.hypot(boxes[i, 0] - 0.0, boxes[i, 1] + 0.6) < 0.03
         assert boxes[i, 5] == pytest.approx(0.5)
@@ -108,7 +108,7 @@ def test_the_hub_fuses_one_obstacle_per_vehicle_plus_the_door(bridge):
     assert labels.count("v0") == 1 and labels.count("v1") == 1
     unlabelled = [o for o, lab in zip(obstacles, labels, strict=True) if lab == ""]
     door = [o for o in unlabelled if math.hypot(o[0] - (-5.0 + 0.125), o[1] - (-2.7 + 0.15)) < 0.05]
-    assert len(door) == 1 and door[0][7] == contract.KIND_SUPPLEMENTARY
+    assert len(door) == 1 and door[0][7] == geometry.KIND_SUPPLEMENTARY
     debris = SANDBOX.static_objects
     assert len(unlabelled) == 1 + len(debris)
     # The scene's stamp is the oldest camera frame it used.

@@ -10,7 +10,6 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from hub.fusion import CameraObservation, fuse
-from hub.maps import load_map
 from perception_bridge.camera import (
     DetectorNoise,
     ObjectTruth,
@@ -30,6 +29,7 @@ from revision_worker.requests import (
     parse_state,
     shard_of,
 )
+from revisor.maps import load_map
 
 SANDBOX = load_map("mcct_sandbox")
 CAMS = default_cameras((0.0, 0.0, 4.0, 3.0), overlap_m=1.0)
@@ -111,8 +111,8 @@ def test_far_obstacles_are_left_out_and_the_batch_equals_one_by_one():
     for ego, got in zip(egos, batch, strict=True):
         np.testing.assert_array_equal(got, obstacles_for(ego, scene, now_ns=NOW_NS))
     assert len(batch[0]) == 2 and len(batch[1]) == 2 and len(batch[2]) == 0
-    # Obstacle rows are in the core's order: x, y, yaw, length, width, vx, vy.
-    np.testing.assert_array_equal(batch[0][0], [3.0, 1.5, 0.0, 0.45, 0.18, 0.0, 0.0])
+    # Obstacle rows are the box rows' first seven columns: x, y, length, width, yaw, vx, vy.
+    np.testing.assert_array_equal(batch[0][0], [3.0, 1.5, 0.45, 0.18, 0.0, 0.0, 0.0])
 
 
 def test_road_windows_are_local_prebuilt_and_carry_the_zone_offsets():

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from revision_worker import revise
 from revision_worker.qp import QpSolver
 from revision_worker.request import parse_request
+from revisor.geometry import box_corners
 
 STRAIGHT = [[-200.0, 0.0], [400.0, 0.0]]
 
@@ -97,14 +98,14 @@ def test_fallback_on_a_curve_brakes_along_the_road_and_stays_on_it():
     """The defined safe command on a curve: full braking with the wheel following the road. Braking with
     the wheel straight from 15 m/s on a 40 m radius leaves a 3.5 m road; the fallback keeps the ego on it."""
     from revision_worker import fallback_command
-    from revision_worker.frenet import Path
-    from vehicle_agents.dynamics import VehicleParams, VehicleState, footprint, step
+    from revisor.reference_path import ReferencePath
+    from vehicle_agents.dynamics import VehicleParams, VehicleState, step
 
     radius = 40.0
     th = np.linspace(-0.2, 2.5, 400)
     curve = np.c_[radius * np.sin(th), radius - radius * np.cos(th)].tolist()  # left turn through the origin
     road = {"centerline": curve, "left_m": 1.75, "right_m": -1.75}
-    path = Path(curve)
+    path = ReferencePath(curve)
     params = VehicleParams()
 
     def brake(steer_policy):
@@ -116,7 +117,7 @@ def test_fallback_on_a_curve_brakes_along_the_road_and_stays_on_it():
             cmd = fallback_command(req, reason="test")
             assert cmd["status"] == "fallback" and cmd["accel_mps2"] == -6.0 and cmd["reason"] == "test"
             state = step(state, params, cmd["accel_mps2"], steer_policy(cmd), 0.05)
-            corners = footprint(state.x_m, state.y_m, state.yaw_rad, params.length_m, params.width_m)
+            corners = box_corners(state.x_m, state.y_m, params.length_m, params.width_m, state.yaw_rad)
             worst = max(worst, max(abs(path.project(x, y).d_m) for x, y in corners))
         assert state.speed_mps == 0.0
         return worst
@@ -166,7 +167,7 @@ def test_missing_and_malformed_sections():
 def test_obstacles_may_be_an_array():
     nominal = {"accel_mps2": 2.0, "steer_rad": 0.0}
     as_dicts = revise(request(obstacles=[car(30.0, 0.5, vx=3.0)], nominal=nominal))
-    arr = np.array([[30.0, 0.5, 0.0, 4.5, 1.8, 3.0, 0.0]])
+    arr = np.array([[30.0, 0.5, 4.5, 1.8, 0.0, 3.0, 0.0]])  # OBSTACLE_COLUMNS order
     as_array = revise(request(obstacles=arr, nominal={"accel_mps2": 2.0, "steer_rad": 0.0}))
     # Same problem, same answer (to solver precision: PIQP's setup and update paths round differently).
     assert as_dicts["status"] == as_array["status"] and as_dicts["barriers"] == as_array["barriers"]

@@ -9,15 +9,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from revision_worker.frenet import Path
 from revision_worker.road import road_terms
+from revisor.reference_path import ReferencePath
 
 RADIUS = 50.0
 
 
 def circle(n=3000, radius=RADIUS):
     th = np.linspace(0.0, 2 * math.pi, n)
-    return Path(np.c_[radius * np.cos(th), radius * np.sin(th)])  # CCW loop: left = towards the centre
+    return ReferencePath(np.c_[radius * np.cos(th),
+                               radius * np.sin(th)])  # CCW loop: left = towards the centre
 
 
 def test_circle_projection_matches_geometry():
@@ -42,7 +43,7 @@ def test_pose_at_and_project_are_inverse(s, d):
 
 
 def test_polyline_curvature_is_smooth_across_vertices():
-    p = Path(circle(60).points_m)  # coarse polygon: raw curvature would be 0 with spikes
+    p = ReferencePath(circle(60).points_m)  # coarse polygon: raw curvature would be 0 with spikes
     angles = np.linspace(0.1, 6, 500)
     ks = [p.project(RADIUS * math.cos(a), RADIUS * math.sin(a)).curvature_1pm for a in angles]
     assert np.allclose(ks, 1 / RADIUS, rtol=0.02)
@@ -86,11 +87,11 @@ def test_road_rows_match_finite_differences_on_a_curve():
 
 def test_bad_centerlines_rejected():
     with pytest.raises(ValueError, match="at least two"):
-        Path([[1.0, 1.0], [1.0, 1.0]])
+        ReferencePath([[1.0, 1.0], [1.0, 1.0]])
     with pytest.raises(ValueError, match="NaN"):
-        Path([[0.0, 0.0], [float("nan"), 1.0]])
+        ReferencePath([[0.0, 0.0], [float("nan"), 1.0]])
     with pytest.raises(ValueError, match="shape"):
-        Path([1.0, 2.0, 3.0])
+        ReferencePath([1.0, 2.0, 3.0])
 
 
 @settings(max_examples=300, deadline=None)
@@ -99,7 +100,7 @@ def test_indexed_projection_equals_exhaustive_search(seed, x, y):
     """The grid index is an accelerator only: same nearest segment and distance as a full search."""
     rng = np.random.default_rng(seed)
     pts = np.cumsum(rng.normal(size=(60, 2)) * rng.uniform(0.2, 5.0), axis=0)
-    p = Path(pts)
+    p = ReferencePath(pts)
     fast = p.project(x, y)
     i = p._nearest_segment_exhaustive(x, y)
     slow = p._frenet_on_segment(i, x, y)

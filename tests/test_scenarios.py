@@ -23,6 +23,7 @@ import pytest
 import shapely
 
 from hub import closed_loop, scenario, scenario_cli
+from revisor.geometry import box_corners
 
 ALL = scenario.list_names()
 LATERAL = ["cut_in_right", "cut_in_curve", "ramp_left", "ramp_behind", "mcct_cut_in"]
@@ -85,7 +86,7 @@ def test_irregular_load_is_hit_without_supplementary_boxes_and_avoided_with_them
 
 def test_the_load_only_shows_up_as_a_supplementary_box_covering_it():
     sc = _short("irregular_load")
-    road = closed_loop.Path(sc.road.centerline_m)
+    road = closed_loop.ReferencePath(sc.road.centerline_m)
     ego = closed_loop._initial_state(road, sc.ego)
     # Move the ego close enough for the load to be inside the grid window.
     truck_spec = sc.vehicles[0]
@@ -97,8 +98,8 @@ def test_the_load_only_shows_up_as_a_supplementary_box_covering_it():
     assert n0 == 0 and len(without) == 1
     assert n1 >= 1 and len(with_) == 1 + n1
     load = closed_loop.load_polygons(truck, truck_spec)[0]
-    boxes = [shapely.Polygon(closed_loop.footprint(o["x_m"], o["y_m"], o["yaw_rad"], o["length_m"],
-                                                   o["width_m"])) for o in with_[1:]]
+    boxes = [shapely.Polygon(box_corners(o["x_m"], o["y_m"], o["length_m"], o["width_m"],
+                                         o["yaw_rad"])) for o in with_[1:]]
     assert shapely.union_all(boxes).buffer(1e-9).covers(load)
     assert all(o["vx_mps"] == 0.0 and o["vy_mps"] == 0.0 for o in with_[1:])
 

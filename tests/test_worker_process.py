@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from hub import contract
-from hub.maps import load_map
-from hub.zenoh_config import client_config
+from revisor import contract, geometry
+from revisor.maps import load_map
+from revisor.transport import client_config
 
 ROAD = load_map("mcct_sandbox").roads["loop"].path
 LANE_D_M = -0.2  # the outer lane's centre
@@ -105,10 +105,10 @@ class FleetDouble:
                 rows, labels = [], []
                 for vid, s in self.vehicles.items():  # every vehicle is in the scene, labelled
                     x, y, yaw = _pose(s)
-                    rows.append([x, y, 0.45, 0.18, yaw, math.cos(yaw), math.sin(yaw), contract.KIND_DETECTED])
+                    rows.append([x, y, 0.45, 0.18, yaw, math.cos(yaw), math.sin(yaw), geometry.KIND_DETECTED])
                     labels.append(vid)
                 x, y, yaw = _pose(self.obstacle_s)
-                rows.append([x, y, 0.45, 0.18, yaw, 0.0, 0.0, contract.KIND_DETECTED])
+                rows.append([x, y, 0.45, 0.18, yaw, 0.0, 0.0, geometry.KIND_DETECTED])
                 labels.append("car9")
                 self.session.put(contract.key_scene(), contract.encode_array(
                     np.array(rows), stamp_ns=time.time_ns(), seq=self._seq, labels=labels))

@@ -11,6 +11,6 @@ Produces: each vehicle's true state (``.../state``, ~50 Hz) and its planner's no
 - ``agent.py``     one vehicle: planner, scripted disturbances, command intake, 200 ms watchdog (pure)
 - ``process.py``   ``revisor vehicles``: a group of agents in one process over Zenoh
 
-Parameters: ``dynamics.VehicleParams`` (shape, actuator limits, lag; ``.scaled()`` for 1:10 minis) and
+Parameters: ``revisor.vehicle.VehicleParams`` (shape, actuator limits, lag; ``.scaled()`` for 1:10 minis) and
 ``planners.IdmParams``; the fleet scenario file chooses them per vehicle.
 """

@@ -26,10 +26,10 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from hub.contract import MessageError, age_s, require_number
-from hub.fleet_scenario import DisturbanceSpec, VehicleSpec
-from hub.maps import RoadMap
-from revision_worker.frenet import Path
+from revisor.contract import MessageError, age_s, require_number
+from revisor.fleet_scenarios import DisturbanceSpec, VehicleSpec
+from revisor.maps import RoadMap
+from revisor.reference_path import ReferencePath
 from vehicle_agents.dynamics import VehicleParams, VehicleState, step
 from vehicle_agents.planners import IdmParams, LaneFollower, Neighbour, pure_pursuit_steer
 
@@ -75,7 +75,7 @@ class VehicleAgent:
 
     # ------------------------------------------------------------------ planning
     @property
-    def lane(self) -> Path:
+    def lane(self) -> ReferencePath:
         return self.road_map.lanes[self.lane_id].path
 
     def _follower(self) -> LaneFollower:

@@ -10,32 +10,9 @@ drive backwards). One implementation serves the fleet, the in-process scenarios 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
-
-@dataclass(frozen=True)
-class VehicleParams:
-    """Shape and actuator limits of one vehicle. Defaults: a full-size passenger car."""
-
-    length_m: float = 4.5
-    width_m: float = 1.8
-    wheelbase_m: float = 2.7
-    accel_min_mps2: float = -6.0  # full braking
-    accel_max_mps2: float = 3.0
-    steer_max_rad: float = 0.5  # front wheel angle
-    steer_rate_max_radps: float = 1.0
-    speed_max_mps: float = 40.0
-    actuator_tau_s: float = 0.1  # first-order lag of acceleration and steer
-
-    def scaled(self, factor: float) -> VehicleParams:
-        """The same vehicle at ``factor`` scale (lengths and, by Froude similarity, speeds scale)."""
-        return replace(
-            self,
-            length_m=self.length_m * factor,
-            width_m=self.width_m * factor,
-            wheelbase_m=self.wheelbase_m * factor,
-            speed_max_mps=self.speed_max_mps * math.sqrt(factor),
-        )
+from revisor.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)
@@ -90,10 +67,3 @@ def step(state: VehicleState, params: VehicleParams, accel_cmd_mps2: float, stee
     yaw = math.remainder(state.yaw_rad + yaw_rate * moving_dt, math.tau)
     return VehicleState(x_m=x, y_m=y, yaw_rad=yaw, speed_mps=speed, accel_mps2=accel, steer_rad=steer)
 
-
-def footprint(x_m: float, y_m: float, yaw_rad: float, length_m: float, width_m: float) -> list[tuple]:
-    """The four corners of a vehicle rectangle (counter-clockwise), for collision checks and drawing."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    hl, hw = 0.5 * length_m, 0.5 * width_m
-    return [(x_m + c * dx - s * dy, y_m + s * dx + c * dy)
-            for dx, dy in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))]

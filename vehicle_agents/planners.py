@@ -12,7 +12,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from revision_worker.frenet import Path, wrap_angle
+from revisor.reference_path import ReferencePath, wrap_angle
 from vehicle_agents.dynamics import VehicleParams, VehicleState
 
 
@@ -42,7 +42,7 @@ def idm_accel(speed_mps: float, gap_m: float | None, leader_speed_mps: float, p:
     return p.accel_mps2 * (free - (s_star / max(gap_m, 0.05)) ** 2)
 
 
-def pure_pursuit_steer(state: VehicleState, path: Path, wheelbase_m: float, lookahead_m: float,
+def pure_pursuit_steer(state: VehicleState, path: ReferencePath, wheelbase_m: float, lookahead_m: float,
                        lateral_offset_m: float = 0.0) -> float:
     """Front-wheel angle that steers toward the point ``lookahead_m`` ahead on the path (offset by
     ``lateral_offset_m``, left positive, to follow a parallel line such as another lane)."""
@@ -74,7 +74,7 @@ class LaneFollower:
     mostly in the lane, which is what makes this planner need a safety layer.
     """
 
-    lane: Path
+    lane: ReferencePath
     idm: IdmParams
     lookahead_time_s: float = 1.0
     min_lookahead_m: float = 2.0

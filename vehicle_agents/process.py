@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from hub import contract
-from hub.fleet_scenario import DEFAULT_SCENARIO, FleetScenario, list_scenarios, load_scenario
-from hub.validate import DataError
-from hub.zenoh_config import (
+from revisor import contract
+from revisor.datafile import DataError
+from revisor.fleet_scenarios import DEFAULT_SCENARIO, FleetScenario, list_scenarios, load_scenario
+from revisor.transport import (
     add_connect_flag,
     connect_endpoints,
     open_client_or_report,

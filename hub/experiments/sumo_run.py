@@ -50,14 +50,15 @@ import math
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
-from pathlib import Path as FsPath
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hub.experiments import fault
 from hub.experiments.network import EGO_ROUTE, build_network, sumo_binary, write_routes
-from revision_worker.frenet import Path
+from revisor.geometry import box_corners, rectangles_overlap
+from revisor.reference_path import ReferencePath
 from vehicle_agents.dynamics import VehicleParams, VehicleState, step
 from vehicle_agents.planners import pure_pursuit_steer
 
@@ -151,18 +152,6 @@ def _corners(x: float, y: float, yaw: float, length: float, width: float) -> np.
     return np.array([x, y]) + local @ np.array([[c, s], [-s, c]])
 
 
-def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
-    """Separating-axis test of two convex quadrilaterals (corners in order); touching is no overlap."""
-    for poly in (a, b):
-        for i in range(4):
-            e = poly[(i + 1) % 4] - poly[i]
-            axis = np.array([-e[1], e[0]])
-            pa, pb = a @ axis, b @ axis
-            if pa.max() <= pb.min() or pb.max() <= pa.min():
-                return False
-    return True
-
-
 class _Veh:
     """What we read from SUMO about one background vehicle this step (centre of the rectangle)."""
 
@@ -175,7 +164,7 @@ class _Veh:
 
 # ----------------------------------------------------------------------------------------- the run
 class SumoRun:
-    def __init__(self, cfg: RunConfig, work_dir: FsPath) -> None:
+    def __init__(self, cfg: RunConfig, work_dir: Path) -> None:
         import libsumo
 
         self.ls = libsumo
@@ -187,7 +176,7 @@ class SumoRun:
         self.routes = write_routes(work_dir, end_s)
         self.dt = cfg.step_s
         self._dims: dict[str, tuple[float, float]] = {}
-        self._lane_paths: dict[str, tuple[Path, float, float] | None] = {}
+        self._lane_paths: dict[str, tuple[ReferencePath, float, float] | None] = {}
         self._lane_chain: dict[str, list[str]] = {}
         self._lc: dict[str, tuple[str, int, float]] = {}  # vid -> (edge, lane index, t of last change)
         self._prio: dict[str, bool] = {}  # vid -> hasPrio of its approach link at the next junction
@@ -264,7 +253,7 @@ class SumoRun:
         edge = lane_id.rsplit("_", 1)[0]
         return edge != EGO_ROUTE[-1] and len(self._lane_chain_of(lane_id)) == 1
 
-    def _path_of(self, lane_id: str) -> tuple[Path, float, float] | None:
+    def _path_of(self, lane_id: str) -> tuple[ReferencePath, float, float] | None:
         """Pure-pursuit path along the lane chain and the road offsets of the lane's edge."""
         if lane_id in self._lane_paths:
             return self._lane_paths[lane_id]
@@ -289,7 +278,7 @@ class SumoRun:
             i = int(idx)
             left = 0.5 * widths[i] + sum(widths[i + 1:])
             right = -(0.5 * widths[i] + sum(widths[:i]))
-        res = (Path(pts), left, right)
+        res = (ReferencePath(pts), left, right)
         self._lane_paths[lane_id] = res
         return res
 
@@ -430,7 +419,7 @@ class SumoRun:
         import cv2
 
         for o in near:
-            corners = _corners(o.x, o.y, o.yaw, o.length, o.width)
+            corners = box_corners(o.x, o.y, o.length, o.width, o.yaw)
             # OpenCV puts pixel (col, row) at integer coordinates = the centre of cell (row, col)
             cells = np.round(((corners - [x0, y0]) / res - 0.5) * 16.0).astype(np.int32)
             cv2.fillConvexPoly(grid, cells, 1, lineType=cv2.LINE_8, shift=4)
@@ -660,7 +649,7 @@ class SumoRun:
                     if vid in ls.vehicle.getIDList():
                         ls.vehicle.remove(vid)
             # ---- ego collisions: geometric first contacts
-            ego_c = _corners(ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m)
+            ego_c = box_corners(ego.x_m, ego.y_m, p.length_m, p.width_m, ego.yaw_rad)
             t_now = ls.simulation.getTime() - t0
             ego_lane_now = self._ego_lane()
             now_in_contact = set()
@@ -670,7 +659,7 @@ class SumoRun:
                 o = self._read(o0.vid)
                 if (o.x - ego.x_m) ** 2 + (o.y - ego.y_m) ** 2 > 15.0**2:
                     continue
-                if not _overlap(ego_c, _corners(o.x, o.y, o.yaw, o.length, o.width)):
+                if not rectangles_overlap(ego_c, box_corners(o.x, o.y, o.length, o.width, o.yaw)):
                     continue
                 now_in_contact.add(o.vid)
                 if o.vid in contacts:
@@ -719,7 +708,7 @@ class SumoRun:
                          edge=ego_lane)
 
 
-def run_isolated(cfg: RunConfig, work_dir: FsPath) -> RunResult | None:
+def run_isolated(cfg: RunConfig, work_dir: Path) -> RunResult | None:
     """:func:`run_once` in a forked child process; ``None`` if SUMO crashed the child.
 
     libsumo runs SUMO inside the Python process, and SUMO itself can segfault (seen: the ego leaving the
@@ -746,9 +735,9 @@ def run_isolated(cfg: RunConfig, work_dir: FsPath) -> RunResult | None:
     return result if proc.exitcode == 0 else None
 
 
-def run_once(cfg: RunConfig, work_dir: FsPath | None = None) -> RunResult:
+def run_once(cfg: RunConfig, work_dir: Path | None = None) -> RunResult:
     """One run in ``work_dir`` (a fresh temporary directory if None)."""
     if work_dir is not None:
         return SumoRun(cfg, work_dir).run()
     with tempfile.TemporaryDirectory(prefix="revisor-sumo-") as tmp:
-        return SumoRun(cfg, FsPath(tmp)).run()
+        return SumoRun(cfg, Path(tmp)).run()

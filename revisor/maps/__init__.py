@@ -1,4 +1,4 @@
-"""Road maps: loaded from ``hub/maps/{name}.json``, validated, and queried by position.
+"""Road maps: loaded from ``revisor/maps/{name}.json``, validated, and queried by position.
 
 Consumes a map file (or the same JSON object as received on ``revisor/map``). Produces a
 :class:`RoadMap`: roads (centerline + drivable-area offsets, with zones that change the offsets along the
@@ -30,20 +30,20 @@ two-lane stadium loop, 8 m straights, 2.5 m curve radius (road centerline; inner
 straight narrowing the right side to -0.30 m (a 0.18 m wide vehicle centred in the outer lane keeps 1 cm).
 Vehicles 0.45 x 0.18 m, wheelbase 0.27 m, accel -3..1.5 m/s^2, steer +-0.5 rad, top speed 2 m/s, speed limit
 1.5 m/s. ``full_size_loop`` is the same layout at 1:1; ``long_loop`` a long full-size loop for benchmarks.
-Maps are drawn by ``hub/maps/generate.py``.
+Maps are drawn by ``revisor/maps/generate.py``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from pathlib import Path as FsPath
+from pathlib import Path
 from typing import Any
 
-from hub.validate import DataError, array, boolean, join, number, obj, points, read_data_file, string
-from revision_worker.frenet import Path
-from vehicle_agents.dynamics import VehicleParams
+from revisor.datafile import DataError, array, boolean, join, number, obj, points, read_data_file, string
+from revisor.reference_path import ReferencePath
+from revisor.vehicle import VehicleParams
 
-MAPS_DIR = FsPath(__file__).resolve().parent / "maps"
+MAPS_DIR = Path(__file__).resolve().parent
 DEFAULT_MAP = "mcct_sandbox"
 ZONE_KINDS = ("merge", "virtual_boundary", "narrowing")
 
@@ -64,7 +64,7 @@ class Zone:
 @dataclass(frozen=True)
 class Road:
     id: str
-    path: Path  # the centerline
+    path: ReferencePath  # the centerline
     left_m: float
     right_m: float
     zones: tuple[Zone, ...]
@@ -85,7 +85,7 @@ class Road:
 class Lane:
     id: str
     road: str
-    path: Path
+    path: ReferencePath
     next: str | None
 
 
@@ -122,7 +122,8 @@ class RoadMap:
         return best[1], best[2], best[3]
 
     def road_request(self, x_m: float, y_m: float) -> dict[str, Any]:
-        """The revision core's ``road`` for a vehicle at ``(x, y)``: prebuilt centerline Path + offsets."""
+        """The revision core's ``road`` for a vehicle at ``(x, y)``: prebuilt centerline ReferencePath +
+        offsets."""
         road, s_m, _ = self.road_at(x_m, y_m)
         left, right = road.offsets_at(s_m)
         return {"centerline": road.path, "left_m": left, "right_m": right, "road_id": road.id}
@@ -139,9 +140,9 @@ def _zone(z: Any, path: str) -> Zone:
     return zone
 
 
-def _path(pts: list, closed: bool, where: str) -> Path:
+def _path(pts: list, closed: bool, where: str) -> ReferencePath:
     try:
-        return Path(pts, closed=closed)
+        return ReferencePath(pts, closed=closed)
     except ValueError as exc:
         raise DataError(f"{where}: {exc}") from None
 
@@ -239,6 +240,6 @@ def list_maps() -> list[str]:
 
 
 def load_map(name_or_path: str = DEFAULT_MAP) -> RoadMap:
-    """Load a map by name (``hub/maps/{name}.json``) or by file path."""
+    """Load a map by name (``revisor/maps/{name}.json``) or by file path."""
     data, file_name = read_data_file(name_or_path, MAPS_DIR, "map", list_maps())
     return parse_map(data, file_name)

@@ -1,6 +1,7 @@
 """Fleet scenarios: which vehicles run, where they start, how they plan, which disturbances they make.
 
-Consumes ``hub/fleet_scenarios/{name}.json`` (validated; unknown keys are rejected with their path) and the
+Consumes ``revisor/fleet_scenarios/{name}.json`` (validated; unknown keys are rejected with their path) and
+the
 road map it names. Produces a resolved :class:`FleetScenario`: concrete :class:`VehicleSpec` s with start
 poses, planner parameters and disturbance schedules, after ``--vehicles N`` (keep the first N listed, add
 generated ones in the largest free gaps of the scenario's lanes) and ``--external ID`` (that vehicle takes
@@ -28,13 +29,13 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, replace
-from pathlib import Path as FsPath
+from pathlib import Path
 from typing import Any
 
-from hub.maps import RoadMap, load_map
-from hub.validate import DataError, array, boolean, join, number, obj, points, read_data_file, string
+from revisor.datafile import DataError, array, boolean, join, number, obj, points, read_data_file, string
+from revisor.maps import RoadMap, load_map
 
-SCENARIOS_DIR = FsPath(__file__).resolve().parent / "fleet_scenarios"
+SCENARIOS_DIR = Path(__file__).resolve().parent
 DEFAULT_SCENARIO = "sandbox_fleet"
 PLANNER_KINDS = ("lane_follower", "pure_pursuit", "stopped", "external")
 DISTURBANCE_KINDS = ("brake", "cut_in", "swerve")

@@ -1,6 +1,6 @@
-"""Regenerate the road-map data files of this folder: ``python hub/maps/generate.py``.
+"""Regenerate the road-map data files of this folder: ``python revisor/maps/generate.py``.
 
-The maps are data (``*.json``, validated by :mod:`hub.maps`); this script is only how their polylines were
+The maps are data (``*.json``, validated by :mod:`revisor.maps`); this script is only how their polylines were
 drawn, kept so the geometry can be changed and redrawn instead of edited point by point. One layout at two
 scales, which is the point: the same code serves the 1:10 sandbox and full-size roads.
 

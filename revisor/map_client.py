@@ -1,7 +1,7 @@
 """Getting the road map in a role process: ask the hub (``revisor/map``), else load a local map file.
 
-Consumes the hub's map queryable (JSON map + the contract's envelope) or ``hub/maps/{name}.json``.
-Produces a validated :class:`hub.maps.RoadMap`. A role on another machine thus needs no map files: the hub
+Consumes the hub's map queryable (JSON map + the contract's envelope) or ``revisor/maps/{name}.json``.
+Produces a validated :class:`revisor.maps.RoadMap`. A role on another machine thus needs no map files: the hub
 is the one source of truth. ``--map NAME`` forces the local file (tests, offline use).
 """
 
@@ -11,8 +11,8 @@ import logging
 
 import zenoh
 
-from hub import contract
-from hub.maps import DEFAULT_MAP, DataError, RoadMap, load_map, parse_map
+from revisor import contract
+from revisor.maps import DEFAULT_MAP, DataError, RoadMap, load_map, parse_map
 
 log = logging.getLogger("revisor.map")
 

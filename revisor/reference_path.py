@@ -9,7 +9,7 @@ the discrete curvature of the circle through three points in the limit) and inte
 each segment, and the heading is interpolated the same way so that ``mu = phi - theta`` is continuous.
 
 A path whose first and last points coincide is closed (a loop): arc length then wraps.
-Everything here is pure numpy; a :class:`Path` is immutable after construction.
+Everything here is pure numpy; a :class:`ReferencePath` is immutable after construction.
 
 Projection is on the hot path of every revision, so a path keeps a uniform grid of cells of size ``c``
 listing every segment that comes within ``c`` of the cell. For a query point, the nearest of its cell's
@@ -34,7 +34,7 @@ def wrap_angle(angle_rad: float) -> float:
 
 
 class Projection(NamedTuple):
-    """Frenet coordinates of one point on a :class:`Path` (eq. (frenet system))."""
+    """Frenet coordinates of one point on a :class:`ReferencePath` (eq. (frenet system))."""
 
     s_m: float  # arc length of the closest point
     d_m: float  # signed lateral offset, left positive
@@ -43,7 +43,7 @@ class Projection(NamedTuple):
     segment: int  # index of the closest segment
 
 
-class Path:
+class ReferencePath:
     """A polyline reference path with smoothed heading and curvature."""
 
     __slots__ = (

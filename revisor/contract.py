@@ -62,10 +62,11 @@ PREFIX = "revisor"
 # ``kind`` is KIND_DETECTED (a detector box) or KIND_SUPPLEMENTARY (from the occupancy grid, paper III-A).
 # The header's "labels" list gives, row by row, the tracked vehicle id or "" for an unknown object; the
 # worker uses it to leave each ego out of its own obstacle list.
-BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad", "vx_mps", "vy_mps", "kind")
-KIND_DETECTED = 0.0
-KIND_SUPPLEMENTARY = 1.0
-SUPPLEMENTARY_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad")
+# (Defined in revisor.geometry, the one box type; re-exported here as part of the wire contract.)
+# Revision modes, as sent on ``revisor/control/worker/mode`` and reported in every revised command:
+# "off" (the unrevised baseline), "obstacles" (obstacle rows only), "full" (obstacles + road), in that
+# order (weakest first: the order of every table and menu).
+MODES = ("off", "obstacles", "full")
 
 _MAGIC = b"RVA1"
 _HDR = struct.Struct("<4sH")
