@@ -55,6 +55,8 @@ from typing import Any
 
 import numpy as np
 
+from revisor.errors import InputError, finite_number
+
 SCHEMA_VERSION = 1
 PREFIX = "revisor"
 
@@ -148,8 +150,10 @@ def camera_of(key: str) -> str:
 
 
 # ---------------------------------------------------------------- JSON messages
-class MessageError(ValueError):
-    """A message that does not follow the contract (malformed, wrong types, NaN, stale, ...)."""
+# A message that does not follow the contract (malformed, wrong types, NaN, stale, ...): Revisor's one
+# validation error, under the name the wire code has always used.
+MessageError = InputError
+MAX_JSON_BYTES = 1 << 20
 
 
 def stamp(msg: dict[str, Any], seq: int, vehicle_id: str | None = None) -> dict[str, Any]:
@@ -168,11 +172,18 @@ def encode_json(msg: dict[str, Any]) -> bytes:
 
 
 def decode_json(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
-    """Parse a JSON message; ``MessageError`` for anything that is not a JSON object."""
+    """Parse a JSON message; ``MessageError`` for anything that is not a JSON object.
+
+    Untyped (for the map and free-form messages); the typed messages of :mod:`revisor.messages` are
+    decoded with :func:`revisor.messages.decode` instead. Oversized or deeply nested payloads are
+    rejected, never a crash.
+    """
+    if len(payload) > MAX_JSON_BYTES:
+        raise MessageError(f"JSON message of {len(payload)} bytes > {MAX_JSON_BYTES}")
     try:
         msg = json.loads(bytes(payload))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MessageError(f"malformed JSON: {exc}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise MessageError(f"malformed JSON: {type(exc).__name__}: {exc}") from None
     if not isinstance(msg, dict):
         raise MessageError(f"expected a JSON object, got {type(msg).__name__}")
     return msg
@@ -182,13 +193,7 @@ def require_number(msg: dict[str, Any], field: str) -> float:
     """``msg[field]`` as a finite float, else ``MessageError`` naming the field."""
     if field not in msg:
         raise MessageError(f"missing field {field!r}")
-    value = msg[field]
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise MessageError(f"field {field!r} must be a number, got {type(value).__name__}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise MessageError(f"field {field!r} is not finite ({value})")
-    return value
+    return finite_number(msg[field], f"field {field!r}")
 
 
 def parse_polygons(raw: Any, what: str = "polygons") -> tuple[np.ndarray, ...]:

@@ -13,9 +13,11 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from revisor.errors import InputError, finite_number
 
-class DataError(ValueError):
-    """A data file that does not follow its schema; the message starts with the offending key's path."""
+# A data file that does not follow its schema; the message starts with the offending key's path.
+# Revisor's one validation error, under the name the data-file code has always used.
+DataError = InputError
 
 
 def read_data_file(name_or_path: str | Path, folder: Path, kind: str, known: Iterable[str]
@@ -60,12 +62,7 @@ def number(d: dict, key: str, path: str, default: float | None = None, *, lo: fl
         if default is None:
             raise DataError(f"{join(path, key)}: missing required number")
         return float(default)
-    v = d[key]
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise DataError(f"{join(path, key)}: expected a finite number, got {v!r}")
-    if not lo <= v <= hi:
-        raise DataError(f"{join(path, key)}: {v} outside [{lo}, {hi}]")
-    return float(v)
+    return finite_number(d[key], join(path, key), lo=lo, hi=hi)
 
 
 def string(d: dict, key: str, path: str, default: str | None = None,
