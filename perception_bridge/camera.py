@@ -32,16 +32,15 @@ Pure numpy: no middleware, no clock.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from revisor.contract import parse_polygons
 from revisor.geometry import BOX_COLUMNS, KIND_DETECTED, box_corners
+from revisor.messages import State
 
 __all__ = [
     "CameraFrame",
@@ -374,27 +373,10 @@ def supplement_frame(frame: CameraFrame, noise: DetectorNoise) -> NDArray[np.flo
 
 
 # ------------------------------------------------------------------------------------------ parsing
-def _finite(msg: Mapping[str, Any], name: str) -> float:
-    value = msg.get(name)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"state field {name!r} must be a finite number, got {value!r}")
-    return float(value)
-
-
-def vehicle_truth_from_state(msg: Mapping[str, Any], vehicle_id: str,
-                             default_size_m: tuple[float, float] | None = None) -> ObjectTruth:
-    """An :class:`ObjectTruth` from a vehicle state message (``ValueError`` if malformed).
-
-    Needs ``x_m, y_m, yaw_rad, speed_mps`` and ``length_m, width_m`` (or ``default_size_m``);
-    optional ``extras``: polygons in the vehicle frame (x forward, y left, metres).
-    """
-    x, y, yaw, speed = (_finite(msg, k) for k in ("x_m", "y_m", "yaw_rad", "speed_mps"))
-    if "length_m" in msg or default_size_m is None:
-        length, width = _finite(msg, "length_m"), _finite(msg, "width_m")
-    else:
-        length, width = default_size_m
-    if length <= 0 or width <= 0:
-        raise ValueError(f"vehicle size must be positive, got {length} x {width}")
-    extras = parse_polygons(msg.get("extras"), "extras")
-    return ObjectTruth(str(vehicle_id), x, y, yaw, length, width, speed * math.cos(yaw),
-                       speed * math.sin(yaw), extras)
+def vehicle_truth_from_state(state: State, vehicle_id: str) -> ObjectTruth:
+    """An :class:`ObjectTruth` from a decoded vehicle state (:class:`revisor.messages.State`, already
+    validated at the edge: finite pose, positive size, ``extras`` polygons in the vehicle frame)."""
+    extras = tuple(np.asarray(poly, dtype=np.float64) for poly in state.extras or ())
+    return ObjectTruth(str(vehicle_id), state.x_m, state.y_m, state.yaw_rad, state.length_m, state.width_m,
+                       state.speed_mps * math.cos(state.yaw_rad), state.speed_mps * math.sin(state.yaw_rad),
+                       extras)

@@ -45,14 +45,15 @@ from perception_bridge.camera import (
     DetectorNoise,
     ObjectTruth,
     default_cameras,
-    parse_polygons,
     render_frame,
     supplement_frame,
     vehicle_truth_from_state,
 )
 from revisor import contract
+from revisor.contract import parse_polygons
 from revisor.map_client import fetch_map
 from revisor.maps import RoadMap
+from revisor.messages import State, decode
 from revisor.transport import (
     add_connect_flag,
     connect_endpoints,
@@ -93,8 +94,7 @@ def select_cameras(cameras: list[CameraSpec], choice: str | None) -> list[Camera
 class StateTable:
     """Newest state per vehicle, parsed lazily; malformed states are logged once and skipped."""
 
-    def __init__(self, default_size_m: tuple[float, float], timeout_s: float) -> None:
-        self.default_size_m = default_size_m
+    def __init__(self, timeout_s: float) -> None:
         self.timeout_ns = int(timeout_s * 1e9)
         self._raw: dict[str, tuple[bytes, int]] = {}
         self._lock = threading.Lock()  # store() runs on zenoh's callback thread, truths() on the frame thread
@@ -124,7 +124,7 @@ class StateTable:
                 continue
             try:
                 vid = contract.vehicle_id_of(key)
-                truth = vehicle_truth_from_state(contract.decode_json(payload), vid, self.default_size_m)
+                truth = vehicle_truth_from_state(decode(payload, State), vid)
             except (contract.MessageError, ValueError) as exc:
                 self.rejected += 1
                 reason = str(exc)
@@ -155,8 +155,7 @@ class PerceptionBridge:
                 self.static_polygons += list(parse_polygons([obj["polygon"]], f"static_objects.{obj['id']}"))
             except (ValueError, KeyError) as exc:
                 log.warning("static object skipped: %s", exc)
-        v = road_map.vehicle
-        self.states = StateTable((v.length_m, v.width_m), state_timeout_s)
+        self.states = StateTable(state_timeout_s)
         self.seq = 0
         qos: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.DROP,
                                "priority": zenoh.Priority.DATA}

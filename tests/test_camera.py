@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -21,7 +22,9 @@ from perception_bridge.camera import (
     render_frame,
     vehicle_truth_from_state,
 )
+from revisor.errors import InputError
 from revisor.geometry import BOX_COLUMNS, KIND_DETECTED, box_corners
+from revisor.messages import State, decode
 
 NO_NOISE = DetectorNoise(0.0, 0.0, 0.0)
 CAM = CameraSpec("cam0", 0.0, 0.0, 2.0, 1.5, 0.02)
@@ -143,8 +146,8 @@ def test_detector_noise_and_misses_follow_the_seed_and_the_probabilities():
 
 def test_velocity_comes_from_the_true_state_and_labels_are_ids():
     msg = {"x_m": 1.0, "y_m": 0.7, "yaw_rad": math.pi / 2, "speed_mps": 0.8,
-           "length_m": 0.45, "width_m": 0.18}
-    car = vehicle_truth_from_state(msg, "v7")
+           "length_m": 0.45, "width_m": 0.18, "wheelbase_m": 0.27}
+    car = vehicle_truth_from_state(decode(json.dumps(msg).encode(), State), "v7")
     frame = render_frame(CAM, [car], noise=NO_NOISE)
     assert frame.labels == ["v7"]
     np.testing.assert_allclose(frame.boxes[0, 5:7], [0.0, 0.8], atol=1e-12)
@@ -160,16 +163,20 @@ def test_partially_visible_vehicle_is_detected_whole_and_clipped_in_the_grid():
     assert render_frame(CAM, [out], noise=NO_NOISE).labels == []
 
 
-@pytest.mark.parametrize("bad", [
-    {"x_m": float("nan"), "y_m": 0, "yaw_rad": 0, "speed_mps": 0, "length_m": 1, "width_m": 1},
-    {"x_m": 0, "y_m": 0, "yaw_rad": 0, "speed_mps": 0, "length_m": -1, "width_m": 1},
-    {"x_m": 0, "y_m": 0, "yaw_rad": 0, "length_m": 1, "width_m": 1},
-    {"x_m": 0, "y_m": 0, "yaw_rad": 0, "speed_mps": 0, "length_m": 1, "width_m": 1, "extras": [[[0, 0]]]},
-    {"x_m": 0, "y_m": 0, "yaw_rad": 0, "speed_mps": "1", "length_m": 1, "width_m": 1},
+_OK = {"x_m": 0, "y_m": 0, "yaw_rad": 0, "speed_mps": 0, "length_m": 1, "width_m": 1, "wheelbase_m": 0.6}
+
+
+@pytest.mark.parametrize(("bad", "field"), [
+    ({**_OK, "x_m": 1e308}, "x_m"),
+    ({**_OK, "length_m": -1}, "length_m"),
+    ({k: v for k, v in _OK.items() if k != "speed_mps"}, "speed_mps"),
+    ({**_OK, "extras": [[[0, 0]]]}, "extras"),
+    ({**_OK, "speed_mps": "1"}, "speed_mps"),
 ])
-def test_malformed_states_are_rejected_with_value_error(bad):
-    with pytest.raises(ValueError):
-        vehicle_truth_from_state(bad, "v1")
+def test_malformed_states_are_rejected_naming_the_field(bad, field):
+    """The cameras read states with the one typed decoder: no default size, no guessed field."""
+    with pytest.raises(InputError, match=field):
+        decode(json.dumps(bad).encode(), State)
 
 
 def test_default_cameras_cover_the_extent_with_overlap():
