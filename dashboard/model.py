@@ -21,15 +21,15 @@ from typing import Any
 import numpy as np
 
 from revisor.contract import (
-    MODES,
     MessageError,
     decode_array,
     decode_json,
-    require_number,
 )
+from revisor.errors import InputError
 from revisor.geometry import KIND_SUPPLEMENTARY, box_corners, boxes_corners, overlapping_pairs
 from revisor.maps import DataError, RoadMap
 from revisor.maps import parse_map as parse_road_map
+from revisor.messages import Nominal, Revised, State, WorkerStatus, decode
 
 # ---------------------------------------------------------------- statuses and their colours
 PASSTHROUGH = "passthrough"
@@ -49,13 +49,6 @@ STATUS_COLORS_RGB: dict[str, tuple[int, int, int]] = {
     NO_COMMAND: (150, 150, 150),
 }
 
-
-
-def _finite_or(msg: dict[str, Any], field_name: str, default: float) -> float:
-    """An optional number: the default when absent, MessageError when present but not finite."""
-    if field_name not in msg or msg[field_name] is None:
-        return default
-    return require_number(msg, field_name)
 
 
 # ---------------------------------------------------------------- views of the latest messages
@@ -97,93 +90,45 @@ class CommandView:
     nominal_steer_rad: float = math.nan
 
 
-def decode_state(vehicle_id: str, payload: bytes, *, default_length_m: float = 0.45,
-                 default_width_m: float = 0.2) -> VehicleView:
-    """A ``revisor/vehicle/{id}/state`` message -> :class:`VehicleView`; ``MessageError`` if malformed."""
-    msg = decode_json(payload)
-    length = _finite_or(msg, "length_m", default_length_m)
-    width = _finite_or(msg, "width_m", default_width_m)
-    if length <= 0 or width <= 0:
-        raise MessageError(f"vehicle {vehicle_id}: non-positive size {length} x {width}")
-    watchdog = (bool(msg.get("watchdog", False)) or msg.get("status") == WATCHDOG
-                or msg.get("mode") == WATCHDOG)
-    stamp_ns = msg.get("stamp_ns")
-    return VehicleView(
-        id=vehicle_id,
-        x_m=require_number(msg, "x_m"),
-        y_m=require_number(msg, "y_m"),
-        yaw_rad=require_number(msg, "yaw_rad"),
-        speed_mps=_finite_or(msg, "speed_mps", 0.0),
-        accel_mps2=_finite_or(msg, "accel_mps2", 0.0),
-        steer_rad=_finite_or(msg, "steer_rad", 0.0),
-        length_m=length,
-        width_m=width,
-        wheelbase_m=_finite_or(msg, "wheelbase_m", 0.6 * length),
-        watchdog=watchdog,
-        stamp_ns=stamp_ns if isinstance(stamp_ns, int) and not isinstance(stamp_ns, bool) else 0,
-    )
+def decode_state(vehicle_id: str, payload: bytes) -> VehicleView:
+    """A ``revisor/vehicle/{id}/state`` message -> :class:`VehicleView` (the one typed decoder,
+    :class:`revisor.messages.State`: no default size, no guessed wheelbase); ``InputError`` if malformed."""
+    msg = decode(payload, State)
+    return VehicleView(id=vehicle_id, x_m=msg.x_m, y_m=msg.y_m, yaw_rad=msg.yaw_rad, speed_mps=msg.speed_mps,
+                       accel_mps2=msg.accel_mps2, steer_rad=msg.steer_rad, length_m=msg.length_m,
+                       width_m=msg.width_m, wheelbase_m=msg.wheelbase_m, watchdog=msg.watchdog,
+                       stamp_ns=msg.stamp_ns or 0)
 
 
-def _float_tuple(value: Any) -> tuple[float, ...]:
-    if not isinstance(value, list | tuple):
-        return ()
-    out = []
-    for v in value:
-        if isinstance(v, int | float) and not isinstance(v, bool):
-            out.append(float(v))
-    return tuple(out)
+def decode_nominal(payload: bytes, arrival_ns: int) -> CommandView:
+    """A ``.../cmd/nominal`` message -> :class:`CommandView`; ``InputError`` if malformed."""
+    msg = decode(payload, Nominal)
+    return CommandView(accel_mps2=msg.accel_mps2, steer_rad=msg.steer_rad,
+                       stamp_ns=msg.stamp_ns or arrival_ns)
 
 
-def _solve_time_ms(msg: dict[str, Any]) -> float:
-    # The worker's telemetry field name is its own; accept the obvious unit-suffixed spellings.
-    for name, scale in (("solve_time_ms", 1.0), ("solve_ms", 1.0), ("solve_time_s", 1e3), ("solve_s", 1e3),
-                        ("solve_time_us", 1e-3), ("solve_us", 1e-3)):
-        if msg.get(name) is not None:
-            return _finite_or(msg, name, math.nan) * scale
-    return math.nan
+def decode_revised(payload: bytes, arrival_ns: int) -> CommandView:
+    """A ``.../cmd/revised`` message -> :class:`CommandView` with its telemetry; ``InputError`` if malformed.
 
-
-def _latency_ms(msg: dict[str, Any], arrival_ns: int) -> float:
-    """End-to-end latency when the worker says which input the command answers, else the last hop."""
-    for name, scale in (("latency_ms", 1.0), ("e2e_latency_ms", 1.0), ("latency_s", 1e3)):
-        if name in msg:
-            return _finite_or(msg, name, math.nan) * scale
-    # Perception frame -> command (the fleet's end-to-end figure) first, then other input stamps.
-    for name in ("scene_stamp_ns", "perception_stamp_ns", "frame_stamp_ns", "input_stamp_ns",
-                 "state_stamp_ns"):
-        value = msg.get(name)
-        if isinstance(value, int) and not isinstance(value, bool) and value > 0:
-            return (arrival_ns - value) * 1e-6
-    value = msg.get("stamp_ns")
-    if isinstance(value, int) and not isinstance(value, bool) and value > 0:
-        return (arrival_ns - value) * 1e-6
-    return math.nan
-
-
-def decode_command(payload: bytes, arrival_ns: int) -> CommandView:
-    """A nominal or revised command message -> :class:`CommandView`; ``MessageError`` if malformed."""
-    msg = decode_json(payload)
-    status = msg.get("status", "")
-    if not isinstance(status, str):
-        raise MessageError(f"status must be a string, got {type(status).__name__}")
-    active = msg.get("active", ())
-    stamp_ns = msg.get("stamp_ns")
-    echoed = msg.get("nominal")
-    echoed = echoed if isinstance(echoed, dict) else {}
+    Latency: perception frame -> arrival (the fleet's end-to-end figure) when the command says which frame
+    it used, else the last hop from its own stamp.
+    """
+    msg = decode(payload, Revised)
+    since = msg.perception_stamp_ns or msg.stamp_ns
     return CommandView(
-        accel_mps2=require_number(msg, "accel_mps2"),
-        steer_rad=require_number(msg, "steer_rad"),
-        stamp_ns=stamp_ns if isinstance(stamp_ns, int) and not isinstance(stamp_ns, bool) else arrival_ns,
-        status=status,
-        min_h=_finite_or(msg, "min_h", math.nan),
-        barriers=_float_tuple(msg.get("barriers")),
-        road_barriers=_float_tuple(msg.get("road_barriers")),
-        active=tuple(str(a) for a in active) if isinstance(active, list | tuple) else (),
-        reason=str(msg.get("reason", "") or ""),
-        solve_time_ms=_solve_time_ms(msg),
-        latency_ms=_latency_ms(msg, arrival_ns),
-        nominal_accel_mps2=_finite_or(echoed, "accel_mps2", math.nan),
-        nominal_steer_rad=_finite_or(echoed, "steer_rad", math.nan),
+        accel_mps2=msg.accel_mps2,
+        steer_rad=msg.steer_rad,
+        stamp_ns=msg.stamp_ns or arrival_ns,
+        status=msg.status,
+        min_h=math.nan if msg.min_h is None else msg.min_h,
+        barriers=tuple(msg.barriers),
+        road_barriers=tuple(msg.road_barriers),
+        active=tuple(msg.active),
+        reason=msg.reason or "",
+        solve_time_ms=math.nan if msg.solve_us is None else msg.solve_us * 1e-3,
+        latency_ms=(arrival_ns - since) * 1e-6 if since else math.nan,
+        nominal_accel_mps2=msg.nominal.accel_mps2 if msg.nominal else math.nan,
+        nominal_steer_rad=msg.nominal.steer_rad if msg.nominal else math.nan,
     )
 
 
@@ -427,7 +372,7 @@ class FleetModel:
     def ingest_state(self, vehicle_id: str, payload: bytes) -> bool:
         try:
             view = decode_state(vehicle_id, payload)
-        except (MessageError, ValueError, TypeError) as exc:
+        except InputError as exc:
             self._reject(f"state {vehicle_id}", exc)
             return False
         entry = self.vehicles.get(vehicle_id)
@@ -441,8 +386,8 @@ class FleetModel:
     def ingest_nominal(self, vehicle_id: str, payload: bytes, arrival_ns: int) -> bool:
         entry = self.vehicles.get(vehicle_id)
         try:
-            cmd = decode_command(payload, arrival_ns)
-        except (MessageError, ValueError, TypeError) as exc:
+            cmd = decode_nominal(payload, arrival_ns)
+        except InputError as exc:
             self._reject(f"nominal {vehicle_id}", exc)
             return False
         if entry is None:  # a command for a vehicle we have no state of yet: nothing to draw it on
@@ -453,8 +398,8 @@ class FleetModel:
     def ingest_revised(self, vehicle_id: str, payload: bytes, arrival_ns: int) -> bool:
         """Every revised message (not only the latest) should come through here: it feeds the rates."""
         try:
-            cmd = decode_command(payload, arrival_ns)
-        except (MessageError, ValueError, TypeError) as exc:
+            cmd = decode_revised(payload, arrival_ns)
+        except InputError as exc:
             self._reject(f"revised {vehicle_id}", exc)
             return False
         self._events.append((arrival_ns, cmd.status == REVISED))
@@ -532,14 +477,11 @@ class FleetModel:
     def ingest_worker_mode(self, payload: bytes) -> bool:
         """A worker's report of its current mode (``revisor/status/worker/mode``, one per shard)."""
         try:
-            msg = decode_json(payload)
-            mode = msg.get("mode")
-            if mode not in MODES:
-                raise MessageError(f"unknown mode {mode!r}")
-        except MessageError as exc:
+            msg = decode(payload, WorkerStatus)
+        except InputError as exc:
             self._reject("worker mode", exc)
             return False
-        self.worker_modes[str(msg.get("shard", ""))] = mode
+        self.worker_modes[msg.shard] = msg.mode
         return True
 
     @property

@@ -47,7 +47,7 @@ def state(vid: str, x: float, y: float, yaw: float = 0.0, *, t_ns: int = T0, spe
 
 def revised(status: str, *, t_ns: int = T0, accel: float = 0.0, steer: float = 0.0, **extra) -> bytes:
     msg = {"accel_mps2": accel, "steer_rad": steer, "status": status, "min_h": 0.8, "barriers": [0.8, 2.0],
-           "active": ["obstacle:v1"], "solve_time_ms": 0.4, "stamp_ns": t_ns, "seq": 1, "schema": 1}
+           "active": ["obstacle:v1"], "solve_us": 400.0, "stamp_ns": t_ns, "seq": 1, "schema": 1}
     msg.update(extra)
     return encode_json(msg)
 
@@ -141,7 +141,7 @@ def test_rates_fallbacks_and_latency(model):
     for i in range(100):
         status = FALLBACK if i % 10 == 0 else REVISED if i % 4 == 1 else PASSTHROUGH
         arrival = T0 - (100 - i) * 10 * MS
-        msg = revised(status, t_ns=arrival - 1 * MS, scene_stamp_ns=arrival - (i + 1) * MS)
+        msg = revised(status, t_ns=arrival - 1 * MS, perception_stamp_ns=arrival - (i + 1) * MS)
         model.ingest_revised("v0", msg, arrival)
     stats = model.stats(T0)
     assert stats.commands_per_s == pytest.approx(100 / 5.0)
@@ -245,7 +245,7 @@ def test_history_prefers_the_nominal_the_worker_echoes(model):
     model.ingest_state("v0", state("v0", 0.0, 0.0))
     model.ingest_nominal("v0", nominal(1.0, 0.1), T0)  # a newer nominal than the one revised below
     model.ingest_revised("v0", revised(REVISED, accel=-1.0, nominal={"accel_mps2": 0.7, "steer_rad": 0.02},
-                                       solve_time_ms=None, solve_us=250.0), T0)
+                                       solve_us=250.0), T0)
     _, a_nom, _, d_nom, _, _ = model.history("v0")
     assert (a_nom[-1], d_nom[-1]) == (0.7, 0.02)
     assert model.vehicles["v0"].revised.solve_time_ms == pytest.approx(0.25)
