@@ -32,6 +32,11 @@ Bad input never stops the worker: a malformed or NaN message on any key is rejec
 while every other vehicle is served as usual. A nominal from a vehicle without any state is logged once and
 skipped. Subscriber callbacks only store the newest bytes; all parsing happens on the cycle thread.
 
+Layout: the whole policy above (slots, staleness, fallbacks, request building, the batch, the telemetry)
+is the pure :class:`revision_worker.cycle.WorkerCycle` (no Zenoh, ``now_ns`` passed in); this module only
+subscribes, decodes the bytes into ``EgoState``/``Nominal``/``SceneArrays`` (``revision_worker.requests``),
+calls the cycle, adds the envelope (``revisor.contract.stamp``), publishes and reports its status.
+
 Sharding: ``--shard i/n`` serves the vehicles whose crc32(id) % n == i, so n workers on n cores split the
 fleet; they all read the same fused scene and the same mode switch.
 """
@@ -45,27 +50,12 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import zenoh
 
-from revision_worker import fallback_command, revise_many
-from revision_worker.core import revise_parsed
-from revision_worker.request import parse_request
-from revision_worker.requests import (
-    EgoState,
-    Nominal,
-    RoadWindows,
-    SceneArrays,
-    build_request,
-    obstacles_for_all,
-    parse_nominal,
-    parse_scene,
-    parse_state,
-    shard_of,
-)
+from revision_worker.cycle import STALE_MS, WorkerCycle
+from revision_worker.requests import RoadWindows, parse_nominal, parse_scene, parse_state
 from revisor import contract
 from revisor.contract import MODES
 from revisor.map_client import fetch_map
@@ -78,26 +68,11 @@ from revisor.transport import (
     stop_on_signals,
 )
 
+__all__ = ["STALE_MS", "Worker", "main", "parse_shard"]
+
 log = logging.getLogger("revisor.worker")
 
-STALE_MS = 200.0
-_NO_OBSTACLES = np.empty((0, 7))
 _INTAKE_S = 0.005  # between scenes, parse incoming states and nominals this often
-
-
-@dataclass
-class Slot:
-    """What the worker knows about one vehicle."""
-
-    vehicle_id: str
-    state: EgoState | None = None
-    state_rx_ns: int = 0
-    nominal: Nominal | None = None
-    nominal_rx_ns: int = 0
-    nominal_error: str | None = None  # the newest nominal was rejected (why)
-    seq: int = 0
-    publisher: Any = None
-    warned: set[str] = field(default_factory=set)
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -113,30 +88,30 @@ def parse_shard(text: str) -> tuple[int, int]:
 
 
 class Worker:
-    """The revision worker on a Zenoh session; ``run(stop)`` is the cycle loop, ``close()`` undeclares."""
+    """The revision worker on a Zenoh session; ``run(stop)`` is the cycle loop, ``close()`` undeclares.
+
+    The policy is ``self.core`` (a :class:`revision_worker.cycle.WorkerCycle`); this class subscribes,
+    decodes, stamps the envelope and publishes.
+    """
 
     def __init__(self, session: zenoh.Session, road_map: RoadMap, *, mode: str = "full",
                  stale_ms: float = STALE_MS, shard: tuple[int, int] = (0, 1), rate_hz: float = 20.0,
                  command_cc: str = "drop") -> None:
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        self.session = session
-        self.mode = mode
         if command_cc not in ("drop", "block"):
             raise ValueError(f"command_cc must be 'drop' or 'block', got {command_cc!r}")
-        self.command_cc = (zenoh.CongestionControl.BLOCK if command_cc == "block"
-                           else zenoh.CongestionControl.DROP)
-        self.stale_ns = int(stale_ms * 1e6)
+        v = road_map.vehicle
         self.shard = shard
         self.shard_name = f"{shard[0]}of{shard[1]}"
+        self.core = WorkerCycle(RoadWindows(road_map), mode=mode, stale_ms=stale_ms, shard=shard,
+                                default_size=(v.length_m, v.width_m, v.wheelbase_m), name=self.shard_name,
+                                warn=lambda message: log.warning("%s", message))
+        self.session = session
+        self.command_cc = (zenoh.CongestionControl.BLOCK if command_cc == "block"
+                           else zenoh.CongestionControl.DROP)
         self.period_s = 1.0 / rate_hz
-        self.roads = RoadWindows(road_map)
-        v = road_map.vehicle
-        self.default_size = (v.length_m, v.width_m, v.wheelbase_m)
-        self.slots: dict[str, Slot] = {}
-        self.scene: SceneArrays | None = None
-        self.stats = {"cycles": 0, "commands": 0, "rejected": 0, "fallback": 0, "last_cycle_us": 0}
-        self._warned: set[str] = set()
+        self._publishers: dict[str, Any] = {}
+        self._seq: dict[str, int] = {}
+        self._warned: set[tuple[str, str]] = set()
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._new_states: dict[str, tuple[bytes, int]] = {}
@@ -155,13 +130,21 @@ class Worker:
         self._token = session.liveliness().declare_token(contract.key_alive("worker", self.shard_name))
         self._last_status = 0.0
 
+    @property
+    def mode(self) -> str:
+        return self.core.mode
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return self.core.stats
+
     # ------------------------------------------------------------------ callbacks: store the newest bytes
     def _mine(self, key: str) -> str | None:
         try:
             vid = contract.vehicle_id_of(key)
         except ValueError:
             return None
-        return vid if shard_of(vid, self.shard[1]) == self.shard[0] else None
+        return vid if self.core.mine(vid) else None
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         vid = self._mine(str(sample.key_expr))
@@ -189,57 +172,40 @@ class Worker:
             self._new_mode = payload
         self._wake.set()
 
-    # ------------------------------------------------------------------ intake (cycle thread)
-    def _warn_once(self, key: str, message: str, slot: Slot | None = None) -> None:
-        seen = slot.warned if slot is not None else self._warned
-        if key not in seen:
-            seen.add(key)
-            log.warning("%s", message)
-
-    def _slot(self, vid: str) -> Slot:
-        slot = self.slots.get(vid)
-        if slot is None:
-            slot = self.slots[vid] = Slot(vid)
-        return slot
-
+    # ------------------------------------------------------------------ intake (cycle thread): decode
     def _intake(self) -> bool:
-        """Parse what arrived since the last intake; True if a new good scene came in."""
+        """Decode what arrived since the last intake into the core; True if a new good scene came in."""
         new_scene = False
         with self._lock:
             states, self._new_states = self._new_states, {}
             nominals, self._new_nominals = self._new_nominals, {}
             scene, self._new_scene = self._new_scene, None
             mode, self._new_mode = self._new_mode, None
+        core = self.core
         if mode is not None:
             self._apply_mode(mode)
         if scene is not None:
+            payload, rx_ns = scene
             try:
-                arr, header = contract.decode_array(scene[0])
-                self.scene = parse_scene(arr, header)
+                arr, header = contract.decode_array(payload)
+                core.set_scene(parse_scene(arr, header), rx_ns)
                 new_scene = True
             except (contract.MessageError, ValueError) as exc:
-                self.stats["rejected"] += 1
-                self._warn_once(f"scene:{exc}", f"rejected scene: {exc}")
+                core.set_scene(None, rx_ns, str(exc))
         for vid, (payload, rx_ns) in states.items():
-            slot = self._slot(vid)
             try:
-                slot.state = parse_state(contract.decode_json(payload), vid, self.default_size)
-                slot.state_rx_ns = rx_ns
+                state = parse_state(contract.decode_json(payload), vid, core.default_size)
             except (contract.MessageError, ValueError) as exc:
-                # Keep the previous good state: it ages into "stale" if no good one follows.
-                self.stats["rejected"] += 1
-                self._warn_once(f"state:{exc}", f"rejected state of {vid}: {exc}", slot)
+                core.set_state(vid, None, rx_ns, str(exc))
+            else:
+                core.set_state(vid, state, rx_ns)
         for vid, (payload, rx_ns) in nominals.items():
-            slot = self._slot(vid)
-            slot.nominal_rx_ns = rx_ns
             try:
-                slot.nominal = parse_nominal(contract.decode_json(payload), vid)
-                slot.nominal_error = None
+                nominal = parse_nominal(contract.decode_json(payload), vid)
             except (contract.MessageError, ValueError) as exc:
-                slot.nominal = None
-                slot.nominal_error = str(exc)
-                self.stats["rejected"] += 1
-                self._warn_once(f"nominal:{exc}", f"rejected nominal of {vid}: {exc}", slot)
+                core.set_nominal(vid, None, rx_ns, str(exc))
+            else:
+                core.set_nominal(vid, nominal, rx_ns)
         return new_scene
 
     def _apply_mode(self, payload: bytes) -> None:
@@ -249,171 +215,53 @@ class Worker:
             if mode not in MODES:
                 raise contract.MessageError(f"mode must be one of {MODES}, got {mode!r}")
         except contract.MessageError as exc:
-            self.stats["rejected"] += 1
+            self.core.stats["rejected"] += 1
             log.warning("rejected mode switch: %s", exc)
             return
-        if mode != self.mode:
-            log.info("mode %s -> %s", self.mode, mode)
-            self.mode = mode
+        if mode != self.core.mode:
+            log.info("mode %s -> %s", self.core.mode, mode)
+            self.core.set_mode(mode)
         self._publish_status()
 
     # ------------------------------------------------------------------ the revision cycle
-    def _publisher(self, slot: Slot) -> Any:
-        if slot.publisher is None:
-            slot.publisher = self.session.declare_publisher(
-                contract.key_revised(slot.vehicle_id), congestion_control=self.command_cc,
+    def _publisher(self, vid: str) -> Any:
+        pub = self._publishers.get(vid)
+        if pub is None:
+            pub = self._publishers[vid] = self.session.declare_publisher(
+                contract.key_revised(vid), congestion_control=self.command_cc,
                 priority=zenoh.Priority.REAL_TIME, express=True)
-        return slot.publisher
-
-    def _age_ns(self, stamp_ns: int | None, rx_ns: int, now_ns: int) -> int:
-        return now_ns - (stamp_ns if stamp_ns is not None else rx_ns)
-
-    def plan(self, slot: Slot, now_ns: int) -> tuple[Nominal, str | None] | None:
-        """Whether and how to answer one vehicle: (nominal, fallback reason or None) or None = no command."""
-        if slot.nominal is None and slot.nominal_error is None:
-            return None
-        if now_ns - slot.nominal_rx_ns > self.stale_ns and (
-                slot.nominal is None or self._age_ns(slot.nominal.stamp_ns, slot.nominal_rx_ns, now_ns)
-                > self.stale_ns):
-            return None  # the planner is silent: the vehicle's watchdog brakes
-        ego = slot.state
-        if ego is None:
-            self._warn_once("unknown", f"nominal for unknown vehicle {slot.vehicle_id} (no state yet): "
-                            "skipped", slot)
-            return None
-        if slot.nominal is None:
-            return Nominal(0.0, 0.0, None, None), f"rejected nominal: {slot.nominal_error}"
-        if self.mode == "off":
-            return slot.nominal, None
-        state_age = self._age_ns(ego.stamp_ns, slot.state_rx_ns, now_ns)
-        if state_age > self.stale_ns:
-            return slot.nominal, f"stale ego state ({state_age / 1e6:.0f} ms > {self.stale_ns / 1e6:.0f} ms)"
-        scene = self.scene
-        if scene is None:
-            return slot.nominal, "stale perception (no scene received)"
-        if now_ns - scene.stamp_ns > self.stale_ns:
-            return slot.nominal, (f"stale perception ({(now_ns - scene.stamp_ns) / 1e6:.0f} ms > "
-                                  f"{self.stale_ns / 1e6:.0f} ms)")
-        return slot.nominal, None
-
-    def _request(self, slot: Slot, nominal: Nominal, obstacles: np.ndarray) -> dict[str, Any]:
-        ego = slot.state
-        assert ego is not None
-        try:
-            road = self.roads.road_for(ego.x_m, ego.y_m)
-        except Exception as exc:  # a map problem must not cost the vehicle its command
-            self._warn_once(f"road:{exc}", f"no road for {slot.vehicle_id}: {exc}", slot)
-            road = None
-        return build_request(ego, nominal, obstacles, road, self.mode)
-
-    def _fallback(self, slot: Slot, request: dict[str, Any], reason: str) -> dict[str, Any]:
-        try:
-            return fallback_command(request, reason)
-        except ValueError as exc:
-            # The request the worker built from validated messages was refused: say so, and brake.
-            self._warn_once(f"revise:{exc}", f"revise refused the request of {slot.vehicle_id}: {exc}", slot)
-            request.pop("limits", None)
-            return fallback_command(request, f"invalid request: {exc}")
-
-    def _message(self, slot: Slot, nominal: Nominal, resp: dict[str, Any], solve_us: float) -> dict[str, Any]:
-        """The revised command message: the core's response + telemetry + envelope."""
-        if resp.get("status") == "fallback":
-            self.stats["fallback"] += 1
-        scene = self.scene
-        slot.seq += 1
-        resp.update(mode=self.mode, solve_us=round(solve_us, 1),
-                    perception_stamp_ns=scene.stamp_ns if scene is not None else None,
-                    scene_seq=scene.seq if scene is not None else None,
-                    nominal_seq=slot.nominal.seq if slot.nominal else None,
-                    nominal_stamp_ns=slot.nominal.stamp_ns if slot.nominal else None,
-                    nominal={"accel_mps2": nominal.accel_mps2, "steer_rad": nominal.steer_rad},
-                    worker=self.shard_name)
-        return contract.stamp(resp, slot.seq, slot.vehicle_id)
+        return pub
 
     def cycle(self) -> int:
-        """One revision cycle over every vehicle of this shard; returns how many commands went out.
-
-        All vehicles to revise go through one ``revise_many`` call (the core's vectorised batch): at fleet
-        sizes the per-call overhead of ``revise`` dominates. ``solve_us`` is then each vehicle's share of
-        the batch; fallbacks are timed one by one.
-        """
+        """Decode what arrived, run one core cycle, stamp and publish; returns how many commands went out."""
         self._intake()
         t0 = time.perf_counter_ns()
-        now_ns = time.time_ns()
-        todo: list[tuple[Slot, Nominal, str | None]] = []
-        for slot in list(self.slots.values()):
-            try:
-                planned = self.plan(slot, now_ns)
-            except Exception as exc:
-                self._warn_once(f"plan:{type(exc).__name__}", f"vehicle {slot.vehicle_id}: {exc!r}", slot)
-                continue
-            if planned is not None:
-                todo.append((slot, *planned))
-        # The scene minus each ego, for all egos at once (one distance pass).
-        # Also in mode "off": the unrevised baseline still reports its barriers (min_h) for the dashboard.
-        revising = [i for i, (_, _, reason) in enumerate(todo) if reason is None]
-        obstacles: list[np.ndarray] = [_NO_OBSTACLES] * len(todo)
-        fresh = self.scene is not None and now_ns - self.scene.stamp_ns <= self.stale_ns
-        if revising and fresh:
-            egos = [todo[i][0].state for i in revising]
-            for i, obs in zip(revising, obstacles_for_all(egos, self.scene, now_ns=now_ns), strict=True):
-                obstacles[i] = obs
-        out: list[tuple[Slot, dict[str, Any]]] = []
-        batch: list[tuple[Slot, Nominal, Any]] = []
-        for (slot, nominal, reason), obs in zip(todo, obstacles, strict=True):
-            try:
-                request = self._request(slot, nominal, obs)
-                if reason is None:
-                    try:
-                        batch.append((slot, nominal, parse_request(request)))
-                        continue
-                    except ValueError as exc:
-                        self._warn_once(f"revise:{exc}", f"invalid request for {slot.vehicle_id}: {exc}",
-                                        slot)
-                        reason = f"invalid request: {exc}"
-                t1 = time.perf_counter_ns()
-                resp = self._fallback(slot, request, reason)
-                out.append((slot, self._message(slot, nominal, resp, (time.perf_counter_ns() - t1) / 1e3)))
-            except Exception as exc:  # one vehicle's problem never stops the others
-                self._warn_once(f"cycle:{type(exc).__name__}", f"vehicle {slot.vehicle_id}: {exc!r}", slot)
-        if batch:
-            t1 = time.perf_counter_ns()
-            try:
-                responses = revise_many([inp for _, _, inp in batch])
-            except Exception as exc:  # never expected (inputs are parsed): serve one by one
-                log.error("revise_many failed (%r); revising one by one", exc)
-                responses = []
-                for _, _, inp in batch:
-                    try:
-                        responses.append(revise_parsed(inp))
-                    except Exception as exc1:
-                        responses.append({"accel_mps2": float(inp.limits.accel_min_mps2),
-                                          "steer_rad": 0.0, "status": "fallback",
-                                          "reason": f"revision failed: {exc1!r}", "barriers": [],
-                                          "road_barriers": [], "min_h": None, "active": []})
-            share_us = (time.perf_counter_ns() - t1) / 1e3 / len(batch)
-            for (slot, nominal, _), resp in zip(batch, responses, strict=True):
-                out.append((slot, self._message(slot, nominal, resp, share_us)))
+        out = self.core.step(time.time_ns())
         sent = 0
-        for slot, msg in out:
+        for vid, body in out:
+            seq = self._seq[vid] = self._seq.get(vid, 0) + 1
             try:
-                payload = contract.encode_json(msg)
+                payload = contract.encode_json(contract.stamp(body, seq, vid))
             except ValueError as exc:  # e.g. a NaN in a response: never on the wire
-                self._warn_once(f"encode:{exc}", f"vehicle {slot.vehicle_id}: bad response {exc}", slot)
+                key = (vid, f"encode:{exc}")
+                if key not in self._warned:
+                    self._warned.add(key)
+                    log.warning("vehicle %s: bad response %s", vid, exc)
                 continue
-            self._publisher(slot).put(payload)
+            self._publisher(vid).put(payload)
             sent += 1
-        self.stats["cycles"] += 1
-        self.stats["commands"] += sent
-        self.stats["last_cycle_us"] = (time.perf_counter_ns() - t0) // 1000
+        stats = self.core.stats
+        stats["commands"] -= len(out) - sent  # the status counts the commands that went out
+        stats["last_cycle_us"] = (time.perf_counter_ns() - t0) // 1000  # including the puts
         return sent
 
     def _publish_status(self) -> None:
         self._last_status = time.monotonic()
         cc = "block" if self.command_cc == zenoh.CongestionControl.BLOCK else "drop"
-        msg = contract.stamp({"mode": self.mode, "shard": f"{self.shard[0]}/{self.shard[1]}",
-                              "stale_ms": self.stale_ns / 1e6, "vehicles": len(self.slots), "command_cc": cc,
-                              **self.stats}, 0)
+        core = self.core
+        msg = contract.stamp({"mode": core.mode, "shard": f"{self.shard[0]}/{self.shard[1]}",
+                              "stale_ms": core.stale_ns / 1e6, "vehicles": len(core.vehicle_ids()),
+                              "command_cc": cc, **core.stats}, 0)
         with contextlib.suppress(Exception):
             self._status_pub.put(contract.encode_json(msg))
 
@@ -439,8 +287,7 @@ class Worker:
                 self._publish_status()
 
     def close(self) -> None:
-        entities = [*self._subs, self._token, self._status_pub]
-        entities += [s.publisher for s in self.slots.values() if s.publisher is not None]
+        entities = [*self._subs, self._token, self._status_pub, *self._publishers.values()]
         for entity in entities:
             with contextlib.suppress(Exception):
                 entity.undeclare()

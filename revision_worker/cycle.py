@@ -1,0 +1,327 @@
+"""The revision worker's cycle as a pure core: the safety policy of ``revisor worker`` without a network.
+
+Consumes, per vehicle of its shard, the newest decoded ego state and nominal command (or the reason they
+were rejected) with the time they arrived, the newest fused scene, the mode and, once per cycle, ``now_ns``.
+Produces, per cycle, one revised-command body per vehicle to answer: the core's response ``accel_mps2,
+steer_rad, status, barriers, road_barriers, reason, min_h, active`` + telemetry ``mode, solve_us,
+perception_stamp_ns, scene_seq, nominal_seq, nominal_stamp_ns, nominal {accel_mps2, steer_rad}, worker``.
+The envelope (``id, stamp_ns, seq, schema``, :func:`revisor.contract.stamp`) is the caller's: the Zenoh node
+(:mod:`revision_worker.process`) or an in-process world loop.
+
+No middleware, no wall clock: the caller decodes the messages (:func:`revision_worker.requests.parse_state`
+and friends), passes the arrival times and ``now_ns``. The only clock read is a performance counter for
+``solve_us`` and ``last_cycle_us`` (``timer=``, injectable).
+
+The rules (``stale_ms``, default 200 ms, the vehicles' watchdog time), per vehicle with a nominal:
+
+* a nominal older than ``stale_ms`` (by its ``stamp_ns``, else by arrival) gets no command at all: the
+  planner is gone and the vehicle's own watchdog brakes;
+* a vehicle with a nominal but no state yet is skipped (warned once);
+* a rejected nominal gets the fallback command with reason ``rejected nominal: <why>``;
+* mode ``off``: the nominal passes (the core still reports its barriers);
+* modes ``obstacles``/``full``: an ego state or a scene older than ``stale_ms`` (or no scene at all) gives
+  the fallback (maximum braking, steering along the road) with reason ``stale ego state (...)`` /
+  ``stale perception (...)``; otherwise the request (scene minus the ego, the road window) is revised.
+
+All vehicles to revise go through one :func:`revision_worker.revise_many` call; if that raises (never
+expected) they are revised one by one. One vehicle's problem never costs another its command.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from revision_worker import fallback_command, revise_many
+from revision_worker.core import revise_parsed
+from revision_worker.request import parse_request
+from revision_worker.requests import (
+    EgoState,
+    Nominal,
+    SceneArrays,
+    build_request,
+    obstacles_for_all,
+    shard_of,
+)
+from revisor.contract import MODES
+
+__all__ = ["STALE_MS", "Roads", "WorkerCycle"]
+
+log = logging.getLogger("revisor.worker")
+
+STALE_MS = 200.0
+_NO_OBSTACLES = np.empty((0, 7))
+
+
+def _log_warning(message: str) -> None:
+    log.warning("%s", message)
+
+
+class Roads(Protocol):
+    """What the cycle needs of the map (:class:`revision_worker.requests.RoadWindows` is one)."""
+
+    def road_for(self, x_m: float, y_m: float) -> dict[str, Any]: ...
+
+
+@dataclass
+class _Slot:
+    """What the cycle knows about one vehicle."""
+
+    vehicle_id: str
+    state: EgoState | None = None
+    state_rx_ns: int = 0
+    nominal: Nominal | None = None
+    nominal_rx_ns: int = 0
+    nominal_error: str | None = None  # the newest nominal was rejected (why)
+    warned: set[str] = field(default_factory=set)
+
+
+class WorkerCycle:
+    """Per-vehicle slots, the fused scene and the mode; :meth:`step` is one revision cycle.
+
+    ``roads``: anything with ``road_for(x_m, y_m)`` (a ``RoadWindows``) or ``None`` (requests without a road).
+    ``default_size``: (length, width, wheelbase) for decoders of states without a size (not used here).
+    ``warn``: called with each warning, once per vehicle and reason (default: the ``revisor.worker`` log).
+    ``timer``: the performance counter (ns) for ``solve_us`` / ``last_cycle_us``.
+    """
+
+    def __init__(self, roads: Roads | None, *, mode: str = "full", stale_ms: float = STALE_MS,
+                 shard: tuple[int, int] = (0, 1), default_size: tuple[float, float, float] | None = None,
+                 name: str = "0of1", warn: Callable[[str], None] | None = None,
+                 timer: Callable[[], int] = time.perf_counter_ns) -> None:
+        self.roads = roads
+        self.mode = "full"
+        self.set_mode(mode)
+        self.stale_ns = int(stale_ms * 1e6)
+        self.shard = shard
+        self.default_size = default_size
+        self.name = name
+        self.stats: dict[str, int] = {"cycles": 0, "commands": 0, "rejected": 0, "fallback": 0,
+                                      "last_cycle_us": 0}
+        self.scene: SceneArrays | None = None
+        self._warn = warn if warn is not None else _log_warning
+        self._timer = timer
+        self._slots: dict[str, _Slot] = {}
+        self._warned: set[str] = set()
+        self._requests: dict[str, dict[str, Any]] = {}
+
+    # ------------------------------------------------------------------ inputs
+    def set_mode(self, mode: str) -> None:
+        """Switch the mode (one of ``revisor.contract.MODES``); ``ValueError`` otherwise."""
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        self.mode = mode
+
+    def mine(self, vehicle_id: str) -> bool:
+        """Whether this shard serves ``vehicle_id``."""
+        return shard_of(vehicle_id, self.shard[1]) == self.shard[0]
+
+    def vehicle_ids(self) -> list[str]:
+        """The vehicles this cycle has heard of (a state or a nominal, good or rejected)."""
+        return list(self._slots)
+
+    def set_state(self, vehicle_id: str, state: EgoState | None, rx_ns: int,
+                  error: str | None = None) -> None:
+        """The newest state of a vehicle, received at ``rx_ns``; ``state=None`` + ``error``: it was
+        rejected (the previous good state is kept and ages into "stale" if no good one follows). Other
+        shards' vehicles are ignored."""
+        if not self.mine(vehicle_id):
+            return
+        slot = self._slot(vehicle_id)
+        if state is not None:
+            slot.state = state
+            slot.state_rx_ns = rx_ns
+            return
+        error = error or "no state"
+        self.stats["rejected"] += 1
+        self._warn_once(f"state:{error}", f"rejected state of {vehicle_id}: {error}", slot)
+
+    def set_nominal(self, vehicle_id: str, nominal: Nominal | None, rx_ns: int,
+                    error: str | None = None) -> None:
+        """The newest nominal command of a vehicle, received at ``rx_ns``; ``nominal=None`` + ``error``: it
+        was rejected, and the vehicle gets a fallback naming the reason. Other shards' vehicles are
+        ignored."""
+        if not self.mine(vehicle_id):
+            return
+        slot = self._slot(vehicle_id)
+        slot.nominal_rx_ns = rx_ns
+        if nominal is not None:
+            slot.nominal = nominal
+            slot.nominal_error = None
+            return
+        error = error or "no nominal"
+        slot.nominal = None
+        slot.nominal_error = error
+        self.stats["rejected"] += 1
+        self._warn_once(f"nominal:{error}", f"rejected nominal of {vehicle_id}: {error}", slot)
+
+    def set_scene(self, scene: SceneArrays | None, rx_ns: int, error: str | None = None) -> None:
+        """The newest fused scene (its age counts from its ``stamp_ns``; ``rx_ns`` is not used);
+        ``scene=None`` + ``error``: it was rejected and the previous scene is kept (it ages into stale)."""
+        if scene is not None:
+            self.scene = scene
+            return
+        error = error or "no scene"
+        self.stats["rejected"] += 1
+        self._warn_once(f"scene:{error}", f"rejected scene: {error}")
+
+    # ------------------------------------------------------------------ internals
+    def _warn_once(self, key: str, message: str, slot: _Slot | None = None) -> None:
+        seen = slot.warned if slot is not None else self._warned
+        if key not in seen:
+            seen.add(key)
+            self._warn(message)
+
+    def _slot(self, vid: str) -> _Slot:
+        slot = self._slots.get(vid)
+        if slot is None:
+            slot = self._slots[vid] = _Slot(vid)
+        return slot
+
+    @staticmethod
+    def _age_ns(stamp_ns: int | None, rx_ns: int, now_ns: int) -> int:
+        return now_ns - (stamp_ns if stamp_ns is not None else rx_ns)
+
+    def _plan(self, slot: _Slot, now_ns: int) -> tuple[Nominal, str | None] | None:
+        """Whether and how to answer one vehicle: (nominal, fallback reason or None) or None = no command."""
+        if slot.nominal is None and slot.nominal_error is None:
+            return None
+        if now_ns - slot.nominal_rx_ns > self.stale_ns and (
+                slot.nominal is None or self._age_ns(slot.nominal.stamp_ns, slot.nominal_rx_ns, now_ns)
+                > self.stale_ns):
+            return None  # the planner is silent: the vehicle's watchdog brakes
+        ego = slot.state
+        if ego is None:
+            self._warn_once("unknown", f"nominal for unknown vehicle {slot.vehicle_id} (no state yet): "
+                            "skipped", slot)
+            return None
+        if slot.nominal is None:
+            return Nominal(0.0, 0.0, None, None), f"rejected nominal: {slot.nominal_error}"
+        if self.mode == "off":
+            return slot.nominal, None
+        state_age = self._age_ns(ego.stamp_ns, slot.state_rx_ns, now_ns)
+        if state_age > self.stale_ns:
+            return slot.nominal, f"stale ego state ({state_age / 1e6:.0f} ms > {self.stale_ns / 1e6:.0f} ms)"
+        scene = self.scene
+        if scene is None:
+            return slot.nominal, "stale perception (no scene received)"
+        if now_ns - scene.stamp_ns > self.stale_ns:
+            return slot.nominal, (f"stale perception ({(now_ns - scene.stamp_ns) / 1e6:.0f} ms > "
+                                  f"{self.stale_ns / 1e6:.0f} ms)")
+        return slot.nominal, None
+
+    def _request(self, slot: _Slot, nominal: Nominal, obstacles: np.ndarray) -> dict[str, Any]:
+        ego = slot.state
+        assert ego is not None
+        road = None
+        if self.roads is not None:
+            try:
+                road = self.roads.road_for(ego.x_m, ego.y_m)
+            except Exception as exc:  # a map problem must not cost the vehicle its command
+                self._warn_once(f"road:{exc}", f"no road for {slot.vehicle_id}: {exc}", slot)
+        return build_request(ego, nominal, obstacles, road, self.mode)
+
+    def _fallback(self, slot: _Slot, request: dict[str, Any], reason: str) -> dict[str, Any]:
+        try:
+            return fallback_command(request, reason)
+        except ValueError as exc:
+            # The request built from validated messages was refused: say so, and brake.
+            self._warn_once(f"revise:{exc}", f"revise refused the request of {slot.vehicle_id}: {exc}", slot)
+            request.pop("limits", None)
+            return fallback_command(request, f"invalid request: {exc}")
+
+    def _body(self, slot: _Slot, nominal: Nominal, resp: dict[str, Any], solve_us: float) -> dict[str, Any]:
+        """The revised command body: the core's response + telemetry (no envelope)."""
+        if resp.get("status") == "fallback":
+            self.stats["fallback"] += 1
+        scene = self.scene
+        resp.update(mode=self.mode, solve_us=round(solve_us, 1),
+                    perception_stamp_ns=scene.stamp_ns if scene is not None else None,
+                    scene_seq=scene.seq if scene is not None else None,
+                    nominal_seq=slot.nominal.seq if slot.nominal else None,
+                    nominal_stamp_ns=slot.nominal.stamp_ns if slot.nominal else None,
+                    nominal={"accel_mps2": nominal.accel_mps2, "steer_rad": nominal.steer_rad},
+                    worker=self.name)
+        return resp
+
+    # ------------------------------------------------------------------ the cycle
+    def step(self, now_ns: int) -> list[tuple[str, dict[str, Any]]]:
+        """One revision cycle at ``now_ns`` over every vehicle of this shard: (vehicle id, body) per command.
+
+        All vehicles to revise go through one ``revise_many`` call (the core's vectorised batch): at fleet
+        sizes the per-call overhead of ``revise`` dominates. ``solve_us`` is then each vehicle's share of
+        the batch; fallbacks are timed one by one. ``stats["commands"]`` counts the bodies returned.
+        """
+        t0 = self._timer()
+        requests: dict[str, dict[str, Any]] = {}
+        todo: list[tuple[_Slot, Nominal, str | None]] = []
+        for slot in list(self._slots.values()):
+            try:
+                planned = self._plan(slot, now_ns)
+            except Exception as exc:
+                self._warn_once(f"plan:{type(exc).__name__}", f"vehicle {slot.vehicle_id}: {exc!r}", slot)
+                continue
+            if planned is not None:
+                todo.append((slot, *planned))
+        # The scene minus each ego, for all egos at once (one distance pass).
+        # Also in mode "off": the unrevised baseline still reports its barriers (min_h) for the dashboard.
+        revising = [i for i, (_, _, reason) in enumerate(todo) if reason is None]
+        obstacles: list[np.ndarray] = [_NO_OBSTACLES] * len(todo)
+        scene = self.scene
+        if revising and scene is not None and now_ns - scene.stamp_ns <= self.stale_ns:
+            egos = [todo[i][0].state for i in revising]
+            for i, obs in zip(revising, obstacles_for_all(egos, scene, now_ns=now_ns), strict=True):
+                obstacles[i] = obs
+        out: list[tuple[str, dict[str, Any]]] = []
+        batch: list[tuple[_Slot, Nominal, Any]] = []
+        for (slot, nominal, reason), obs in zip(todo, obstacles, strict=True):
+            try:
+                request = self._request(slot, nominal, obs)
+                requests[slot.vehicle_id] = request
+                if reason is None:
+                    try:
+                        batch.append((slot, nominal, parse_request(request)))
+                        continue
+                    except ValueError as exc:
+                        self._warn_once(f"revise:{exc}", f"invalid request for {slot.vehicle_id}: {exc}",
+                                        slot)
+                        reason = f"invalid request: {exc}"
+                t1 = self._timer()
+                resp = self._fallback(slot, request, reason)
+                out.append((slot.vehicle_id, self._body(slot, nominal, resp, (self._timer() - t1) / 1e3)))
+            except Exception as exc:  # one vehicle's problem never stops the others
+                self._warn_once(f"cycle:{type(exc).__name__}", f"vehicle {slot.vehicle_id}: {exc!r}", slot)
+        if batch:
+            t1 = self._timer()
+            try:
+                responses = revise_many([inp for _, _, inp in batch])
+            except Exception as exc:  # never expected (inputs are parsed): serve one by one
+                log.error("revise_many failed (%r); revising one by one", exc)
+                responses = [self._revise_one(inp) for _, _, inp in batch]
+            share_us = (self._timer() - t1) / 1e3 / len(batch)
+            for (slot, nominal, _), resp in zip(batch, responses, strict=True):
+                out.append((slot.vehicle_id, self._body(slot, nominal, resp, share_us)))
+        self._requests = requests
+        self.stats["cycles"] += 1
+        self.stats["commands"] += len(out)
+        self.stats["last_cycle_us"] = (self._timer() - t0) // 1000
+        return out
+
+    @staticmethod
+    def _revise_one(inp: Any) -> dict[str, Any]:
+        try:
+            return revise_parsed(inp)
+        except Exception as exc:
+            return {"accel_mps2": float(inp.limits.accel_min_mps2), "steer_rad": 0.0, "status": "fallback",
+                    "reason": f"revision failed: {exc!r}", "barriers": [], "road_barriers": [], "min_h": None,
+                    "active": []}
+
+    def last_requests(self) -> dict[str, dict[str, Any]]:
+        """vehicle id -> the request built for it in the last :meth:`step` (references, not copies: a
+        fallback may have dropped its ``limits``)."""
+        return dict(self._requests)
