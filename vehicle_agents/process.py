@@ -30,7 +30,9 @@ import zenoh
 
 from revisor import contract
 from revisor.datafile import DataError
+from revisor.errors import InputError
 from revisor.fleet_scenarios import DEFAULT_SCENARIO, FleetScenario, list_scenarios, load_scenario
+from revisor.messages import Revised, SimControl, decode, to_builtins
 from revisor.transport import (
     add_connect_flag,
     connect_endpoints,
@@ -43,18 +45,7 @@ from vehicle_agents.planners import Neighbour
 
 log = logging.getLogger("revisor.vehicles")
 
-# Field names under which the worker reports the stamps of what it used (first one present wins).
-PERCEPTION_STAMP_FIELDS = ("scene_stamp_ns", "perception_stamp_ns", "frame_stamp_ns")
-NOMINAL_STAMP_FIELDS = ("nominal_stamp_ns",)
 SCENE_STALE_S = 0.5  # an older scene is not used by the planners
-
-
-def _first_int(msg: dict[str, Any], names: tuple[str, ...]) -> int | None:
-    for n in names:
-        v = msg.get(n)
-        if isinstance(v, int) and not isinstance(v, bool):
-            return v
-    return None
 
 
 class VehicleStats:
@@ -124,8 +115,10 @@ class FleetProcess:
             rx_ns = time.time_ns()
             rx_s = time.monotonic()
             try:
-                msg = contract.decode_json(sample.payload.to_bytes())
-            except contract.MessageError as exc:
+                # Typed and bounded at the edge: a 401-digit number or deep nesting is a rejection, not a
+                # crash of the vehicle process (and of its watchdog with it).
+                msg = decode(sample.payload.to_bytes(), Revised)
+            except InputError as exc:
                 stats.rejected += 1
                 self._warn(vid, f"{vid}: rejected revised command: {exc}")
                 return
@@ -136,10 +129,10 @@ class FleetProcess:
             stats.first_rx_s = stats.first_rx_s or rx_s
             stats.last_rx_s = rx_s
             stats.rx_s.append(rx_s)
-            frame_ns = _first_int(msg, PERCEPTION_STAMP_FIELDS)
+            frame_ns = msg.perception_stamp_ns  # the camera frame the worker used
             if frame_ns is not None:
                 stats.e2e_ms.append((rx_ns - frame_ns) * 1e-6)
-            nominal_ns = _first_int(msg, NOMINAL_STAMP_FIELDS)
+            nominal_ns = msg.nominal_stamp_ns
             if nominal_ns is not None:
                 stats.nominal_ms.append((rx_ns - nominal_ns) * 1e-6)
 
@@ -150,8 +143,8 @@ class FleetProcess:
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
-            self._control.append(contract.decode_json(sample.payload.to_bytes()))
-        except contract.MessageError as exc:
+            self._control.append(decode(sample.payload.to_bytes(), SimControl))
+        except InputError as exc:
             log.warning("rejected sim control message: %s", exc)
 
     def _warn(self, key: str, text: str) -> None:
@@ -165,28 +158,24 @@ class FleetProcess:
     def _apply_control(self, now_s: float) -> None:
         while self._control:
             msg = self._control.popleft()
-            cmd = msg.get("command")
-            if cmd == "pause":
+            if msg.command == "pause":
                 self.paused = True
-            elif cmd == "resume":
+            elif msg.command == "resume":
                 self.paused = False
-            elif cmd == "disturb":
-                vid = msg.get("vehicle")
-                if not isinstance(vid, str) or vid not in self.agents:
+            else:  # "disturb" (the decoder admits nothing else, and checked vehicle and kind)
+                if msg.vehicle not in self.agents:
                     continue  # another process's vehicle (or unknown): not ours to answer
-                reason = self.agents[vid].disturb(str(msg.get("kind")), now_s)
+                reason = self.agents[msg.vehicle].disturb(str(msg.kind), now_s)
                 if reason:
                     log.warning("disturb rejected: %s", reason)
                 else:
-                    log.info("disturbance %s on %s", msg.get("kind"), vid)
-            else:
-                log.warning("unknown sim control command %r", cmd)
+                    log.info("disturbance %s on %s", msg.kind, msg.vehicle)
 
     def _take_revised(self, now_s: float) -> None:
         now_ns = time.time_ns()
         for vid in list(self._inbox):
             msg, _rx_s = self._inbox.pop(vid)
-            reason = self.agents[vid].on_revised(msg, now_s, now_ns)
+            reason = self.agents[vid].on_revised(to_builtins(msg), now_s, now_ns)
             if reason:
                 self.stats[vid].rejected += 1
                 self._warn(vid, f"{vid}: rejected revised command: {reason}")
