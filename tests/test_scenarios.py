@@ -6,7 +6,8 @@
 - the irregular obstacle is hit without supplementary boxes and avoided with them (the ablation);
 - scenario files are validated: unknown keys are rejected with the key's path.
 
-Real closed loops (shared vehicle model, planners, perception conversion and revision core), no mocks.
+Real closed loops (:func:`hub.world.run_world`: the shared vehicle model and planners, the fleet's
+perception conversion and fusion, the fleet's worker cycle), no mocks.
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ import pytest
 import shapely
 
 from hub import closed_loop, scenario, scenario_cli
-from revisor.geometry import box_corners
+from hub.world import ego_state_of, perceive
+from revision_worker.requests import obstacles_for
+from revisor.geometry import KIND_SUPPLEMENTARY, box_corners
 
 ALL = scenario.list_names()
 LATERAL = ["cut_in_right", "cut_in_curve", "ramp_left", "ramp_behind", "mcct_cut_in"]
@@ -85,23 +88,32 @@ def test_irregular_load_is_hit_without_supplementary_boxes_and_avoided_with_them
 
 
 def test_the_load_only_shows_up_as_a_supplementary_box_covering_it():
+    """What the worker gets (the fleet's perception, fusion and ego exclusion): the truck's box, and only
+    with supplementary boxes static boxes that cover its load."""
     sc = _short("irregular_load")
-    road = closed_loop.ReferencePath(sc.road.centerline_m)
-    ego = closed_loop._initial_state(road, sc.ego)
+    world = closed_loop.ScenarioWorld(sc)
     # Move the ego close enough for the load to be inside the grid window.
-    truck_spec = sc.vehicles[0]
-    truck = closed_loop._initial_state(road, truck_spec)
-    ego = closed_loop.VehicleState(x_m=truck.x_m - 15.0, y_m=ego.y_m, yaw_rad=ego.yaw_rad,
-                                   speed_mps=ego.speed_mps)
-    without, n0 = closed_loop.perceive(sc, ego, [truck], supplementary=False)
-    with_, n1 = closed_loop.perceive(sc, ego, [truck], supplementary=True)
+    truck = world.others[0]
+    world.ego = closed_loop.VehicleState(x_m=truck.x_m - 15.0, y_m=world.ego.y_m, yaw_rad=world.ego.yaw_rad,
+                                         speed_mps=world.ego.speed_mps)
+    ego_state = ego_state_of("ego", world.ego, sc.ego.params, (), 0)
+
+    def worker_view(supplementary):
+        p = closed_loop.perception_of(sc, supplementary)
+        scene, rows, labels = perceive(world.bodies(0.0), {"ego": (world.ego.x_m, world.ego.y_m)}, p, 0,
+                                       np.random.default_rng(0))
+        n_sup = int(np.count_nonzero(rows[:, 7] == KIND_SUPPLEMENTARY))
+        return obstacles_for(ego_state, scene, now_ns=0), n_sup, labels
+
+    without, n0, labels0 = worker_view(False)
+    with_, n1, labels1 = worker_view(True)
+    assert "ego" in labels0 and "ego" in labels1, "the ego is in the scene; the worker takes it out"
     assert n0 == 0 and len(without) == 1
     assert n1 >= 1 and len(with_) == 1 + n1
-    load = closed_loop.load_polygons(truck, truck_spec)[0]
-    boxes = [shapely.Polygon(box_corners(o["x_m"], o["y_m"], o["length_m"], o["width_m"],
-                                         o["yaw_rad"])) for o in with_[1:]]
+    load = shapely.Polygon(world.bodies(0.0)[1].parts()[1][1])
+    boxes = [shapely.Polygon(box_corners(*o[:5])) for o in with_[1:]]
     assert shapely.union_all(boxes).buffer(1e-9).covers(load)
-    assert all(o["vx_mps"] == 0.0 and o["vy_mps"] == 0.0 for o in with_[1:])
+    assert all(o[5] == 0.0 and o[6] == 0.0 for o in with_[1:])
 
 
 def test_a_run_is_reproducible():
