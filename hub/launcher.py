@@ -10,7 +10,7 @@ Starts, each as its own subprocess in its own process group (``revisor ROLE ...`
 4. the vehicles (``revisor vehicles``): one process per group of up to ``vehicles_per_process`` vehicles
    of the scenario (default scenario: 5 per process, so the default 10 vehicles run in 2 processes), at
    most ``--max-vehicle-processes`` (4) processes: 50 vehicles run as 4 groups of 13;
-5. the dashboard (``revisor dashboard --port``) unless ``--no-dashboard`` or ``dashboard/app.py`` is absent.
+5. the dashboard (``revisor dashboard --port``) unless ``--no-dashboard``.
 
 Prints the endpoint, the process layout and the dashboard URL. A child that dies unexpectedly is logged.
 Stopping: SIGTERM to every process group (clients first, the hub last), wait, then SIGKILL what is left,
@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
-import importlib.util
 import math
 import os
 import signal
@@ -71,10 +70,6 @@ class Child:
     @property
     def pgid(self) -> int:
         return self.proc.pid  # start_new_session: the child leads its own process group
-
-
-def role_available(module: str) -> bool:
-    return importlib.util.find_spec(module) is not None
 
 
 class Launcher:
@@ -211,8 +206,6 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
     cameras = [str(c["id"]) for c in scenario.road_map.cameras]
     if args.no_perception:
         layout.append("perception: off (--no-perception)")
-    elif not role_available("perception_bridge.process"):
-        layout.append("perception: perception_bridge/process.py not there yet: skipped")
     else:
         n = max(1, min(args.bridges, len(cameras) or 1))
         for i in range(n):
@@ -223,8 +216,6 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
             layout.append(f"perception bridge{i}: cameras {','.join(part) or 'all'}")
     if args.no_worker:
         layout.append("worker: off (--no-worker)")
-    elif not role_available("revision_worker.process"):
-        layout.append("worker: revision_worker/process.py not there yet: skipped (vehicles will hold still)")
     else:
         n_workers = max(1, args.workers)
         for i in range(n_workers):
@@ -251,16 +242,15 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
     if args.external:
         layout.append(f"external (nominal from outside): {','.join(args.external)}")
     url = None
+    dash = None
     if args.no_dashboard:
         layout.append("dashboard: off (--no-dashboard)")
-    elif not role_available("dashboard.app"):
-        layout.append("dashboard: dashboard/app.py not there yet: skipped")
     else:
         dash = launcher.spawn("dashboard", ["dashboard", *connect, "--port", str(args.dashboard_port)],
                               capture=True)
     for line in layout:
         _say(line)
-    if not args.no_dashboard and role_available("dashboard.app"):
+    if dash is not None:
         # viser silently takes the next port when the asked one is busy: report the one it bound.
         line = launcher.wait_line(dash, "dashboard: http", DASHBOARD_START_S, abort=stop)
         url = line.split(" ", 1)[1] if line else (f"(not up after {DASHBOARD_START_S:g} s; asked for port "

@@ -6,7 +6,7 @@ scouting off. On top of the router it serves:
 
 * ``revisor/map`` — a queryable answering with the road map JSON (``revisor.maps``), for late joiners;
 * the scene fusion (``hub.fusion_service.start_fusion(session, cameras, rate_hz)``), so the cloud fuses the
-  cameras into ``revisor/scene/obstacles`` as in MCCT; skipped with a log line if that module is missing;
+  cameras into ``revisor/scene/obstacles`` as in MCCT (``--no-fusion``: without it);
 * its liveliness token ``revisor/alive/hub/router``.
 
 Prints one line ``hub: listening on <endpoint> ...`` once ready (the launcher and tests read it).
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib
 import json
 import logging
 import sys
@@ -89,14 +88,11 @@ class Hub:
 
 
 def _start_fusion(session: zenoh.Session, cameras: list[str], rate_hz: float) -> Any:
-    """Start the colleague-owned fusion service if it exists (imported lazily, so the hub runs without)."""
+    """Start the scene fusion (imported here: a ``--no-fusion`` hub does not load the fusion and shapely)."""
+    from hub.fusion_service import start_fusion
+
     try:
-        service = importlib.import_module("hub.fusion_service")
-    except ImportError as exc:
-        log.warning("scene fusion not available (hub.fusion_service: %s); the hub runs without it", exc)
-        return None
-    try:
-        handle = service.start_fusion(session, cameras, rate_hz)
+        handle = start_fusion(session, cameras, rate_hz)
     except Exception as exc:
         log.error("scene fusion failed to start: %s", exc)
         return None
