@@ -8,6 +8,9 @@ Produces: each vehicle's true state (``.../state``, ~50 Hz) and its planner's no
 
 - ``dynamics.py``  the one vehicle model: the paper's kinematic bicycle with actuator lag and limits
 - ``planners.py``  the one set of planners: IDM-like lane following blind to cut-ins, pure pursuit
+- ``disturbances.py`` the one library of scripted disturbances (brake, cut_in, swerve): what a disturbing
+  vehicle wants at a time (lateral target offset, forced acceleration, look-ahead, over?); pure. The fleet's
+  agents and the in-process scenarios (``hub.closed_loop``) both run it
 - ``agent.py``     one vehicle: planner, scripted disturbances, command intake, 200 ms watchdog (pure)
 - ``process.py``   ``revisor vehicles``: a group of agents in one process over Zenoh
 

@@ -7,9 +7,12 @@ monotonic time ``now_s`` and the messages it received. Per vehicle:
   blind to cut-ins, + pure pursuit), ``pure_pursuit`` (tracks the lane at the desired speed, ignores
   everyone), ``stopped`` (a broken-down car), ``external`` (no built-in planner: an outside process
   publishes the nominal command). :meth:`VehicleAgent.nominal` gives the nominal ``(accel, steer)``.
-* **disturbances** from the scenario schedule or on demand (:meth:`VehicleAgent.disturb`): ``brake`` (the
-  nominal becomes hard braking for ``duration_s``), ``cut_in`` (abrupt change to the neighbouring lane with a
-  short look-ahead, blind to the vehicles there), ``swerve`` (a sinusoidal lateral excursion and back).
+* **disturbances** from the scenario schedule or on demand (:meth:`VehicleAgent.disturb`), run by
+  :mod:`vehicle_agents.disturbances` (the library the in-process scenarios share): ``brake`` (the nominal
+  becomes hard braking for ``duration_s``), ``cut_in`` (abrupt change to the neighbouring lane with a short
+  look-ahead, blind to the vehicles there), ``swerve`` (a sinusoidal lateral excursion and back). The agent
+  picks the cut-in's target lane and switches to it; the library says what to steer at and whether to
+  force an acceleration, and when the disturbance is over.
 * **revised commands** (:meth:`VehicleAgent.on_revised`): validated (finite numbers, right id, not older
   than the watchdog time); the latest one is applied.
 * **watchdog**: when no valid revised command arrived for ``watchdog_s`` (default 0.2 s), the vehicle
@@ -23,26 +26,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 from revisor.contract import MessageError, age_s, require_number
 from revisor.fleet_scenarios import DisturbanceSpec, VehicleSpec
 from revisor.maps import RoadMap
 from revisor.reference_path import ReferencePath
+from vehicle_agents.disturbances import FLEET_DEFAULT_DURATION_S, KINDS, Disturbance, effect, from_fleet_spec
 from vehicle_agents.dynamics import VehicleParams, VehicleState, step
 from vehicle_agents.planners import IdmParams, LaneFollower, Neighbour, pure_pursuit_steer
 
 WATCHDOG_S = 0.2  # no revised command for this long -> brake to a stop
-
-
-@dataclass
-class ActiveDisturbance:
-    kind: str
-    start_s: float
-    end_s: float
-    accel_mps2: float
-    amplitude_m: float
 
 
 class VehicleAgent:
@@ -69,7 +63,7 @@ class VehicleAgent:
         self.nominal_cmd: tuple[float, float] | None = None  # own latest nominal (built-in planners)
         self.applied: tuple[float, float] = (0.0, 0.0)
         self.watchdog = spec.revised  # no revised command yet: hold still
-        self.disturbance: ActiveDisturbance | None = None
+        self.disturbance: Disturbance | None = None
         self._next_scripted = [d.at_s for d in spec.disturbances]
         self.rejected = 0
 
@@ -133,16 +127,12 @@ class VehicleAgent:
         else:
             cmd = self._follower().command(self.state, p, neighbours)
         if dist is not None:
-            if dist.kind == "brake":
-                cmd = (dist.accel_mps2, cmd[1])
-            elif dist.kind == "cut_in":
-                # Aggressive: half the usual look-ahead toward the new lane.
-                steer = pure_pursuit_steer(self.state, self.lane, p.wheelbase_m, 0.5 * self._lookahead_m())
-                cmd = (cmd[0], steer)
-            elif dist.kind == "swerve":
-                phase = (now_s - dist.start_s) / max(dist.end_s - dist.start_s, 1e-3)
-                offset = dist.amplitude_m * math.sin(math.pi * min(max(phase, 0.0), 1.0))
-                steer = pure_pursuit_steer(self.state, self.lane, p.wheelbase_m, self._lookahead_m(), offset)
+            e = effect(dist, now_s, self.state.speed_mps)
+            if e.accel_mps2 is not None:
+                cmd = (e.accel_mps2, cmd[1])
+            if e.offset_m is not None:  # steer at the offset from the (new) lane, look-ahead as it says
+                steer = pure_pursuit_steer(self.state, self.lane, p.wheelbase_m,
+                                           e.lookahead_scale * self._lookahead_m(), e.offset_m)
                 cmd = (cmd[0], steer)
         cmd = (min(max(cmd[0], p.accel_min_mps2), p.accel_max_mps2),
                min(max(cmd[1], -p.steer_max_rad), p.steer_max_rad))
@@ -155,6 +145,8 @@ class VehicleAgent:
 
     # ------------------------------------------------------------------ disturbances
     def _update_disturbance(self, now_s: float) -> None:
+        # A fleet disturbance lasts [start_s, end_s): dropped at its end (the library's effect would still
+        # hold at exactly end_s, its interval being closed for the in-process scenarios).
         if self.disturbance is not None and now_s >= self.disturbance.end_s:
             self.disturbance = None
         t = now_s - self.start_s
@@ -164,25 +156,23 @@ class VehicleAgent:
                 self._start(spec, now_s)
 
     def _start(self, spec: DisturbanceSpec, now_s: float) -> None:
+        from_offset_m = 0.0  # relative to the lane the vehicle steers along
         if spec.kind == "cut_in":
             target = spec.to_lane or self.neighbour_lane()
             if target is None or target == self.lane_id:
                 return
             self.lane_id = target
-        self.disturbance = ActiveDisturbance(
-            kind=spec.kind, start_s=now_s, end_s=now_s + spec.duration_s,
-            accel_mps2=spec.accel_mps2 if spec.accel_mps2 is not None else self.params.accel_min_mps2,
-            amplitude_m=spec.amplitude_m)
+            from_offset_m = self.lane.project(self.state.x_m, self.state.y_m).d_m
+        self.disturbance = from_fleet_spec(spec, now_s, self.params, from_offset_m=from_offset_m)
 
     def disturb(self, kind: str, now_s: float) -> str | None:
         """Start a disturbance on demand (``revisor/control/sim``); returns a rejection reason or None."""
         if self.spec.planner.kind == "external":
             return f"{self.id} is external: its planner is outside"
-        defaults = {"brake": 1.5, "cut_in": 3.0, "swerve": 2.0}
-        if kind not in defaults:
-            return f"unknown disturbance kind {kind!r} (brake, cut_in, swerve)"
-        self._start(DisturbanceSpec(kind=kind, at_s=0.0, duration_s=defaults[kind], every_s=None,
-                                    accel_mps2=None, to_lane=None,
+        if kind not in KINDS:
+            return f"unknown disturbance kind {kind!r} ({', '.join(KINDS)})"
+        self._start(DisturbanceSpec(kind=kind, at_s=0.0, duration_s=FLEET_DEFAULT_DURATION_S[kind],
+                                    every_s=None, accel_mps2=None, to_lane=None,
                                     amplitude_m=0.5 * self.road_map.lane_width_m), now_s)
         return None
 
