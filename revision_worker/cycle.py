@@ -39,11 +39,11 @@ import numpy as np
 
 from revision_worker import fallback_command, revise_many
 from revision_worker.core import revise_parsed
-from revision_worker.request import parse_request
 from revision_worker.requests import (
     EgoState,
     Nominal,
     SceneArrays,
+    build_input,
     build_request,
     obstacles_for_all,
     shard_of,
@@ -285,7 +285,10 @@ class WorkerCycle:
                 requests[slot.vehicle_id] = request
                 if reason is None:
                     try:
-                        batch.append((slot, nominal, parse_request(request)))
+                        # Built from the parsed messages directly: no second validation of the same values.
+                        batch.append((slot, nominal, build_input(slot.state, nominal, obs,
+                                                                 request.get("road"),
+                                                                 self.mode)))
                         continue
                     except ValueError as exc:
                         self._warn_once(f"revise:{exc}", f"invalid request for {slot.vehicle_id}: {exc}",

@@ -58,8 +58,10 @@ from revision_worker.cycle import STALE_MS, WorkerCycle
 from revision_worker.requests import RoadWindows, parse_nominal, parse_scene, parse_state
 from revisor import contract
 from revisor.contract import MODES
+from revisor.errors import InputError
 from revisor.map_client import fetch_map
 from revisor.maps import RoadMap
+from revisor.messages import ModeCommand, decode
 from revisor.transport import (
     add_connect_flag,
     connect_endpoints,
@@ -194,15 +196,15 @@ class Worker:
                 core.set_scene(None, rx_ns, str(exc))
         for vid, (payload, rx_ns) in states.items():
             try:
-                state = parse_state(contract.decode_json(payload), vid, core.default_size)
-            except (contract.MessageError, ValueError) as exc:
+                state = parse_state(payload, vid)  # the one typed decoder (revisor.messages.State)
+            except InputError as exc:
                 core.set_state(vid, None, rx_ns, str(exc))
             else:
                 core.set_state(vid, state, rx_ns)
         for vid, (payload, rx_ns) in nominals.items():
             try:
-                nominal = parse_nominal(contract.decode_json(payload), vid)
-            except (contract.MessageError, ValueError) as exc:
+                nominal = parse_nominal(payload, vid)
+            except InputError as exc:
                 core.set_nominal(vid, None, rx_ns, str(exc))
             else:
                 core.set_nominal(vid, nominal, rx_ns)
@@ -210,11 +212,8 @@ class Worker:
 
     def _apply_mode(self, payload: bytes) -> None:
         try:
-            msg = contract.decode_json(payload)
-            mode = msg.get("mode")
-            if mode not in MODES:
-                raise contract.MessageError(f"mode must be one of {MODES}, got {mode!r}")
-        except contract.MessageError as exc:
+            mode = decode(payload, ModeCommand).mode
+        except InputError as exc:
             self.core.stats["rejected"] += 1
             log.warning("rejected mode switch: %s", exc)
             return

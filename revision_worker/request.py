@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from revisor.contract import MODES
+from revisor.errors import finite_number
 from revisor.geometry import DEFAULT_MARGIN_RATIO, OBSTACLE_COLUMNS
 from revisor.reference_path import ReferencePath
 from revisor.vehicle import Limits
@@ -65,13 +66,7 @@ class RevisionInput(NamedTuple):
     params: RevisionParams = RevisionParams()
 
 
-def _number(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise ValueError(f"{name} must be a finite number, got {type(value).__name__} {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value}")
-    return value
+_number = finite_number  # the one number check (revisor.errors): InputError naming the field
 
 
 def _section(request: dict, key: str) -> dict:
@@ -168,7 +163,8 @@ def _road(raw: Any) -> Road | None:
     return Road(path=_path(raw["centerline"]), left_m=left, right_m=right)
 
 
-def _limits(raw: Any) -> Limits:
+def parse_limits(raw: Any) -> Limits:
+    """A ``limits`` object as :class:`Limits` (defaults if None); each distinct set validated once."""
     if raw is None:
         return _DEFAULT_LIMITS
     if not isinstance(raw, dict):
@@ -255,7 +251,7 @@ def parse_request(request: Any) -> RevisionInput:
         nominal_steer_rad=nom_v[1],
         obstacles=_obstacles(request.get("obstacles")),
         road=_road(request.get("road")),
-        limits=_limits(request.get("limits")),
+        limits=parse_limits(request.get("limits")),
         mode=mode,
         params=_params(request.get("params")),
     )

@@ -32,39 +32,22 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from revisor.contract import parse_polygons
+from revision_worker.request import RevisionInput, parse_limits
+from revision_worker.request import Road as CoreRoad
+from revisor import messages
+from revisor.errors import InputError
 from revisor.geometry import BOX_COLUMNS, OBSTACLE_COLUMNS, box_polygons
 from revisor.maps import Road, RoadMap
 from revisor.reference_path import ReferencePath
 
-__all__ = ["EgoState", "Nominal", "RequestError", "RoadWindows", "SceneArrays", "build_request",
+__all__ = ["EgoState", "Nominal", "RequestError", "RoadWindows", "SceneArrays", "build_input",
+           "build_request",
            "obstacles_for", "obstacles_for_all", "parse_nominal", "parse_scene", "parse_state", "shard_of"]
 
 
 
-class RequestError(ValueError):
-    """A message that cannot make a request (names the field)."""
-
-
-def _num(msg: Mapping[str, Any], name: str, where: str) -> float:
-    if name not in msg:
-        raise RequestError(f"{where}: missing field {name!r}")
-    v = msg[name]
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise RequestError(f"{where}: field {name!r} must be a number, got {type(v).__name__}")
-    v = float(v)
-    if not math.isfinite(v):
-        raise RequestError(f"{where}: field {name!r} is not finite ({v})")
-    return v
-
-
-def _stamp(msg: Mapping[str, Any], where: str) -> int | None:
-    s = msg.get("stamp_ns")
-    if s is None:
-        return None
-    if isinstance(s, bool) or not isinstance(s, int):
-        raise RequestError(f"{where}: stamp_ns must be an integer (ns), got {s!r}")
-    return s
+# Revisor's one validation error, under the name this module has always used.
+RequestError = InputError
 
 
 @dataclass(frozen=True)
@@ -94,43 +77,31 @@ class Nominal:
     seq: int | None
 
 
-def parse_state(msg: Mapping[str, Any], vehicle_id: str,
-                default_size: tuple[float, float, float] | None = None) -> EgoState:
-    """A state message as an :class:`EgoState`; ``default_size`` = (length, width, wheelbase) if absent."""
-    where = f"state of {vehicle_id}"
-    x, y, yaw, v = (_num(msg, k, where) for k in ("x_m", "y_m", "yaw_rad", "speed_mps"))
-    if "length_m" in msg or default_size is None:
-        size = tuple(_num(msg, k, where) for k in ("length_m", "width_m", "wheelbase_m"))
-    else:
-        size = default_size
-    if min(size) <= 0:
-        raise RequestError(f"{where}: length_m, width_m and wheelbase_m must be positive, got {size}")
-    limits = None
-    raw_lim = msg.get("limits")
-    if raw_lim is not None:
-        if not isinstance(raw_lim, dict):
-            raise RequestError(f"{where}: limits must be an object")
-        limits = {k: _num(raw_lim, k, f"{where}.limits")
-                  for k in ("accel_min_mps2", "accel_max_mps2", "steer_max_rad") if k in raw_lim}
+def parse_state(msg: messages.State | Mapping[str, Any] | bytes, vehicle_id: str) -> EgoState:
+    """A state message as an :class:`EgoState`, through the one typed decoder
+    (:class:`revisor.messages.State`:
+    every field checked and bounded, the size required: no default, no guess). ``InputError`` naming the
+    field otherwise."""
     try:
-        extras = list(parse_polygons(msg.get("extras"), "extras"))
-    except ValueError as exc:
-        raise RequestError(f"{where}: {exc}") from None
-    return EgoState(vehicle_id, x, y, yaw, v, size[0], size[1], size[2], _stamp(msg, where), limits or None,
-                    tuple(extras))
+        st = messages.as_message(msg, messages.State)
+    except InputError as exc:
+        raise InputError(f"state of {vehicle_id}: {exc}") from None
+    lim = st.limits
+    limits = (None if lim is None else
+              {"accel_min_mps2": lim.accel_min_mps2, "accel_max_mps2": lim.accel_max_mps2,
+               "steer_max_rad": lim.steer_max_rad})
+    extras = tuple(np.asarray(p, dtype=np.float64) for p in st.extras or ())
+    return EgoState(vehicle_id, st.x_m, st.y_m, st.yaw_rad, st.speed_mps, st.length_m, st.width_m,
+                    st.wheelbase_m, st.stamp_ns, limits, extras)
 
 
-def parse_nominal(msg: Mapping[str, Any], vehicle_id: str) -> Nominal:
-    """A nominal command message; ``RequestError`` for missing, non-numeric, NaN or absurd fields."""
-    where = f"nominal of {vehicle_id}"
-    accel = _num(msg, "accel_mps2", where)
-    steer = _num(msg, "steer_rad", where)
-    if abs(steer) >= 0.5 * math.pi:
-        raise RequestError(f"{where}: steer_rad must be within (-pi/2, pi/2), got {steer}")
-    seq = msg.get("seq")
-    if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int)):
-        raise RequestError(f"{where}: seq must be an integer")
-    return Nominal(accel, steer, _stamp(msg, where), seq)
+def parse_nominal(msg: messages.Nominal | Mapping[str, Any] | bytes, vehicle_id: str) -> Nominal:
+    """A nominal command message (:class:`revisor.messages.Nominal`); ``InputError`` naming the field."""
+    try:
+        m = messages.as_message(msg, messages.Nominal)
+    except InputError as exc:
+        raise InputError(f"nominal of {vehicle_id}: {exc}") from None
+    return Nominal(m.accel_mps2, m.steer_rad, m.stamp_ns, m.seq)
 
 
 # ------------------------------------------------------------------------------------------ scene
@@ -330,6 +301,34 @@ def build_request(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64
     if params:
         req["params"] = dict(params)
     return req
+
+
+def build_input(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64],
+                road: Mapping[str, Any] | None, mode: str) -> RevisionInput:
+    """The core's input built straight from parsed messages (what :func:`build_request` then
+    ``parse_request`` give, without validating the same values a second time on the hot path).
+
+    Everything here was checked where it entered: the ego and the nominal by the typed decoder, the
+    obstacles by :func:`parse_scene`, the road by the map loader, the mode by the worker. Only the road's
+    offsets at this arc length are compared (a zone could cross them).
+    """
+    core_road = None
+    if road is not None:
+        if not road["right_m"] < road["left_m"]:
+            raise InputError(f"road.right_m ({road['right_m']}) must be less than road.left_m "
+                             f"({road['left_m']})")
+        core_road = CoreRoad(road["centerline"], float(road["left_m"]), float(road["right_m"]))
+    limits = parse_limits(ego.limits)
+    return RevisionInput(
+        ego=np.array([ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps, ego.length_m, ego.width_m,
+                      ego.wheelbase_m]),
+        nominal=np.array([nominal.accel_mps2, math.tan(nominal.steer_rad)]),
+        nominal_steer_rad=nominal.steer_rad,
+        obstacles=obstacles,
+        road=core_road,
+        limits=limits,
+        mode=mode,
+    )
 
 
 def shard_of(vehicle_id: str, n_shards: int) -> int:

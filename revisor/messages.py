@@ -39,7 +39,8 @@ import msgspec
 from revisor.errors import InputError
 
 __all__ = ["MAX_PAYLOAD_BYTES", "ArrayHeader", "Finite", "InputError", "LimitsMsg", "ModeCommand",
-           "Nominal", "NominalEcho", "Revised", "SimControl", "State", "WorkerStatus", "decode", "encode",
+           "Nominal", "NominalEcho", "Revised", "SimControl", "State", "WorkerStatus", "as_message",
+           "decode", "encode",
            "to_builtins"]
 
 MAX_PAYLOAD_BYTES = 1 << 20  # 1 MiB: far above any real message (a state with extras is < 2 KiB)
@@ -73,7 +74,7 @@ class LimitsMsg(msgspec.Struct, kw_only=True):
 
     accel_min_mps2: Finite
     accel_max_mps2: Finite
-    steer_max_rad: Angle
+    steer_max_rad: Annotated[float, msgspec.Meta(gt=0.0, lt=1.5)]  # as the revision core requires
 
     def __post_init__(self) -> None:
         if not self.accel_min_mps2 < 0.0 < self.accel_max_mps2:
@@ -203,6 +204,15 @@ _DECODERS: dict[type, msgspec.json.Decoder] = {}
 _ENCODER = msgspec.json.Encoder()
 
 
+def _numpy_hook(obj: Any) -> Any:
+    if hasattr(obj, "tolist"):  # numpy scalars and arrays
+        return obj.tolist()
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+_PY_ENCODER = msgspec.json.Encoder(enc_hook=_numpy_hook)
+
+
 def decode(payload: bytes | bytearray | memoryview, kind: type[M]) -> M:
     """``payload`` as a ``kind`` message; :class:`InputError` naming the failing field otherwise."""
     if len(payload) > MAX_PAYLOAD_BYTES:
@@ -214,6 +224,21 @@ def decode(payload: bytes | bytearray | memoryview, kind: type[M]) -> M:
         return dec.decode(payload)
     except msgspec.MsgspecError as exc:
         raise InputError(f"{kind.__name__}: {exc}") from None
+
+
+def as_message(obj: Any, kind: type[M]) -> M:
+    """``obj`` (JSON bytes, a ``kind`` message, or a dict with the documented field names) as a validated
+    ``kind`` message: the same checks as :func:`decode` whatever the source; :class:`InputError` otherwise."""
+    if isinstance(obj, kind):
+        return obj
+    if isinstance(obj, bytes | bytearray | memoryview):
+        return decode(obj, kind)
+    # Through JSON, so a dict meets exactly the checks a wire message meets (numpy scalars welcome).
+    try:
+        payload = _PY_ENCODER.encode(obj)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InputError(f"{kind.__name__}: not a message: {exc}") from None
+    return decode(payload, kind)
 
 
 def encode(msg: msgspec.Struct | dict[str, Any]) -> bytes:

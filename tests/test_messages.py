@@ -37,7 +37,7 @@ polygon = st.lists(st.tuples(finite, finite), min_size=3, max_size=6)
 
 envelope = {"id": maybe(st.none(), name), "stamp_ns": maybe(st.none(), stamp), "seq": maybe(st.none(), count)}
 limits = st.builds(LimitsMsg, accel_min_mps2=st.floats(-20, -1e-3), accel_max_mps2=st.floats(1e-3, 20),
-                   steer_max_rad=st.floats(1e-3, 1.5))
+                   steer_max_rad=st.floats(1e-3, 1.49))
 states = st.builds(State, x_m=finite, y_m=finite, yaw_rad=finite, speed_mps=finite, length_m=positive,
                    width_m=positive, wheelbase_m=positive, accel_mps2=finite, steer_rad=finite,
                    watchdog=st.booleans(), paused=st.booleans(), planner=maybe(st.none(), name),
@@ -50,7 +50,8 @@ reviseds = st.builds(Revised, accel_mps2=finite, steer_rad=finite,
                      reason=maybe(st.none(), st.text(max_size=30)), barriers=st.lists(finite, max_size=5),
                      road_barriers=st.lists(finite, max_size=2), min_h=maybe(st.none(), finite),
                      active=st.lists(name, max_size=3), mode=st.sampled_from(contract.MODES),
-                     solve_us=maybe(st.none(), st.floats(0, 1e6)), perception_stamp_ns=maybe(st.none(), stamp),
+                     solve_us=maybe(st.none(), st.floats(0, 1e6)), perception_stamp_ns=maybe(st.none(),
+                                                                                             stamp),
                      scene_seq=maybe(st.none(), count), nominal_seq=maybe(st.none(), count),
                      nominal=maybe(st.none(), st.builds(NominalEcho, accel_mps2=finite, steer_rad=finite)),
                      worker=maybe(st.none(), name), **envelope)
