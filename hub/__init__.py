@@ -3,8 +3,9 @@
 Nothing imports ``hub``; it may import every role (it runs them). The cloud server proper:
 
 - ``router.py``         ``revisor hub``: embedded Zenoh router + map queryable + fusion service
-- ``fusion.py``         pure multi-camera fusion (one vehicle seen by several cameras = one obstacle);
-  ``fusion_service.py`` runs it in the hub process
+- ``fusion.py``         pure multi-camera fusion (one vehicle seen by several cameras = one obstacle)
+- ``fusion_policy.py``  pure: which camera frames make a scene, when to fuse, what is stale
+- ``fusion_service.py`` the thin Zenoh node: subscribe, ask the policy, fuse, publish
 
 What starts and exercises the fleet:
 
