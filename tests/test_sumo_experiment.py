@@ -63,7 +63,7 @@ def test_short_sumo_run_both_arms(capsys):
     runs = {r["revision"]: r for r in doc["per_run"]}
     for r in runs.values():
         assert r["distance_m"] > 200.0, "the ego drove along the route"
-        assert r["revision_errors"] == 0
+        assert r["revision_errors"] == 0 and r["failures"] == [], r["failures"]
     without, with_ = doc["without_revision"], doc["with_revision"]
     assert without["accident_runs"] == 1, "aggressive traffic produces an ego conflict without revision"
     assert runs[True]["revised_steps"] + runs[True]["fallback_steps"] > 0, "the revision acted"

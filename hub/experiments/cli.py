@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -117,6 +118,16 @@ def markdown(doc: dict[str, Any]) -> str:
         for c in run["collisions"]:
             lines.append(f"| {arm} | {run['seed']} | {c['t_s']} | {c['edge']} | {c['kind']} | "
                          f"{'yes' if c['ego_at_fault'] else 'no'} | {c['reason']} |")
+    failures = [(run, f) for run in doc["per_run"] for f in run.get("failures", [])]
+    lines += ["", "## Failed revisions", ""]
+    if not failures:
+        lines.append("None: every revision request was answered by the core (revised, passthrough or its "
+                     "defined fallback).")
+    else:
+        lines += ["| Arm | Seed | t [s] | Reason | Request |", "|---|---|---|---|---|"]
+        for run, f in failures:
+            arm = "with" if run["revision"] else "w/o"
+            lines.append(f"| {arm} | {run['seed']} | {f['t_s']} | {f['reason']} | {f['request_file']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -184,7 +195,9 @@ def provenance() -> dict[str, Any]:
 
 
 def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work: Path,
-                   show_progress: bool = True) -> dict[str, Any]:
+                   show_progress: bool = True, failure_dir: Path | None = None) -> dict[str, Any]:
+    """Both arms over ``runs`` seeds. A failed revision is listed in its run's ``failures`` with the
+    request saved as JSON under ``failure_dir``."""
     from hub.experiments.network import build_network
     from hub.experiments.sumo_run import RunConfig, run_isolated
 
@@ -196,7 +209,8 @@ def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work:
     t0 = time.perf_counter()
     for i in range(runs):
         for key, revision in ARMS:
-            cfg = RunConfig(seed=seed + i, revision=revision, duration_s=duration_s, step_s=step_s)
+            cfg = RunConfig(seed=seed + i, revision=revision, duration_s=duration_s, step_s=step_s,
+                            failure_dir=None if failure_dir is None else str(failure_dir))
             result = run_isolated(cfg, work)
             if result is None:
                 crashed[key].append(cfg.seed)
@@ -234,8 +248,10 @@ def _cmd_sumo(args: argparse.Namespace) -> int:
         return 2
     with tempfile.TemporaryDirectory(prefix="revisor-sumo-") as tmp:
         work = Path(tmp)
+        failure_dir = (Path(args.out) / "failures" if args.out is not None
+                       else Path(tempfile.gettempdir()) / f"revisor-sumo-failures-{os.getpid()}")
         doc = run_experiment(args.runs, args.seed, args.duration_s, args.step_s, work,
-                             show_progress=not args.no_progress)
+                             show_progress=not args.no_progress, failure_dir=failure_dir)
         traj = doc.pop("_trajectories")
         if args.out is not None:
             out = Path(args.out)

@@ -1,33 +1,34 @@
 """One run of the SUMO traffic-flow experiment (the paper's Table I), with or without control revision.
 
-Per step of ``step_s`` (SUMO and our loop run in lock-step through libsumo, in-process):
+The run is a world of :mod:`hub.world` (:class:`SumoWorld`): SUMO and the world loop run in lock-step
+through libsumo, in-process, and everything between SUMO's traffic and the ego's wheels is the fleet's own
+code. Per step of ``step_s``:
 
-1. **Perception** from SUMO's vehicle states within ``perception_range_m``: vehicle boxes, of which each
-   is missed by the "detector" with probability ``miss_prob`` per frame (seeded), plus an occupancy grid
-   around the ego that rasterises *every* vehicle footprint. ``perception_bridge.supplement`` turns the
-   occupied cells no box covers into supplementary boxes (their velocity is taken from the nearest
-   obstacle of the previous frame, zero if none) - the paper's perception conversion.
-2. **Nominal command from SUMO's own driver model** (the planning backbone). Longitudinal: SUMO's
+1. **Truth** from SUMO's vehicle states within ``perception_range_m`` of the ego, the ego included.
+2. **Perception** as the fleet's (:func:`hub.world.perceive`): detector boxes labelled with vehicle ids,
+   each vehicle missed with probability ``miss_prob`` per frame (seeded), plus an occupancy grid around
+   the ego (``grid_half_m``, ``grid_res_m``) rasterised by the fleet's camera from *every* footprint,
+   converted by ``perception_bridge`` into supplementary boxes (static: a grid carries no velocity) and
+   fused by the hub's fusion. A missed vehicle is seen only as a static supplementary box.
+3. **Nominal command from SUMO's own driver model** (the planning backbone). Longitudinal: SUMO's
    car-following model of the ego's vType (Krauss) via ``vehicle.getFollowSpeed`` toward the leader in
    the ego's lane (and, during a lane change, also the leader in the target lane), capped by the allowed
    speed; ``accel = (v_follow - v) / step_s``. The planner assumes a leader brakes at most with its
    vType's ordinary ``decel``. Lateral: SUMO's lane-change model (``getLaneChangeState``, the state SUMO
    would act on: a wish to the left/right that is not blocked) picks the target lane; pure pursuit on the
    target lane's centerline (continued through the junction along the route) gives the front-wheel angle.
-3. **Revision** ``revision_worker.revise`` with mode ``full`` (obstacles and road); the road is the ego's
-   current edge: centerline of its current lane and signed offsets to the outer borders of the edge
-   (on junction-internal lanes: the internal lane and the layout of the edge it leads to). Obstacles are
-   the perceived boxes within ``obstacle_range_m``; a box whose centre is behind the ego's rear bumper is
-   passed only as an imminent rear threat: closing in faster than ``follower_closing_mps`` and reaching
-   the ego within ``follower_ttc_s``. Keeping a gap is the follower's duty (the fault rule says the same);
-   without this filter a queue standing behind a stopped ego pins it in the fallback (overlapping
-   barriers), and a tailgater makes the revision swerve the ego into its neighbours.
-   The arm "without revision" applies the nominal command.
-4. **Ego motion** by ``vehicle_agents.dynamics.step`` (kinematic bicycle, actuator lag), written back
+4. **Revision** by the fleet's worker cycle (:class:`revision_worker.cycle.WorkerCycle`) in mode ``full``
+   (the arm "without revision": mode ``off``, the nominal passes): its ego exclusion, its obstacle
+   selection (the scene within reach of the ego in ``horizon_s``), its stale rules and fallback. The road
+   (:class:`SumoRoads`, the worker's ``road_for``) is the ego's current lane: centerline of the lane chain
+   along the route and signed offsets to the outer borders of the edge (on junction-internal lanes: the
+   internal lane and the layout of the edge it leads to). A revision that fails is a failure of the run,
+   listed with its request saved (``RunConfig.failure_dir``), never a silent nominal.
+5. **Ego motion** by ``vehicle_agents.dynamics.step`` (kinematic bicycle, actuator lag), written back
    into SUMO with ``moveToXY(keepRoute=2)`` and ``setSpeed`` so SUMO's traffic reacts to the ego.
-5. **Collisions** are detected geometrically (rectangle overlap, SAT) between the ego's footprint and
-   every vehicle; each first contact with a vehicle is one ego collision, classified by
-   :mod:`hub.experiments.fault`. The other vehicle is then removed (towed) and the run continues.
+6. **Collisions** are detected geometrically by the world loop (separating-axis overlap) between the
+   ego's footprint and every vehicle; each first contact with a vehicle is one ego collision, classified
+   by :mod:`hub.experiments.fault`. The other vehicle is then removed (towed) and the run continues.
    Background-background collisions reported by SUMO remove both vehicles.
 
 Aggressive traffic: the vTypes of :mod:`hub.experiments.network` plus scripted disturbances aimed at
@@ -57,9 +58,10 @@ import numpy as np
 
 from hub.experiments import fault
 from hub.experiments.network import EGO_ROUTE, build_network, sumo_binary, write_routes
-from revisor.geometry import box_corners, rectangles_overlap
+from hub.world import Body, Contact, GridWindow, Perception, StepRecord, run_world
+from perception_bridge.camera import DetectorNoise
 from revisor.reference_path import ReferencePath
-from vehicle_agents.dynamics import VehicleParams, VehicleState, step
+from vehicle_agents.dynamics import VehicleParams, VehicleState
 from vehicle_agents.planners import pure_pursuit_steer
 
 EGO = "ego"
@@ -77,9 +79,6 @@ class RunConfig:
     warmup_s: float = 40.0  # background traffic fills the network before the ego starts
     step_s: float = 0.05
     perception_range_m: float = 40.0
-    obstacle_range_m: float = 30.0  # obstacles passed to the revision
-    follower_closing_mps: float = 0.5  # obstacles behind the ego are passed only when closing faster
-    follower_ttc_s: float = 1.5  # ... and would reach the ego within this time
     grid_half_m: float = 24.0
     grid_res_m: float = 0.4
     miss_prob: float = 0.1
@@ -93,6 +92,7 @@ class RunConfig:
         length_m=4.6, width_m=1.9, wheelbase_m=2.8, accel_min_mps2=-8.0, accel_max_mps2=3.0,
         steer_max_rad=0.5, steer_rate_max_radps=1.0, speed_max_mps=25.0, actuator_tau_s=0.15))
     keep_trajectory: bool = True
+    failure_dir: str | None = None  # failed revisions' requests are saved here as JSON
 
 
 @dataclass
@@ -121,12 +121,13 @@ class RunResult:
     steps: int
     revised_steps: int
     fallback_steps: int
-    revision_errors: int
+    revision_errors: int  # failed revisions (each listed in ``failures`` with its saved request)
     offroad_s: float
     max_road_excursion_m: float
     events: dict[str, int]
     bg_collisions: int
     trajectory_xy: list[list[float]]
+    failures: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def accident(self) -> bool:
@@ -144,14 +145,6 @@ class RunResult:
         return d
 
 
-# ----------------------------------------------------------------------------------- geometry helpers
-def _corners(x: float, y: float, yaw: float, length: float, width: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    hl, hw = 0.5 * length, 0.5 * width
-    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
-    return np.array([x, y]) + local @ np.array([[c, s], [-s, c]])
-
-
 class _Veh:
     """What we read from SUMO about one background vehicle this step (centre of the rectangle)."""
 
@@ -163,25 +156,40 @@ class _Veh:
 
 
 # ----------------------------------------------------------------------------------------- the run
-class SumoRun:
+class SumoRoads:
+    """The worker's road lookup in SUMO: the lane SUMO maps the ego onto (``moveToXY`` put it at (x, y)),
+    or its last lane on the route when it is off the network."""
+
+    def __init__(self, run: SumoWorld) -> None:
+        self.run = run
+
+    def road_for(self, x_m: float, y_m: float) -> dict[str, Any]:
+        lane = self.run._lane or self.run._last_lane
+        pp = self.run._path_of(lane)
+        if pp is None:
+            raise ValueError(f"no lane path for {lane!r}")
+        return {"centerline": pp[0], "left_m": pp[1], "right_m": pp[2], "road_id": lane}
+
+
+class SumoWorld:
+    """One run: SUMO as a :class:`hub.world.World` (the ego's lane, driver model, disturbances, towing)."""
+
     def __init__(self, cfg: RunConfig, work_dir: Path) -> None:
         import libsumo
 
         self.ls = libsumo
         self.cfg = cfg
         self.rng = np.random.default_rng([cfg.seed, 7])  # disturbances: identical stream in both arms
-        self.perc_rng = np.random.default_rng([cfg.seed, 11])
         self.net = build_network(work_dir)
         end_s = cfg.warmup_s + cfg.duration_s + 30.0
         self.routes = write_routes(work_dir, end_s)
-        self.dt = cfg.step_s
+        self.dt = self.dt_s = cfg.step_s
         self._dims: dict[str, tuple[float, float]] = {}
         self._lane_paths: dict[str, tuple[ReferencePath, float, float] | None] = {}
         self._lane_chain: dict[str, list[str]] = {}
         self._lc: dict[str, tuple[str, int, float]] = {}  # vid -> (edge, lane index, t of last change)
         self._prio: dict[str, bool] = {}  # vid -> hasPrio of its approach link at the next junction
         self._prev_xy: dict[str, tuple[float, float]] = {}
-        self._prev_obstacles: np.ndarray = np.empty((0, 4))  # x, y, vx, vy
         self._pending: list[tuple[float, str, tuple]] = []  # (t, action, args)
         self._released: set[str] = set()
         self.events: dict[str, int] = {}
@@ -406,60 +414,6 @@ class SumoRun:
     def _count(self, name: str) -> None:
         self.events[name] = self.events.get(name, 0) + 1
 
-    # ------------------------------------------------------------------ perception
-    def _perceive(self, near: list[_Veh], ego: VehicleState) -> list[dict[str, float]]:
-        from perception_bridge import supplement
-
-        cfg = self.cfg
-        half, res = cfg.grid_half_m, cfg.grid_res_m
-        n = round(2 * half / res)
-        x0, y0 = ego.x_m - half, ego.y_m - half
-        grid = np.zeros((n, n), dtype=np.uint8)
-        boxes, obstacles = [], []
-        import cv2
-
-        for o in near:
-            corners = box_corners(o.x, o.y, o.length, o.width, o.yaw)
-            # OpenCV puts pixel (col, row) at integer coordinates = the centre of cell (row, col)
-            cells = np.round(((corners - [x0, y0]) / res - 0.5) * 16.0).astype(np.int32)
-            cv2.fillConvexPoly(grid, cells, 1, lineType=cv2.LINE_8, shift=4)
-            if self.perc_rng.random() < cfg.miss_prob:
-                continue  # the detector missed it: only the grid sees it
-            boxes.append([o.x, o.y, o.length, o.width, o.yaw])
-            obstacles.append(
-                {"x_m": o.x, "y_m": o.y, "yaw_rad": o.yaw, "length_m": o.length, "width_m": o.width,
-                 "vx_mps": o.speed * math.cos(o.yaw), "vy_mps": o.speed * math.sin(o.yaw)})
-        supp = supplement(np.array(boxes).reshape(-1, 5), grid, res, (x0, y0)) if near else np.empty((0, 5))
-        prev = self._prev_obstacles
-        for bx, by, bl, bw, byaw in supp:
-            vx = vy = 0.0
-            if len(prev):
-                d2 = (prev[:, 0] - bx) ** 2 + (prev[:, 1] - by) ** 2
-                j = int(np.argmin(d2))
-                if d2[j] < 2.5**2:
-                    vx, vy = float(prev[j, 2]), float(prev[j, 3])
-            obstacles.append({"x_m": float(bx), "y_m": float(by), "yaw_rad": float(byaw),
-                              "length_m": float(bl), "width_m": float(bw), "vx_mps": vx, "vy_mps": vy})
-        self._supp_count += len(supp)
-        self._prev_obstacles = np.array(
-            [[o.x, o.y, o.speed * math.cos(o.yaw), o.speed * math.sin(o.yaw)] for o in near]).reshape(-1, 4)
-        r2 = cfg.obstacle_range_m**2
-        c, s = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
-        out = []
-        for o in obstacles:
-            dx, dy = o["x_m"] - ego.x_m, o["y_m"] - ego.y_m
-            if dx * dx + dy * dy > r2:
-                continue
-            d_lon = dx * c + dy * s
-            if d_lon < -0.5 * cfg.ego.length_m:
-                # behind the ego: passed only as an imminent rear threat (closing in, contact soon)
-                closing = o["vx_mps"] * c + o["vy_mps"] * s - ego.speed_mps
-                gap = -d_lon - 0.5 * (cfg.ego.length_m + o["length_m"])
-                if closing <= cfg.follower_closing_mps or gap > closing * cfg.follower_ttc_s:
-                    continue
-            out.append(o)
-        return out
-
     # ------------------------------------------------------------------ nominal (SUMO driver model)
     def _nominal(self, ego: VehicleState, lane: str, t: float) -> tuple[float, float, str]:
         ls, p = self.ls, self.cfg.ego
@@ -517,18 +471,7 @@ class SumoRun:
             steer = pure_pursuit_steer(ego, pp[0], p.wheelbase_m, lookahead)
         return accel, steer, path_lane
 
-    # ------------------------------------------------------------------ main loop
-    def run(self) -> RunResult:
-        t_wall = time.perf_counter()
-        revise = None
-        if self.cfg.revision:
-            from revision_worker import revise
-        self._start()
-        try:
-            return self._run(revise, t_wall)
-        finally:
-            self.ls.close()
-
+    # ------------------------------------------------------------------ the World of hub.world
     def _insert_ego(self) -> VehicleState:
         ls = self.ls
         ls.vehicle.add(EGO, "main", typeID="ego", departLane="1", departPos="20", departSpeed="10")
@@ -543,142 +486,176 @@ class SumoRun:
         e = self._read(EGO)
         return VehicleState(e.x, e.y, e.yaw, e.speed)
 
-    def _run(self, revise, t_wall: float) -> RunResult:
-        ls, cfg, p = self.ls, self.cfg, self.cfg.ego
-        dt = self.dt
-        for _ in range(round(cfg.warmup_s / dt)):
+    def begin(self) -> None:
+        """Warm-up, then the ego enters; the world's clock starts (t = 0)."""
+        ls, cfg = self.ls, self.cfg
+        for _ in range(round(cfg.warmup_s / self.dt)):
             ls.simulationStep()
-        ego = self._insert_ego()
-        t0 = ls.simulation.getTime()
+        self.ego = self._insert_ego()
+        self.t0 = ls.simulation.getTime()
         self._next_event_t = 3.0
         self._target: str | None = None
         self._last_lane = ls.vehicle.getLaneID(EGO)
         self._last_lc_t = -math.inf
         self._lc_count = 0
-        self._supp_count = 0
         self._routes_added: set[str] = set()
         self._alive: set[str] = set(ls.vehicle.getIDList())
-        contacts: set[str] = set()
-        collisions: list[Collision] = []
-        traj: list[list[float]] = []
-        distance = offroad_s = max_exc = 0.0
-        steps = revised = fallback = errors = bg_coll = 0
-        reached = False
-        prev_ego_xy = (ego.x_m, ego.y_m)
-        goal_lane_len = ls.lane.getLength(f"{EGO_ROUTE[-1]}_0")
-        r_perc2 = cfg.perception_range_m**2
-        while True:
-            t = ls.simulation.getTime() - t0
-            if t >= cfg.duration_s:
-                break
-            lane = self._ego_lane()
-            on_goal_edge = lane.startswith(EGO_ROUTE[-1] + "_")
-            if on_goal_edge and ls.vehicle.getLanePosition(EGO) > goal_lane_len - 15.0:
-                reached = True
-                break
-            self._alive = set(ls.vehicle.getIDList())
-            self._disturb(t, lane)
-            # ---- world state around the ego
-            near: list[_Veh] = []
-            for vid in self._alive:
-                if vid == EGO:
-                    continue
-                fx, fy = ls.vehicle.getPosition(vid)
-                if (fx - ego.x_m) ** 2 + (fy - ego.y_m) ** 2 <= r_perc2:
-                    o = self._read(vid)
-                    near.append(o)
-                    self._track_lane(vid, o.lane, t)
-                    self._approach_prio(vid, o.lane)
-            near.sort(key=lambda o: o.vid)
-            self._track_lane(EGO, lane, t)
-            self._approach_prio(EGO, lane)
-            # ---- nominal, perception, revision
-            a_nom, s_nom, _ = self._nominal(ego, lane, t)
-            road = None
-            pp = self._path_of(lane or self._last_lane)
-            if pp is not None:
-                proj = pp[0].project(ego.x_m, ego.y_m)
-                exc = max(proj.d_m + 0.5 * p.width_m - pp[1], pp[2] - (proj.d_m - 0.5 * p.width_m), 0.0)
-                max_exc = max(max_exc, exc)
-                if exc > 0.3:
-                    offroad_s += dt
-                road = {"centerline": pp[0].points_m.tolist(), "left_m": pp[1], "right_m": pp[2]}
-            a_cmd, s_cmd = a_nom, s_nom
-            if revise is not None:
-                obstacles = self._perceive(near, ego)
-                request = {
-                    "ego": {"x_m": ego.x_m, "y_m": ego.y_m, "yaw_rad": ego.yaw_rad,
-                            "speed_mps": ego.speed_mps, "length_m": p.length_m, "width_m": p.width_m,
-                            "wheelbase_m": p.wheelbase_m},
-                    "nominal": {"accel_mps2": a_nom, "steer_rad": s_nom},
-                    "obstacles": obstacles,
-                    "road": road,
-                    "limits": {"accel_min_mps2": p.accel_min_mps2, "accel_max_mps2": p.accel_max_mps2,
-                               "steer_max_rad": p.steer_max_rad},
-                    "mode": "full",
-                }
-                try:
-                    resp = revise(request)
-                    a_cmd, s_cmd = float(resp["accel_mps2"]), float(resp["steer_rad"])
-                    status = resp.get("status")
-                    revised += status == "revised"
-                    fallback += status == "fallback"
-                except Exception:
-                    errors += 1
-            # ---- ego motion by our vehicle model, written back into SUMO
-            ego = step(ego, p, a_cmd, s_cmd, dt)
-            distance += math.hypot(ego.x_m - prev_ego_xy[0], ego.y_m - prev_ego_xy[1])
-            prev_ego_xy = (ego.x_m, ego.y_m)
-            fx = ego.x_m + 0.5 * p.length_m * math.cos(ego.yaw_rad)
-            fy = ego.y_m + 0.5 * p.length_m * math.sin(ego.yaw_rad)
-            ls.vehicle.moveToXY(EGO, "", -1, fx, fy, 90.0 - math.degrees(ego.yaw_rad), keepRoute=2)
-            ls.vehicle.setSpeed(EGO, ego.speed_mps)
-            ls.simulationStep()
-            steps += 1
-            if cfg.keep_trajectory and steps % 10 == 0:
-                traj.append([round(ego.x_m, 2), round(ego.y_m, 2)])
-            if EGO not in ls.vehicle.getIDList():
-                reached = True  # SUMO let the ego arrive at the end of its route
-                break
-            # ---- background-background collisions: tow both away
-            for c in ls.simulation.getCollisions():
-                if EGO in (c.collider, c.victim):
-                    continue
-                bg_coll += 1
-                for vid in (c.collider, c.victim):
-                    if vid in ls.vehicle.getIDList():
-                        ls.vehicle.remove(vid)
-            # ---- ego collisions: geometric first contacts
-            ego_c = box_corners(ego.x_m, ego.y_m, p.length_m, p.width_m, ego.yaw_rad)
-            t_now = ls.simulation.getTime() - t0
-            ego_lane_now = self._ego_lane()
-            now_in_contact = set()
-            for o0 in near:
-                if o0.vid not in ls.vehicle.getIDList():
-                    continue
-                o = self._read(o0.vid)
-                if (o.x - ego.x_m) ** 2 + (o.y - ego.y_m) ** 2 > 15.0**2:
-                    continue
-                if not rectangles_overlap(ego_c, box_corners(o.x, o.y, o.length, o.width, o.yaw)):
-                    continue
-                now_in_contact.add(o.vid)
-                if o.vid in contacts:
-                    continue
-                collisions.append(self._classify(ego, o, ego_lane_now, t_now, dt))
-                ls.vehicle.remove(o.vid)
-            contacts = now_in_contact
-            self._prev_xy = {o.vid: (o.x, o.y) for o in near}
-            self._prev_xy[EGO] = prev_ego_xy
+        self._near: list[_Veh] = []
+        self._refreshed_t = -math.inf
+        self._disturbed_t = -math.inf
+        self._in_contact: set[str] = set()
+        self.collisions: list[Collision] = []
+        self.traj: list[list[float]] = []
+        self.distance = 0.0
+        self.bg_coll = 0
+        self.reached = False
+        self._goal_lane_len = ls.lane.getLength(f"{EGO_ROUTE[-1]}_0")
+        self.roads = SumoRoads(self)
+
+    def egos(self) -> dict[str, VehicleParams]:
+        return {EGO: self.cfg.ego}
+
+    def ego_state(self, vehicle_id: str) -> VehicleState:
+        return self.ego
+
+    def ego_extras(self, vehicle_id: str) -> tuple[np.ndarray, ...]:
+        return ()
+
+    def _refresh(self, t: float) -> None:
+        """Read SUMO once per step: the vehicles within perception range, their lanes and priorities."""
+        ls = self.ls
+        self._refreshed_t = t
+        self._alive = set(ls.vehicle.getIDList())
+        self._prev_xy = {o.vid: (o.x, o.y) for o in self._near}
+        r2 = self.cfg.perception_range_m ** 2
+        near: list[_Veh] = []
+        for vid in self._alive:
+            if vid == EGO:
+                continue
+            fx, fy = ls.vehicle.getPosition(vid)
+            if (fx - self.ego.x_m) ** 2 + (fy - self.ego.y_m) ** 2 <= r2:
+                o = self._read(vid)
+                near.append(o)
+                self._track_lane(vid, o.lane, t)
+                self._approach_prio(vid, o.lane)
+        near.sort(key=lambda o: o.vid)
+        self._near = near
+        self._lane = self._ego_lane()
+        self._track_lane(EGO, self._lane, t)
+        self._approach_prio(EGO, self._lane)
+
+    def bodies(self, t_s: float) -> list[Body]:
+        if t_s != self._refreshed_t:
+            self._refresh(t_s)
+        p, e = self.cfg.ego, self.ego
+        return [Body(EGO, e.x_m, e.y_m, e.yaw_rad, e.speed_mps, p.length_m, p.width_m)] + [
+            Body(o.vid, o.x, o.y, o.yaw, o.speed, o.length, o.width) for o in self._near]
+
+    def on_contacts(self, contacts: list[Contact], t_s: float) -> bool:
+        """Each first contact is one ego collision (classified); the other vehicle is towed away."""
+        now = {c.other for c in contacts}
+        by_id = {o.vid: o for o in self._near}
+        for vid in sorted(now - self._in_contact):
+            o = by_id[vid]
+            self.collisions.append(self._classify(self.ego, o, self._lane, t_s, self.dt))
+            self.ls.vehicle.remove(vid)
+        self._in_contact = now
+        self._near = [o for o in self._near if o.vid not in now]
+        return False
+
+    def finished(self, t_s: float) -> bool:
+        if self.reached:
+            return True
+        lane = self._lane
+        if lane.startswith(EGO_ROUTE[-1] + "_") and \
+                self.ls.vehicle.getLanePosition(EGO) > self._goal_lane_len - 15.0:
+            self.reached = True
+        return self.reached
+
+    def nominal(self, vehicle_id: str, t_s: float, bodies: Any) -> tuple[float, float]:
+        if t_s != self._disturbed_t:
+            self._disturbed_t = t_s
+            self._disturb(t_s, self._lane)
+        a, s, _ = self._nominal(self.ego, self._lane, t_s)
+        return a, s
+
+    def advance(self, ego_states: dict[str, VehicleState], t_s: float) -> None:
+        ls, p = self.ls, self.cfg.ego
+        prev = self.ego
+        ego = self.ego = ego_states[EGO]
+        self.distance += math.hypot(ego.x_m - prev.x_m, ego.y_m - prev.y_m)
+        fx = ego.x_m + 0.5 * p.length_m * math.cos(ego.yaw_rad)
+        fy = ego.y_m + 0.5 * p.length_m * math.sin(ego.yaw_rad)
+        ls.vehicle.moveToXY(EGO, "", -1, fx, fy, 90.0 - math.degrees(ego.yaw_rad), keepRoute=2)
+        ls.vehicle.setSpeed(EGO, ego.speed_mps)
+        ls.simulationStep()
+        self.steps += 1
+        if self.cfg.keep_trajectory and self.steps % 10 == 0:
+            self.traj.append([round(ego.x_m, 2), round(ego.y_m, 2)])
+        if EGO not in ls.vehicle.getIDList():
+            self.reached = True  # SUMO let the ego arrive at the end of its route
+            return
+        # background-background collisions: tow both away
+        for c in ls.simulation.getCollisions():
+            if EGO in (c.collider, c.victim):
+                continue
+            self.bg_coll += 1
+            for vid in (c.collider, c.victim):
+                if vid in ls.vehicle.getIDList():
+                    ls.vehicle.remove(vid)
+
+    def departure_m(self, vehicle_id: str) -> float:
+        """The ego's excursion beyond the edge of its current lane's edge (half width, not corners)."""
+        pp = self._path_of(self._lane or self._last_lane)
+        if pp is None:
+            return 0.0
+        d = pp[0].project(self.ego.x_m, self.ego.y_m).d_m
+        hw = 0.5 * self.cfg.ego.width_m
+        return max(d + hw - pp[1], pp[2] - (d - hw), 0.0)
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> RunResult:
+        t_wall = time.perf_counter()
+        self._start()
+        try:
+            return self._run(t_wall)
+        finally:
+            self.ls.close()
+
+    def _run(self, t_wall: float) -> RunResult:
+        cfg = self.cfg
+        self.steps = 0
+        self.begin()
+        grid = GridWindow(cfg.grid_res_m, cfg.grid_half_m)
+        misses = DetectorNoise(pos_sigma_m=0.0, yaw_sigma_rad=0.0, miss_prob=cfg.miss_prob)
+        perception = Perception(detector_range_m=cfg.perception_range_m, noise=misses, grid=grid,
+                                seed=cfg.seed)
+        excursion = {"max": 0.0, "offroad_s": 0.0, "supp": 0}
+
+        def observe(rec: StepRecord) -> None:
+            if rec.body is None and math.isnan(rec.command[0]):
+                return  # the final record: no step was driven
+            excursion["max"] = max(excursion["max"], rec.departure_m)
+            if rec.departure_m > 0.3:
+                excursion["offroad_s"] += self.dt
+            excursion["supp"] += rec.n_supplementary
+
+        arm = "with" if cfg.revision else "without"
+        res = run_world(self, mode="full" if cfg.revision else "off", perception=perception,
+                        duration_s=cfg.duration_s, failure_dir=cfg.failure_dir,
+                        failure_tag=f"seed{cfg.seed}_{arm}_", observer=observe)
         events = dict(self.events)
         events["ego_lane_changes"] = self._lc_count
-        events["supplementary_boxes"] = self._supp_count
+        events["supplementary_boxes"] = excursion["supp"]
         return RunResult(
-            seed=cfg.seed, revision=cfg.revision, collisions=collisions, distance_m=round(distance, 2),
-            reached_goal=reached, sim_s=round(ls.simulation.getTime() - t0, 2),
-            wall_s=round(time.perf_counter() - t_wall, 2), steps=steps, revised_steps=revised,
-            fallback_steps=fallback, revision_errors=errors, offroad_s=round(offroad_s, 2),
-            max_road_excursion_m=round(max_exc, 3), events=events, bg_collisions=bg_coll,
-            trajectory_xy=traj)
+            seed=cfg.seed, revision=cfg.revision, collisions=self.collisions,
+            distance_m=round(self.distance, 2), reached_goal=self.reached,
+            sim_s=round(self.ls.simulation.getTime() - self.t0, 2),
+            wall_s=round(time.perf_counter() - t_wall, 2), steps=self.steps,
+            revised_steps=res.statuses.get("revised", 0), fallback_steps=res.statuses.get("fallback", 0),
+            revision_errors=len(res.failures), offroad_s=round(excursion["offroad_s"], 2),
+            max_road_excursion_m=round(excursion["max"], 3), events=events, bg_collisions=self.bg_coll,
+            trajectory_xy=self.traj, failures=[f.to_json() for f in res.failures])
 
     def _classify(self, ego: VehicleState, o: _Veh, ego_lane: str, t: float, dt: float) -> Collision:
         p = self.cfg.ego
@@ -738,6 +715,6 @@ def run_isolated(cfg: RunConfig, work_dir: Path) -> RunResult | None:
 def run_once(cfg: RunConfig, work_dir: Path | None = None) -> RunResult:
     """One run in ``work_dir`` (a fresh temporary directory if None)."""
     if work_dir is not None:
-        return SumoRun(cfg, work_dir).run()
+        return SumoWorld(cfg, work_dir).run()
     with tempfile.TemporaryDirectory(prefix="revisor-sumo-") as tmp:
-        return SumoRun(cfg, Path(tmp)).run()
+        return SumoWorld(cfg, Path(tmp)).run()
