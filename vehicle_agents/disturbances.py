@@ -42,7 +42,7 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar, Literal
 
-from revisor.fleet_scenarios import DisturbanceSpec
+from revisor.fleet_scenarios import DEFAULT_DURATION_S, DisturbanceSpec
 from revisor.vehicle import VehicleParams
 
 __all__ = ["FLEET_CUT_IN_LOOKAHEAD_SCALE", "FLEET_DEFAULT_DURATION_S", "KINDS", "NO_EFFECT", "Brake", "CutIn",
@@ -52,7 +52,7 @@ KINDS = ("brake", "cut_in", "swerve")
 #: A fleet agent's cut-in steers with half its usual look-ahead: abrupt, blind to the vehicles there.
 FLEET_CUT_IN_LOOKAHEAD_SCALE = 0.5
 #: Durations of the fleet's disturbances when the scenario file (or an on-demand request) gives none.
-FLEET_DEFAULT_DURATION_S = {"brake": 1.5, "cut_in": 3.0, "swerve": 2.0}
+FLEET_DEFAULT_DURATION_S = DEFAULT_DURATION_S  # defined once, with the fleet scenario schema
 #: Holding the speed of a ``until_speed_mps`` brake starts this close above that speed.
 UNTIL_SPEED_TOLERANCE_MPS = 1e-3
 

@@ -51,6 +51,8 @@ PLANNER_KEYS: dict[str, tuple[float, float, float]] = {
     "leader_window_m": (0.1, 0.0, 100.0),  # a vehicle is a leader once its centre is this close to the lane
     "speed_gain_1ps": (1.5, 0.0, 20.0),  # pure_pursuit speed controller
 }
+# How long a disturbance lasts when its entry (or an on-demand trigger) gives no duration, in s.
+DEFAULT_DURATION_S = {"brake": 1.5, "cut_in": 3.0, "swerve": 2.0}
 
 
 @dataclass(frozen=True)
@@ -130,7 +132,7 @@ def _disturbance(raw: Any, path: str, road_map: RoadMap) -> DisturbanceSpec:
         optional=("duration_s", "every_s", "accel_mps2", "to_lane", "amplitude_m"))
     kind = string(raw, "kind", path, choices=DISTURBANCE_KINDS)
     to_lane = string(raw, "to_lane", path, choices=road_map.lanes) if "to_lane" in raw else None
-    default_duration = {"brake": 1.5, "cut_in": 3.0, "swerve": 2.0}[kind]
+    default_duration = DEFAULT_DURATION_S[kind]
     return DisturbanceSpec(
         kind=kind, at_s=number(raw, "at_s", path, lo=0.0),
         duration_s=number(raw, "duration_s", path, default_duration, lo=0.05, hi=3600.0),
