@@ -1,23 +1,27 @@
-"""Closed loops in-process (no network): the nominal planner alone collides, with revision it does not.
+"""Closed loops on the one world loop (:func:`hub.world.run_world`): the nominal planner alone collides,
+with the fleet's worker revising it does not.
 
 The ego runs the lane follower of ``vehicle_agents.planners`` (IDM blind to cut-ins + pure pursuit) and
 moves by ``vehicle_agents.dynamics``; each scripted obstacle is a constant-acceleration, constant-yaw-rate
-point with a car's rectangle. Collisions are checked with shapely on the true rectangles every step.
+point with a car's rectangle. Between them: the fleet's perception (noise-free boxes), fusion and worker
+cycle (ego exclusion, obstacle selection, the road window of ``RoadWindows``, stale rules, fallback).
+Contacts are checked on the true rectangles every step.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from shapely.geometry import Polygon
 
-from revision_worker import revise
+from hub.world import Body, Contact, Perception, StepRecord, run_world, single_road_map
+from revision_worker.requests import RoadWindows
 from revisor.geometry import box_corners
 from revisor.reference_path import ReferencePath
-from vehicle_agents.dynamics import VehicleParams, VehicleState, step
+from vehicle_agents.dynamics import VehicleParams, VehicleState
 from vehicle_agents.planners import IdmParams, LaneFollower, Neighbour
 
 DT_S = 0.05
@@ -31,8 +35,8 @@ class Scripted:
     path: ReferencePath
     s_m: float
     speed_mps: float
-    d_of_t: callable
-    accel_of_t: callable
+    d_of_t: Callable[[float], float]
+    accel_of_t: Callable[[float], float]
     length_m: float = 4.5
     width_m: float = 1.8
 
@@ -48,48 +52,83 @@ class Scripted:
         self.s_m += self.speed_mps * DT_S
 
 
+class ScriptWorld:
+    """A :class:`hub.world.World`: one ego with a lane follower among scripted obstacles on one road.
+
+    ``planner_sees``: whether the planner gets the obstacles as neighbours. The run ends at the first
+    contact; a road departure is measured over the whole run (in every mode alike: an obstacles-only run
+    stopped at the edge would compare its offset at the edge with the full run's whole run)."""
+
+    def __init__(self, lane: ReferencePath, road: Mapping, obstacles: list[Scripted], ego: VehicleState,
+                 planner: LaneFollower, *, planner_sees: bool = True) -> None:
+        self.dt_s = DT_S
+        self.path = ReferencePath(road["centerline"])
+        self.left_m, self.right_m = road["left_m"], road["right_m"]
+        self.roads = RoadWindows(single_road_map("road", self.path, self.left_m, self.right_m, EGO))
+        self.obstacles, self.ego, self.planner = obstacles, ego, planner
+        self.planner_sees = planner_sees
+        self.collision: Contact | None = None
+
+    def egos(self):
+        return {"ego": EGO}
+
+    def ego_state(self, vid):
+        return self.ego
+
+    def ego_extras(self, vid):
+        return ()
+
+    def bodies(self, t):
+        e = self.ego
+        out = [Body("ego", e.x_m, e.y_m, e.yaw_rad, e.speed_mps, EGO.length_m, EGO.width_m)]
+        for i, o in enumerate(self.obstacles):
+            x, y, yaw = o.pose(t)
+            out.append(Body(f"o{i}", x, y, yaw, o.speed_mps, o.length_m, o.width_m))
+        return out
+
+    def on_contacts(self, contacts, t):
+        if contacts and self.collision is None:
+            self.collision = contacts[0]
+        return bool(contacts)
+
+    def finished(self, t):
+        return False
+
+    def nominal(self, vid, t, bodies):
+        seen = [Neighbour(b.x_m, b.y_m, b.yaw_rad, b.speed_mps, b.length_m, b.width_m)
+                for b in bodies if b.id != "ego"] if self.planner_sees else []
+        return self.planner.command(self.ego, EGO, seen)
+
+    def advance(self, ego_states, t):
+        self.ego = ego_states["ego"]
+        for o in self.obstacles:
+            o.advance(t)
+
+    def departure_m(self, vid):
+        e = self.ego
+        d = [self.path.project(x, y).d_m for x, y in box_corners(e.x_m, e.y_m, EGO.length_m, EGO.width_m,
+                                                                 e.yaw_rad)]
+        return max(max(d) - self.left_m, self.right_m - min(d), 0.0)
+
+
 def simulate(mode, lane, road, obstacles, ego_speed_mps, ego_desired_mps, T_s):
     # An ACC-like backbone that never brakes harder than 3 m/s^2 and ignores cut-ins until they are in lane.
     planner = LaneFollower(lane=lane, idm=IdmParams(desired_speed_mps=ego_desired_mps, time_headway_s=0.8,
                                                     min_gap_m=1.0, max_decel_mps2=3.0))
     x, y, yaw = lane.pose_at(0.0)
-    ego = VehicleState(x, y, yaw, ego_speed_mps)
-    max_offset, min_h, t = 0.0, math.inf, 0.0
-    road_path = ReferencePath(road["centerline"])
-    while t < T_s:
-        poses = [o.pose(t) for o in obstacles]
-        rows = []
-        for o, (ox, oy, oyaw) in zip(obstacles, poses, strict=True):
-            rows.append({"x_m": ox, "y_m": oy, "yaw_rad": oyaw, "length_m": o.length_m, "width_m": o.width_m,
-                         "vx_mps": o.speed_mps * math.cos(oyaw), "vy_mps": o.speed_mps * math.sin(oyaw)})
-        neighbours = [Neighbour(r["x_m"], r["y_m"], r["yaw_rad"], o.speed_mps, o.length_m, o.width_m)
-                      for r, o in zip(rows, obstacles, strict=True)]
-        accel, steer = planner.command(ego, EGO, neighbours)
-        ego_msg = {"x_m": ego.x_m, "y_m": ego.y_m, "yaw_rad": ego.yaw_rad, "speed_mps": ego.speed_mps,
-                   "length_m": EGO.length_m, "width_m": EGO.width_m, "wheelbase_m": EGO.wheelbase_m}
-        out = revise({"ego": ego_msg,
-                      "nominal": {"accel_mps2": accel, "steer_rad": steer}, "obstacles": rows, "road": road,
-                      "mode": mode})
-        if out["min_h"] is not None:
-            min_h = min(min_h, out["min_h"])
-        ego = step(ego, EGO, out["accel_mps2"], out["steer_rad"], DT_S)
-        for o in obstacles:
-            o.advance(t)
-        t += DT_S
-        me = Polygon(box_corners(ego.x_m, ego.y_m, EGO.length_m, EGO.width_m, ego.yaw_rad))
-        for o in obstacles:
-            ox, oy, oyaw = o.pose(t)
-            if me.intersects(Polygon(box_corners(ox, oy, o.length_m, o.width_m, oyaw))):
-                return {"collision": True, "t": t, "max_offset": max_offset, "min_h": min_h}
-        pr = road_path.project(ego.x_m, ego.y_m)
-        corners = [road_path.project(cx, cy).d_m for cx, cy in box_corners(ego.x_m, ego.y_m, EGO.length_m,
-                                                                           EGO.width_m, ego.yaw_rad)]
-        max_offset = max(max_offset, abs(pr.d_m))
-        if max(corners) > road["left_m"] + 1e-6 or min(corners) < road["right_m"] - 1e-6:
-            road_departure = True
-            return {"collision": False, "road_departure": road_departure, "t": t, "max_offset": max_offset,
-                    "min_h": min_h}
-    return {"collision": False, "road_departure": False, "max_offset": max_offset, "min_h": min_h}
+    world = ScriptWorld(lane, road, obstacles, VehicleState(x, y, yaw, ego_speed_mps), planner)
+    out = {"max_offset": 0.0, "min_h": math.inf, "departure": 0.0}
+
+    def observe(rec: StepRecord) -> None:
+        out["max_offset"] = max(out["max_offset"], abs(world.path.project(rec.state.x_m, rec.state.y_m).d_m))
+        out["departure"] = max(out["departure"], rec.departure_m)
+        if rec.body is not None and rec.body.get("min_h") is not None:
+            out["min_h"] = min(out["min_h"], rec.body["min_h"])
+
+    res = run_world(world, mode=mode, perception=Perception(), duration_s=T_s, observer=observe)
+    assert res.failures == [], res.failures
+    return {"collision": world.collision is not None, "road_departure": out["departure"] > 1e-6,
+            "t": res.simulated_s, "max_offset": out["max_offset"], "min_h": out["min_h"]}
 
 
 def straight(length_m=600.0):
@@ -158,23 +197,17 @@ def test_stopped_off_the_road_drives_back_instead_of_standing_still():
     road = {"centerline": lane.points_m.tolist(), "left_m": 1.75, "right_m": -1.75}
     passing = Scripted(lane, s_m=-20.0, speed_mps=8.0, d_of_t=lambda t: 3.5, accel_of_t=lambda t: 0.0)
     planner = LaneFollower(lane=lane, idm=IdmParams(desired_speed_mps=5.0))
-    ego = VehicleState(0.0, -3.0, 0.0, 0.0)  # 3 m right of the centre: beyond the right edge
-    path = ReferencePath(road["centerline"])
-    statuses, t = set(), 0.0
-    while t < 15.0:
-        ox, oy, oyaw = passing.pose(t)
-        obstacle = {"x_m": ox, "y_m": oy, "yaw_rad": oyaw, "length_m": 4.5, "width_m": 1.8,
-                    "vx_mps": passing.speed_mps, "vy_mps": 0.0}
-        accel, steer = planner.command(ego, EGO, [])
-        pose = {"x_m": ego.x_m, "y_m": ego.y_m, "yaw_rad": ego.yaw_rad, "speed_mps": ego.speed_mps}
-        out = revise({"ego": {**pose, "length_m": 4.5, "width_m": 1.8, "wheelbase_m": 2.7},
-                      "nominal": {"accel_mps2": accel, "steer_rad": steer}, "obstacles": [obstacle],
-                      "road": road, "mode": "full"})
-        statuses.add(out["status"])
-        ego = step(ego, EGO, out["accel_mps2"], out["steer_rad"], DT_S)
-        passing.advance(t)
-        t += DT_S
-    corners = [path.project(x, y).d_m for x, y in box_corners(ego.x_m, ego.y_m, 4.5, 1.8, ego.yaw_rad)]
+    # 3 m right of the centre: beyond the right edge; the planner is blind to the passing car.
+    world = ScriptWorld(lane, road, [passing], VehicleState(0.0, -3.0, 0.0, 0.0), planner, planner_sees=False)
+    statuses = set()
+
+    def observe(rec: StepRecord) -> None:
+        if rec.body is not None:
+            statuses.add(rec.body["status"])
+
+    res = run_world(world, mode="full", perception=Perception(), duration_s=15.0, observer=observe)
+    ego = world.ego
+    assert res.failures == [] and world.collision is None
     assert "fallback" in statuses  # it did start outside the road's safe set
     assert ego.speed_mps > 1.0 and ego.x_m > 10.0
-    assert min(corners) >= -1.75 - 1e-6 and max(corners) <= 1.75 + 1e-6
+    assert world.departure_m("ego") == 0.0  # all four corners back inside [-1.75, 1.75]

@@ -521,10 +521,16 @@ class SumoWorld:
     def ego_extras(self, vehicle_id: str) -> tuple[np.ndarray, ...]:
         return ()
 
-    def _refresh(self, t: float) -> None:
+    def _sim_t(self) -> float:
+        """SUMO's clock since the ego started: the time of the disturbances, lane changes and contacts
+        (the world loop's ``t_s`` is the same instant, counted in steps)."""
+        return self.ls.simulation.getTime() - self.t0
+
+    def _refresh(self, t_s: float) -> None:
         """Read SUMO once per step: the vehicles within perception range, their lanes and priorities."""
         ls = self.ls
-        self._refreshed_t = t
+        self._refreshed_t = t_s
+        t = self._sim_t()
         self._alive = set(ls.vehicle.getIDList())
         self._prev_xy = {o.vid: (o.x, o.y) for o in self._near}
         r2 = self.cfg.perception_range_m ** 2
@@ -557,7 +563,7 @@ class SumoWorld:
         by_id = {o.vid: o for o in self._near}
         for vid in sorted(now - self._in_contact):
             o = by_id[vid]
-            self.collisions.append(self._classify(self.ego, o, self._lane, t_s, self.dt))
+            self.collisions.append(self._classify(self.ego, o, self._lane, self._sim_t(), self.dt))
             self.ls.vehicle.remove(vid)
         self._in_contact = now
         self._near = [o for o in self._near if o.vid not in now]
@@ -573,10 +579,11 @@ class SumoWorld:
         return self.reached
 
     def nominal(self, vehicle_id: str, t_s: float, bodies: Any) -> tuple[float, float]:
+        t = self._sim_t()
         if t_s != self._disturbed_t:
             self._disturbed_t = t_s
-            self._disturb(t_s, self._lane)
-        a, s, _ = self._nominal(self.ego, self._lane, t_s)
+            self._disturb(t, self._lane)
+        a, s, _ = self._nominal(self.ego, self._lane, t)
         return a, s
 
     def advance(self, ego_states: dict[str, VehicleState], t_s: float) -> None:
