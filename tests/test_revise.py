@@ -95,35 +95,79 @@ def test_road_rows_relaxed_before_giving_up():
 
 
 def test_fallback_on_a_curve_brakes_along_the_road_and_stays_on_it():
-    """The defined safe command on a curve: full braking with the wheel following the road. Braking with
-    the wheel straight from 15 m/s on a 40 m radius leaves a 3.5 m road; the fallback keeps the ego on it."""
-    from revision_worker import fallback_command
+    """The defined safe command on a curve: full braking with the wheel following the road. The closed
+    loop is the one world loop (:func:`hub.world.run_world`): the cameras die after the first frame, so
+    200 ms later the fleet's worker answers with its stale-perception fallback. Braking from 15 m/s on a
+    40 m radius with the wheel straight leaves a 3.5 m road; the fallback keeps the ego on it."""
+    from hub.world import Body, Perception, run_world, single_road_map
+    from revision_worker.requests import RoadWindows
     from revisor.reference_path import ReferencePath
     from vehicle_agents.dynamics import VehicleParams, VehicleState, step
 
     radius = 40.0
     th = np.linspace(-0.2, 2.5, 400)
-    curve = np.c_[radius * np.sin(th), radius - radius * np.cos(th)].tolist()  # left turn through the origin
-    road = {"centerline": curve, "left_m": 1.75, "right_m": -1.75}
+    curve = np.c_[radius * np.sin(th), radius - radius * np.cos(th)]  # left turn through the origin
     path = ReferencePath(curve)
     params = VehicleParams()
 
-    def brake(steer_policy):
-        state, worst = VehicleState(0.0, 0.0, 0.0, 15.0), 0.0
-        for _ in range(200):
-            pose = {"x_m": state.x_m, "y_m": state.y_m, "yaw_rad": state.yaw_rad,
-                    "speed_mps": state.speed_mps}
-            req = request(ego={**request()["ego"], **pose}, road=road)
-            cmd = fallback_command(req, reason="test")
-            assert cmd["status"] == "fallback" and cmd["accel_mps2"] == -6.0 and cmd["reason"] == "test"
-            state = step(state, params, cmd["accel_mps2"], steer_policy(cmd), 0.05)
-            corners = box_corners(state.x_m, state.y_m, params.length_m, params.width_m, state.yaw_rad)
-            worst = max(worst, max(abs(path.project(x, y).d_m) for x, y in corners))
-        assert state.speed_mps == 0.0
-        return worst
+    class Curve:  # a hub.world.World: the ego alone on the curve, its planner holding the wheel straight
+        dt_s = 0.05
+        roads = RoadWindows(single_road_map("curve", path, 1.75, -1.75, params))
+        ego = VehicleState(0.0, 0.0, 0.0, 15.0)
 
-    assert brake(lambda cmd: cmd["steer_rad"]) < 1.75
-    assert brake(lambda cmd: 0.0) > 1.75  # the naive "full brake, zero steer" drives off the road
+        def egos(self):
+            return {"ego": params}
+
+        def ego_state(self, vid):
+            return self.ego
+
+        def ego_extras(self, vid):
+            return ()
+
+        def bodies(self, t):
+            e = self.ego
+            return [Body("ego", e.x_m, e.y_m, e.yaw_rad, e.speed_mps, params.length_m, params.width_m)]
+
+        def on_contacts(self, contacts, t):
+            return bool(contacts)
+
+        def finished(self, t):
+            return False
+
+        def nominal(self, vid, t, bodies):
+            return 0.0, 0.0
+
+        def advance(self, ego_states, t):
+            self.ego = ego_states["ego"]
+
+        def departure_m(self, vid):
+            return 0.0
+
+    def worst_offset(state):
+        corners = box_corners(state.x_m, state.y_m, params.length_m, params.width_m, state.yaw_rad)
+        return max(abs(path.project(x, y).d_m) for x, y in corners)
+
+    world, worst, bodies = Curve(), [0.0], []
+
+    def observe(rec):
+        worst[0] = max(worst[0], worst_offset(rec.state))
+        if rec.body is not None and rec.t_s > 0.2 + 1e-9:
+            bodies.append(rec.body)
+
+    cameras_die = Perception(period_s=1e3)  # one frame at t = 0, the next in 1000 s
+    res = run_world(world, mode="full", perception=cameras_die, duration_s=10.0, observer=observe)
+    assert res.failures == []
+    assert bodies and all(b["status"] == "fallback" and b["accel_mps2"] == -6.0
+                          and b["reason"].startswith("stale perception") for b in bodies)
+    assert world.ego.speed_mps == 0.0
+    assert worst[0] < 1.75
+
+    # The naive "full brake, zero steer" drives off the road.
+    state, naive = VehicleState(0.0, 0.0, 0.0, 15.0), 0.0
+    for _ in range(200):
+        state = step(state, params, -6.0, 0.0, 0.05)
+        naive = max(naive, worst_offset(state))
+    assert naive > 1.75
 
 
 # ------------------------------------------------------------------ validation
