@@ -565,6 +565,7 @@ class SumoWorld:
             o = by_id[vid]
             self.collisions.append(self._classify(self.ego, o, self._lane, self._sim_t(), self.dt))
             self.ls.vehicle.remove(vid)
+            self._alive.discard(vid)  # gone before this step's disturbances act
         self._in_contact = now
         self._near = [o for o in self._near if o.vid not in now]
         return False
