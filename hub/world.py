@@ -375,22 +375,6 @@ def _contacts(bodies: Sequence[Body], ego_ids: Sequence[str], t_s: float
 
 
 # ------------------------------------------------------------------------------------------ the loop
-class _WithParams(WorkerCycle):
-    """The worker's cycle with revision tuning in every request (``revisor scenario perturb --params``).
-
-    The fleet's worker has no such setting; WorkerCycle builds requests without ``params``, so this adds
-    them to the request the worker built (everything else is the worker's)."""
-
-    def __init__(self, *args: Any, params: Mapping[str, Any], **kw: Any) -> None:
-        super().__init__(*args, **kw)
-        self._params = dict(params)
-
-    def _request(self, *args: Any, **kw: Any) -> dict[str, Any]:
-        req = super()._request(*args, **kw)
-        req["params"] = dict(self._params)
-        return req
-
-
 def ego_state_of(vid: str, s: VehicleState, p: VehicleParams, extras: tuple[NDArray[np.float64], ...],
                stamp_ns: int) -> EgoState:
     """What the worker decodes from the ego's state message (``vehicle_agents.agent.state_message``)."""
@@ -412,8 +396,7 @@ def run_world(world: World, *, mode: str, perception: Perception, duration_s: fl
     dt = world.dt_s
     ego_params = dict(world.egos())
     ego_ids = list(ego_params)
-    cyc = (_WithParams(world.roads, mode=mode, stale_ms=stale_ms, params=params) if params
-           else WorkerCycle(world.roads, mode=mode, stale_ms=stale_ms))
+    cyc = WorkerCycle(world.roads, mode=mode, stale_ms=stale_ms, params=params)
     rng = np.random.default_rng([perception.seed, 11])
     result = WorldResult()
     last_cmd: dict[str, tuple[float, tuple[float, float]]] = {}

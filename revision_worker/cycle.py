@@ -29,9 +29,10 @@ expected) they are revised one by one. One vehicle's problem never costs another
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -39,6 +40,7 @@ import numpy as np
 
 from revision_worker import fallback_command, revise_many
 from revision_worker.core import revise_parsed
+from revision_worker.request import RevisionParams, parse_params
 from revision_worker.requests import (
     EgoState,
     Nominal,
@@ -85,13 +87,14 @@ class WorkerCycle:
     """Per-vehicle slots, the fused scene and the mode; :meth:`step` is one revision cycle.
 
     ``roads``: anything with ``road_for(x_m, y_m)`` (a ``RoadWindows``) or ``None`` (requests without a road).
-    ``default_size``: (length, width, wheelbase) for decoders of states without a size (not used here).
+    ``params``: revision tuning (:class:`revision_worker.RevisionParams` or its fields as a dict; validated
+    once here) for every request; default the core's defaults.
     ``warn``: called with each warning, once per vehicle and reason (default: the ``revisor.worker`` log).
     ``timer``: the performance counter (ns) for ``solve_us`` / ``last_cycle_us``.
     """
 
     def __init__(self, roads: Roads | None, *, mode: str = "full", stale_ms: float = STALE_MS,
-                 shard: tuple[int, int] = (0, 1), default_size: tuple[float, float, float] | None = None,
+                 shard: tuple[int, int] = (0, 1), params: RevisionParams | Mapping[str, Any] | None = None,
                  name: str = "0of1", warn: Callable[[str], None] | None = None,
                  timer: Callable[[], int] = time.perf_counter_ns) -> None:
         self.roads = roads
@@ -99,7 +102,9 @@ class WorkerCycle:
         self.set_mode(mode)
         self.stale_ns = int(stale_ms * 1e6)
         self.shard = shard
-        self.default_size = default_size
+        self.params = parse_params(params)
+        # The request dicts (fallbacks, saved failures) carry the tuning only when it is not the default.
+        self._params_field = None if params is None else dataclasses.asdict(self.params)
         self.name = name
         self.stats: dict[str, int] = {"cycles": 0, "commands": 0, "rejected": 0, "fallback": 0,
                                       "last_cycle_us": 0}
@@ -224,7 +229,7 @@ class WorkerCycle:
                 road = self.roads.road_for(ego.x_m, ego.y_m)
             except Exception as exc:  # a map problem must not cost the vehicle its command
                 self._warn_once(f"road:{exc}", f"no road for {slot.vehicle_id}: {exc}", slot)
-        return build_request(ego, nominal, obstacles, road, self.mode)
+        return build_request(ego, nominal, obstacles, road, self.mode, self._params_field)
 
     def _fallback(self, slot: _Slot, request: dict[str, Any], reason: str) -> dict[str, Any]:
         try:
@@ -288,7 +293,7 @@ class WorkerCycle:
                         # Built from the parsed messages directly: no second validation of the same values.
                         batch.append((slot, nominal, build_input(slot.state, nominal, obs,
                                                                  request.get("road"),
-                                                                 self.mode)))
+                                                                 self.mode, self.params)))
                         continue
                     except ValueError as exc:
                         self._warn_once(f"revise:{exc}", f"invalid request for {slot.vehicle_id}: {exc}",

@@ -101,11 +101,10 @@ class Worker:
                  command_cc: str = "drop") -> None:
         if command_cc not in ("drop", "block"):
             raise ValueError(f"command_cc must be 'drop' or 'block', got {command_cc!r}")
-        v = road_map.vehicle
         self.shard = shard
         self.shard_name = f"{shard[0]}of{shard[1]}"
         self.core = WorkerCycle(RoadWindows(road_map), mode=mode, stale_ms=stale_ms, shard=shard,
-                                default_size=(v.length_m, v.width_m, v.wheelbase_m), name=self.shard_name,
+                                name=self.shard_name,
                                 warn=lambda message: log.warning("%s", message))
         self.session = session
         self.command_cc = (zenoh.CongestionControl.BLOCK if command_cc == "block"

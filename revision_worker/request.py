@@ -205,7 +205,8 @@ _DEFAULT_PARAMS = RevisionParams()
 _PARAM_NAMES = {f.name for f in fields(RevisionParams)}
 
 
-def _params(raw: Any) -> RevisionParams:
+def parse_params(raw: Any) -> RevisionParams:
+    """A ``params`` object (or a RevisionParams, or None for the defaults) as :class:`RevisionParams`."""
     if raw is None:
         return _DEFAULT_PARAMS
     if isinstance(raw, RevisionParams):
@@ -253,5 +254,5 @@ def parse_request(request: Any) -> RevisionInput:
         road=_road(request.get("road")),
         limits=parse_limits(request.get("limits")),
         mode=mode,
-        params=_params(request.get("params")),
+        params=parse_params(request.get("params")),
     )

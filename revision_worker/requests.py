@@ -32,7 +32,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from revision_worker.request import RevisionInput, parse_limits
+from revision_worker.request import RevisionInput, RevisionParams, parse_limits
 from revision_worker.request import Road as CoreRoad
 from revisor import messages
 from revisor.errors import InputError
@@ -43,6 +43,7 @@ from revisor.reference_path import ReferencePath
 __all__ = ["EgoState", "Nominal", "RequestError", "RoadWindows", "SceneArrays", "build_input",
            "build_request",
            "obstacles_for", "obstacles_for_all", "parse_nominal", "parse_scene", "parse_state", "shard_of"]
+DEFAULT_PARAMS = RevisionParams()
 
 
 
@@ -304,7 +305,8 @@ def build_request(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64
 
 
 def build_input(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64],
-                road: Mapping[str, Any] | None, mode: str) -> RevisionInput:
+                road: Mapping[str, Any] | None, mode: str,
+                params: RevisionParams | None = None) -> RevisionInput:
     """The core's input built straight from parsed messages (what :func:`build_request` then
     ``parse_request`` give, without validating the same values a second time on the hot path).
 
@@ -328,6 +330,7 @@ def build_input(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64],
         road=core_road,
         limits=limits,
         mode=mode,
+        params=params if params is not None else DEFAULT_PARAMS,
     )
 
 

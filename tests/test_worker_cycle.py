@@ -278,6 +278,26 @@ def test_full_throttle_toward_a_stopped_car_is_revised():
     assert body["nominal"] == {"accel_mps2": 1.5, "steer_rad": 0.0}
 
 
+def test_revision_params_reach_every_revision_and_equal_the_core_with_those_params():
+    """The cycle's tuning is the core's: the same request with the same params gives the same command."""
+    from revision_worker import revise
+
+    answers = []
+    for params in (None, {"alpha1": 0.3, "alpha2": 0.3}):
+        cyc = WorkerCycle(ROADS, params=params)
+        cyc.set_state("v1", _state("v1", 2.0), NOW)
+        cyc.set_nominal("v1", _nominal("v1", 1.5), NOW)
+        cyc.set_scene(_scene([(2.0, LANE_D_M, 1.0, 0.0), (2.8, LANE_D_M, 0.0, 0.0)], ["v1", "car9"]), NOW)
+        body = _only(cyc.step(NOW), "v1")
+        request = cyc.last_requests()["v1"]
+        assert ("params" in request) == (params is not None)
+        core = revise(request)
+        assert (body["status"], body["accel_mps2"]) == pytest.approx((core["status"], core["accel_mps2"]),
+                                                                     abs=1e-7)
+        answers.append(body["accel_mps2"])
+    assert answers[0] != pytest.approx(answers[1], abs=1e-6)  # the gains did change the revision
+
+
 # ------------------------------------------------------------------------------------------ the ego itself
 @settings(max_examples=20, deadline=None)
 @given(s_m=st.floats(0.0, ROAD.length_m - 1e-3), labelled=st.booleans())
