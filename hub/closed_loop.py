@@ -32,13 +32,23 @@ from typing import Any
 
 import numpy as np
 
-from hub.scenario import Behaviour, Scenario, VehicleSpec
+from hub.scenario import Scenario, VehicleSpec
 from hub.world import Body, Contact, GridWindow, Perception, StepRecord, run_world, single_road_map
 from revision_worker.requests import RoadWindows
 from revisor.contract import MODES
 from revisor.geometry import box_corners
 from revisor.reference_path import ReferencePath
 from revisor.vehicle import VehicleParams
+from vehicle_agents.disturbances import (
+    NO_EFFECT,
+    CutIn,
+    Disturbance,
+    Effect,
+    Swerve,
+    brake,
+    effect,
+    smoothstep,
+)
 from vehicle_agents.dynamics import VehicleState, step
 from vehicle_agents.planners import IdmParams, LaneFollower, Neighbour, idm_accel, pure_pursuit_steer
 
@@ -62,22 +72,30 @@ class RunResult:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _smoothstep(x: float) -> float:
-    x = min(max(x, 0.0), 1.0)
-    return x * x * (3.0 - 2.0 * x)
+def bv_disturbance(spec: VehicleSpec) -> Disturbance | None:
+    """A BV's scripted behaviour as a disturbance of the shared library (``vehicle_agents.disturbances``,
+    the one the fleet's agents run); ``None``: plain lane following. Offsets from the road centerline."""
+    b = spec.behaviour
+    if b.kind == "brake":  # for ever from at_s, down to until_speed_mps (within the BV's limits)
+        return brake(b.at_s, spec.params, accel_mps2=-b.decel_mps2, until_speed_mps=b.until_speed_mps)
+    if b.kind == "cut_in":
+        return CutIn(start_s=b.at_s, from_offset_m=spec.lane_offset_m, to_offset_m=b.to_offset_m,
+                     ramp_s=b.duration_s, duration_s=b.duration_s, accel_mps2=b.accel_mps2)
+    if b.kind == "swerve":
+        return Swerve(start_s=b.at_s, offset_m=b.offset_m, ramp_s=b.duration_s, hold_s=b.hold_s,
+                      base_offset_m=spec.lane_offset_m, shape="smoothstep")
+    return None
+
+
+def _bv_effect(spec: VehicleSpec, t_s: float, speed_mps: float = 0.0) -> Effect:
+    d = bv_disturbance(spec)
+    return NO_EFFECT if d is None else effect(d, t_s, speed_mps)
 
 
 def target_offset_m(spec: VehicleSpec, t_s: float) -> float:
     """The lateral offset from the road centerline that a BV's pure pursuit aims at, at time ``t_s``."""
-    b = spec.behaviour
-    base = spec.lane_offset_m
-    if b.kind == "cut_in":
-        return base + (b.to_offset_m - base) * _smoothstep((t_s - b.at_s) / b.duration_s)
-    if b.kind == "swerve":
-        out = _smoothstep((t_s - b.at_s) / b.duration_s)
-        back = _smoothstep((t_s - b.at_s - b.duration_s - b.hold_s) / b.duration_s)
-        return base + b.offset_m * (out - back)
-    return base
+    e = _bv_effect(spec, t_s)
+    return spec.lane_offset_m if e.offset_m is None else e.offset_m
 
 
 def _idm(spec: VehicleSpec) -> IdmParams:
@@ -90,21 +108,15 @@ def _idm(spec: VehicleSpec) -> IdmParams:
 
 def bv_command(spec: VehicleSpec, state: VehicleState, road: ReferencePath, t_s: float) -> tuple[float,
                                                                                                  float]:
-    """(accel_mps2, steer_rad) of a background vehicle at ``t_s``."""
-    b: Behaviour = spec.behaviour
-    lookahead = max(spec.planner.min_lookahead_m, spec.planner.lookahead_time_s * state.speed_mps)
+    """(accel_mps2, steer_rad) of a background vehicle at ``t_s``: pure pursuit on the road at the
+    disturbance's offset, IDM toward its desired speed unless the disturbance forces an acceleration."""
+    e = _bv_effect(spec, t_s, state.speed_mps)
+    lookahead = e.lookahead_scale * max(spec.planner.min_lookahead_m,
+                                        spec.planner.lookahead_time_s * state.speed_mps)
     steer = pure_pursuit_steer(state, road, spec.params.wheelbase_m, lookahead,
-                               lateral_offset_m=target_offset_m(spec, t_s))
-    accel = idm_accel(state.speed_mps, None, 0.0, _idm(spec))
-    if b.kind == "brake" and t_s >= b.at_s:
-        # Brake hard down to until_speed, then hold it (a stopped car stays stopped).
-        accel = -b.decel_mps2 if state.speed_mps > b.until_speed_mps + 1e-3 else (
-            -b.decel_mps2 if b.until_speed_mps == 0.0 else 0.0)
-    elif b.kind == "cut_in" and b.accel_mps2 is not None and b.at_s <= t_s <= b.at_s + b.duration_s:
-        accel = b.accel_mps2
+                               lateral_offset_m=spec.lane_offset_m if e.offset_m is None else e.offset_m)
+    accel = idm_accel(state.speed_mps, None, 0.0, _idm(spec)) if e.accel_mps2 is None else e.accel_mps2
     return accel, steer
-
-
 
 
 def load_extras(spec: VehicleSpec) -> tuple[np.ndarray, ...]:
@@ -125,7 +137,7 @@ def ego_lane_path(road: ReferencePath, spec: VehicleSpec) -> ReferencePath:
         return ReferencePath(road.offset_polyline(spec.lane_offset_m))
     s = np.arange(0.0, road.length_m, 0.5)
     d = spec.lane_offset_m + (lc.to_offset_m - spec.lane_offset_m) * np.array(
-        [_smoothstep((si - lc.start_s_m) / lc.length_m) for si in s])
+        [smoothstep((si - lc.start_s_m) / lc.length_m) for si in s])
     return ReferencePath([road.pose_at(si, di)[:2] for si, di in zip(s, d, strict=True)])
 
 
