@@ -6,6 +6,8 @@
 * ``hub`` starts ``revisor hub --listen tcp/127.0.0.1:0`` and returns the endpoint it really listens on.
 * ``zsession`` is a zenoh client session connected to that hub.
 * :class:`Recorder` keeps every sample of a key expression (decoded JSON) with its arrival time.
+* :func:`wait_until` polls a condition against a deadline: tests wait for events (a log line, a message, a
+  liveliness token), never for a fixed time; fixed durations are left only where a test measures a window.
 """
 
 from __future__ import annotations
@@ -25,6 +27,22 @@ import pytest
 from revisor.geometry import box_corners
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def wait_until(predicate, timeout_s: float, what: str = "the condition", step_s: float = 0.05,
+               fail: bool = True):
+    """Poll ``predicate()`` until it returns something truthy and return that; after ``timeout_s`` raise an
+    AssertionError naming ``what`` (or, with ``fail=False``, return the last value and let the test's own
+    assertions say what is wrong)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value or time.monotonic() >= deadline:
+            break
+        time.sleep(step_s)
+    if not value and fail:
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+    return value
 
 
 class Procs:
@@ -55,15 +73,25 @@ class Procs:
     def wait_line(self, proc: subprocess.Popen, prefix: str, timeout_s: float = 20.0) -> str:
         """The first line of the process's log starting with ``prefix`` (fails on timeout or exit)."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        while True:
+            exited = proc.poll() is not None  # read before the log: a line written just before exit counts
             for line in self.log_of(proc).splitlines():
                 if line.startswith(prefix):
                     return line
-            if proc.poll() is not None:
+            if exited:
                 raise AssertionError(f"process exited ({proc.returncode}) before {prefix!r}:\n"
                                      f"{self.log_of(proc)}")
+            if time.monotonic() >= deadline:
+                raise AssertionError(f"no {prefix!r} line within {timeout_s} s:\n{self.log_of(proc)}")
             time.sleep(0.05)
-        raise AssertionError(f"no {prefix!r} line within {timeout_s} s:\n{self.log_of(proc)}")
+
+    def check_alive(self) -> None:
+        """Fail at once (with the log) if any started process has exited: no waiting out a deadline for a
+        fleet that can no longer get there."""
+        for name, proc, log in self.started:
+            if proc.poll() is not None:
+                raise AssertionError(f"{name} (pid {proc.pid}) exited with {proc.returncode}:\n"
+                                     f"{log.read_text(errors='replace')[-4000:]}")
 
     @staticmethod
     def kill_group(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
@@ -94,14 +122,22 @@ def start_hub(procs: Procs, *extra: str) -> tuple[subprocess.Popen, str]:
     return proc, line.split()[3]
 
 
+def node_failed(node) -> bool:
+    """Whether the setup or the call of this test failed (for teardowns that print the logs then)."""
+    return any(getattr(getattr(node, f"rep_{when}", None), "failed", False) for when in ("setup", "call"))
+
+
 @pytest.fixture
 def procs(tmp_path: Path, request: pytest.FixtureRequest):
     p = Procs(tmp_path)
-    yield p
-    failed = getattr(request.node, "rep_call", None)
-    if failed is not None and failed.failed:
-        p.dump_logs()
-    p.close()
+    try:
+        yield p
+    finally:
+        try:
+            if node_failed(request.node):
+                p.dump_logs()
+        finally:
+            p.close()
 
 
 @pytest.fixture
@@ -116,8 +152,10 @@ def zsession(hub: str):
     from revisor.transport import client_config
 
     s = zenoh.open(client_config(hub))
-    yield s
-    s.close()
+    try:
+        yield s
+    finally:
+        s.close()
 
 
 @pytest.hookimpl(hookwrapper=True)

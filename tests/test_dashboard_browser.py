@@ -22,7 +22,7 @@ import pytest
 
 from dashboard.model import STATUS_COLORS_RGB, WATCHDOG
 from revisor import contract
-from tests.conftest import REPO, Procs, Recorder
+from tests.conftest import REPO, Procs, Recorder, wait_until
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = REPO / "test-artifacts"
@@ -36,13 +36,11 @@ pytestmark = pytest.mark.skipif(
 
 
 def wait_for(predicate, timeout_s: float, what: str, step_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(step_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+    return wait_until(predicate, timeout_s, what, step_s)
+
+
+TWO_FRAMES_MS = ("() => new Promise(r => { const t = performance.now(); "
+                 "requestAnimationFrame(() => requestAnimationFrame(() => r(performance.now() - t))); })")
 
 
 def start_fleet(procs: Procs, vehicles: int, replay_dir: Path) -> tuple[str, str]:
@@ -56,14 +54,29 @@ def start_fleet(procs: Procs, vehicles: int, replay_dir: Path) -> tuple[str, str
     return endpoint, url
 
 
+def warm_up(pg, timeout_s: float = 30.0) -> None:
+    """Shader warm-up under SwiftShader: wait until the page paints steadily: two animation frames complete
+    quickly (< 150 ms), or, on a loaded machine where they never will, the last three pairs each in < 500 ms
+    (the compile stalls of the first frames are over). Go on after ``timeout_s`` in any case: the pixel
+    checks decide."""
+    pairs_ms: list[float] = []
+
+    def steady() -> bool:
+        pairs_ms.append(pg.evaluate(TWO_FRAMES_MS))
+        return pairs_ms[-1] < 150 or (len(pairs_ms) >= 3 and max(pairs_ms[-3:]) < 500)
+    if not wait_until(steady, timeout_s, step_s=0.2, fail=False):
+        print(f"WebGL warm-up: animation frames still slow after {timeout_s:g} s, going on")
+
+
 @contextlib.contextmanager
-def browser_page(url: str):
-    """A headless Chromium page on the dashboard, warmed up; ``page.ws_frames`` = arrival times of the
-    websocket frames the page received (scene updates)."""
+def browser_page(url: str, warm: bool = True):
+    """A headless Chromium page on the dashboard (warmed up unless ``warm`` is False: no pixels to judge);
+    ``page.ws_frames`` = arrival times of the websocket frames the page received (scene updates)."""
     from playwright.sync_api import sync_playwright
 
-    with sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(tempfile.mkdtemp(), executable_path=str(CHROMIUM),
+    with tempfile.TemporaryDirectory(prefix="revisor-chromium-", ignore_cleanup_errors=True) as profile, \
+            sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(profile, executable_path=str(CHROMIUM),
                                                    headless=True, args=ARGS,
                                                    viewport={"width": 1280, "height": 800})
         try:
@@ -74,29 +87,27 @@ def browser_page(url: str):
             pg.goto(url, wait_until="domcontentloaded")
             pg.wait_for_selector("canvas", state="attached")
             pg.get_by_role("button", name="Pause").wait_for(timeout=30_000)  # GUI arrived => scene arrived
-            # Shader warm-up under SwiftShader: wait until two animation frames complete quickly (on a
-            # loaded machine they may never be quick: go on after a while, the pixel checks decide).
-            try:
-                wait_for(lambda: pg.evaluate("() => new Promise(r => { const t = performance.now(); "
-                                             "requestAnimationFrame(() => requestAnimationFrame(() => "
-                                             "r(performance.now() - t))); })") < 150, 30.0, "warm-up", 0.2)
-            except AssertionError:
-                print("WebGL warm-up: animation frames still slow after 30 s, going on")
-            close = pg.locator(".mantine-Notification-closeButton")  # "Software WebGL rendering detected"
-            if close.count():
-                close.first.click()
+            if warm:
+                warm_up(pg)
+            close_notification(pg)
             yield pg
         finally:
             ctx.close()
+
+
+def close_notification(pg) -> None:
+    close = pg.locator(".mantine-Notification-closeButton")  # "Software WebGL rendering detected"
+    if close.count():
+        close.first.click()
 
 
 def test_fifty_vehicles_reach_the_browser_at_ten_hz_or_more(procs, tmp_path):
     """Issue 4: 50 vehicles at >= 10 Hz display updates. Runs first, on its own fleet, torn down before the
     module's 6-vehicle fleet starts."""
     _, url = start_fleet(procs, 50, tmp_path)
-    with browser_page(url) as pg:
+    with browser_page(url, warm=False) as pg:  # websocket frames and the server's rate: no pixels judged
         wait_for(lambda: pg.get_by_text(re.compile(r"— 50 vehicles")).count() > 0, 30.0, "50 vehicles shown")
-        pg.wait_for_timeout(1000)
+        pg.wait_for_timeout(1000)  # settle: the rate is measured from here on
         t0 = time.time()
         pg.evaluate("() => { window.__raf = 0; const f = () => { window.__raf++; requestAnimationFrame(f); };"
                     " requestAnimationFrame(f); }")
@@ -172,14 +183,20 @@ def test_page_renders_the_scene_with_status_colours(fleet, page):
         wait_for(lambda: len(s := latest_states(states)) == VEHICLES
                  and all(m.get("cmd_status") not in (None, WATCHDOG) for m in s.values()), 30.0,
                  "revised commands for all vehicles")
-        time.sleep(1.0)  # a few display frames with those statuses
+        t_served = time.time()
+        # A few display frames with those statuses: a second of scene updates (the page's websocket frames;
+        # playwright delivers its events only while it is called, hence the page's own timeout as the step).
+        wait_for(lambda: page.wait_for_timeout(50) or sum(t > t_served for t in page.ws_frames) >= 10,
+                 10.0, "scene updates after every vehicle was served", step_s=0.0)
         # The statuses the page must show: those a vehicle held throughout the 1.5 s before the screenshot
         # (the display trails the fleet by the render period plus the browser's paint rate, ~3 frames/s
         # with software WebGL on a loaded machine). Retry a few screenshots before judging.
         for _attempt in range(8):
             t_shot = time.time()
             img = screenshot(page, "dashboard-scene.png")
-            time.sleep(0.2)
+            # The states up to 0.1 s after the shot have arrived (it used to sleep 0.2 s for them).
+            wait_until(lambda t_shot=t_shot: all(rows[-1][0] > t_shot + 0.1
+                                                 for rows in states.by_vehicle().values()), 0.2, fail=False)
             held = {}
             for vid, rows in states.by_vehicle().items():
                 held[vid] = {m.get("cmd_status") for t, m in rows if t_shot - 1.5 <= t <= t_shot + 0.1}
@@ -204,6 +221,7 @@ def test_page_renders_the_scene_with_status_colours(fleet, page):
 def test_switching_the_revision_mode_in_the_page_changes_the_worker_mode(fleet, page):
     _, _, session, _ = fleet
     reports = Recorder(session, contract.key_worker_status())
+    done = False
     try:
         for mode in ("off", "obstacles", "full"):
             t_click = time.time()
@@ -214,25 +232,31 @@ def test_switching_the_revision_mode_in_the_page_changes_the_worker_mode(fleet, 
             # and the page shows what the worker reports, not only what was clicked
             wait_for(lambda mode=mode: page.get_by_text(re.compile(f"worker reports: {mode}$")).count() > 0,
                      3.0, f"the page to show the worker in {mode!r}")
+        done = True
     finally:
         reports.close()
+        if not done:  # leave the shared fleet as the other tests expect it: fully revised
+            with contextlib.suppress(Exception):
+                choose(page, "Revision mode", "full")
 
 
 def test_pause_stops_motion_and_resume_restarts_it(fleet, page):
     _, _, session, _ = fleet
     states = Recorder(session, contract.ALL_STATES)
+    resumed = False
     try:
         page.get_by_role("button", name="Pause").click()
         wait_for(lambda: len(s := latest_states(states)) == VEHICLES and all(m.get("paused")
                                                                               for m in s.values()),
                  5.0, "every vehicle to report paused")
         t0 = time.time()
-        time.sleep(1.0)
+        time.sleep(1.0)  # the measured window: nobody moves while paused
         for vid, rows in states.by_vehicle().items():
             pts = np.array([(m["x_m"], m["y_m"]) for t, m in rows if t > t0])
             assert len(pts) > 10, f"{vid}: no states while paused"
             assert np.ptp(pts, axis=0).max() < 1e-6, f"{vid} moved while paused"
         page.get_by_role("button", name="Resume").click()
+        resumed = True
         t1 = time.time()
 
         def moving() -> bool:
@@ -244,6 +268,9 @@ def test_pause_stops_motion_and_resume_restarts_it(fleet, page):
         wait_for(moving, 5.0, "vehicles to move again after Resume")
     finally:
         states.close()
+        if not resumed:  # leave the shared fleet running for the other tests
+            with contextlib.suppress(Exception):
+                page.get_by_role("button", name="Resume").click(timeout=10_000)
 
 
 def test_disturbance_trigger_makes_the_chosen_vehicle_brake(fleet, page):
@@ -309,11 +336,13 @@ def test_save_replay_writes_a_self_contained_html_that_plays_offline(fleet, page
     try:
         replay.goto(path.as_uri(), wait_until="domcontentloaded")
         replay.wait_for_selector("canvas", state="attached")
-        time.sleep(4.0)
-        close = replay.locator(".mantine-Notification-closeButton")
-        if close.count():
-            close.first.click()
-        img = screenshot(replay, "dashboard-replay.png")
+
+        def vehicles_shown():  # screenshots until the fleet's colours show (it used to wait 4 s for one)
+            close_notification(replay)
+            shot = screenshot(replay, "dashboard-replay.png")
+            return [shot] if sum(color_pixels(shot, c) for c in STATUS_COLORS_RGB.values()) >= 40 else None
+        shown = wait_until(vehicles_shown, 30.0, step_s=0.2, fail=False)
+        img = shown[0] if shown else screenshot(replay, "dashboard-replay.png")
     finally:
         replay.close()
     counts = {s: color_pixels(img, c) for s, c in STATUS_COLORS_RGB.items()}

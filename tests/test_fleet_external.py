@@ -16,7 +16,7 @@ import pytest
 
 from revisor import contract
 from revisor.transport import client_config
-from tests.conftest import Procs, Recorder, first_overlap, start_hub
+from tests.conftest import Procs, Recorder, first_overlap, start_hub, wait_until
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("revision_worker.process") is None,
                                 reason="revision_worker/process.py has not landed yet")
@@ -28,6 +28,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory):
 
     procs = Procs(tmp_path_factory.mktemp("external"))
     session = None
+    ready = False
     try:
         _, endpoint = start_hub(procs)
         session = zenoh.open(client_config(endpoint))
@@ -38,12 +39,23 @@ def fleet(tmp_path_factory: pytest.TempPathFactory):
         worker = procs.revisor("worker", "worker", *connect)
         procs.revisor("vehicles", "vehicles", *connect, "--scenario", "external_demo", "--external", "ext0",
                       "--external", "ext1")
-        time.sleep(5.0)  # all roles up and the worker serving v0 / stop0
+        # All roles up and the worker serving v0 / stop0 (steadily: half a second of commands each).
+        wait_until(lambda: _up(procs, rec), 60.0, "the worker serving v0 and stop0, states from all four")
+        ready = True
         yield {"procs": procs, "session": session, "endpoint": endpoint, "worker": worker, **rec}
     finally:
         procs.close()
+        if not ready:
+            procs.dump_logs()
         if session is not None:
             session.close()
+
+
+def _up(procs: Procs, rec: dict[str, Recorder]) -> bool:
+    procs.check_alive()
+    revised, states = rec["revised"].by_vehicle(), rec["states"].by_vehicle()
+    return (all(len(revised.get(vid, [])) >= 10 for vid in ("v0", "stop0"))
+            and all(states.get(vid) for vid in ("v0", "stop0", "ext0", "ext1")))
 
 
 def _rate(rec: Recorder, vid: str, t_from: float, t_to: float) -> float:

@@ -11,10 +11,9 @@ import os
 import signal
 import socket
 import sys
-import time
 from pathlib import Path
 
-from tests.conftest import Procs
+from tests.conftest import Procs, wait_until
 
 
 def _processes_with(text: str) -> dict[int, str]:
@@ -64,6 +63,21 @@ def _endpoint(procs: Procs, launcher) -> str:
     return line.split()[4]
 
 
+READY = ("perception: ", "worker: ", "vehicles: running ")  # what each role prints once it runs
+
+
+def _roles_ready(procs: Procs, launcher, timeout_s: float = 30.0, fail: bool = True) -> bool:
+    """Wait until every role the launcher started has said it is running (their stdout is the launcher's)."""
+    def ready() -> bool:
+        lines = procs.log_of(launcher).splitlines()
+        return all(any(line.startswith(p) for line in lines) for p in READY)
+    return wait_until(ready, timeout_s, "every role to report it is running", fail=fail)
+
+
+def _gone(endpoint: str, children: set[int]) -> bool:
+    return _processes_with(endpoint) == {} and _alive(children) == set()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -79,13 +93,14 @@ def test_up_with_duration_stops_everything(procs: Procs) -> None:
     launcher = _up(procs, "--duration", "5", "--no-dashboard")
     endpoint = _endpoint(procs, launcher)
     procs.wait_line(launcher, "revisor up: endpoint ", 30.0)
-    time.sleep(1.0)
+    # The roles running (not only started), but well inside the 5 s: a loaded machine may take longer.
+    _roles_ready(procs, launcher, 3.0, fail=False)
     running = _processes_with(endpoint)
     children = _children_of(launcher.pid)  # hub, bridge, worker, vehicles
     assert len(running) >= 2 and len(children) >= 4, (running, children)
     assert launcher.wait(timeout=40) == 0
     assert "stopped; no process left" in procs.log_of(launcher)
-    time.sleep(0.3)
+    wait_until(lambda: _gone(endpoint, children), 0.3, fail=False)  # (within the 0.3 s it used to sleep)
     assert _processes_with(endpoint) == {} and _alive(children) == set()
 
 
@@ -94,20 +109,18 @@ def test_up_sigterm_stops_everything_and_reports_a_dead_child(procs: Procs) -> N
     launcher = _up(procs, "--dashboard-port", str(port))
     endpoint = _endpoint(procs, launcher)
     procs.wait_line(launcher, "revisor up: endpoint ", 30.0)
-    time.sleep(2.0)
+    _roles_ready(procs, launcher)
     running = _processes_with(endpoint)
     children = _children_of(launcher.pid)
     vehicles = [pid for pid, cmd in running.items() if " vehicles " in cmd]
     assert vehicles, running
     os.killpg(vehicles[0], signal.SIGKILL)  # a child dying on its own is logged, the rest keeps running
     procs.wait_line(launcher, "revisor up: vehicles", 5.0)
-    deadline = time.monotonic() + 5.0
-    while "exited unexpectedly" not in procs.log_of(launcher) and time.monotonic() < deadline:
-        time.sleep(0.1)
+    wait_until(lambda: "exited unexpectedly" in procs.log_of(launcher), 5.0, fail=False)
     assert "exited unexpectedly" in procs.log_of(launcher)
     launcher.send_signal(signal.SIGTERM)
     assert launcher.wait(timeout=30) == 0
-    time.sleep(0.3)
+    wait_until(lambda: _gone(endpoint, children), 0.3, fail=False)  # (within the 0.3 s it used to sleep)
     left = _processes_with(endpoint)
     assert left == {} and _alive(children) == set(), left
     for pid in running:
@@ -118,13 +131,11 @@ def test_a_killed_launcher_takes_its_children_with_it(procs: Procs) -> None:
     launcher = _up(procs, "--no-dashboard")
     endpoint = _endpoint(procs, launcher)
     procs.wait_line(launcher, "revisor up: endpoint ", 30.0)
-    time.sleep(1.5)
+    _roles_ready(procs, launcher)
     children = _children_of(launcher.pid)  # the hub too (its command line has port 0, not the endpoint)
     assert len(children) >= 4 and set(_processes_with(endpoint)) <= children
     launcher.kill()  # SIGKILL: no chance to stop anything itself; PDEATHSIG must do it
     launcher.wait(timeout=5)
-    deadline = time.monotonic() + 5.0
-    while _alive(children) and time.monotonic() < deadline:
-        time.sleep(0.1)
+    wait_until(lambda: not _alive(children), 5.0, fail=False)
     assert _alive(children) == set()
     assert _processes_with(endpoint) == {}

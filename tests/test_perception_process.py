@@ -17,11 +17,13 @@ import zenoh
 from revisor import contract, geometry
 from revisor.maps import load_map
 from revisor.transport import client_config
+from tests.conftest import wait_until
 from tests.test_worker_process import _kill, _start
 
 SANDBOX = load_map("mcct_sandbox")
 DOOR = [[0.12, 0.09], [0.13, 0.09], [0.13, 0.21], [0.12, 0.21]]
 # (x, y, yaw): v0 in the middle (all four fields of view overlap there), v1 with its door open in one view.
+CAMERAS = ("cam0", "cam1", "cam2", "cam3")
 VEHICLES = {"v0": (0.0, -0.6, 0.0), "v1": (-5.0, -2.7, 0.0)}
 
 
@@ -63,7 +65,11 @@ def bridge():
 
         thread = threading.Thread(target=publish, daemon=True)
         thread.start()
-        time.sleep(2.0)
+        # The frames the tests count: 25 of every camera key and of the fused scene, within the 2 s it
+        # used to sleep (20 Hz minus start-up; the tests' own assertions judge what arrived).
+        keys = [k(cam) for cam in CAMERAS for k in (contract.key_boxes, contract.key_supplementary,
+                                                    contract.key_grid)] + [contract.key_scene()]
+        wait_until(lambda: all(len(got[k]) >= 25 for k in keys), 2.0, fail=False)
         yield got, per
         stop.set()
         thread.join(timeout=2)
@@ -80,7 +86,7 @@ def bridge():
 def test_every_camera_publishes_boxes_supplementary_and_grid_at_the_rate(bridge):
     got, per = bridge
     assert per.poll() is None, "perception died on the garbage states"
-    for cam in ("cam0", "cam1", "cam2", "cam3"):
+    for cam in CAMERAS:
         for key in (contract.key_boxes(cam), contract.key_supplementary(cam), contract.key_grid(cam)):
             frames = got[key]
             assert len(frames) >= 25, (key, len(frames))  # ~2 s at 20 Hz, minus start-up
@@ -90,7 +96,7 @@ def test_every_camera_publishes_boxes_supplementary_and_grid_at_the_rate(bridge)
         assert header["resolution_m"] == pytest.approx(0.02) and len(header["origin_xy_m"]) == 2
         assert grid.dtype.name == "uint8" and grid.max() == 1
     # v0 sits where all four views overlap: every camera detects it, labelled by its id.
-    for cam in ("cam0", "cam1", "cam2", "cam3"):
+    for cam in CAMERAS:
         header, boxes = got[contract.key_boxes(cam)][-1]
         assert "v0" in header["labels"] and boxes.shape[1] == len(geometry.BOX_COLUMNS)
         i = header["labels"].index("v0")
