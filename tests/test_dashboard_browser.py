@@ -337,12 +337,15 @@ def test_save_replay_writes_a_self_contained_html_that_plays_offline(fleet, page
         replay.goto(path.as_uri(), wait_until="domcontentloaded")
         replay.wait_for_selector("canvas", state="attached")
 
-        def vehicles_shown():  # screenshots until the fleet's colours show (it used to wait 4 s for one)
+        # The replay plays once it paints steadily (cheap to ask, unlike a screenshot of a software-WebGL
+        # page); it used to sleep 4 s for that. Then screenshots, a few, until the fleet's colours show.
+        warm_up(replay, 10.0)
+        for _attempt in range(4):
             close_notification(replay)
-            shot = screenshot(replay, "dashboard-replay.png")
-            return [shot] if sum(color_pixels(shot, c) for c in STATUS_COLORS_RGB.values()) >= 40 else None
-        shown = wait_until(vehicles_shown, 30.0, step_s=0.2, fail=False)
-        img = shown[0] if shown else screenshot(replay, "dashboard-replay.png")
+            img = screenshot(replay, "dashboard-replay.png")
+            if sum(color_pixels(img, c) for c in STATUS_COLORS_RGB.values()) >= 40:
+                break
+            time.sleep(1.0)
     finally:
         replay.close()
     counts = {s: color_pixels(img, c) for s, c in STATUS_COLORS_RGB.items()}
