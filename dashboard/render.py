@@ -21,7 +21,6 @@ import viser.uplot
 
 from dashboard.model import (
     FALLBACK,
-    MODES,
     NO_COMMAND,
     PASSTHROUGH,
     REVISED,
@@ -35,6 +34,7 @@ from dashboard.model import (
     MapGeometry,
     outline_segments,
 )
+from revisor.contract import MODES
 from revisor.geometry import box_corners
 
 # Layer colours (RGB). Kept away from the status colours so a pixel search for those finds the vehicles.
