@@ -11,7 +11,6 @@ watchdog stop after it was killed.
 
 from __future__ import annotations
 
-import importlib.util
 import itertools
 import math
 import signal
@@ -23,9 +22,6 @@ from revisor import contract
 from revisor.transport import client_config
 from tests.conftest import Procs, Recorder, first_overlap, start_hub, wait_until
 from vehicle_agents.agent import WATCHDOG_S
-
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("revision_worker.process") is None,
-                                reason="revision_worker/process.py has not landed yet")
 
 WINDOW_S = 7.5  # revised rate and watchdog share measured over this window ...
 SETTLE_S = 1.0  # ... starting at least this long after the worker first served every vehicle

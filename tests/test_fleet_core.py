@@ -74,7 +74,7 @@ def test_map_unknown_key_is_rejected_with_its_path() -> None:
 def test_every_scenario_loads(name: str) -> None:
     sc = load_scenario(name, vehicles=None if name != "bench_long" else 20)
     assert sc.vehicles
-    assert sum(len(g) for g in sc.groups()) == len(sc.vehicles)
+    assert len({v.id for v in sc.vehicles}) == len(sc.vehicles)  # ids are unique
 
 
 def test_scenario_unknown_key_is_rejected_with_its_path() -> None:

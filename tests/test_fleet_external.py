@@ -6,7 +6,6 @@ Scenario ``external_demo`` with two external vehicles: ``ext0`` on the outer lan
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import sys
@@ -17,9 +16,6 @@ import pytest
 from revisor import contract
 from revisor.transport import client_config
 from tests.conftest import Procs, Recorder, first_overlap, start_hub, wait_until
-
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("revision_worker.process") is None,
-                                reason="revision_worker/process.py has not landed yet")
 
 
 @pytest.fixture(scope="module")

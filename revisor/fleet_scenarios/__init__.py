@@ -112,13 +112,6 @@ class FleetScenario:
                 return v
         raise KeyError(vehicle_id)
 
-    def groups(self) -> list[list[str]]:
-        """Vehicle ids per vehicle process: consecutive groups of up to ``vehicles_per_process``."""
-        ids = [v.id for v in self.vehicles]
-        k = self.vehicles_per_process
-        return [ids[i:i + k] for i in range(0, len(ids), k)]
-
-
 def _planner(raw: Any, path: str, base: dict[str, Any]) -> PlannerSpec:
     obj(raw, path, optional=("kind", *PLANNER_KEYS))
     merged = {**base, **raw}
