@@ -32,10 +32,13 @@ def test_circle_projection_matches_geometry():
         assert pr.s_m == pytest.approx((ang % math.tau) * RADIUS, abs=0.05)
 
 
+CIRCLE = circle()  # built once: a ReferencePath is immutable, and smoothing 3000 points per example is slow
+
+
 @settings(max_examples=200, deadline=None)
 @given(s=st.floats(0, 300), d=st.floats(-3, 3))
 def test_pose_at_and_project_are_inverse(s, d):
-    p = circle()
+    p = CIRCLE
     x, y, _ = p.pose_at(s, d)
     pr = p.project(x, y)
     assert pr.d_m == pytest.approx(d, abs=5e-3)
