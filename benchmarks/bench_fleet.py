@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from revisor.errors import InputError
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
@@ -104,7 +106,7 @@ class SceneProbe:
             return
         try:
             _, header = contract.decode_array(sample.payload.to_bytes())
-        except contract.MessageError:
+        except InputError:
             return
         stamp, fused = header.get("stamp_ns"), header.get("fused_ns")
         if isinstance(stamp, int):

@@ -20,14 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from revisor.contract import (
-    MessageError,
-    decode_array,
-    decode_json,
-)
+from revisor.contract import decode_array, decode_json
 from revisor.errors import InputError
 from revisor.geometry import KIND_SUPPLEMENTARY, box_corners, boxes_corners, overlapping_pairs
-from revisor.maps import DataError, RoadMap
+from revisor.maps import RoadMap
 from revisor.maps import parse_map as parse_road_map
 from revisor.messages import Nominal, Revised, State, WorkerStatus, decode
 
@@ -423,11 +419,11 @@ class FleetModel:
         try:
             rows, header = decode_array(payload)
             if rows.ndim != 2 or (rows.shape[0] and rows.shape[1] < min_cols):
-                raise MessageError(f"expected (N, >={min_cols}) rows, got shape {rows.shape}")
+                raise InputError(f"expected (N, >={min_cols}) rows, got shape {rows.shape}")
             rows = np.asarray(rows, dtype=np.float64)
             if not np.all(np.isfinite(rows[:, :5])):
-                raise MessageError("non-finite box")
-        except (MessageError, ValueError, TypeError) as exc:
+                raise InputError("non-finite box")
+        except (InputError, ValueError, TypeError) as exc:
             self._reject(what, exc)
             return None
         return rows, header
@@ -459,15 +455,15 @@ class FleetModel:
         try:
             cells, header = decode_array(payload)
             if cells.ndim != 2 or cells.size == 0:
-                raise MessageError(f"grid must be a non-empty 2-D array, got shape {cells.shape}")
+                raise InputError(f"grid must be a non-empty 2-D array, got shape {cells.shape}")
             res = float(header.get("resolution_m", math.nan))
             origin = header.get("origin_xy_m")
             ox, oy = math.nan, math.nan
             if isinstance(origin, list) and len(origin) == 2:
                 ox, oy = float(origin[0]), float(origin[1])
             if not (res > 0 and math.isfinite(res) and math.isfinite(ox) and math.isfinite(oy)):
-                raise MessageError(f"grid needs resolution_m > 0 and origin_xy_m, got {res}, {origin}")
-        except (MessageError, ValueError, TypeError) as exc:
+                raise InputError(f"grid needs resolution_m > 0 and origin_xy_m, got {res}, {origin}")
+        except (InputError, ValueError, TypeError) as exc:
             self._reject(f"grid {camera}", exc)
             return False
         self.grids[camera] = Grid(cells, res, (ox, oy), int(header.get("stamp_ns", 0) or 0),
@@ -499,7 +495,7 @@ class FleetModel:
                 msg.pop(envelope, None)
             road_map = parse_road_map(msg, "revisor/map")
             geometry = map_geometry(road_map)
-        except (MessageError, DataError, ValueError, TypeError) as exc:
+        except (InputError, ValueError, TypeError) as exc:
             self._reject("map", exc)
             return False
         self.road_map = road_map

@@ -128,7 +128,7 @@ class FusionPolicy:
         """:meth:`offer` for the raw payloads (``contract.encode_array`` bytes)."""
         try:
             b, s = contract.decode_array(boxes), contract.decode_array(supplementary)
-        except Exception as exc:  # MessageError; numpy's ValueError for an object dtype
+        except Exception as exc:  # InputError; numpy's ValueError for an object dtype
             return Verdict(camera, REJECTED, str(exc) or type(exc).__name__)
         return self.offer(camera, b, s, now_ns)
 

@@ -31,7 +31,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from revisor.datafile import DataError
+from revisor.errors import InputError
 from revisor.fleet_scenarios import DEFAULT_SCENARIO, list_scenarios, load_scenario
 from revisor.transport import DEFAULT_ENDPOINT, stop_on_signals
 
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         scenario = load_scenario(args.scenario, args.vehicles, args.external)
-    except DataError as exc:
+    except InputError as exc:
         print(f"revisor up: {exc}", file=sys.stderr)
         return 2
     stop = stop_on_signals()

@@ -25,7 +25,8 @@ from typing import Any
 import zenoh
 
 from revisor import contract
-from revisor.maps import DEFAULT_MAP, DataError, RoadMap, list_maps, load_map
+from revisor.errors import InputError
+from revisor.maps import DEFAULT_MAP, RoadMap, list_maps, load_map
 from revisor.transport import DEFAULT_ENDPOINT, router_config, setup_logging, stop_on_signals
 
 log = logging.getLogger("revisor.hub")
@@ -118,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.log_level)
     try:
         road_map = load_map(args.map)
-    except DataError as exc:
+    except InputError as exc:
         print(f"revisor hub: {exc}", file=sys.stderr)
         return 2
     stop = stop_on_signals()

@@ -51,6 +51,7 @@ from perception_bridge.camera import (
 )
 from revisor import contract
 from revisor.contract import parse_polygons
+from revisor.errors import InputError
 from revisor.map_client import fetch_map
 from revisor.maps import RoadMap
 from revisor.messages import State, decode
@@ -125,7 +126,7 @@ class StateTable:
             try:
                 vid = contract.vehicle_id_of(key)
                 truth = vehicle_truth_from_state(decode(payload, State), vid)
-            except (contract.MessageError, ValueError) as exc:
+            except (InputError, ValueError) as exc:
                 self.rejected += 1
                 reason = str(exc)
                 if (key, reason) not in self._warned:

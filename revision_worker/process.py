@@ -191,7 +191,7 @@ class Worker:
                 arr, header = contract.decode_array(payload)
                 core.set_scene(parse_scene(arr, header), rx_ns)
                 new_scene = True
-            except (contract.MessageError, ValueError) as exc:
+            except (InputError, ValueError) as exc:
                 core.set_scene(None, rx_ns, str(exc))
         for vid, (payload, rx_ns) in states.items():
             try:

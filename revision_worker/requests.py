@@ -17,7 +17,7 @@ as arrays) and the road map. Produces the request dict of :func:`revision_worker
   (:class:`RoadWindows`), with
   the drivable ``left_m``/``right_m`` at the ego's arc length (zones such as the virtual boundary apply).
 
-Messages are validated here: :class:`RequestError` (a ``ValueError``) names the field.
+Messages are validated here: :class:`InputError` (a ``ValueError``) names the field.
 """
 
 from __future__ import annotations
@@ -40,15 +40,22 @@ from revisor.geometry import BOX_COLUMNS, OBSTACLE_COLUMNS, box_polygons
 from revisor.maps import Road, RoadMap
 from revisor.reference_path import ReferencePath
 
-__all__ = ["EgoState", "Nominal", "RequestError", "RoadWindows", "SceneArrays", "build_input",
-           "build_request",
-           "obstacles_for", "obstacles_for_all", "parse_nominal", "parse_scene", "parse_state", "shard_of"]
+__all__ = [
+    "EgoState",
+    "Nominal",
+    "RoadWindows",
+    "SceneArrays",
+    "build_input",
+    "build_request",
+    "obstacles_for",
+    "obstacles_for_all",
+    "parse_nominal",
+    "parse_scene",
+    "parse_state",
+    "shard_of",
+]
 DEFAULT_PARAMS = RevisionParams()
 
-
-
-# Revisor's one validation error, under the name this module has always used.
-RequestError = InputError
 
 
 @dataclass(frozen=True)
@@ -126,21 +133,21 @@ class SceneArrays:
 
 
 def parse_scene(arr: NDArray[Any], header: Mapping[str, Any]) -> SceneArrays:
-    """A decoded ``revisor/scene/obstacles`` message as :class:`SceneArrays` (``RequestError`` if bad)."""
+    """A decoded ``revisor/scene/obstacles`` message as :class:`SceneArrays` (``InputError`` if bad)."""
     if arr.ndim != 2 or arr.shape[1] != len(BOX_COLUMNS):
-        raise RequestError(f"scene: expected (M, {len(BOX_COLUMNS)}) boxes, got shape {arr.shape}")
+        raise InputError(f"scene: expected (M, {len(BOX_COLUMNS)}) boxes, got shape {arr.shape}")
     boxes = np.asarray(arr, dtype=np.float64)
     if not np.isfinite(boxes).all():
-        raise RequestError("scene: non-finite box values")
+        raise InputError("scene: non-finite box values")
     if (boxes[:, 2:4] < 0).any():
-        raise RequestError("scene: negative box size")
+        raise InputError("scene: negative box size")
     labels = header.get("labels", [""] * len(boxes))
     if (not isinstance(labels, list) or len(labels) != len(boxes)
             or not all(isinstance(x, str) for x in labels)):
-        raise RequestError("scene: labels must be a list of strings, one per row")
+        raise InputError("scene: labels must be a list of strings, one per row")
     stamp = header.get("stamp_ns")
     if isinstance(stamp, bool) or not isinstance(stamp, int):
-        raise RequestError("scene: stamp_ns must be an integer")
+        raise InputError("scene: stamp_ns must be an integer")
     obs = np.array(boxes[:, :len(OBSTACLE_COLUMNS)])
     # The core wants positive sizes; a one-cell-thin grid box may have width 0: give it a hair.
     np.maximum(obs[:, 2:4], 1e-6, out=obs[:, 2:4])

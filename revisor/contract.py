@@ -150,9 +150,6 @@ def camera_of(key: str) -> str:
 
 
 # ---------------------------------------------------------------- JSON messages
-# A message that does not follow the contract (malformed, wrong types, NaN, stale, ...): Revisor's one
-# validation error, under the name the wire code has always used.
-MessageError = InputError
 MAX_JSON_BYTES = 1 << 20
 
 
@@ -172,47 +169,47 @@ def encode_json(msg: dict[str, Any]) -> bytes:
 
 
 def decode_json(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
-    """Parse a JSON message; ``MessageError`` for anything that is not a JSON object.
+    """Parse a JSON message; ``InputError`` for anything that is not a JSON object.
 
     Untyped (for the map and free-form messages); the typed messages of :mod:`revisor.messages` are
     decoded with :func:`revisor.messages.decode` instead. Oversized or deeply nested payloads are
     rejected, never a crash.
     """
     if len(payload) > MAX_JSON_BYTES:
-        raise MessageError(f"JSON message of {len(payload)} bytes > {MAX_JSON_BYTES}")
+        raise InputError(f"JSON message of {len(payload)} bytes > {MAX_JSON_BYTES}")
     try:
         msg = json.loads(bytes(payload))
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise MessageError(f"malformed JSON: {type(exc).__name__}: {exc}") from None
+        raise InputError(f"malformed JSON: {type(exc).__name__}: {exc}") from None
     if not isinstance(msg, dict):
-        raise MessageError(f"expected a JSON object, got {type(msg).__name__}")
+        raise InputError(f"expected a JSON object, got {type(msg).__name__}")
     return msg
 
 
 def require_number(msg: dict[str, Any], field: str) -> float:
-    """``msg[field]`` as a finite float, else ``MessageError`` naming the field."""
+    """``msg[field]`` as a finite float, else ``InputError`` naming the field."""
     if field not in msg:
-        raise MessageError(f"missing field {field!r}")
+        raise InputError(f"missing field {field!r}")
     return finite_number(msg[field], f"field {field!r}")
 
 
 def parse_polygons(raw: Any, what: str = "polygons") -> tuple[np.ndarray, ...]:
     """A list of polygons (``extras`` of a state: a load, an open door; debris) as (K, 2) float arrays.
 
-    ``None`` is no polygon; ``MessageError`` naming ``what[i]`` for anything else malformed.
+    ``None`` is no polygon; ``InputError`` naming ``what[i]`` for anything else malformed.
     """
     if raw is None:
         return ()
     if not isinstance(raw, list):
-        raise MessageError(f"{what} must be a list of polygons")
+        raise InputError(f"{what} must be a list of polygons")
     out = []
     for i, poly in enumerate(raw):
         try:
             arr = np.asarray(poly, dtype=np.float64)
         except (TypeError, ValueError):
-            raise MessageError(f"{what}[{i}] is not a list of [x, y] points") from None
+            raise InputError(f"{what}[{i}] is not a list of [x, y] points") from None
         if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.isfinite(arr).all():
-            raise MessageError(f"{what}[{i}] must be >= 3 finite [x, y] points, got shape {arr.shape}")
+            raise InputError(f"{what}[{i}] must be >= 3 finite [x, y] points, got shape {arr.shape}")
         out.append(arr)
     return tuple(out)
 
@@ -237,23 +234,23 @@ def encode_array(array: np.ndarray, **meta: Any) -> bytes:
 
 
 def decode_array(payload: bytes | bytearray | memoryview) -> tuple[np.ndarray, dict[str, Any]]:
-    """Inverse of :func:`encode_array`; ``MessageError`` on a malformed payload. The array is read-only."""
+    """Inverse of :func:`encode_array`; ``InputError`` on a malformed payload. The array is read-only."""
     buf = bytes(payload)
     if len(buf) < _HDR.size:
-        raise MessageError("array message shorter than its prefix")
+        raise InputError("array message shorter than its prefix")
     magic, n = _HDR.unpack_from(buf)
     if magic != _MAGIC:
-        raise MessageError(f"bad array magic {magic!r}")
+        raise InputError(f"bad array magic {magic!r}")
     try:
         header = json.loads(buf[_HDR.size:_HDR.size + n])
         dtype = np.dtype(header["dtype"])
         shape = tuple(int(d) for d in header["shape"])
     except (ValueError, KeyError, TypeError) as exc:
-        raise MessageError(f"bad array header: {exc}") from None
+        raise InputError(f"bad array header: {exc}") from None
     if header.get("schema") != SCHEMA_VERSION:
-        raise MessageError(f"unsupported schema {header.get('schema')!r}, expected {SCHEMA_VERSION}")
+        raise InputError(f"unsupported schema {header.get('schema')!r}, expected {SCHEMA_VERSION}")
     body = buf[_HDR.size + n:]
     expected = dtype.itemsize * math.prod(shape)
     if len(body) != expected or any(d < 0 for d in shape):
-        raise MessageError(f"array body has {len(body)} bytes, shape {shape} of {dtype} needs {expected}")
+        raise InputError(f"array body has {len(body)} bytes, shape {shape} of {dtype} needs {expected}")
     return np.frombuffer(body, dtype=dtype).reshape(shape), header

@@ -15,37 +15,33 @@ from typing import Any
 
 from revisor.errors import InputError, finite_number
 
-# A data file that does not follow its schema; the message starts with the offending key's path.
-# Revisor's one validation error, under the name the data-file code has always used.
-DataError = InputError
-
 
 def read_data_file(name_or_path: str | Path, folder: Path, kind: str, known: Iterable[str]
                    ) -> tuple[Any, str]:
-    """``(parsed JSON, file name)`` of a ``.json`` path, else of ``folder/{name}.json``; ``DataError``
+    """``(parsed JSON, file name)`` of a ``.json`` path, else of ``folder/{name}.json``; ``InputError``
     (a ``ValueError``) for a missing file or malformed JSON."""
     p = Path(name_or_path)
     if p.suffix != ".json":
         p = folder / f"{name_or_path}.json"
     if not p.is_file():
-        raise DataError(f"no {kind} {str(name_or_path)!r} (known: {', '.join(known) or 'none'})")
+        raise InputError(f"no {kind} {str(name_or_path)!r} (known: {', '.join(known) or 'none'})")
     try:
         return json.loads(p.read_text()), p.name
     except json.JSONDecodeError as exc:
-        raise DataError(f"{p.name}: malformed JSON: {exc}") from None
+        raise InputError(f"{p.name}: malformed JSON: {exc}") from None
 
 
 def obj(value: Any, path: str, required: Iterable[str] = (), optional: Iterable[str] = ()) -> dict:
-    """``value`` as a dict with exactly the allowed keys; ``DataError`` naming unknown or missing ones."""
+    """``value`` as a dict with exactly the allowed keys; ``InputError`` naming unknown or missing ones."""
     if not isinstance(value, dict):
-        raise DataError(f"{path or '<root>'}: expected an object, got {type(value).__name__}")
+        raise InputError(f"{path or '<root>'}: expected an object, got {type(value).__name__}")
     req, opt = set(required), set(optional)
     for key in value:
         if key not in req and key not in opt:
-            raise DataError(f"{join(path, key)}: unknown key (allowed: {', '.join(sorted(req | opt))})")
+            raise InputError(f"{join(path, key)}: unknown key (allowed: {', '.join(sorted(req | opt))})")
     for key in req:
         if key not in value:
-            raise DataError(f"{join(path, key)}: missing required key")
+            raise InputError(f"{join(path, key)}: missing required key")
     return value
 
 
@@ -60,7 +56,7 @@ def number(d: dict, key: str, path: str, default: float | None = None, *, lo: fl
     """A finite number in [lo, hi]."""
     if key not in d:
         if default is None:
-            raise DataError(f"{join(path, key)}: missing required number")
+            raise InputError(f"{join(path, key)}: missing required number")
         return float(default)
     return finite_number(d[key], join(path, key), lo=lo, hi=hi)
 
@@ -69,31 +65,31 @@ def string(d: dict, key: str, path: str, default: str | None = None,
            choices: Iterable[str] | None = None) -> str:
     if key not in d:
         if default is None:
-            raise DataError(f"{join(path, key)}: missing required string")
+            raise InputError(f"{join(path, key)}: missing required string")
         return default
     v = d[key]
     if not isinstance(v, str):
-        raise DataError(f"{join(path, key)}: expected a string, got {v!r}")
+        raise InputError(f"{join(path, key)}: expected a string, got {v!r}")
     if choices is not None and v not in set(choices):
-        raise DataError(f"{join(path, key)}: {v!r} is not one of {sorted(set(choices))}")
+        raise InputError(f"{join(path, key)}: {v!r} is not one of {sorted(set(choices))}")
     return v
 
 
 def boolean(d: dict, key: str, path: str, default: bool) -> bool:
     v = d.get(key, default)
     if not isinstance(v, bool):
-        raise DataError(f"{join(path, key)}: expected true/false, got {v!r}")
+        raise InputError(f"{join(path, key)}: expected true/false, got {v!r}")
     return v
 
 
 def array(d: dict, key: str, path: str, default: list | None = None) -> list:
     if key not in d:
         if default is None:
-            raise DataError(f"{join(path, key)}: missing required list")
+            raise InputError(f"{join(path, key)}: missing required list")
         return default
     v = d[key]
     if not isinstance(v, list):
-        raise DataError(f"{join(path, key)}: expected a list, got {type(v).__name__}")
+        raise InputError(f"{join(path, key)}: expected a list, got {type(v).__name__}")
     return v
 
 
@@ -101,10 +97,10 @@ def points(d: dict, key: str, path: str, min_len: int = 2) -> list[list[float]]:
     """A polyline ``[[x_m, y_m], ...]`` of finite numbers."""
     pts = array(d, key, path)
     if len(pts) < min_len:
-        raise DataError(f"{join(path, key)}: needs at least {min_len} points, got {len(pts)}")
+        raise InputError(f"{join(path, key)}: needs at least {min_len} points, got {len(pts)}")
     for i, p in enumerate(pts):
         ok = (isinstance(p, list) and len(p) == 2
               and all(not isinstance(c, bool) and isinstance(c, int | float) and math.isfinite(c) for c in p))
         if not ok:
-            raise DataError(f"{join(path, key)}[{i}]: expected [x_m, y_m] finite numbers, got {p!r}")
+            raise InputError(f"{join(path, key)}[{i}]: expected [x_m, y_m] finite numbers, got {p!r}")
     return pts

@@ -12,7 +12,8 @@ import logging
 import zenoh
 
 from revisor import contract
-from revisor.maps import DEFAULT_MAP, DataError, RoadMap, load_map, parse_map
+from revisor.errors import InputError
+from revisor.maps import DEFAULT_MAP, RoadMap, load_map, parse_map
 
 log = logging.getLogger("revisor.map")
 
@@ -20,7 +21,7 @@ _ENVELOPE = ("schema_envelope", "stamp_ns", "seq", "id")
 
 
 def map_from_message(payload: bytes) -> RoadMap:
-    """The map from a ``revisor/map`` reply (``DataError``/``MessageError`` if malformed)."""
+    """The map from a ``revisor/map`` reply (``InputError``/``InputError`` if malformed)."""
     msg = contract.decode_json(payload)
     for key in _ENVELOPE:  # the envelope's schema equals the map file's schema (1): keep that one
         msg.pop(key, None)
@@ -38,7 +39,7 @@ def fetch_map(session: zenoh.Session, local: str | None = None, timeout_s: float
                 continue
             try:
                 return map_from_message(ok.payload.to_bytes())
-            except (DataError, contract.MessageError) as exc:
+            except InputError as exc:
                 log.warning("hub sent a bad map (%s); trying the next reply", exc)
     except zenoh.ZError as exc:
         log.warning("map query failed: %s", exc)

@@ -10,9 +10,10 @@ import time
 import pytest
 from shapely.geometry import Polygon
 
+from revisor.errors import InputError
 from revisor.fleet_scenarios import SCENARIOS_DIR, _resolve, list_scenarios, load_scenario
 from revisor.geometry import box_corners
-from revisor.maps import MAPS_DIR, DataError, list_maps, load_map, parse_map
+from revisor.maps import MAPS_DIR, list_maps, load_map, parse_map
 from vehicle_agents.agent import WATCHDOG_S, VehicleAgent
 
 
@@ -57,15 +58,15 @@ def test_map_unknown_key_is_rejected_with_its_path() -> None:
     data = json.loads((MAPS_DIR / "mcct_sandbox.json").read_text())
     bad = copy.deepcopy(data)
     bad["roads"][0]["zones"][1]["rigth_m"] = -0.2
-    with pytest.raises(DataError, match=r"roads\[0\]\.zones\[1\]\.rigth_m: unknown key"):
+    with pytest.raises(InputError, match=r"roads\[0\]\.zones\[1\]\.rigth_m: unknown key"):
         parse_map(bad)
     bad = copy.deepcopy(data)
     bad["lanes"][0]["polyline"][3] = [float("nan"), 0.0]
-    with pytest.raises(DataError, match=r"lanes\[0\]\.polyline\[3\]"):
+    with pytest.raises(InputError, match=r"lanes\[0\]\.polyline\[3\]"):
         parse_map(bad)
     bad = copy.deepcopy(data)
     bad["vehicle"]["accel_min_mps2"] = 1.0
-    with pytest.raises(DataError, match=r"vehicle\.accel_min_mps2"):
+    with pytest.raises(InputError, match=r"vehicle\.accel_min_mps2"):
         parse_map(bad)
 
 
@@ -80,11 +81,11 @@ def test_every_scenario_loads(name: str) -> None:
 def test_scenario_unknown_key_is_rejected_with_its_path() -> None:
     raw = json.loads((SCENARIOS_DIR / "sandbox_fleet.json").read_text())
     raw["vehicles"][3]["disturbances"][0]["duraton_s"] = 2.0
-    with pytest.raises(DataError, match=r"vehicles\[3\]\.disturbances\[0\]\.duraton_s: unknown key"):
+    with pytest.raises(InputError, match=r"vehicles\[3\]\.disturbances\[0\]\.duraton_s: unknown key"):
         _resolve(raw, None, ())
     raw = json.loads((SCENARIOS_DIR / "sandbox_fleet.json").read_text())
     raw["vehicles"][0]["lane"] = "middle"
-    with pytest.raises(DataError, match=r"vehicles\[0\]\.lane"):
+    with pytest.raises(InputError, match=r"vehicles\[0\]\.lane"):
         _resolve(raw, None, ())
 
 
@@ -101,7 +102,7 @@ def test_generated_fleet_is_deterministic_and_starts_without_overlap() -> None:
     for i in range(len(polys)):
         for j in range(i + 1, len(polys)):
             assert not polys[i].intersects(polys[j]), (a.vehicles[i].id, a.vehicles[j].id)
-    with pytest.raises(DataError, match="no room"):
+    with pytest.raises(InputError, match="no room"):
         load_scenario("sandbox_fleet", vehicles=500)
 
 

@@ -19,7 +19,6 @@ from perception_bridge.camera import (
 )
 from revision_worker import revise
 from revision_worker.requests import (
-    RequestError,
     RoadWindows,
     build_request,
     obstacles_for,
@@ -29,6 +28,7 @@ from revision_worker.requests import (
     parse_state,
     shard_of,
 )
+from revisor.errors import InputError
 from revisor.maps import load_map
 
 SANDBOX = load_map("mcct_sandbox")
@@ -152,14 +152,14 @@ def test_a_built_request_is_accepted_by_the_core():
     {"accel_mps2": 1.0, "steer_rad": 2.0}, {"accel_mps2": 1.0, "steer_rad": 0.0, "stamp_ns": "now"},
 ])
 def test_bad_nominals_are_rejected_naming_the_field(msg):
-    with pytest.raises(RequestError, match="nominal of v1"):
+    with pytest.raises(InputError, match="nominal of v1"):
         parse_nominal(msg, "v1")
 
 
 @pytest.mark.parametrize("change", [{"x_m": float("inf")}, {"length_m": 0.0}, {"extras": [[[0, 0]]]},
                                     {"limits": "fast"}, {"stamp_ns": 1.5}])
 def test_bad_states_are_rejected(change):
-    with pytest.raises(RequestError):
+    with pytest.raises(InputError):
         parse_state({**_state("v1", 0.0, 0.0, 0.0), **change}, "v1")
 
 
@@ -169,7 +169,7 @@ def test_bad_scenes_are_rejected():
     for arr, header in [(np.zeros((1, 5)), {"labels": [""], "stamp_ns": 1}),
                         (np.full((1, 8), np.nan), {"labels": [""], "stamp_ns": 1}),
                         (good, {"labels": [], "stamp_ns": 1}), (good, {"labels": [""]})]:
-        with pytest.raises(RequestError):
+        with pytest.raises(InputError):
             parse_scene(arr, header)
 
 

@@ -28,7 +28,8 @@ import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from revisor.contract import MessageError, age_s, require_number
+from revisor.contract import age_s, require_number
+from revisor.errors import InputError
 from revisor.fleet_scenarios import DisturbanceSpec, VehicleSpec
 from revisor.maps import RoadMap
 from revisor.reference_path import ReferencePath
@@ -181,13 +182,13 @@ class VehicleAgent:
         """Take a revised command; returns the rejection reason (the command is then ignored) or None."""
         try:
             if msg.get("id", self.id) != self.id:
-                raise MessageError(f"revised command for {msg.get('id')!r} on {self.id}'s key")
+                raise InputError(f"revised command for {msg.get('id')!r} on {self.id}'s key")
             accel = require_number(dict(msg), "accel_mps2")
             steer = require_number(dict(msg), "steer_rad")
             age = age_s(dict(msg), now_ns)
             if age > self.watchdog_s:
-                raise MessageError(f"stale revised command ({age * 1e3:.0f} ms old)")
-        except MessageError as exc:
+                raise InputError(f"stale revised command ({age * 1e3:.0f} ms old)")
+        except InputError as exc:
             self.rejected += 1
             return str(exc)
         self.revised = {**msg, "accel_mps2": accel, "steer_rad": steer}

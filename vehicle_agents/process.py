@@ -29,7 +29,6 @@ import numpy as np
 import zenoh
 
 from revisor import contract
-from revisor.datafile import DataError
 from revisor.errors import InputError
 from revisor.fleet_scenarios import DEFAULT_SCENARIO, FleetScenario, list_scenarios, load_scenario
 from revisor.messages import Revised, SimControl, decode, to_builtins
@@ -189,10 +188,10 @@ class FleetProcess:
             arr, header = contract.decode_array(scene[0])
             labels = header.get("labels") or [""] * len(arr)
             if not isinstance(labels, list):
-                raise contract.MessageError(f"scene labels must be a list, got {type(labels).__name__}")
+                raise InputError(f"scene labels must be a list, got {type(labels).__name__}")
             if arr.ndim != 2 or arr.shape[1] < 7 or len(labels) != len(arr) or not np.isfinite(arr).all():
-                raise contract.MessageError(f"scene rows of shape {arr.shape} with {len(labels)} labels")
-        except contract.MessageError as exc:
+                raise InputError(f"scene rows of shape {arr.shape} with {len(labels)} labels")
+        except InputError as exc:
             self._warn("scene", f"ignoring malformed scene: {exc}")
             self._scene = None
             return np.zeros((0, 8)), []
@@ -319,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.log_level)
     try:
         scenario = load_scenario(args.scenario, args.vehicles, args.external)
-    except DataError as exc:
+    except InputError as exc:
         print(f"revisor vehicles: {exc}", file=sys.stderr)
         return 2
     ids = [i for i in args.ids.split(",") if i] or [v.id for v in scenario.vehicles]

@@ -32,7 +32,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from revisor.datafile import DataError, array, boolean, join, number, obj, points, read_data_file, string
+from revisor.datafile import array, boolean, join, number, obj, points, read_data_file, string
+from revisor.errors import InputError
 from revisor.maps import RoadMap, load_map
 
 SCENARIOS_DIR = Path(__file__).resolve().parent
@@ -139,7 +140,7 @@ def _vehicle(raw: Any, path: str, road_map: RoadMap, planner_base: dict[str, Any
         optional=("speed_mps", "planner", "revised", "role", "extras", "disturbances"))
     vid = string(raw, "id", path)
     if not vid or "/" in vid or any(c in vid for c in "*$#?"):
-        raise DataError(f"{join(path, 'id')}: {vid!r} is not a valid key chunk")
+        raise InputError(f"{join(path, 'id')}: {vid!r} is not a valid key chunk")
     extras = []
     for i, _poly in enumerate(array(raw, "extras", path, [])):
         extras.append(tuple(tuple(p) for p in points({"p": _poly}, "p", f"{path}.extras[{i}]", min_len=3)))
@@ -173,15 +174,15 @@ def load_scenario(name_or_path: str = DEFAULT_SCENARIO, vehicles: int | None = N
     raw, file_name = read_data_file(name_or_path, SCENARIOS_DIR, "fleet scenario", list_scenarios())
     try:
         return _resolve(raw, vehicles, tuple(external))
-    except DataError as exc:
-        raise DataError(f"{file_name}: {exc}") from None
+    except InputError as exc:
+        raise InputError(f"{file_name}: {exc}") from None
 
 
 def _resolve(raw: Any, n_vehicles: int | None, external: tuple[str, ...]) -> FleetScenario:
     obj(raw, "", required=("schema", "name", "map", "vehicles"),
         optional=("description", "vehicles_per_process", "planner", "generate", "external_slots"))
     if raw["schema"] != 1:
-        raise DataError(f"schema: unsupported version {raw['schema']!r}, expected 1")
+        raise InputError(f"schema: unsupported version {raw['schema']!r}, expected 1")
     road_map = load_map(string(raw, "map", ""))
     planner_base = raw.get("planner", {})
     obj(planner_base, "planner", optional=("kind", *PLANNER_KEYS))
@@ -190,14 +191,14 @@ def _resolve(raw: Any, n_vehicles: int | None, external: tuple[str, ...]) -> Fle
               for i, v in enumerate(array(raw, "vehicles", ""))]
     ids = [v.id for v in listed]
     if len(set(ids)) != len(ids):
-        raise DataError(f"vehicles: duplicate ids in {ids}")
+        raise InputError(f"vehicles: duplicate ids in {ids}")
     gen = raw.get("generate", {"lanes": [], "desired_speed_mps": [1.0, 1.0]})
     obj(gen, "generate", optional=("lanes", "desired_speed_mps"))
     gen_lanes = [string({"l": ln}, "l", f"generate.lanes[{i}]", choices=road_map.lanes)
                  for i, ln in enumerate(array(gen, "lanes", "generate", []))]
     speeds = array(gen, "desired_speed_mps", "generate", [1.0, 1.0])
     if len(speeds) != 2:
-        raise DataError("generate.desired_speed_mps: expected [lo, hi]")
+        raise InputError("generate.desired_speed_mps: expected [lo, hi]")
     lo_v, hi_v = (number({"v": v}, "v", f"generate.desired_speed_mps[{i}]", lo=0.0)
                   for i, v in enumerate(speeds))
     slots = []
@@ -232,7 +233,7 @@ def _resolve(raw: Any, n_vehicles: int | None, external: tuple[str, ...]) -> Fle
             vehicles.append(replace(spec, lane=placed.lane, s_m=placed.s_m))
     if n_missing:
         if not gen_lanes:
-            raise DataError(f"--vehicles {n_vehicles}: the scenario lists {len(listed)} vehicles "
+            raise InputError(f"--vehicles {n_vehicles}: the scenario lists {len(listed)} vehicles "
                             "and has no generate.lanes")
         vehicles = vehicles + _generate(road_map, vehicles, n_missing, gen_lanes, (lo_v, hi_v), base)
     return FleetScenario(name=string(raw, "name", ""), description=str(raw.get("description", "")),
@@ -254,7 +255,7 @@ def _generate(road_map: RoadMap, existing: list[VehicleSpec], count: int, lanes:
         path = road_map.lanes[lane_id].path
         s_m, gap = _largest_gap(occupied[lane_id], path.length_m, path.closed)
         if gap < min_gap:
-            raise DataError(f"--vehicles: no room for vehicle {len(existing) + k + 1} on lanes {lanes} "
+            raise InputError(f"--vehicles: no room for vehicle {len(existing) + k + 1} on lanes {lanes} "
                             f"(largest gap {gap:.2f} m < {min_gap:.2f} m); use a larger map")
         occupied[lane_id].append(s_m)
         while f"v{n}" in taken:

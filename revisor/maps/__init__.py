@@ -39,7 +39,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from revisor.datafile import DataError, array, boolean, join, number, obj, points, read_data_file, string
+from revisor.datafile import array, boolean, join, number, obj, points, read_data_file, string
+from revisor.errors import InputError
 from revisor.reference_path import ReferencePath
 from revisor.vehicle import VehicleParams
 
@@ -47,7 +48,7 @@ MAPS_DIR = Path(__file__).resolve().parent
 DEFAULT_MAP = "mcct_sandbox"
 ZONE_KINDS = ("merge", "virtual_boundary", "narrowing")
 
-__all__ = ["DEFAULT_MAP", "DataError", "Lane", "Road", "RoadMap", "Zone", "list_maps", "load_map",
+__all__ = ["DEFAULT_MAP", "Lane", "Road", "RoadMap", "Zone", "list_maps", "load_map",
            "parse_map"]
 
 
@@ -136,7 +137,7 @@ def _zone(z: Any, path: str) -> Zone:
                 left_m=number(z, "left_m", path, lo=0.0) if "left_m" in z else None,
                 right_m=number(z, "right_m", path, hi=0.0) if "right_m" in z else None)
     if zone.s_to_m < zone.s_from_m:
-        raise DataError(f"{path}: s_to_m {zone.s_to_m} < s_from_m {zone.s_from_m}")
+        raise InputError(f"{path}: s_to_m {zone.s_to_m} < s_from_m {zone.s_from_m}")
     return zone
 
 
@@ -144,7 +145,7 @@ def _path(pts: list, closed: bool, where: str) -> ReferencePath:
     try:
         return ReferencePath(pts, closed=closed)
     except ValueError as exc:
-        raise DataError(f"{where}: {exc}") from None
+        raise InputError(f"{where}: {exc}") from None
 
 
 def _vehicle(v: Any, path: str) -> VehicleParams:
@@ -154,29 +155,29 @@ def _vehicle(v: Any, path: str) -> VehicleParams:
     for n in ("length_m", "width_m", "wheelbase_m", "accel_max_mps2", "steer_max_rad", "steer_rate_max_radps",
               "speed_max_mps"):
         if kw[n] <= 0.0:
-            raise DataError(f"{join(path, n)}: must be > 0, got {kw[n]}")
+            raise InputError(f"{join(path, n)}: must be > 0, got {kw[n]}")
     if kw["accel_min_mps2"] >= 0.0:
-        raise DataError(f"{join(path, 'accel_min_mps2')}: must be < 0 (braking), got {kw['accel_min_mps2']}")
+        raise InputError(f"{join(path, 'accel_min_mps2')}: must be < 0 (braking), got {kw['accel_min_mps2']}")
     if kw["actuator_tau_s"] < 0.0:
-        raise DataError(f"{join(path, 'actuator_tau_s')}: must be >= 0")
+        raise InputError(f"{join(path, 'actuator_tau_s')}: must be >= 0")
     return VehicleParams(**kw)
 
 
 def parse_map(data: Any, source: str = "map") -> RoadMap:
-    """Validate a map object (parsed JSON) and build the :class:`RoadMap`; ``DataError`` names the key."""
+    """Validate a map object (parsed JSON) and build the :class:`RoadMap`; ``InputError`` names the key."""
     obj(data, "", required=("schema", "name", "scale", "lane_width_m", "speed_limit_mps", "bounds_m",
                             "vehicle", "roads", "lanes"),
         optional=("description", "dimensions", "cameras", "static_objects"))
     try:
         if data["schema"] != 1:
-            raise DataError(f"schema: unsupported version {data['schema']!r}, expected 1")
+            raise InputError(f"schema: unsupported version {data['schema']!r}, expected 1")
         name = string(data, "name", "")
         scale = number(data, "scale", "", lo=1e-3, hi=10.0)
         lane_w = number(data, "lane_width_m", "", lo=1e-3)
         speed_limit = number(data, "speed_limit_mps", "", lo=0.0)
         bounds = array(data, "bounds_m", "")
         if len(bounds) != 4:
-            raise DataError("bounds_m: expected [x_min, y_min, x_max, y_max]")
+            raise InputError("bounds_m: expected [x_min, y_min, x_max, y_max]")
         bounds_t = tuple(number({"b": b}, "b", f"bounds_m[{i}]") for i, b in enumerate(bounds))
         vehicle = _vehicle(data["vehicle"], "vehicle")
         roads: dict[str, Road] = {}
@@ -185,31 +186,31 @@ def parse_map(data: Any, source: str = "map") -> RoadMap:
             obj(r, p, required=("id", "closed", "centerline", "left_m", "right_m"), optional=("zones",))
             rid = string(r, "id", p)
             if rid in roads:
-                raise DataError(f"{p}.id: duplicate road id {rid!r}")
+                raise InputError(f"{p}.id: duplicate road id {rid!r}")
             closed = boolean(r, "closed", p, False)
             zones = tuple(_zone(z, f"{p}.zones[{j}]") for j, z in enumerate(array(r, "zones", p, [])))
             roads[rid] = Road(id=rid, path=_path(points(r, "centerline", p), closed, f"{p}.centerline"),
                               left_m=number(r, "left_m", p, lo=0.0), right_m=number(r, "right_m", p, hi=0.0),
                               zones=zones)
         if not roads:
-            raise DataError("roads: at least one road is needed")
+            raise InputError("roads: at least one road is needed")
         lanes: dict[str, Lane] = {}
         for i, ln in enumerate(array(data, "lanes", "")):
             p = f"lanes[{i}]"
             obj(ln, p, required=("id", "road", "closed", "polyline"), optional=("next",))
             lid = string(ln, "id", p)
             if lid in lanes:
-                raise DataError(f"{p}.id: duplicate lane id {lid!r}")
+                raise InputError(f"{p}.id: duplicate lane id {lid!r}")
             road_id = string(ln, "road", p, choices=roads)
             nxt = ln.get("next")
             if nxt is not None and not isinstance(nxt, str):
-                raise DataError(f"{p}.next: expected a lane id or null, got {nxt!r}")
+                raise InputError(f"{p}.next: expected a lane id or null, got {nxt!r}")
             closed = boolean(ln, "closed", p, False)
             lane_path = _path(points(ln, "polyline", p), closed, f"{p}.polyline")
             lanes[lid] = Lane(id=lid, road=road_id, path=lane_path, next=nxt)
         for lid, ln in lanes.items():
             if ln.next is not None and ln.next not in lanes:
-                raise DataError(f"lanes[{lid}].next: unknown lane {ln.next!r}")
+                raise InputError(f"lanes[{lid}].next: unknown lane {ln.next!r}")
         cams = []
         for i, c in enumerate(array(data, "cameras", "", [])):
             p = f"cameras[{i}]"
@@ -227,9 +228,9 @@ def parse_map(data: Any, source: str = "map") -> RoadMap:
             points(so, "polygon", p, min_len=3)
             statics.append(dict(so))
         if data.get("dimensions") is not None and not isinstance(data["dimensions"], dict):
-            raise DataError("dimensions: expected an object")
-    except DataError as exc:
-        raise DataError(f"{source}: {exc}") from None
+            raise InputError("dimensions: expected an object")
+    except InputError as exc:
+        raise InputError(f"{source}: {exc}") from None
     return RoadMap(name=name, scale=scale, lane_width_m=lane_w, speed_limit_mps=speed_limit,
                    bounds_m=bounds_t, vehicle=vehicle, roads=roads, lanes=lanes,  # type: ignore[arg-type]
                    cameras=tuple(cams), static_objects=tuple(statics), raw=data)
