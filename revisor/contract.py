@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from revisor.errors import InputError, finite_number
+from revisor.errors import InputError
 
 SCHEMA_VERSION = 1
 PREFIX = "revisor"
@@ -186,13 +186,6 @@ def decode_json(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     return msg
 
 
-def require_number(msg: dict[str, Any], field: str) -> float:
-    """``msg[field]`` as a finite float, else ``InputError`` naming the field."""
-    if field not in msg:
-        raise InputError(f"missing field {field!r}")
-    return finite_number(msg[field], f"field {field!r}")
-
-
 def parse_polygons(raw: Any, what: str = "polygons") -> tuple[np.ndarray, ...]:
     """A list of polygons (``extras`` of a state: a load, an open door; debris) as (K, 2) float arrays.
 
@@ -212,14 +205,6 @@ def parse_polygons(raw: Any, what: str = "polygons") -> tuple[np.ndarray, ...]:
             raise InputError(f"{what}[{i}] must be >= 3 finite [x, y] points, got shape {arr.shape}")
         out.append(arr)
     return tuple(out)
-
-
-def age_s(msg: dict[str, Any], now_ns: int | None = None) -> float:
-    """Seconds since the message's ``stamp_ns`` (inf when it has none)."""
-    stamp_ns = msg.get("stamp_ns")
-    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int):
-        return math.inf
-    return ((time.time_ns() if now_ns is None else now_ns) - stamp_ns) * 1e-9
 
 
 # ---------------------------------------------------------------- binary arrays

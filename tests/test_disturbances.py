@@ -212,7 +212,8 @@ def test_agent_swerve_goes_out_and_comes_back_to_its_lane() -> None:
     while t < 6.0:
         t += 0.02
         _, steer = a.nominal(t, [])
-        a.on_revised({"accel_mps2": 0.0, "steer_rad": steer, "stamp_ns": time.time_ns()}, t)  # pass through
+        a.on_revised({"accel_mps2": 0.0, "steer_rad": steer, "status": "passthrough",  # pass through
+                      "stamp_ns": time.time_ns()}, t)
         a.step(t, 0.02)
         d = a.lane.project(a.state.x_m, a.state.y_m).d_m
         peak = max(peak, abs(d))

@@ -166,7 +166,7 @@ def test_bad_revised_commands_are_rejected(bad: dict) -> None:
 
 def test_stale_revised_command_is_rejected() -> None:
     a = _agent()
-    old = {"accel_mps2": 1.0, "steer_rad": 0.0, "stamp_ns": time.time_ns() - int(0.5e9)}
+    old = {"accel_mps2": 1.0, "steer_rad": 0.0, "status": "revised", "stamp_ns": time.time_ns() - int(0.5e9)}
     assert "stale" in (a.on_revised(old, 0.0) or "")
 
 

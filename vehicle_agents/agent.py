@@ -25,13 +25,14 @@ monotonic time ``now_s`` and the messages it received. Per vehicle:
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from revisor.contract import age_s, require_number
 from revisor.errors import InputError
 from revisor.fleet_scenarios import DisturbanceSpec, VehicleSpec
 from revisor.maps import RoadMap
+from revisor.messages import Revised, as_message
 from revisor.reference_path import ReferencePath
 from vehicle_agents.disturbances import FLEET_DEFAULT_DURATION_S, KINDS, Disturbance, effect, from_fleet_spec
 from vehicle_agents.dynamics import VehicleParams, VehicleState, step
@@ -59,7 +60,7 @@ class VehicleAgent:
                              accel_mps2=spec.planner.accel_mps2,
                              comfort_decel_mps2=spec.planner.comfort_decel_mps2)
         self._followers: dict[str, LaneFollower] = {}
-        self.revised: dict[str, Any] | None = None  # latest valid revised command
+        self.revised: Revised | None = None  # latest valid revised command
         self.revised_rx_s = -math.inf  # when it arrived (monotonic)
         self.nominal_cmd: tuple[float, float] | None = None  # own latest nominal (built-in planners)
         self.applied: tuple[float, float] = (0.0, 0.0)
@@ -178,20 +179,23 @@ class VehicleAgent:
         return None
 
     # ------------------------------------------------------------------ revised commands
-    def on_revised(self, msg: Mapping[str, Any], now_s: float, now_ns: int | None = None) -> str | None:
-        """Take a revised command; returns the rejection reason (the command is then ignored) or None."""
+    def on_revised(self, msg: Revised | Mapping[str, Any] | bytes, now_s: float,
+                   now_ns: int | None = None) -> str | None:
+        """Take a revised command (decoded at the edge, or raw: it meets the same typed checks);
+        returns the rejection reason (the command is then ignored) or None."""
         try:
-            if msg.get("id", self.id) != self.id:
-                raise InputError(f"revised command for {msg.get('id')!r} on {self.id}'s key")
-            accel = require_number(dict(msg), "accel_mps2")
-            steer = require_number(dict(msg), "steer_rad")
-            age = age_s(dict(msg), now_ns)
+            cmd = as_message(msg, Revised)
+            if cmd.id is not None and cmd.id != self.id:
+                raise InputError(f"revised command for {cmd.id!r} on {self.id}'s key")
+            if cmd.stamp_ns is None:
+                raise InputError("revised command without stamp_ns: its age is unknown")
+            age = ((time.time_ns() if now_ns is None else now_ns) - cmd.stamp_ns) * 1e-9
             if age > self.watchdog_s:
                 raise InputError(f"stale revised command ({age * 1e3:.0f} ms old)")
         except InputError as exc:
             self.rejected += 1
             return str(exc)
-        self.revised = {**msg, "accel_mps2": accel, "steer_rad": steer}
+        self.revised = cmd
         self.revised_rx_s = now_s
         return None
 
@@ -204,7 +208,7 @@ class VehicleAgent:
             self.watchdog = True
             return self.params.accel_min_mps2, self.state.steer_rad
         self.watchdog = False
-        return self.revised["accel_mps2"], self.revised["steer_rad"]
+        return self.revised.accel_mps2, self.revised.steer_rad
 
     # ------------------------------------------------------------------ physics and state
     def step(self, now_s: float, dt_s: float, paused: bool = False) -> None:
@@ -224,7 +228,7 @@ class VehicleAgent:
             "watchdog": bool(self.watchdog), "paused": bool(paused), "planner": self.spec.planner.kind,
             "lane": self.lane_id, "role": self.spec.role, "revised": self.spec.revised,
             "disturbance": self.disturbance.kind if self.disturbance else None,
-            "cmd_status": (self.revised or {}).get("status") if not self.watchdog else "watchdog",
+            "cmd_status": "watchdog" if self.watchdog else (self.revised.status if self.revised else None),
             "limits": {"accel_min_mps2": p.accel_min_mps2, "accel_max_mps2": p.accel_max_mps2,
                        "steer_max_rad": p.steer_max_rad},
         }

@@ -31,7 +31,7 @@ import zenoh
 from revisor import contract
 from revisor.errors import InputError
 from revisor.fleet_scenarios import DEFAULT_SCENARIO, FleetScenario, list_scenarios, load_scenario
-from revisor.messages import Revised, SimControl, decode, to_builtins
+from revisor.messages import Revised, SimControl, decode
 from revisor.transport import (
     add_connect_flag,
     connect_endpoints,
@@ -174,7 +174,7 @@ class FleetProcess:
         now_ns = time.time_ns()
         for vid in list(self._inbox):
             msg, _rx_s = self._inbox.pop(vid)
-            reason = self.agents[vid].on_revised(to_builtins(msg), now_s, now_ns)
+            reason = self.agents[vid].on_revised(msg, now_s, now_ns)
             if reason:
                 self.stats[vid].rejected += 1
                 self._warn(vid, f"{vid}: rejected revised command: {reason}")
