@@ -192,13 +192,17 @@ class FusionPolicy:
         waited = now_ns - self._first_new_ns
         return not 0 <= waited < self.timeout_ns  # (a clock stepped back counts as timed out)
 
-    def wait_s(self, now_ns: int) -> float:
-        """How long the node may sleep before :meth:`poll` can be due without a new frame."""
+    def wait_ns(self, now_ns: int) -> int:
+        """How long (ns, exact) the node may sleep before :meth:`poll` can be due without a new frame."""
         if not self._pending:
-            return self.period_s
+            return round(self.period_s * 1e9)
         if now_ns < self._first_new_ns:  # the clock stepped back: due now (see due())
-            return 0.0
-        return max(0.0, (self._first_new_ns + self.timeout_ns - now_ns) / 1e9)
+            return 0
+        return max(0, self._first_new_ns + self.timeout_ns - now_ns)
+
+    def wait_s(self, now_ns: int) -> float:
+        """:meth:`wait_ns` in seconds (for a sleep; integer clock arithmetic stays in :meth:`wait_ns`)."""
+        return self.wait_ns(now_ns) / 1e9
 
     def clear_pending(self) -> None:
         """Forget the new frames (the node's fusion cycle failed): the next round starts afresh."""

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from hub.fusion import FusionParams, fuse
@@ -196,13 +196,14 @@ def test_a_clock_stepping_back_does_not_hold_the_fusion():
 
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from(["a", "b", "c"]), st.integers(0, 60 * MS)), max_size=40))
+@example([("b", 0), ("a", 0), ("a", 20_929_754), ("a", 4_070_245)])  # a deadline 1 ns short in float s
 def test_any_arrival_pattern_fuses_once_per_new_frame_round_and_never_waits_past_the_timeout(arrivals):
     """Fake-clock run of the node's loop: a fusion is never due for longer than the timeout, and each
     fusion uses only what was offered (every decision is backed by at least one new frame)."""
     policy = FusionPolicy(rate_hz=RATE_HZ)
     now, seq = T0, {}
     for cam, dt in arrivals:
-        deadline = now + int(policy.wait_s(now) * 1e9)
+        deadline = now + policy.wait_ns(now)  # exact: float seconds at 1e18 ns lose the last ns
         if policy.pending and now + dt >= deadline:  # the node wakes at its deadline
             d = policy.poll(deadline)
             assert d is not None, "a pending frame waited past the timeout"
