@@ -65,7 +65,7 @@ def fusions_of_rounds(cams, order, rounds, start_ns=T0, step_ns=MS):
             assert offer(policy, cams[i], r, stamp, now).status == DUPLICATE
             assert policy.poll(now) is None
         if policy.pending:
-            now += int(policy.wait_s(now) * 1e9)
+            now += policy.wait_ns(now)
             d = policy.poll(now)
             assert d is not None
             got.append(("timeout", d))
