@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import shapely
@@ -61,6 +61,14 @@ class FusionParams:
         if not (self.max_age_ms > 0 and 0 < self.merge_overlap <= 1 and 0 < self.absorb_frac <= 1
                 and self.absorb_margin_m >= 0):
             raise ValueError(f"bad fusion parameters {self}")
+
+    def for_grid(self, resolution_m: float) -> FusionParams:
+        """These parameters with the absorption margin covering at least two cells of a grid of
+        ``resolution_m`` (0.02 m sandbox cells, 0.2-0.4 m full-size cells): whatever the scale, a grid view
+        of a vehicle's body is absorbed into its box."""
+        if 2.0 * resolution_m > self.absorb_margin_m:
+            return replace(self, absorb_margin_m=2.0 * resolution_m)
+        return self
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,6 @@ The rules:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -231,6 +230,4 @@ class FusionPolicy:
     def fusion_params(self) -> FusionParams:
         """The parameters for :func:`hub.fusion.fuse`: the absorption margin covers two cells of the
         coarsest grid seen, whatever the scale (0.02 m sandbox cells, 0.2 m full-size cells)."""
-        if 2.0 * self.resolution_m > self.params.absorb_margin_m:
-            return dataclasses.replace(self.params, absorb_margin_m=2.0 * self.resolution_m)
-        return self.params
+        return self.params.for_grid(self.resolution_m)

@@ -254,8 +254,7 @@ def perceive(bodies: Sequence[Body], egos: Mapping[str, tuple[float, float]], p:
             frame = CameraFrame(cam.name, boxes, labels, grid, cam.resolution_m, cam.origin_xy_m)
             observations.append(CameraObservation(cam.name, now_ns, boxes, labels,
                                                   supplement_frame(frame, p.noise)))
-        # As the hub: the absorption margin covers two cells of the coarsest grid.
-        params = FusionParams(absorb_margin_m=max(params.absorb_margin_m, 2.0 * p.grid.resolution_m))
+        params = params.for_grid(p.grid.resolution_m)  # as the hub's fusion policy does
     else:
         observations.append(CameraObservation("detector", now_ns, boxes, labels))
     scene = fuse(observations, now_ns, params)
