@@ -17,14 +17,13 @@ Pure numpy (+ shapely for polygon areas); every function takes arrays and broadc
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import shapely
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["BOX_COLUMNS", "DEFAULT_MARGIN_RATIO", "KIND_DETECTED", "KIND_SUPPLEMENTARY", "OBSTACLE_COLUMNS",
-           "SUPPLEMENTARY_COLUMNS", "Box", "box_corners", "box_polygons", "boxes_corners", "ellipse_axes",
+           "SUPPLEMENTARY_COLUMNS", "box_corners", "box_polygons", "boxes_corners", "ellipse_axes",
            "overlapping_pairs", "rectangles_overlap"]
 
 BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad", "vx_mps", "vy_mps", "kind")
@@ -41,27 +40,6 @@ SQRT2 = math.sqrt(2.0)
 # Corner signs, counter-clockwise from the front-left corner: (+l, +w), (-l, +w), (-l, -w), (+l, -w).
 _SX = np.array([1.0, -1.0, -1.0, 1.0])
 _SY = np.array([1.0, 1.0, -1.0, -1.0])
-
-
-@dataclass(frozen=True)
-class Box:
-    """One box (a row of :data:`BOX_COLUMNS`) as named fields."""
-
-    x_m: float
-    y_m: float
-    length_m: float
-    width_m: float
-    yaw_rad: float
-    vx_mps: float = 0.0
-    vy_mps: float = 0.0
-    kind: float = KIND_DETECTED
-
-    def row(self) -> NDArray[np.float64]:
-        return np.array([self.x_m, self.y_m, self.length_m, self.width_m, self.yaw_rad, self.vx_mps,
-                         self.vy_mps, self.kind])
-
-    def corners(self) -> NDArray[np.float64]:
-        return box_corners(self.x_m, self.y_m, self.length_m, self.width_m, self.yaw_rad)
 
 
 def box_corners(x_m: ArrayLike, y_m: ArrayLike, length_m: ArrayLike, width_m: ArrayLike, yaw_rad: ArrayLike

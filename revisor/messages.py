@@ -40,8 +40,7 @@ from revisor.errors import InputError
 
 __all__ = ["MAX_PAYLOAD_BYTES", "ArrayHeader", "Finite", "InputError", "LimitsMsg", "ModeCommand",
            "Nominal", "NominalEcho", "Revised", "SimControl", "State", "WorkerStatus", "as_message",
-           "decode", "encode",
-           "to_builtins"]
+           "decode", "encode"]
 
 MAX_PAYLOAD_BYTES = 1 << 20  # 1 MiB: far above any real message (a state with extras is < 2 KiB)
 
@@ -248,11 +247,6 @@ def encode(msg: msgspec.Struct | dict[str, Any]) -> bytes:
     else:
         _check_finite(msg)
     return _ENCODER.encode(msg)
-
-
-def to_builtins(msg: msgspec.Struct) -> dict[str, Any]:
-    """A message as plain dicts/lists (for code that wants a dict view)."""
-    return msgspec.to_builtins(msg)
 
 
 def _check_finite(value: Any, path: str = "$") -> None:
