@@ -26,7 +26,7 @@ A scenario file holds (every length in metres, every time in seconds, angles as 
     revision: {params: {...}}  (optional tuning handed to revision_worker.revise unchanged)
 
 Unknown keys are rejected with the key's path (``vehicles[2].behaviour.kynd``), as are wrong types and
-out-of-range values: every problem is a ``ValueError`` naming the file and the path.
+out-of-range values: every problem is an ``InputError`` (a ``ValueError``) naming the file and the path.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from revisor.datafile import read_data_file
+from revisor.errors import InputError, finite_number
 from revisor.vehicle import VehicleParams
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
@@ -168,7 +169,7 @@ _REQUIRED = object()
 class _Obj:
     def __init__(self, data: Any, path: str, where: str) -> None:
         if not isinstance(data, dict):
-            raise ValueError(f"{where}: {path or 'the top level'} must be an object, "
+            raise InputError(f"{where}: {path or 'the top level'} must be an object, "
                              f"got {type(data).__name__}")
         self.data, self.path, self.where = data, path, where
         self.used: set[str] = set()
@@ -176,8 +177,8 @@ class _Obj:
     def _key(self, key: str) -> str:
         return f"{self.path}.{key}" if self.path else key
 
-    def error(self, key: str, problem: str) -> ValueError:
-        return ValueError(f"{self.where}: {self._key(key)}: {problem}")
+    def error(self, key: str, problem: str) -> InputError:
+        return InputError(f"{self.where}: {self._key(key)}: {problem}")
 
     def check_keys(self, allowed: set[str]) -> None:
         """Reject unknown keys first, so a typo is reported as a typo and not as a missing key."""
@@ -198,9 +199,10 @@ class _Obj:
         value = self.raw(key, default)
         if value is None and default is None:
             return None  # type: ignore[return-value]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise self.error(key, f"must be a finite number, got {value!r}")
-        value = float(value)
+        try:
+            value = finite_number(value, "value")
+        except InputError:
+            raise self.error(key, f"must be a finite number, got {value!r}") from None
         if lo is not None and (value <= lo if lo_open else value < lo):
             raise self.error(key, f"must be {'>' if lo_open else '>='} {lo}, got {value}")
         if hi is not None and value > hi:
@@ -286,9 +288,7 @@ def _road(o: _Obj) -> RoadSpec:
     right = o.num("right_m", hi=-1e-9)
     lines = []
     for path, v in o.items("lane_lines_m", []):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"{o.where}: {path}: must be a finite number, got {v!r}")
-        lines.append(float(v))
+        lines.append(finite_number(v, f"{o.where}: {path}"))
     return RoadSpec(centerline_m=pts, left_m=left, right_m=right, lane_lines_m=tuple(lines))
 
 
@@ -432,5 +432,5 @@ def load(name_or_path: str | Path, directory: Path = SCENARIO_DIR) -> Scenario:
     stem = Path(file_name).stem
     scenario = parse(data, where=file_name)
     if scenario.name != stem:
-        raise ValueError(f"{file_name}: name: must equal the file's stem {stem!r}, got {scenario.name!r}")
+        raise InputError(f"{file_name}: name: must equal the file's stem {stem!r}, got {scenario.name!r}")
     return scenario

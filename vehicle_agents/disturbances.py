@@ -42,6 +42,7 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar, Literal
 
+from revisor.errors import finite_number
 from revisor.fleet_scenarios import DEFAULT_DURATION_S, DisturbanceSpec
 from revisor.vehicle import VehicleParams
 
@@ -77,8 +78,7 @@ NO_EFFECT = Effect()
 
 
 def _finite(name: str, value: float) -> None:
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+    finite_number(value, name)  # the one number check (InputError, a ValueError, naming the field)
 
 
 @dataclass(frozen=True)
