@@ -1,6 +1,6 @@
 """Validation of a revision request (the JSON-shaped dict of the wire contract) into numpy inputs.
 
-Every problem raises ``ValueError`` naming the field (``"ego.speed_mps must be a finite number, got nan"``):
+Every problem raises ``revisor.errors.InputError`` (a ``ValueError``) naming the field (``"ego.speed_mps must be a finite number, got nan"``):
 a safety layer must not guess what a malformed request meant. The fast path builds arrays directly and only
 falls back to field-by-field checks to name the culprit when something is wrong.
 """
@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from revisor.contract import MODES
-from revisor.errors import finite_number
+from revisor.errors import InputError, finite_number
 from revisor.geometry import DEFAULT_MARGIN_RATIO, OBSTACLE_COLUMNS
 from revisor.reference_path import ReferencePath
 from revisor.vehicle import Limits
@@ -71,10 +71,10 @@ _number = finite_number  # the one number check (revisor.errors): InputError nam
 
 def _section(request: dict, key: str) -> dict:
     if key not in request:
-        raise ValueError(f"missing field {key!r}")
+        raise InputError(f"missing field {key!r}")
     section = request[key]
     if not isinstance(section, dict):
-        raise ValueError(f"{key} must be an object, got {type(section).__name__}")
+        raise InputError(f"{key} must be an object, got {type(section).__name__}")
     return section
 
 
@@ -82,7 +82,7 @@ def _record(section: dict, names: tuple[str, ...], where: str) -> list[float]:
     out = []
     for name in names:
         if name not in section:
-            raise ValueError(f"missing field {where}.{name}")
+            raise InputError(f"missing field {where}.{name}")
         out.append(_number(section[name], f"{where}.{name}"))
     return out
 
@@ -93,16 +93,16 @@ def _obstacles(raw: Any) -> np.ndarray:
     if isinstance(raw, np.ndarray):
         arr = raw
         if arr.ndim != 2 or arr.shape[1] != 7:
-            raise ValueError(f"obstacles array must have shape (N, 7) {OBSTACLE_FIELDS}, got {arr.shape}")
+            raise InputError(f"obstacles array must have shape (N, 7) {OBSTACLE_FIELDS}, got {arr.shape}")
         if arr.dtype.kind not in "fi":
-            raise ValueError(f"obstacles array must be numeric, got dtype {arr.dtype}")
+            raise InputError(f"obstacles array must be numeric, got dtype {arr.dtype}")
         arr = arr.astype(np.float64, copy=False)
         if not np.isfinite(arr).all():
             i, j = np.argwhere(~np.isfinite(arr))[0]
-            raise ValueError(f"obstacles[{i}].{OBSTACLE_FIELDS[j]} must be a finite number, got {arr[i, j]}")
+            raise InputError(f"obstacles[{i}].{OBSTACLE_FIELDS[j]} must be a finite number, got {arr[i, j]}")
     else:
         if not isinstance(raw, list | tuple):
-            raise ValueError(f"obstacles must be a list, got {type(raw).__name__}")
+            raise InputError(f"obstacles must be a list, got {type(raw).__name__}")
         if not raw:
             return np.zeros((0, 7))
         try:
@@ -113,13 +113,13 @@ def _obstacles(raw: Any) -> np.ndarray:
         if not ok:  # slow path: name the culprit
             for i, o in enumerate(raw):
                 if not isinstance(o, dict):
-                    raise ValueError(f"obstacles[{i}] must be an object, got {type(o).__name__}")
+                    raise InputError(f"obstacles[{i}] must be an object, got {type(o).__name__}")
                 _record(o, OBSTACLE_FIELDS, f"obstacles[{i}]")
-            raise ValueError("obstacles could not be read")  # pragma: no cover
+            raise InputError("obstacles could not be read")  # pragma: no cover
         arr = arr.astype(np.float64, copy=False)
     if arr.shape[0] and not (arr[:, 2:4] > 0.0).all():
         i = int(np.argmax((arr[:, 2] <= 0.0) | (arr[:, 3] <= 0.0)))
-        raise ValueError(f"obstacles[{i}] length_m and width_m must be positive")
+        raise InputError(f"obstacles[{i}] length_m and width_m must be positive")
     return arr
 
 
@@ -133,14 +133,14 @@ def _path(centerline: Any) -> ReferencePath:
     if isinstance(centerline, ReferencePath):
         return centerline
     if not isinstance(centerline, list | tuple | np.ndarray):
-        raise ValueError(f"road.centerline must be a list of [x_m, y_m], got {type(centerline).__name__}")
+        raise InputError(f"road.centerline must be a list of [x_m, y_m], got {type(centerline).__name__}")
     hit = _ROAD_CACHE.get(id(centerline))
     if hit is not None and hit[0] is centerline and hit[1] == len(centerline):
         return hit[2]
     try:
         path = ReferencePath(np.asarray(centerline, dtype=np.float64))
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"road.centerline: {exc}") from None
+        raise InputError(f"road.centerline: {exc}") from None
     if len(_ROAD_CACHE) >= _ROAD_CACHE_MAX:
         _ROAD_CACHE.clear()
     _ROAD_CACHE[id(centerline)] = (centerline, len(centerline), path)
@@ -151,15 +151,15 @@ def _road(raw: Any) -> Road | None:
     if raw is None:
         return None
     if not isinstance(raw, dict):
-        raise ValueError(f"road must be an object or null, got {type(raw).__name__}")
+        raise InputError(f"road must be an object or null, got {type(raw).__name__}")
     if "centerline" not in raw:
-        raise ValueError("missing field road.centerline")
+        raise InputError("missing field road.centerline")
     left = _number(raw.get("left_m", None), "road.left_m") if "left_m" in raw else None
     right = _number(raw.get("right_m", None), "road.right_m") if "right_m" in raw else None
     if left is None or right is None:
-        raise ValueError(f"missing field road.{'left_m' if left is None else 'right_m'}")
+        raise InputError(f"missing field road.{'left_m' if left is None else 'right_m'}")
     if not right < left:
-        raise ValueError(f"road.right_m ({right}) must be less than road.left_m ({left})")
+        raise InputError(f"road.right_m ({right}) must be less than road.left_m ({left})")
     return Road(path=_path(raw["centerline"]), left_m=left, right_m=right)
 
 
@@ -168,7 +168,7 @@ def parse_limits(raw: Any) -> Limits:
     if raw is None:
         return _DEFAULT_LIMITS
     if not isinstance(raw, dict):
-        raise ValueError(f"limits must be an object, got {type(raw).__name__}")
+        raise InputError(f"limits must be an object, got {type(raw).__name__}")
     # A fleet sends the same few limit sets over and over: validate each once (values are part of the key).
     try:
         key = tuple((k, type(v), v) for k, v in raw.items())  # type too: True == 1.0 must not hit
@@ -190,13 +190,13 @@ _LIMIT_NAMES = frozenset(f.name for f in fields(Limits))
 def _validated_limits(raw: dict) -> Limits:
     unknown = set(raw) - _LIMIT_NAMES
     if unknown:
-        raise ValueError(f"unknown field limits.{sorted(unknown)[0]}")
+        raise InputError(f"unknown field limits.{sorted(unknown)[0]}")
     values = {k: _number(v, f"limits.{k}") for k, v in raw.items()}
     lim = Limits(**values)
     if not lim.accel_min_mps2 < 0.0 < lim.accel_max_mps2:
-        raise ValueError("limits must satisfy accel_min_mps2 < 0 < accel_max_mps2 (braking must be possible)")
+        raise InputError("limits must satisfy accel_min_mps2 < 0 < accel_max_mps2 (braking must be possible)")
     if not 0.0 < lim.steer_max_rad < 1.5:
-        raise ValueError("limits.steer_max_rad must be in (0, 1.5)")
+        raise InputError("limits.steer_max_rad must be in (0, 1.5)")
     return lim
 
 
@@ -212,10 +212,10 @@ def parse_params(raw: Any) -> RevisionParams:
     if isinstance(raw, RevisionParams):
         return raw
     if not isinstance(raw, dict):
-        raise ValueError(f"params must be an object, got {type(raw).__name__}")
+        raise InputError(f"params must be an object, got {type(raw).__name__}")
     unknown = set(raw) - _PARAM_NAMES
     if unknown:
-        raise ValueError(f"unknown field params.{sorted(unknown)[0]}")
+        raise InputError(f"unknown field params.{sorted(unknown)[0]}")
     values = {}
     for k, v in raw.items():
         values[k] = bool(v) if k == "feasibility" else _number(v, f"params.{k}")
@@ -225,7 +225,7 @@ def parse_params(raw: Any) -> RevisionParams:
 def parse_request(request: Any) -> RevisionInput:
     """Validate a request dict; ``ValueError`` naming the field on any problem."""
     if not isinstance(request, dict):
-        raise ValueError(f"request must be an object, got {type(request).__name__}")
+        raise InputError(f"request must be an object, got {type(request).__name__}")
     ego = _section(request, "ego")
     nominal = _section(request, "nominal")
     try:  # fast path: all present and plain floats
@@ -240,12 +240,12 @@ def parse_request(request: Any) -> RevisionInput:
         ego_v = _record(ego, EGO_FIELDS, "ego")
         nom_v = _record(nominal, NOMINAL_FIELDS, "nominal")
     if ego_v[4] <= 0.0 or ego_v[5] <= 0.0 or ego_v[6] <= 0.0:
-        raise ValueError("ego.length_m, ego.width_m and ego.wheelbase_m must be positive")
+        raise InputError("ego.length_m, ego.width_m and ego.wheelbase_m must be positive")
     if abs(nom_v[1]) >= 0.5 * math.pi:
-        raise ValueError(f"nominal.steer_rad must be within (-pi/2, pi/2), got {nom_v[1]}")
+        raise InputError(f"nominal.steer_rad must be within (-pi/2, pi/2), got {nom_v[1]}")
     mode = request.get("mode", "full")
     if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        raise InputError(f"mode must be one of {MODES}, got {mode!r}")
     return RevisionInput(
         ego=np.array(ego_v),
         nominal=np.array([nom_v[0], math.tan(nom_v[1])]),
