@@ -1,6 +1,7 @@
 """Validation of a revision request (the JSON-shaped dict of the wire contract) into numpy inputs.
 
-Every problem raises ``revisor.errors.InputError`` (a ``ValueError``) naming the field (``"ego.speed_mps must be a finite number, got nan"``):
+Every problem raises ``revisor.errors.InputError`` (a ``ValueError``) naming the field
+(``"ego.speed_mps must be a finite number, got nan"``):
 a safety layer must not guess what a malformed request meant. The fast path builds arrays directly and only
 falls back to field-by-field checks to name the culprit when something is wrong.
 """
