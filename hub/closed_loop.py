@@ -92,12 +92,6 @@ def _bv_effect(spec: VehicleSpec, t_s: float, speed_mps: float = 0.0) -> Effect:
     return NO_EFFECT if d is None else effect(d, t_s, speed_mps)
 
 
-def target_offset_m(spec: VehicleSpec, t_s: float) -> float:
-    """The lateral offset from the road centerline that a BV's pure pursuit aims at, at time ``t_s``."""
-    e = _bv_effect(spec, t_s)
-    return spec.lane_offset_m if e.offset_m is None else e.offset_m
-
-
 def _idm(spec: VehicleSpec) -> IdmParams:
     p = spec.planner
     extra = {} if p.brake_limit_mps2 is None else {"max_decel_mps2": p.brake_limit_mps2}
