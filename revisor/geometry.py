@@ -22,12 +22,20 @@ import numpy as np
 import shapely
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["BOX_COLUMNS", "DEFAULT_MARGIN_RATIO", "KIND_DETECTED", "KIND_SUPPLEMENTARY", "OBSTACLE_COLUMNS",
-           "SUPPLEMENTARY_COLUMNS", "box_corners", "box_polygons", "boxes_corners", "ellipse_axes",
-           "overlapping_pairs", "rectangles_overlap"]
+__all__ = ["BOX_COLUMNS", "DEFAULT_MARGIN_RATIO", "KIND_DETECTED", "KIND_SUPPLEMENTARY", "MOTION_COLUMNS",
+           "OBSTACLE_COLUMNS", "SCENE_COLUMNS", "SUPPLEMENTARY_COLUMNS", "TRACKED_OBSTACLE_COLUMNS",
+           "box_corners", "box_polygons", "boxes_corners", "ellipse_axes", "overlapping_pairs",
+           "rectangles_overlap"]
 
 BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad", "vx_mps", "vy_mps", "kind")
 OBSTACLE_COLUMNS = BOX_COLUMNS[:7]  # what the revision core reads of an obstacle
+#: A tracked obstacle's estimated motion beyond its velocity (the hub's tracker): acceleration and the
+#: 1-sigma uncertainty of the velocity and acceleration estimates (per axis, isotropic). A scene row is
+#: ``BOX_COLUMNS + MOTION_COLUMNS``; the revision core takes ``OBSTACLE_COLUMNS`` (N, 7, motion unknown:
+#: treated as zero acceleration, zero uncertainty) or ``TRACKED_OBSTACLE_COLUMNS`` (N, 11).
+MOTION_COLUMNS = ("ax_mps2", "ay_mps2", "v_sigma_mps", "a_sigma_mps2")
+TRACKED_OBSTACLE_COLUMNS = OBSTACLE_COLUMNS + MOTION_COLUMNS
+SCENE_COLUMNS = BOX_COLUMNS + MOTION_COLUMNS
 SUPPLEMENTARY_COLUMNS = BOX_COLUMNS[:5]
 KIND_DETECTED = 0.0
 KIND_SUPPLEMENTARY = 1.0
