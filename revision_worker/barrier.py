@@ -97,6 +97,8 @@ class BarrierState(NamedTuple):
     b_: np.ndarray  # 1 / l_lat^2
     inv_q: np.ndarray
     m1: np.ndarray
+    r1: np.ndarray  # the obstacle's acceleration in the frozen frame, lon (0 for constant velocity)
+    r2: np.ndarray  # ... lat
 
 
 def barrier_state(ego: np.ndarray | list, obs: np.ndarray, margin_m: float | np.ndarray) -> BarrierState:
@@ -117,8 +119,38 @@ def barrier_state(ego: np.ndarray | list, obs: np.ndarray, margin_m: float | np.
     q = np.maximum(np.sqrt(a_ * d1 * d1 + b_ * d2 * d2), _Q_MIN)
     inv_q = 1.0 / q
     m1 = a_ * d1 * w1 + b_ * d2 * w2
+    r1, r2 = _obstacle_accel(obs, yaw_rad)
     return BarrierState(h=q - 1.0, h_dot=m1 * inv_q, d1=d1, d2=d2, w1=w1, w2=w2, a_=a_, b_=b_,
-                        inv_q=inv_q, m1=m1)
+                        inv_q=inv_q, m1=m1, r1=r1, r2=r2)
+
+
+STOP_TIME_S = 1.0  # a braking obstacle is assumed to decelerate by at most its speed per this time
+
+
+def _obstacle_accel(obs: np.ndarray, yaw_rad: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The obstacle's estimated acceleration (the tracker's ``ax_mps2, ay_mps2``) in the frozen ego frame.
+
+    Held constant in eq. (d cbf) (``r_ddot = a_obs - a_ego``). Braking (the part against its velocity) is
+    capped at ``speed / STOP_TIME_S``: a constant deceleration would have a slow car reverse within the
+    horizon the barrier looks at; a standing obstacle is held standing (the tracker sees it start).
+    (N, 7) obstacles: zeros.
+    """
+    n = obs.shape[0]
+    if obs.shape[1] < 9:
+        z = np.zeros(n)
+        return z, z
+    ax, ay = obs[:, 7], obs[:, 8]
+    vx, vy = obs[:, 5], obs[:, 6]
+    speed = np.hypot(vx, vy)
+    ux = np.where(speed > 1e-6, vx / np.maximum(speed, 1e-12), 0.0)
+    uy = np.where(speed > 1e-6, vy / np.maximum(speed, 1e-12), 0.0)
+    along = ax * ux + ay * uy
+    capped = np.maximum(along, -speed / STOP_TIME_S)
+    still = speed <= 1e-6  # no direction to brake along: a standing obstacle is held standing
+    ax = np.where(still, 0.0, ax + (capped - along) * ux)
+    ay = np.where(still, 0.0, ay + (capped - along) * uy)
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return c * ax + s * ay, c * ay - s * ax
 
 
 def barrier_values(ego: np.ndarray, obs: np.ndarray, margin_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -142,7 +174,9 @@ def constraint_rows(st: BarrierState, speed: float, wheelbase: float, *, accel_m
     h, h_dot = st.h, st.h_dot
     m2 = a_ * w1 * w1 + b_ * w2 * w2
     inv_q2 = inv_q * inv_q
-    h_ddot0 = m2 * inv_q - m1 * m1 * inv_q2 * inv_q
+    # The obstacle's own acceleration enters r_ddot = a_obs - a_ego: + (a_ d_lon r_lon + b_ d_lat r_lat) / q.
+    p_acc = a_ * d1 * st.r1 + b_ * d2 * st.r2
+    h_ddot0 = m2 * inv_q - m1 * m1 * inv_q2 * inv_q + p_acc * inv_q
     v2_over_l = speed * speed / wheelbase
     q_d1 = a_ * d1 * inv_q
     q_d2 = b_ * d2 * inv_q
@@ -167,8 +201,8 @@ def constraint_rows(st: BarrierState, speed: float, wheelbase: float, *, accel_m
     hd_d2 = m1_d2 * inv_q - m1 * q_d2 * inv_q2
     c3 = 3.0 * m1 * m1 * inv_q2 * inv_q2
     c2 = 2.0 * m1 * inv_q2 * inv_q
-    hdd_d1 = -m2 * q_d1 * inv_q2 - c2 * m1_d1 + c3 * q_d1
-    hdd_d2 = -m2 * q_d2 * inv_q2 - c2 * m1_d2 + c3 * q_d2
+    hdd_d1 = -m2 * q_d1 * inv_q2 - c2 * m1_d1 + c3 * q_d1 + a_ * st.r1 * inv_q - p_acc * q_d1 * inv_q2
+    hdd_d2 = -m2 * q_d2 * inv_q2 - c2 * m1_d2 + c3 * q_d2 + b_ * st.r2 * inv_q - p_acc * q_d2 * inv_q2
     hdd_w1 = 2.0 * a_ * w1 * inv_q - c2 * m1_w1
     hdd_w2 = 2.0 * b_ * w2 * inv_q - c2 * m1_w2
     ga_d1 = -a_ * inv_q + a_ * d1 * q_d1 * inv_q2
@@ -184,5 +218,6 @@ def constraint_rows(st: BarrierState, speed: float, wheelbase: float, *, accel_m
 
     # eq. (ob fs cons): hf_d . w + hf_w . w_dot + hf_phi_t t + beta h_F >= 0, w_dot = (-a, -v^2 t / L)
     fs_G = np.stack([hf_w1, hf_w2 * v2_over_l - hf_phi_t], axis=1)
-    fs_b = hf_d1 * w1 + hf_d2 * w2 + beta * h_f
+    # (with the obstacle's acceleration: w_dot = (r_lon - a, r_lat - v^2 t / L))
+    fs_b = hf_d1 * w1 + hf_d2 * w2 + hf_w1 * st.r1 + hf_w2 * st.r2 + beta * h_f
     return ObstacleTerms(h=h, h_dot=h_dot, cbf_G=cbf_G, cbf_b=cbf_b, fs_G=fs_G, fs_b=fs_b, h_f=h_f)

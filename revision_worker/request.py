@@ -16,13 +16,14 @@ import numpy as np
 
 from revisor.contract import MODES
 from revisor.errors import InputError, finite_number
-from revisor.geometry import DEFAULT_MARGIN_RATIO, OBSTACLE_COLUMNS
+from revisor.geometry import DEFAULT_MARGIN_RATIO, MOTION_COLUMNS, OBSTACLE_COLUMNS, TRACKED_OBSTACLE_COLUMNS
 from revisor.reference_path import ReferencePath
 from revisor.vehicle import Limits
 
 EGO_FIELDS = ("x_m", "y_m", "yaw_rad", "speed_mps", "length_m", "width_m", "wheelbase_m")
 NOMINAL_FIELDS = ("accel_mps2", "steer_rad")
 OBSTACLE_FIELDS = OBSTACLE_COLUMNS  # the box column order (revisor.geometry), first seven columns
+_N_OBS = len(TRACKED_OBSTACLE_COLUMNS)  # what the core keeps: with the tracker's motion columns
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,7 @@ class RevisionInput(NamedTuple):
     ego: np.ndarray  # EGO_FIELDS
     nominal: np.ndarray  # [accel_mps2, tan(steer)]
     nominal_steer_rad: float
-    obstacles: np.ndarray  # (N, 7) OBSTACLE_FIELDS
+    obstacles: np.ndarray  # (N, 11) TRACKED_OBSTACLE_COLUMNS (motion columns 0 when unknown)
     road: Road | None
     limits: Limits
     mode: str
@@ -89,38 +90,51 @@ def _record(section: dict, names: tuple[str, ...], where: str) -> list[float]:
 
 
 def _obstacles(raw: Any) -> np.ndarray:
+    """(N, 11) in ``TRACKED_OBSTACLE_COLUMNS`` order. (N, 7) arrays and dicts without the motion fields
+    mean "motion unknown beyond the velocity": zero acceleration, zero sigma."""
     if raw is None:
-        return np.zeros((0, 7))
+        return np.zeros((0, _N_OBS))
     if isinstance(raw, np.ndarray):
         arr = raw
-        if arr.ndim != 2 or arr.shape[1] != 7:
-            raise InputError(f"obstacles array must have shape (N, 7) {OBSTACLE_FIELDS}, got {arr.shape}")
+        if arr.ndim != 2 or arr.shape[1] not in (7, _N_OBS):
+            raise InputError(f"obstacles array must have shape (N, 7) {OBSTACLE_FIELDS} or (N, {_N_OBS}) "
+                             f"{TRACKED_OBSTACLE_COLUMNS}, got {arr.shape}")
         if arr.dtype.kind not in "fi":
             raise InputError(f"obstacles array must be numeric, got dtype {arr.dtype}")
         arr = arr.astype(np.float64, copy=False)
         if not np.isfinite(arr).all():
             i, j = np.argwhere(~np.isfinite(arr))[0]
-            raise InputError(f"obstacles[{i}].{OBSTACLE_FIELDS[j]} must be a finite number, got {arr[i, j]}")
+            raise InputError(f"obstacles[{i}].{TRACKED_OBSTACLE_COLUMNS[j]} must be a finite number, "
+                             f"got {arr[i, j]}")
     else:
         if not isinstance(raw, list | tuple):
             raise InputError(f"obstacles must be a list, got {type(raw).__name__}")
         if not raw:
-            return np.zeros((0, 7))
+            return np.zeros((0, _N_OBS))
         try:
-            arr = np.array([[o[k] for k in OBSTACLE_FIELDS] for o in raw])
+            arr = np.array([[o[k] for k in OBSTACLE_FIELDS] + [o.get(k, 0.0) for k in MOTION_COLUMNS]
+                            for o in raw])
             ok = arr.dtype.kind in "fi" and arr.ndim == 2 and bool(np.all(np.isfinite(arr)))
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, AttributeError):
             ok = False
         if not ok:  # slow path: name the culprit
             for i, o in enumerate(raw):
                 if not isinstance(o, dict):
                     raise InputError(f"obstacles[{i}] must be an object, got {type(o).__name__}")
                 _record(o, OBSTACLE_FIELDS, f"obstacles[{i}]")
+                for k in MOTION_COLUMNS:
+                    if k in o:
+                        _number(o[k], f"obstacles[{i}].{k}")
             raise InputError("obstacles could not be read")  # pragma: no cover
         arr = arr.astype(np.float64, copy=False)
     if arr.shape[0] and not (arr[:, 2:4] > 0.0).all():
         i = int(np.argmax((arr[:, 2] <= 0.0) | (arr[:, 3] <= 0.0)))
         raise InputError(f"obstacles[{i}] length_m and width_m must be positive")
+    if arr.shape[1] == 7:
+        arr = np.concatenate([arr, np.zeros((arr.shape[0], _N_OBS - 7))], axis=1)
+    elif arr.shape[0] and (arr[:, 9:11] < 0.0).any():
+        i = int(np.argmax((arr[:, 9] < 0.0) | (arr[:, 10] < 0.0)))
+        raise InputError(f"obstacles[{i}] v_sigma_mps and a_sigma_mps2 must not be negative")
     return arr
 
 

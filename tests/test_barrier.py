@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Polygon
 
-from revision_worker.barrier import barrier_values, ellipse_axes, obstacle_terms
+from revision_worker.barrier import STOP_TIME_S, barrier_values, ellipse_axes, obstacle_terms
 from revisor.geometry import box_corners
 from tests.cbf_reference import B_of, h_f_of, h_of, time_derivative
 
@@ -80,6 +80,55 @@ def test_rows_agree_with_matrix_form_and_finite_differences():
         assert abs((t.cbf_b[0] - t.cbf_G[0] @ u) - B_ref) <= 1e-9 * scale
         assert abs(t.h_f[0] - hf_ref) <= 1e-9 * scale
         assert abs((t.fs_b[0] - t.fs_G[0] @ u) - (hf_dot_fd + beta * hf_ref)) <= 1e-5 * scale
+
+
+def test_rows_with_an_accelerating_obstacle_agree_with_finite_differences():
+    """The tracker's obstacle acceleration (held constant) enters eq. (d cbf) and eq. (ob fs cons): the
+    rows still agree with the independent reference along dynamics in which the obstacle accelerates."""
+    rng = np.random.default_rng(11)
+    L, a1, a2, beta, a_min, a_max = 2.7, 1.0, 1.5, 0.7, -6.0, 3.0
+    k1, k0 = a1 + a2, a1 * a2
+    checked = 0
+    for _ in range(600):
+        X, shape, u = _random_case(rng)
+        a_obs = rng.uniform(-3.0, 3.0, 2)
+        speed = math.hypot(X[6], X[7])
+        if speed < 1.0 or (a_obs @ X[6:8]) / speed < -speed / STOP_TIME_S:
+            continue  # the braking cap would act: a different law (tested below)
+        ego = np.array([X[0], X[1], X[3], X[2], shape[0], shape[1], L])
+        obs = np.array([[X[4], X[5], shape[2], shape[3], shape[4], X[6], X[7], a_obs[0], a_obs[1], 0.0, 0.0]])
+        t = obstacle_terms(ego, obs, accel_min_mps2=a_min, accel_max_mps2=a_max, alpha1=a1, alpha2=a2,
+                           beta=beta, margin_m=shape[5])
+        phi = X[3]
+        B_ref, _ = B_of(X, u, phi, shape, L, k1, k0, a_obs)
+        hf_ref = h_f_of(X, phi, shape, L, k1, k0, a_min, a_max, a_obs)
+        hf_dot_fd = time_derivative(
+            lambda Z, phi=phi, shape=shape, a_obs=a_obs: h_f_of(Z, phi, shape, L, k1, k0, a_min, a_max,
+                                                                 a_obs), X, u, L, 1e-5, a_obs)
+        scale = max(1.0, abs(B_ref), abs(hf_dot_fd))
+        assert abs((t.cbf_b[0] - t.cbf_G[0] @ u) - B_ref) <= 1e-9 * scale
+        assert abs(t.h_f[0] - hf_ref) <= 1e-9 * scale
+        assert abs((t.fs_b[0] - t.fs_G[0] @ u) - (hf_dot_fd + beta * hf_ref)) <= 1e-5 * scale
+        checked += 1
+    assert checked > 200
+
+
+def test_a_standing_obstacle_cannot_brake():
+    """Braking beyond speed / STOP_TIME_S is capped: a standing obstacle's 'deceleration' changes nothing."""
+    ego = np.array([0.0, 0.0, 0.0, 10.0, 4.5, 1.8, 2.7])
+    still = np.array([[20.0, 0.0, 4.5, 1.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    braking = still.copy()
+    braking[0, 7] = -6.0
+    kw = dict(accel_min_mps2=-6.0, accel_max_mps2=3.0, alpha1=1.0, alpha2=1.0, beta=1.0, margin_m=0.2)
+    a = obstacle_terms(ego, still, **kw)
+    b = obstacle_terms(ego, braking, **kw)
+    assert np.allclose(a.cbf_b, b.cbf_b) and np.allclose(a.fs_b, b.fs_b)
+    moving = still.copy()
+    moving[0, 5] = 5.0
+    mb = moving.copy()
+    mb[0, 7] = -4.0
+    # A braking leader ahead demands more braking of the ego (a smaller bound on the row).
+    assert obstacle_terms(ego, mb, **kw).cbf_b[0] < obstacle_terms(ego, moving, **kw).cbf_b[0]
 
 
 def test_second_derivative_matches_finite_differences_of_h():
