@@ -44,9 +44,19 @@ from revision_worker.barrier import (
     barrier_state,
     constraint_rows,
 )
+from revision_worker.gatekeeper import (
+    GatekeeperParams,
+    ObstacleSets,
+    Verdict,
+    ego_rollout,
+    horizon_steps,
+    obstacle_sets,
+    verify,
+)
 from revision_worker.qp import QpSolver
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
 from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms
+from revisor.geometry import TRACKED_OBSTACLE_COLUMNS
 
 _SOLVER = QpSolver()
 _EMPTY_G = np.zeros((0, 2))
@@ -56,6 +66,8 @@ _EMPTY_B = np.zeros(0)
 _SLACK_MAX = 1e6  # an upper bound PIQP can live with (inf bounds make it warn)
 _SLACK_Q = 1e-3  # tiny quadratic weight that turns the slack's penalty into a (nearly) linear one
 _SMALL_ROWS = 16  # below this, plain Python beats numpy's per-call overhead
+GATEKEEPER = GatekeeperParams()
+_BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
 
 
 def _satisfied(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
@@ -223,7 +235,8 @@ def revise_parsed(inp: RevisionInput) -> dict[str, Any]:
 
 
 def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
-    """Steps 5-6: passthrough, solve, or fall back, from the assembled pieces."""
+    """Steps 5-7: passthrough, solve, or fall back, from the assembled pieces; every command that goes out
+    in modes "obstacles"/"full" is verified by the gatekeeper (step 7) or is the backup itself."""
     road, qp = parts.road, parts.qp
     response = _telemetry(parts.barrier, road)
     u0 = inp.nominal
@@ -232,58 +245,213 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
                         active=[])
         return response
 
+    gate = _Gate(inp, road)
     a0, t0 = u0.tolist()
     in_bounds = qp.u_min[0] <= a0 <= qp.u_max[0] and qp.u_min[1] <= t0 <= qp.u_max[1]
     if in_bounds and _satisfied(qp.G, qp.b, u0, inp.params.tolerance):
-        response.update(accel_mps2=a0, steer_rad=inp.nominal_steer_rad, status="passthrough", active=[])
-        return response
+        if gate.ok(a0, t0):
+            response.update(accel_mps2=a0, steer_rad=inp.nominal_steer_rad, status="passthrough", active=[])
+            return response
+        return _brake_in_lane(inp, road, gate, response, a0, "nominal not verified by the backup check "
+                              f"({gate.why()})")
 
     u, status = _SOLVER.solve(u0, qp.q_diag, qp.G, qp.b, qp.u_min, qp.u_max)
     if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
-        response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="revised",
-                        active=_active(qp.G, qp.b, u, qp.names))
-        return response
-    return _fallback(inp, qp, road, response, f"QP infeasible or unsolved (PIQP status {status})")
+        a_u, t_u = float(u[0]), float(u[1])
+        if gate.ok(a_u, t_u):
+            response.update(accel_mps2=a_u, steer_rad=math.atan(t_u), status="revised",
+                            active=_active(qp.G, qp.b, u, qp.names))
+            return response
+        return _brake_in_lane(inp, road, gate, response, min(a_u, a0),
+                              f"revised command not verified by the backup check ({gate.why()})")
+    return _fallback(inp, qp, parts, gate, response, f"QP infeasible or unsolved (PIQP status {status})")
 
 
-def _fallback(inp: RevisionInput, qp: RevisionQp, road: RoadTerms | None, response: dict[str, Any],
-              reason: str) -> dict[str, Any]:
-    """Stages (a)-(c) of the module docstring."""
+class _Gate:
+    """Step 7: the gatekeeper (:mod:`revision_worker.gatekeeper`) for one request, obstacle sets built once.
+
+    Only obstacles that can come near the ego before it could have stopped are checked (a distance bound
+    on both motions); with none left every candidate is verified at the cost of that bound.
+    """
+
+    def __init__(self, inp: RevisionInput, road: RoadTerms | None) -> None:
+        self.inp = inp
+        self.prm = GATEKEEPER
+        ego = inp.ego
+        self.accel_min = inp.limits.accel_min_mps2
+        self.steps = horizon_steps(float(ego[3]), self.accel_min, self.prm)
+        self.road = inp.road.path if inp.road is not None else None
+        obs = inp.obstacles
+        if obs.shape[1] < len(TRACKED_OBSTACLE_COLUMNS):  # motion unknown: zero acceleration and sigma
+            pad = np.zeros((obs.shape[0], len(TRACKED_OBSTACLE_COLUMNS) - obs.shape[1]))
+            obs = np.concatenate([obs, pad], axis=1)
+        self.obs = obs
+        self._sets: ObstacleSets | None = None
+        self.last: Verdict | None = None
+        if obs.shape[0]:
+            horizon = self.steps * self.prm.dt_s
+            speed_o = np.hypot(obs[:, 5], obs[:, 6]) + self.prm.sigma_k * obs[:, 9]
+            speed_e = max(float(ego[3]), 0.0) + max(inp.limits.accel_max_mps2, 0.0) * self.prm.hold_s
+            reach = (0.5 * math.hypot(float(ego[4]), float(ego[5])) + 0.5 * np.hypot(obs[:, 2], obs[:, 3])
+                     * (1.0 + self.prm.lateral_ratio) + (speed_e + speed_o) * horizon
+                     + 0.5 * np.maximum(np.hypot(obs[:, 7], obs[:, 8]), 0.0) * horizon * horizon)
+            near = np.hypot(obs[:, 0] - float(ego[0]), obs[:, 1] - float(ego[1])) <= reach
+            self.obs = obs[near]
+
+    def check(self, accel_mps2: np.ndarray, tan_steer: np.ndarray) -> Verdict:
+        if self.obs.shape[0] == 0:
+            c = len(accel_mps2)
+            self.last = Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
+            return self.last
+        if self._sets is None:
+            self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,
+                                       self.steps)
+        roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, self.accel_min, self.road, self.prm,
+                           self.steps)
+        self.last = verify(self.inp.ego, roll, self._sets, self.prm)
+        return self.last
+
+    def ok(self, accel_mps2: float, tan_steer: float) -> bool:
+        return bool(self.check(np.array([accel_mps2]), np.array([tan_steer])).verified[0])
+
+    def why(self) -> str:
+        v = self.last
+        if v is None or bool(v.verified.all()):
+            return "verified"
+        j = int(np.argmin(v.first_conflict_s))
+        return f"conflict at {float(v.first_conflict_s[j]):.1f} s with obstacle {int(v.obstacle[j])}"
+
+
+def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, accel_cap_mps2: float
+                   ) -> tuple[float | None, float]:
+    """Braking in lane, as little as verifies: ``(accel, steer)`` with the wheel following the road at the
+    current offset and the largest of a few acceleration levels from ``accel_cap_mps2`` (clamped into the
+    limits) down to full braking that the gatekeeper verifies; accel ``None`` if none does."""
     lim = inp.limits
+    steer = braking_steer_rad(inp, road)
+    top = min(max(accel_cap_mps2, lim.accel_min_mps2), lim.accel_max_mps2)
+    levels = np.linspace(top, lim.accel_min_mps2, _BRAKE_LEVELS) if top > lim.accel_min_mps2 \
+        else np.array([lim.accel_min_mps2])
+    ok = np.flatnonzero(gate.check(levels, np.full(levels.shape, math.tan(steer))).verified)
+    return (float(levels[ok[0]]) if ok.size else None), steer
+
+
+def _brake_in_lane(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, response: dict[str, Any],
+                   accel_cap_mps2: float, reason: str) -> dict[str, Any]:
+    """:func:`_least_braking`, or the backup (full braking along the road) if nothing verifies."""
+    a, steer = _least_braking(inp, road, gate, accel_cap_mps2)
+    where = " along the road" if road is not None else ""
+    if a is not None:
+        response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
+                        reason=f"{reason}; braking in lane{where} at {a:.2f} m/s^2 (verified)")
+        return response
+    response.update(accel_mps2=inp.limits.accel_min_mps2, steer_rad=steer, status="fallback", active=[],
+                    reason=f"{reason}; maximum braking{where} (no command verified)")
+    return response
+
+
+def _no_more_aggressive(inp: RevisionInput, parts: Assembled, road: RoadTerms | None, a: float, t: float
+                        ) -> tuple[float, float]:
+    """A fallback stage's command clamped so that it never has more throttle than the nominal (or full
+    braking, if the nominal brakes harder) and never more steering toward a risky obstacle ahead than the
+    nominal or the braking steer along the road."""
+    lim = inp.limits
+    a0, t0 = inp.nominal.tolist()
+    a = min(a, max(a0, lim.accel_min_mps2))
+    t_b = math.tan(braking_steer_rad(inp, road))
+    b = parts.barrier
+    if b is not None and b.h.size:
+        risky = risky_obstacles(b.h, b.h_dot, inp.params.risk_h_max, inp.params.risk_time_s)
+        ahead = risky & (b.d1 > 0.0)
+        if bool((ahead & (b.d2 > 0.0)).any()):  # something on the left: no more left than allowed
+            t = min(t, max(t0, t_b))
+        if bool((ahead & (b.d2 < 0.0)).any()):
+            t = max(t, min(t0, t_b))
+    return a, t
+
+
+def _rear_followers(inp: RevisionInput, parts: Assembled, idx: np.ndarray) -> np.ndarray:
+    """Which of the obstacles ``idx`` are followers behind the ego in its lane, heading the same way (the
+    ego is not responsible for them; see ``revision_worker.gatekeeper``)."""
+    b = parts.barrier
+    obs = inp.obstacles[idx]
+    ego = inp.ego
+    speed = np.hypot(obs[:, 5], obs[:, 6])
+    heading = np.where(speed > 1e-3, np.arctan2(obs[:, 6], obs[:, 5]), obs[:, 4])
+    same = np.cos(heading - float(ego[2])) >= math.cos(GATEKEEPER.follower_angle_rad)
+    return same & (b.d1[idx] < -0.5 * float(ego[4])) & (np.abs(b.d2[idx]) < 0.5 * (float(ego[5]) + obs[:, 3]))
+
+
+def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate, response: dict[str, Any],
+              reason: str) -> dict[str, Any]:
+    """Stages (a)-(d) of the module docstring; each stage's answer is clamped (:func:`_no_more_aggressive`)
+    and must pass the gatekeeper, else the next stage runs."""
+    road = parts.road
     G, b, names = qp.G, qp.b, qp.names
+
+    def accept(u: np.ndarray, why: str, active: list[str]) -> dict[str, Any] | None:
+        a, t = _no_more_aggressive(inp, parts, road, float(u[0]), float(u[1]))
+        if not gate.ok(a, t):
+            return None
+        response.update(accel_mps2=a, steer_rad=math.atan(t), status="fallback", reason=f"{reason}; {why}",
+                        active=active)
+        return response
+
+    road_rows = np.arange(qp.n_obstacle, G.shape[0])
     # (a) without the feasibility rows: collision rows and road rows stay.
     if qp.n_obstacle > qp.n_cbf:
-        keep = np.r_[0:qp.n_cbf, qp.n_obstacle:G.shape[0]]
+        keep = np.r_[0:qp.n_cbf, road_rows]
         G_a, b_a = G[keep], b[keep]
         u, _ = _SOLVER.solve(qp.u0, qp.q_diag, G_a, b_a, qp.u_min, qp.u_max)
         if u is not None and _satisfied(G_a, b_a, u, 1e-5):
-            response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
-                            reason=f"{reason}; feasibility constraints relaxed",
-                            active=_active(G_a, b_a, u, [names[i] for i in keep]))
-            return response
-    steer_brake = braking_steer_rad(inp, road)
+            out = accept(u, "feasibility constraints relaxed", _active(G_a, b_a, u, [names[i] for i in keep]))
+            if out is not None:
+                return out
+    # (b) without the collision rows of followers behind in the ego's lane (liveness: a car creeping up
+    # behind a stopped ego must not freeze it for good once the way ahead is clear).
+    if qp.n_cbf and parts.barrier is not None:
+        obs_idx = np.array([int(n.split(":")[1]) for n in names[:qp.n_cbf]])
+        rear = _rear_followers(inp, parts, obs_idx)
+        if rear.any():
+            keep = np.r_[np.flatnonzero(~rear), road_rows]
+            G_b, b_b = G[keep], b[keep]
+            u, _ = _SOLVER.solve(qp.u0, qp.q_diag, G_b, b_b, qp.u_min, qp.u_max)
+            if u is not None and _satisfied(G_b, b_b, u, 1e-5):
+                out = accept(u, "feasibility constraints and rear followers relaxed",
+                             _active(G_b, b_b, u, [names[i] for i in keep]))
+                if out is not None:
+                    return out
+    # (c) braking in lane, as little as verifies.
+    lim = inp.limits
+    a_c, steer_brake = _least_braking(inp, road, gate, float(qp.u0[0]))
+    where = " along the road" if road is not None else ""
+    if a_c is not None:
+        response.update(accel_mps2=a_c, steer_rad=steer_brake, status="fallback", active=[],
+                        reason=f"{reason}; braking in lane{where} at {a_c:.2f} m/s^2 (verified)")
+        return response
+    t_b = math.tan(steer_brake)
+    # (d) collision rows hard, road rows softened by one slack s >= 0:  G_road u - s <= b_road: a sideways
+    # escape, taken only if the gatekeeper verifies it.
     G_c, b_c = G[:qp.n_cbf], b[:qp.n_cbf]
     G_r, b_r = G[qp.n_obstacle:], b[qp.n_obstacle:]
-    brake_target = (lim.accel_min_mps2, math.tan(steer_brake))
+    brake_target = (lim.accel_min_mps2, t_b)
     prm = inp.params
-    # (b) collision rows hard, road rows softened by one slack s >= 0:  G_road u - s <= b_road.
     if G_r.shape[0]:
         road_alone, _ = _SOLVER.solve(qp.u0, qp.q_diag, G_r, b_r, qp.u_min, qp.u_max)
         recovering = road_alone is None or not _satisfied(G_r, b_r, road_alone, 1e-5)
         target = (float(qp.u0[0]), float(qp.u0[1])) if recovering else brake_target
         u, slack = _soft_solve(qp, target, [(G_c, b_c, None), (G_r, b_r, prm.road_slack_weight)])
         if u is not None:
-            response.update(accel_mps2=float(u[0]), steer_rad=math.atan(float(u[1])), status="fallback",
-                            reason=f"{reason}; feasibility constraints relaxed, road constraints softened "
-                                   f"(slack {slack[0]:.3g})",
-                            active=_active(G_c, b_c, u, names[:qp.n_cbf]))
-            return response
-    # (c) the defined safe command. A "least violation" stage here (collision rows softened too) was
-    # tried and measured: it pulled a stopped ego away from a car creeping up behind, but it raised the
-    # SUMO experiment's at-fault runs from 3 to 6-8 of 50 (it drove into leaders), so braking it is.
+            out = accept(u, "feasibility constraints relaxed, road constraints softened "
+                            f"(slack {slack[0]:.3g})", _active(G_c, b_c, u, names[:qp.n_cbf]))
+            if out is not None:
+                return out
+    # (e) the backup: maximum braking with the wheel following the road (straight without a road). A "least
+    # violation" stage here (collision rows softened too) was tried and measured: it pulled a stopped ego
+    # away from a car creeping up behind, but it raised the SUMO experiment's at-fault runs from 3 to 6-8
+    # of 50 (it drove into leaders), so braking it is.
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",
-                    reason=f"{reason}; maximum braking" + (" along the road" if road is not None else ""),
-                    active=[])
+                    reason=f"{reason}; maximum braking{where} (no command verified)", active=[])
     return response
 
 

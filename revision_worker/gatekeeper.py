@@ -1,0 +1,312 @@
+"""Gatekeeper: certify a command by a braking backup over a short horizon, before it goes out.
+
+A CBF-QP is myopic: it keeps every barrier ``h >= 0`` *now* and picks the cheapest input, which at speed is
+often a sideways move into space that is free now but not in two seconds (an oncoming car in the escape
+lane), and its constant-velocity obstacle model cannot see a leader braking harder than it brakes now.
+The backup-based safety filters (gatekeeper, model predictive shielding; Agrawal & Panagou 2025, Kim et
+al. 2026, see ``../shared/notes/safety-filters.md``) certify a command instead by what follows it: a
+candidate command ``u`` is **verified** if the ego, holding ``u`` for ``hold_s`` (a lost cycle and the
+vehicles' watchdog) and then braking at its limit with the wheel following the road (the *backup*, the
+command the fallback sends), comes to a standstill without overlapping the predicted motion *set* of any
+obstacle it would be responsible for hitting.
+
+**Ego rollout** (pure kinematics, eq. (veh system)): constant ``(a, tan delta)`` on an exact circular arc
+for ``hold_s``; then the backup, whose deceleration builds up with the actuator lag ``lag_s``
+(``a(t) = a_min + (a_hold - a_min) exp(-t / lag_s)``) and, on a road, runs in the Frenet frame: the
+heading error decays to the road's (``mu(t) = mu_1 exp(-t / heading_tau_s)``, the lane-keeping steer of
+the fallback) at the offset it has, so on a curve the backup follows the curve.
+
+**Obstacle motion sets** (RSS-style bounds, Shalev-Shwartz et al. 2017), per obstacle and time step, one
+oriented rectangle that contains every position the obstacle can be in:
+
+* along its direction of travel (its velocity; the box's heading if it stands still), between the *slow*
+  bound -- braking at ``brake_ratio`` x the ego's own braking limit (or harder if it is already braking
+  harder), from its speed minus ``sigma_k`` velocity sigmas, until it stands -- and the *fast* bound --
+  its speed plus ``sigma_k`` sigmas with its estimated acceleration if positive;
+* sideways by up to ``lateral_ratio`` x its width each way, reached smoothly over ``lateral_time_s``
+  (a car alongside drifting toward the ego), plus the velocity uncertainty over the same time;
+* an obstacle on the road heading along it or against it (within ``aligned_rad``) moves along the road
+  (Frenet ``s``), keeping its sideways speed relative to the road for up to ``lane_change_ratio`` x its
+  width (a cut-in in progress completes): oncoming traffic on a curve stays in its lane; anything else
+  moves in a straight line along its velocity.
+
+**Responsibility.** A vehicle directly behind the ego in its lane, heading the same way, is left out: the
+ego braking in its lane is never at fault for a follower (the fault rule, ``revisor.fault``), and counting
+it would freeze a stopped ego for good when a car creeps up behind. A follower in another lane is kept, so
+a lane change in front of a fast follower is not verified. Obstacles the ego already overlaps at ``t = 0``
+are left out too: no command can undo a contact, and they must not block every other check.
+
+Pure numpy, vectorised over candidates x obstacles x time steps (a cheap bounding-circle pass first, the
+separating-axis test only where circles meet).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from revisor.reference_path import ReferencePath
+
+__all__ = ["Backup", "GatekeeperParams", "ObstacleSets", "Verdict", "ego_rollout", "obstacle_sets",
+           "verify"]
+
+
+@dataclass(frozen=True)
+class GatekeeperParams:
+    """Tuning of the check. Ratios are scale-free (the 1:10 sandbox and full-size cars alike)."""
+
+    hold_s: float = 0.2  # the command is held this long before the backup (the vehicles' watchdog time)
+    lag_s: float = 0.1  # actuator lag of the backup's braking (``revisor.vehicle.VehicleParams``)
+    dt_s: float = 0.1  # time step of the check
+    max_horizon_s: float = 8.0  # the rollout stops here even if the ego is still moving
+    heading_tau_s: float = 0.5  # the backup's heading error decays with this time constant
+    brake_ratio: float = 1.0  # others may brake up to this x the ego's own braking limit
+    lateral_ratio: float = 0.2  # others may drift sideways up to this x their width, each way ...
+    lateral_time_s: float = 1.0  # ... reached (smoothly) after this long
+    sigma_k: float = 2.0  # velocity uncertainty counted in sigmas
+    sigma_cap_ratio: float = 0.5  # ... but a sideways spread of at most this x the obstacle's width
+    clearance_ratio: float = 0.02  # rectangles must stay this x the ego length apart
+    aligned_rad: float = math.radians(30.0)  # moving along (or against) the road within this: follows it
+    lane_change_ratio: float = 2.0  # ... keeping its sideways speed for up to this x its width
+    follower_angle_rad: float = math.radians(40.0)  # same direction for the follower rule
+
+
+class Backup(NamedTuple):
+    """The ego's rollouts of C candidates over K + 1 time steps (arrays (C, K + 1))."""
+
+    t_s: np.ndarray  # (K + 1,)
+    x_m: np.ndarray
+    y_m: np.ndarray
+    yaw_rad: np.ndarray
+
+
+class ObstacleSets(NamedTuple):
+    """Each obstacle's motion set as one rectangle per time step (arrays (N, K + 1))."""
+
+    x_m: np.ndarray
+    y_m: np.ndarray
+    yaw_rad: np.ndarray
+    half_length_m: np.ndarray
+    half_width_m: np.ndarray
+    considered: np.ndarray  # (N,) bool: not a follower in the ego's lane, not overlapping at t = 0
+
+
+class Verdict(NamedTuple):
+    verified: np.ndarray  # (C,) bool
+    first_conflict_s: np.ndarray  # (C,) time of the first overlap (inf if none)
+    obstacle: np.ndarray  # (C,) index of the obstacle of the first overlap (-1 if none)
+
+
+def horizon_steps(speed_mps: float, accel_min_mps2: float, prm: GatekeeperParams) -> int:
+    """Steps until the backup has certainly stopped (capped)."""
+    stop_s = prm.hold_s + 2.0 * prm.lag_s + max(speed_mps, 0.0) / max(-accel_min_mps2, 1e-3)
+    return max(1, math.ceil(min(stop_s, prm.max_horizon_s) / prm.dt_s))
+
+
+def _arc(x0, y0, yaw0, v0, a, kappa, t):
+    """Exact pose after ``t`` on a constant-curvature arc, speed ``max(v0 + a t, 0)`` (broadcasting)."""
+    t_move = np.where(a < 0.0, np.minimum(t, v0 / np.maximum(-a, 1e-9)), t)
+    sigma = v0 * t_move + 0.5 * a * t_move * t_move  # arc length
+    sigma = np.maximum(sigma, 0.0)
+    dyaw = kappa * sigma
+    small = np.abs(dyaw) < 1e-6
+    safe_k = np.where(small, 1.0, kappa)
+    sx = np.where(small, sigma * np.cos(yaw0 + 0.5 * dyaw), (np.sin(yaw0 + dyaw) - np.sin(yaw0)) / safe_k)
+    sy = np.where(small, sigma * np.sin(yaw0 + 0.5 * dyaw), (np.cos(yaw0) - np.cos(yaw0 + dyaw)) / safe_k)
+    return x0 + sx, y0 + sy, yaw0 + dyaw, np.maximum(v0 + a * t, 0.0)
+
+
+def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, accel_min_mps2: float,
+                road: ReferencePath | None, prm: GatekeeperParams, steps: int) -> Backup:
+    """Hold each candidate ``(a, tan delta)`` for ``hold_s``, then the backup (module docstring).
+
+    ``ego``: ``EGO_FIELDS`` (x, y, yaw, v, length, width, wheelbase); candidates are arrays (C,).
+    """
+    x0, y0, yaw0, v0, _, _, wheelbase = (float(v) for v in ego[:7])
+    a = np.asarray(accel_mps2, dtype=np.float64)[:, None]
+    kappa = np.asarray(tan_steer, dtype=np.float64)[:, None] / wheelbase
+    t = np.arange(steps + 1) * prm.dt_s
+    hold = prm.hold_s
+    th = np.minimum(t, hold)[None, :]
+    x, y, yaw, _ = _arc(x0, y0, yaw0, v0, a, kappa, th)
+    x1, y1, yaw1, v1 = _arc(x0, y0, yaw0, v0, a, kappa, np.array([[hold]]))
+    # Backup after the hold: speed from the lagged deceleration, travelled distance by trapezoids.
+    tb = np.maximum(t - hold, 0.0)[None, :]
+    lag = max(prm.lag_s, 1e-6)
+    integral_a = accel_min_mps2 * tb + (a - accel_min_mps2) * lag * (1.0 - np.exp(-tb / lag))
+    v = np.maximum(v1 + integral_a, 0.0)
+    # Once stopped it stays stopped (the lagged acceleration may be positive at first).
+    stopped = np.maximum.accumulate(v <= 0.0, axis=1)
+    v = np.where(stopped, 0.0, v)
+    dist = np.concatenate([np.zeros((v.shape[0], 1)),
+                           np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * prm.dt_s, axis=1)], axis=1)
+    # Distance counted from the end of the hold: subtract what lies before it (tb == 0 there).
+    dist = np.where(tb > 0.0, dist - _dist_at_hold(dist, t, hold), 0.0)
+    after = (t > hold)[None, :]
+    if road is None:
+        xb = x1 + dist * np.cos(yaw1)
+        yb = y1 + dist * np.sin(yaw1)
+        yawb = np.broadcast_to(yaw1, dist.shape)
+    else:
+        s1, d1, mu1 = _frenet_many(road, x1[:, 0], y1[:, 0], yaw1[:, 0])
+        decay = np.exp(-tb / max(prm.heading_tau_s, 1e-6))
+        mu = mu1[:, None] * decay
+        # Lateral drift of the decaying heading error: integral of v sin(mu) ~ mean speed x tau x mu1.
+        ds = dist  # |mu| small after a few tenths: along-road progress ~ distance
+        dd = np.concatenate([np.zeros((v.shape[0], 1)),
+                             np.cumsum(0.5 * (v[:, 1:] * np.sin(mu[:, 1:]) + v[:, :-1] * np.sin(mu[:, :-1]))
+                                       * prm.dt_s, axis=1)], axis=1)
+        dd = np.where(tb > 0.0, dd - _dist_at_hold(dd, t, hold), 0.0)
+        xb, yb, theta = road.poses_at(s1[:, None] + ds, d1[:, None] + dd)
+        yawb = theta + mu
+    return Backup(t, np.where(after, xb, x), np.where(after, yb, y), np.where(after, yawb, yaw))
+
+
+def _index_at(t: np.ndarray, hold: float) -> int:
+    return int(np.searchsorted(t, hold, side="right") - 1)
+
+
+def _dist_at_hold(dist: np.ndarray, t: np.ndarray, hold: float) -> np.ndarray:
+    """The cumulative value at the last step not after the hold (rows (C, 1))."""
+    k = _index_at(t, hold)
+    return dist[:, k:k + 1]
+
+
+def _frenet_many(road: ReferencePath, x: np.ndarray, y: np.ndarray, yaw: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    out = [road.project(float(xi), float(yi)) for xi, yi in zip(x.tolist(), y.tolist(), strict=True)]
+    s = np.array([p.s_m for p in out])
+    d = np.array([p.d_m for p in out])
+    mu = np.array([math.remainder(float(yw) - p.heading_rad, math.tau) for yw, p in zip(yaw.tolist(), out,
+                                                                                          strict=True)])
+    return s, d, mu
+
+
+def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road: ReferencePath | None,
+                  prm: GatekeeperParams, steps: int) -> ObstacleSets:
+    """Each obstacle's motion set over the horizon (module docstring). ``obs``: (N, 7) or (N, 11)
+    (``revisor.geometry.TRACKED_OBSTACLE_COLUMNS``: with acceleration and sigmas)."""
+    n = obs.shape[0]
+    t = np.arange(steps + 1) * prm.dt_s
+    x, y, length, width, yaw, vx, vy = (obs[:, k] for k in range(7))
+    if obs.shape[1] >= 11:
+        ax, ay, v_sig = obs[:, 7], obs[:, 8], obs[:, 9]
+    else:
+        ax = ay = v_sig = np.zeros(n)
+    speed = np.hypot(vx, vy)
+    moving = speed > 1e-3
+    heading = np.where(moving, np.arctan2(vy, vx), yaw)
+    ch, sh = np.cos(heading), np.sin(heading)
+    a_along = ax * ch + ay * sh
+    brake = np.maximum(prm.brake_ratio * -accel_min_mps2, -a_along)  # [m/s^2] > 0
+    # Slow bound: from speed - k sigma, braking until it stands.
+    v_lo = np.maximum(speed - prm.sigma_k * v_sig, 0.0)[:, None]
+    tt = t[None, :]
+    t_stop = v_lo / np.maximum(brake[:, None], 1e-6)
+    tm = np.minimum(tt, t_stop)
+    s_lo = v_lo * tm - 0.5 * brake[:, None] * tm * tm
+    # Fast bound: speed + k sigma with its acceleration if positive.
+    v_hi = (speed + prm.sigma_k * v_sig)[:, None]
+    s_hi = v_hi * tt + 0.5 * np.maximum(a_along, 0.0)[:, None] * tt * tt
+    s_mid = 0.5 * (s_lo + s_hi)
+    ramp = np.clip(tt / max(prm.lateral_time_s, 1e-6), 0.0, 1.0)
+    ramp = ramp * ramp * (3.0 - 2.0 * ramp)  # smoothstep: no lateral jump at t = 0
+    lat = (prm.lateral_ratio * width[:, None]
+           + np.minimum(prm.sigma_k * v_sig[:, None] * prm.lateral_time_s,
+                        prm.sigma_cap_ratio * width[:, None])) * ramp
+    # Rectangle axes: the box's own heading, flipped to the direction of travel where it moves.
+    rel = np.abs(np.remainder(yaw - heading + math.pi, math.tau) - math.pi)
+    box_yaw = np.where(rel > 0.5 * math.pi, yaw + math.pi, yaw)
+    # Longitudinal spread is along the direction of travel; for a box moving sideways (rel ~ 90 deg)
+    # the rectangle is turned to that direction with its extents swapped.
+    sideways = (rel > 0.25 * math.pi) & (rel < 0.75 * math.pi) & moving
+    l_along = np.where(sideways, width, length)
+    w_across = np.where(sideways, length, width)
+    half_l = 0.5 * l_along[:, None] + 0.5 * (s_hi - s_lo)
+    half_w = 0.5 * w_across[:, None] + lat
+    px = x[:, None] + s_mid * ch[:, None]
+    py = y[:, None] + s_mid * sh[:, None]
+    pyaw = np.broadcast_to(np.where(sideways, heading, box_yaw)[:, None], px.shape).copy()
+    if road is not None and n:
+        for i in range(n):
+            if not moving[i]:
+                continue
+            pr = road.project(float(x[i]), float(y[i]))
+            dpsi = math.remainder(float(heading[i]) - pr.heading_rad, math.tau)
+            if abs(dpsi) <= prm.aligned_rad:
+                sign = 1.0
+            elif abs(dpsi) >= math.pi - prm.aligned_rad:
+                sign = -1.0
+            else:
+                continue
+            # Its sideways speed relative to the road persists (a cut-in in progress), up to a lane change
+            # of ``lane_change_ratio`` x its width.
+            v_d = float(speed[i]) * math.sin(dpsi)
+            cap = prm.lane_change_ratio * float(width[i])
+            d_t = pr.d_m + np.clip(v_d * t, -cap, cap)
+            rx, ry, th = road.poses_at(pr.s_m + sign * math.cos(dpsi) * s_mid[i], d_t)
+            px[i], py[i] = rx, ry
+            pyaw[i] = th + (box_yaw[i] - pr.heading_rad)  # the box keeps its yaw relative to the road
+    # Responsibility: followers in the ego's lane (module docstring).
+    ex, ey, eyaw, _, elen, ewid = (float(v) for v in ego[:6])
+    c, s = math.cos(eyaw), math.sin(eyaw)
+    d_lon = c * (x - ex) + s * (y - ey)
+    d_lat = c * (y - ey) - s * (x - ex)
+    same_dir = np.cos(heading - eyaw) >= math.cos(prm.follower_angle_rad)
+    follower = same_dir & (d_lon < -0.5 * elen) & (np.abs(d_lat) < 0.5 * (ewid + width))
+    considered = ~follower
+    return ObstacleSets(px, py, pyaw, half_l, half_w, considered)
+
+
+def _overlap(ax_, ay_, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> np.ndarray:
+    """Separating-axis test of oriented rectangles (broadcasting); True where they overlap."""
+    tx, ty = bx - ax_, by - ay_
+    ca, sa, cb, sb = np.cos(ayaw), np.sin(ayaw), np.cos(byaw), np.sin(byaw)
+    sep = np.zeros(np.broadcast(tx, ca, cb).shape, dtype=bool)
+    for ux, uy in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
+        dist = np.abs(tx * ux + ty * uy)
+        ra = ahl * np.abs(ca * ux + sa * uy) + ahw * np.abs(-sa * ux + ca * uy)
+        rb = bhl * np.abs(cb * ux + sb * uy) + bhw * np.abs(-sb * ux + cb * uy)
+        sep |= dist > ra + rb
+    return ~sep
+
+
+def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: GatekeeperParams) -> Verdict:
+    """Which candidates' rollouts stay clear of every considered obstacle's motion set."""
+    c = rollout.x_m.shape[0]
+    if sets.x_m.shape[0] == 0:
+        return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
+    elen, ewid = float(ego[4]), float(ego[5])
+    clear = prm.clearance_ratio * elen
+    ehl, ehw = 0.5 * elen + clear, 0.5 * ewid + clear
+    # Already overlapping at t = 0: nothing to certify against (module docstring).
+    now = _overlap(float(ego[0]), float(ego[1]), float(ego[2]), 0.5 * elen, 0.5 * ewid, sets.x_m[:, 0],
+                   sets.y_m[:, 0],
+                   sets.yaw_rad[:, 0], sets.half_length_m[:, 0], sets.half_width_m[:, 0])
+    keep = sets.considered & ~now
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
+    ox, oy = sets.x_m[idx][None], sets.y_m[idx][None]
+    ohl, ohw = sets.half_length_m[idx][None], sets.half_width_m[idx][None]
+    ex, ey = rollout.x_m[:, None, :], rollout.y_m[:, None, :]
+    r_e = math.hypot(ehl, ehw)
+    near = np.hypot(ox - ex, oy - ey) <= r_e + np.hypot(ohl, ohw)  # (C, N', K + 1)
+    hit = np.zeros(near.shape, dtype=bool)
+    ci, ni, ki = np.nonzero(near)
+    if ci.size:
+        oyaw = sets.yaw_rad[idx]
+        hit[ci, ni, ki] = _overlap(rollout.x_m[ci, ki], rollout.y_m[ci, ki], rollout.yaw_rad[ci, ki], ehl,
+                                   ehw, ox[0, ni, ki], oy[0, ni, ki], oyaw[ni, ki], ohl[0, ni, ki],
+                                   ohw[0, ni, ki])
+    any_k = hit.any(axis=1)  # (C, K + 1)
+    verified = ~any_k.any(axis=1)
+    first_k = np.where(verified, -1, np.argmax(any_k, axis=1))
+    first_s = np.where(verified, np.inf, rollout.t_s[np.maximum(first_k, 0)])
+    obstacle = np.full(c, -1)
+    for j in np.flatnonzero(~verified).tolist():
+        obstacle[j] = int(idx[np.argmax(hit[j, :, first_k[j]])])
+    return Verdict(verified, first_s, obstacle)
