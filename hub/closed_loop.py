@@ -8,14 +8,16 @@ The scenario is a :class:`ScenarioWorld` (the road, the ego's lane-following pla
 vehicles' scripts); everything between the world and the ego's wheels is :func:`hub.world.run_world`, i.e.
 the fleet's perception, fusion and revision worker (:class:`revision_worker.cycle.WorkerCycle`):
 
-* every background vehicle (BV) acts out its scripted behaviour: pure pursuit on the road with a lateral
-  offset that ramps for a cut-in or a swerve, IDM toward its desired speed, or a scripted hard brake.
-  BVs ignore the ego on purpose: they are the disturbance. A truck's load is an ``extra`` of its body:
-  only the occupancy grid sees it;
-* the ego's planner (``vehicle_agents.planners.LaneFollower``, whose IDM is blind to cut-ins) gives the
-  nominal command; the worker gets the ego's state, that nominal and the fused scene, and builds the
-  request as it does in the fleet: the scene minus the ego, the obstacles within reach, a local window of
-  the road (:class:`revision_worker.requests.RoadWindows` on the scenario's one-road map);
+* every background vehicle (BV) acts out its scripted behaviour (:class:`BvDriver`): pure pursuit on its
+  reference line (the road, or its own ``path``; driven against the line's direction if ``oncoming``)
+  with a lateral offset that ramps for a cut-in or a swerve, IDM toward its desired speed, a scripted
+  hard brake or a stop-and-go. BVs ignore the ego on purpose (they are the disturbance) unless their
+  planner ``reacts_to_ego``. A truck's load is an ``extra`` of its body: only the occupancy grid sees it;
+* the ego's planner (:class:`EgoPlanner`: ``vehicle_agents.planners.LaneFollower``, whose IDM is blind to
+  cut-ins, plus an optional blind lane change) gives the nominal command; the worker gets the ego's
+  state, that nominal and the fused scene, and builds the request as it does in the fleet: the scene
+  minus the ego, the obstacles within reach, a local window of the road
+  (:class:`revision_worker.requests.RoadWindows` on the scenario's one-road map);
 * the checks: the ego's rectangle against every other body and load (a collision ends the run: what
   follows a crash says nothing about the revision), and the ego's corners against the drivable area in
   the Frenet frame of the road.
@@ -37,7 +39,7 @@ from hub.world import Body, Contact, GridWindow, Perception, StepRecord, run_wor
 from revision_worker.requests import RoadWindows
 from revisor.contract import MODES
 from revisor.geometry import box_corners
-from revisor.reference_path import ReferencePath
+from revisor.reference_path import ReferencePath, wrap_angle
 from revisor.vehicle import VehicleParams
 from vehicle_agents.disturbances import (
     NO_EFFECT,
@@ -47,7 +49,9 @@ from vehicle_agents.disturbances import (
     Swerve,
     brake,
     effect,
+    note_stop,
     smoothstep,
+    stop_and_go,
 )
 from vehicle_agents.dynamics import VehicleState, step
 from vehicle_agents.planners import IdmParams, LaneFollower, Neighbour, idm_accel, pure_pursuit_steer
@@ -74,22 +78,25 @@ class RunResult:
 
 def bv_disturbance(spec: VehicleSpec) -> Disturbance | None:
     """A BV's scripted behaviour as a disturbance of the shared library (``vehicle_agents.disturbances``,
-    the one the fleet's agents run); ``None``: plain lane following. Offsets from the road centerline."""
-    b = spec.behaviour
+    the one the fleet's agents run); ``None``: plain lane following. Offsets from the vehicle's reference
+    line (the road centerline, or its own ``path``) in that line's own frame, whatever the direction.
+    Forced accelerations stay within the BV's own limits (a swerve-in while braking brakes at most at its
+    ``accel_min_mps2``)."""
+    b, p = spec.behaviour, spec.params
     if b.kind == "brake":  # for ever from at_s, down to until_speed_mps (within the BV's limits)
-        return brake(b.at_s, spec.params, accel_mps2=-b.decel_mps2, until_speed_mps=b.until_speed_mps)
+        return brake(b.at_s, p, accel_mps2=-b.decel_mps2, until_speed_mps=b.until_speed_mps)
     if b.kind == "cut_in":
+        accel = None if b.accel_mps2 is None else min(max(b.accel_mps2, p.accel_min_mps2), p.accel_max_mps2)
         return CutIn(start_s=b.at_s, from_offset_m=spec.lane_offset_m, to_offset_m=b.to_offset_m,
-                     ramp_s=b.duration_s, duration_s=b.duration_s, accel_mps2=b.accel_mps2)
+                     ramp_s=b.duration_s, duration_s=b.duration_s, accel_mps2=accel)
     if b.kind == "swerve":
         return Swerve(start_s=b.at_s, offset_m=b.offset_m, ramp_s=b.duration_s, hold_s=b.hold_s,
                       base_offset_m=spec.lane_offset_m, shape="smoothstep")
+    if b.kind == "stop_and_go":
+        assert b.accel_mps2 is not None  # required by the schema
+        return stop_and_go(b.at_s, p, decel_mps2=b.decel_mps2, hold_s=b.hold_s, accel_mps2=b.accel_mps2,
+                           resume_speed_mps=spec.planner.desired_speed_mps)
     return None
-
-
-def _bv_effect(spec: VehicleSpec, t_s: float, speed_mps: float = 0.0) -> Effect:
-    d = bv_disturbance(spec)
-    return NO_EFFECT if d is None else effect(d, t_s, speed_mps)
 
 
 def _idm(spec: VehicleSpec) -> IdmParams:
@@ -100,17 +107,75 @@ def _idm(spec: VehicleSpec) -> IdmParams:
                      **extra)
 
 
+def reference_of(spec: VehicleSpec, road: ReferencePath) -> tuple[ReferencePath, float]:
+    """The line a vehicle drives along and the sign of offsets on it: the road's centerline or the
+    vehicle's own ``path``, reversed for an ``oncoming`` vehicle (then ``s' = L - s`` and ``d' = -d``: the
+    same place in the line's own frame, so sign -1)."""
+    line = road if spec.path is None else ReferencePath(spec.path)
+    if not spec.oncoming:
+        return line, 1.0
+    return ReferencePath(line.points_m[::-1].copy()), -1.0
+
+
+class BvDriver:
+    """One background vehicle's driver: its scripted behaviour on its reference line (road or own path,
+    either direction), pure pursuit at the behaviour's offset, and its IDM: a free road toward its
+    desired speed (blind to the ego and to every other vehicle: the disturbance) or, with
+    ``planner.reacts_to_ego``, the ego as its leader when the ego is ahead within ``leader_window_m`` of its
+    line. The one state it keeps: when a ``stop_and_go`` came to a standstill."""
+
+    def __init__(self, spec: VehicleSpec, road: ReferencePath) -> None:
+        self.spec = spec
+        self.ref, self.sign = reference_of(spec, road)
+        self.disturbance = bv_disturbance(spec)
+        self.idm = _idm(spec)
+        self.stopped_s: float | None = None
+
+    def initial_state(self) -> VehicleState:
+        s = self.spec.s_m if self.sign > 0 else self.ref.length_m - self.spec.s_m
+        x, y, yaw = self.ref.pose_at(s, self.sign * self.spec.lane_offset_m)
+        return VehicleState(x_m=x, y_m=y, yaw_rad=yaw, speed_mps=self.spec.speed_mps)
+
+    def effect(self, state: VehicleState, t_s: float) -> Effect:
+        d = self.disturbance
+        if d is None:
+            return NO_EFFECT
+        self.stopped_s = note_stop(d, self.stopped_s, t_s, state.speed_mps)
+        return effect(d, t_s, state.speed_mps, self.stopped_s)
+
+    def _ego_gap(self, state: VehicleState, ego: VehicleState, ego_params: VehicleParams,
+                 offset_m: float) -> tuple[float | None, float]:
+        me, it = self.ref.project(state.x_m, state.y_m), self.ref.project(ego.x_m, ego.y_m)
+        ds = it.s_m - me.s_m
+        if ds <= 0.0 or ds > 100.0 or abs(it.d_m - offset_m) > self.spec.planner.leader_window_m:
+            return None, 0.0
+        return (ds - 0.5 * (self.spec.params.length_m + ego_params.length_m),
+                ego.speed_mps * math.cos(wrap_angle(ego.yaw_rad - it.heading_rad)))
+
+    def command(self, state: VehicleState, t_s: float, ego: VehicleState | None = None,
+                ego_params: VehicleParams | None = None) -> tuple[float, float]:
+        """(accel_mps2, steer_rad) at ``t_s``: the disturbance's forced acceleration, else the IDM."""
+        spec = self.spec
+        e = self.effect(state, t_s)
+        offset = self.sign * (spec.lane_offset_m if e.offset_m is None else e.offset_m)
+        lookahead = e.lookahead_scale * max(spec.planner.min_lookahead_m,
+                                            spec.planner.lookahead_time_s * state.speed_mps)
+        steer = pure_pursuit_steer(state, self.ref, spec.params.wheelbase_m, lookahead,
+                                   lateral_offset_m=offset)
+        if e.accel_mps2 is not None:
+            return e.accel_mps2, steer
+        if spec.planner.reacts_to_ego and ego is not None and ego_params is not None:
+            gap, lead_v = self._ego_gap(state, ego, ego_params, offset)
+            if gap is not None:  # the planner's own braking authority, as the ego's LaneFollower
+                return max(idm_accel(state.speed_mps, gap, lead_v, self.idm), -self.idm.max_decel_mps2), steer
+        return idm_accel(state.speed_mps, None, 0.0, self.idm), steer
+
+
 def bv_command(spec: VehicleSpec, state: VehicleState, road: ReferencePath, t_s: float) -> tuple[float,
                                                                                                  float]:
-    """(accel_mps2, steer_rad) of a background vehicle at ``t_s``: pure pursuit on the road at the
-    disturbance's offset, IDM toward its desired speed unless the disturbance forces an acceleration."""
-    e = _bv_effect(spec, t_s, state.speed_mps)
-    lookahead = e.lookahead_scale * max(spec.planner.min_lookahead_m,
-                                        spec.planner.lookahead_time_s * state.speed_mps)
-    steer = pure_pursuit_steer(state, road, spec.params.wheelbase_m, lookahead,
-                               lateral_offset_m=spec.lane_offset_m if e.offset_m is None else e.offset_m)
-    accel = idm_accel(state.speed_mps, None, 0.0, _idm(spec)) if e.accel_mps2 is None else e.accel_mps2
-    return accel, steer
+    """(accel_mps2, steer_rad) of a stateless, ego-blind BV at ``t_s`` (a :class:`BvDriver` made for the
+    call: a ``stop_and_go`` then never sees its standstill; the world keeps one driver per BV)."""
+    return BvDriver(spec, road).command(state, t_s)
 
 
 def load_extras(spec: VehicleSpec) -> tuple[np.ndarray, ...]:
@@ -118,21 +183,48 @@ def load_extras(spec: VehicleSpec) -> tuple[np.ndarray, ...]:
     return tuple(box_corners(part.x_m, part.y_m, part.length_m, part.width_m, 0.0) for part in spec.load)
 
 
-def _initial_state(road: ReferencePath, spec: VehicleSpec) -> VehicleState:
-    x, y, yaw = road.pose_at(spec.s_m, spec.lane_offset_m)
-    return VehicleState(x_m=x, y_m=y, yaw_rad=yaw, speed_mps=spec.speed_mps)
+class EgoPlanner:
+    """The ego's nominal planner: :class:`vehicle_agents.planners.LaneFollower` on its lane; with a
+    ``lane_change`` it steers (pure pursuit on the road) toward the smoothstep offset of the change over
+    ``[at_s, at_s + duration_s]`` (the offset due where the look-ahead point will be reached) while its
+    IDM still watches the lane it leaves (blind to the target lane: a lane change a safety layer has to
+    check), and follows the target lane from then on."""
 
+    def __init__(self, road: ReferencePath, spec: VehicleSpec) -> None:
+        self.road, self.spec, self.lc = road, spec, spec.lane_change
+        p = spec.planner
 
-def ego_lane_path(road: ReferencePath, spec: VehicleSpec) -> ReferencePath:
-    """The lane the ego's planner follows: the road at ``lane_offset_m``, or a smooth merge to another
-    offset when the scenario gives a ``lane_change``."""
-    lc = spec.lane_change
-    if lc is None:
-        return ReferencePath(road.offset_polyline(spec.lane_offset_m))
-    s = np.arange(0.0, road.length_m, 0.5)
-    d = spec.lane_offset_m + (lc.to_offset_m - spec.lane_offset_m) * np.array(
-        [smoothstep((si - lc.start_s_m) / lc.length_m) for si in s])
-    return ReferencePath([road.pose_at(si, di)[:2] for si, di in zip(s, d, strict=True)])
+        def follower(offset_m: float) -> LaneFollower:
+            return LaneFollower(lane=ReferencePath(road.offset_polyline(offset_m)), idm=_idm(spec),
+                                lookahead_time_s=p.lookahead_time_s, min_lookahead_m=p.min_lookahead_m,
+                                leader_window_m=p.leader_window_m)
+
+        self.before = follower(spec.lane_offset_m)
+        self.after = None if self.lc is None else follower(self.lc.to_offset_m)
+
+    def target_offset_m(self, t_s: float) -> float:
+        """The lateral offset from the road centerline the planner aims at now."""
+        lc = self.lc
+        if lc is None:
+            return self.spec.lane_offset_m
+        return self.spec.lane_offset_m + (lc.to_offset_m - self.spec.lane_offset_m) * smoothstep(
+            (t_s - lc.at_s) / lc.duration_s)
+
+    def command(self, t_s: float, state: VehicleState, params: VehicleParams,
+                others: Sequence[Neighbour]) -> tuple[float, float]:
+        lc = self.lc
+        if lc is None or t_s < lc.at_s:
+            return self.before.command(state, params, others)
+        if self.after is not None and t_s >= lc.at_s + lc.duration_s:
+            return self.after.command(state, params, others)
+        accel, _ = self.before.command(state, params, others)
+        p = self.spec.planner
+        lookahead = max(p.min_lookahead_m, p.lookahead_time_s * state.speed_mps)
+        # aim at the offset the plan has where the look-ahead point will be reached
+        ahead_s = t_s + lookahead / max(state.speed_mps, 1.0)
+        steer = pure_pursuit_steer(state, self.road, params.wheelbase_m, lookahead,
+                                   lateral_offset_m=self.target_offset_m(ahead_s))
+        return accel, min(max(steer, -params.steer_max_rad), params.steer_max_rad)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -150,12 +242,11 @@ class ScenarioWorld:
         ego = scenario.ego
         self.roads = RoadWindows(single_road_map(scenario.name, self.road, scenario.road.left_m,
                                                  scenario.road.right_m, ego.params))
-        self.planner = LaneFollower(lane=ego_lane_path(self.road, ego), idm=_idm(ego),
-                                    lookahead_time_s=ego.planner.lookahead_time_s,
-                                    min_lookahead_m=ego.planner.min_lookahead_m,
-                                    leader_window_m=ego.planner.leader_window_m)
-        self.ego = _initial_state(self.road, ego)
-        self.others = [_initial_state(self.road, v) for v in scenario.vehicles]
+        self.planner = EgoPlanner(self.road, ego)
+        x, y, yaw = self.road.pose_at(ego.s_m, ego.lane_offset_m)
+        self.ego = VehicleState(x_m=x, y_m=y, yaw_rad=yaw, speed_mps=ego.speed_mps)
+        self.drivers = [BvDriver(v, self.road) for v in scenario.vehicles]
+        self.others = [d.initial_state() for d in self.drivers]
         self._extras = {v.id: load_extras(v) for v in scenario.vehicles}
         self.collision: Contact | None = None
 
@@ -188,11 +279,13 @@ class ScenarioWorld:
     def nominal(self, vehicle_id: str, t_s: float, bodies: Sequence[Body]) -> tuple[float, float]:
         neighbours = [Neighbour(s.x_m, s.y_m, s.yaw_rad, s.speed_mps, v.params.length_m, v.params.width_m)
                       for s, v in zip(self.others, self.sc.vehicles, strict=True)]
-        return self.planner.command(self.ego, self.sc.ego.params, neighbours)  # the IDM's own braking limit
+        # the IDM's own braking limit
+        return self.planner.command(t_s, self.ego, self.sc.ego.params, neighbours)
 
     def advance(self, ego_states: Mapping[str, VehicleState], t_s: float) -> None:
-        self.others = [step(s, v.params, *bv_command(v, s, self.road, t_s), self.dt_s)
-                       for s, v in zip(self.others, self.sc.vehicles, strict=True)]
+        ego_p = self.sc.ego.params
+        self.others = [step(s, v.params, *d.command(s, t_s, self.ego, ego_p), self.dt_s)
+                       for s, v, d in zip(self.others, self.sc.vehicles, self.drivers, strict=True)]
         self.ego = ego_states["ego"]
 
     def departure_m(self, vehicle_id: str) -> float:

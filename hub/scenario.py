@@ -11,17 +11,30 @@ A scenario file holds (every length in metres, every time in seconds, angles as 
         centerline: [[x, y], ...]  or  {start_xy_m, heading_deg, step_m, segments: [{length_m, radius_m?}]}
         (a segment with radius_m is an arc, left turn positive; arcs are sampled every step_m)
     ego: {lane_offset_m, s_m, speed_mps, vehicle, planner, lane_change (optional)}
-        lane_change: {start_s_m, length_m, to_offset_m}: the planner's lane drifts from lane_offset_m to
-        to_offset_m over [start_s_m, start_s_m + length_m] (a merge the nominal planner makes blindly)
-    vehicles: [{id, lane_offset_m, s_m, speed_mps, vehicle, planner, behaviour, load}, ...]
+        lane_change (also accepted as planner.lane_change): {at_s, to_offset_m, duration_s}: the nominal
+        planner steers from lane_offset_m to to_offset_m along a smoothstep over [at_s, at_s + duration_s]
+        (seconds of scenario time), blind to the vehicles in the target lane: its IDM keeps watching the
+        lane it leaves until the move is over, then the target lane
+    vehicles: [{id, lane_offset_m, s_m, speed_mps, vehicle, planner, behaviour, load, direction, path}, ...]
         vehicle: {preset: car|truck|mini, ...any VehicleParams field to override}
         planner: {desired_speed_mps, time_headway_s, min_gap_m, accel_mps2, comfort_decel_mps2,
-                  lookahead_time_s, min_lookahead_m, leader_window_m, brake_limit_mps2}
+                  lookahead_time_s, min_lookahead_m, leader_window_m, brake_limit_mps2,
+                  reacts_to_ego (background vehicles only; default false: blind to the ego, a free-road IDM;
+                  true: its IDM follows the ego when the ego is ahead within leader_window_m of its line)}
         behaviour: {kind: lane_follow} | {kind: brake, at_s, decel_mps2, until_speed_mps}
                  | {kind: cut_in, at_s, to_offset_m, duration_s, accel_mps2}
+                   (accel_mps2 < 0: a swerve-in while braking, clamped to the vehicle's accel_min_mps2)
                  | {kind: swerve, at_s, offset_m, duration_s, hold_s}
+                 | {kind: stop_and_go, at_s, decel_mps2, hold_s, accel_mps2}
+                   (brakes at decel_mps2 from at_s to a standstill, stands hold_s, then accelerates at
+                   accel_mps2 until it is back at its desired speed; its IDM takes over from there)
         load: [{x_m, y_m, length_m, width_m}, ...]  parts sticking out of the body, in the vehicle frame
               (x forward, y left); visible only in the occupancy grid
+        direction: along | oncoming (default along): an oncoming vehicle drives against the direction of its
+              reference line (toward decreasing s, heading reversed); s_m, lane_offset_m and every offset
+              of its behaviour stay in the reference's own frame (left of the centerline positive)
+        path: [[x, y], ...] (>= 2 points; optional): the vehicle's own reference line instead of the road's
+              centerline (crossing traffic); s_m, lane_offset_m and behaviour offsets are along/beside it
     perception: {grid: {resolution_m, half_size_m}}  (optional: rasterise an occupancy grid around the ego)
     revision: {params: {...}}  (optional tuning handed to revision_worker.revise unchanged)
 
@@ -55,7 +68,8 @@ PRESETS: dict[str, VehicleParams] = {
                           speed_max_mps=2.0, actuator_tau_s=0.05),
 }
 
-BEHAVIOUR_KINDS = ("lane_follow", "brake", "cut_in", "swerve")
+BEHAVIOUR_KINDS = ("lane_follow", "brake", "cut_in", "swerve", "stop_and_go")
+DIRECTIONS = ("along", "oncoming")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -86,19 +100,24 @@ class PlannerSpec:
     # The nominal command's braking authority (an ACC brakes at most ~3.5 m/s2, ISO 15622); the revision
     # may still use the vehicle's full actuator range. None = the vehicle's own limit.
     brake_limit_mps2: float | None = None
+    # A background vehicle's IDM: False (the default, what BVs always did) = a free road, blind to the ego
+    # (and to every other vehicle): the disturbance. True = it follows the ego as its leader.
+    reacts_to_ego: bool = False
 
 
 @dataclass(frozen=True)
 class Behaviour:
     kind: str = "lane_follow"
     at_s: float = 0.0
-    decel_mps2: float = 0.0  # brake
+    decel_mps2: float = 0.0  # brake / stop_and_go (> 0)
     until_speed_mps: float = 0.0  # brake
-    to_offset_m: float = 0.0  # cut_in: final lateral offset from the road centerline
+    to_offset_m: float = 0.0  # cut_in: final lateral offset from the reference line (road centerline)
     offset_m: float = 0.0  # swerve: lateral excursion relative to the lane
     duration_s: float = 0.0  # cut_in / swerve: time of the lateral move
-    hold_s: float = 0.0  # swerve: time spent at the excursion before coming back
-    accel_mps2: float | None = None  # cut_in: longitudinal acceleration during the move (None = planner)
+    hold_s: float = 0.0  # swerve: time at the excursion; stop_and_go: time standing still
+    # cut_in: longitudinal acceleration during the move (None = planner; < 0 brakes while swerving in);
+    # stop_and_go: the drive-off acceleration (> 0)
+    accel_mps2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -113,11 +132,12 @@ class LoadPart:
 
 @dataclass(frozen=True)
 class LaneChange:
-    """The ego planner's lane: from ``lane_offset_m`` to ``to_offset_m`` over an arc-length interval."""
+    """The ego planner's lane change: from ``lane_offset_m`` to ``to_offset_m`` (offsets from the road
+    centerline), a smoothstep over ``[at_s, at_s + duration_s]`` of scenario time."""
 
-    start_s_m: float
-    length_m: float
+    at_s: float
     to_offset_m: float
+    duration_s: float
 
 
 @dataclass(frozen=True)
@@ -130,7 +150,13 @@ class VehicleSpec:
     planner: PlannerSpec
     behaviour: Behaviour = field(default_factory=Behaviour)
     load: tuple[LoadPart, ...] = ()
-    lane_change: LaneChange | None = None
+    lane_change: LaneChange | None = None  # the ego only
+    direction: str = "along"  # "along" | "oncoming" (background vehicles)
+    path: np.ndarray | None = None  # (N, 2): its own reference line instead of the road's centerline
+
+    @property
+    def oncoming(self) -> bool:
+        return self.direction == "oncoming"
 
 
 @dataclass(frozen=True)
@@ -310,9 +336,12 @@ def _vehicle_params(o: _Obj) -> VehicleParams:
     return params
 
 
-def _planner(o: _Obj) -> PlannerSpec:
-    allowed = {f.name for f in fields(PlannerSpec)}
-    o.check_keys(allowed)
+def _planner(o: _Obj, *, ego: bool) -> PlannerSpec:
+    allowed = {f.name for f in fields(PlannerSpec)} - {"reacts_to_ego"}
+    o.check_keys(allowed | {"lane_change"} if ego else allowed | {"reacts_to_ego"})
+    reacts = o.raw("reacts_to_ego", False)
+    if not isinstance(reacts, bool):
+        raise o.error("reacts_to_ego", f"must be true or false, got {reacts!r}")
     return PlannerSpec(
         desired_speed_mps=o.num("desired_speed_mps", lo=0.0, hi=100.0),
         time_headway_s=o.num("time_headway_s", 1.2, lo=0.0, hi=10.0),
@@ -323,6 +352,7 @@ def _planner(o: _Obj) -> PlannerSpec:
         min_lookahead_m=o.num("min_lookahead_m", 2.0, lo=0.0, lo_open=True, hi=100.0),
         leader_window_m=o.num("leader_window_m", 0.8, lo=0.0, hi=100.0),
         brake_limit_mps2=o.num("brake_limit_mps2", None, lo=0.0, lo_open=True, hi=20.0),
+        reacts_to_ego=reacts,
     )
 
 
@@ -331,6 +361,7 @@ _BEHAVIOUR_KEYS = {
     "brake": {"kind", "at_s", "decel_mps2", "until_speed_mps"},
     "cut_in": {"kind", "at_s", "to_offset_m", "duration_s", "accel_mps2"},
     "swerve": {"kind", "at_s", "offset_m", "duration_s", "hold_s"},
+    "stop_and_go": {"kind", "at_s", "decel_mps2", "hold_s", "accel_mps2"},
 }
 
 
@@ -347,6 +378,10 @@ def _behaviour(o: _Obj) -> Behaviour:
         return Behaviour(kind=kind, at_s=at_s, to_offset_m=o.num("to_offset_m"),
                          duration_s=o.num("duration_s", lo=0.0, lo_open=True, hi=60.0),
                          accel_mps2=o.num("accel_mps2", None, lo=-15.0, hi=10.0))
+    if kind == "stop_and_go":
+        return Behaviour(kind=kind, at_s=at_s, decel_mps2=o.num("decel_mps2", lo=0.0, lo_open=True, hi=15.0),
+                         hold_s=o.num("hold_s", lo=0.0, hi=600.0),
+                         accel_mps2=o.num("accel_mps2", lo=0.0, lo_open=True, hi=10.0))
     return Behaviour(kind=kind, at_s=at_s, offset_m=o.num("offset_m"),
                      duration_s=o.num("duration_s", lo=0.0, lo_open=True, hi=60.0),
                      hold_s=o.num("hold_s", 0.0, lo=0.0, hi=60.0))
@@ -359,27 +394,49 @@ def _load(path: str, raw: Any, where: str) -> LoadPart:
                     width_m=o.num("width_m", lo=0.0, lo_open=True))
 
 
+def _lane_change(o: _Obj) -> LaneChange:
+    o.check_keys({"at_s", "to_offset_m", "duration_s"})
+    return LaneChange(at_s=o.num("at_s", lo=0.0), to_offset_m=o.num("to_offset_m"),
+                      duration_s=o.num("duration_s", lo=0.0, lo_open=True, hi=60.0))
+
+
+def _path(o: _Obj, key: str) -> np.ndarray:
+    try:
+        pts = np.asarray(o.raw(key), dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise o.error(key, f"must be [[x_m, y_m], ...]: {exc}") from None
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2 or not np.all(np.isfinite(pts)):
+        raise o.error(key, "must be at least two finite [x_m, y_m] points")
+    if float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))) <= 0.0:
+        raise o.error(key, "must have a positive length")
+    return pts
+
+
 def _vehicle(o: _Obj, *, ego: bool) -> VehicleSpec:
     common = {"lane_offset_m", "s_m", "speed_mps", "vehicle", "planner"}
-    o.check_keys(common | {"lane_change"} if ego else common | {"id", "behaviour", "load"})
+    bv_only = {"id", "behaviour", "load", "direction", "path"}
+    o.check_keys(common | {"lane_change"} if ego else common | bv_only)
     vid = "ego" if ego else o.text("id")
     if not ego and (not vid or vid == "ego"):
         raise o.error("id", f"must be a non-empty name other than 'ego', got {vid!r}")
     params = _vehicle_params(o.obj("vehicle", {}))
-    planner = _planner(o.obj("planner"))
+    planner_obj: _Obj = o.obj("planner")  # type: ignore[assignment]  (required: never None)
+    planner = _planner(planner_obj, ego=ego)
     speed = o.num("speed_mps", lo=0.0, hi=params.speed_max_mps)
     behaviour = Behaviour() if ego else _behaviour(o.obj("behaviour", {"kind": "lane_follow"}))
     load = () if ego else tuple(_load(p, v, o.where) for p, v in o.items("load", []))
     lane_change = None
-    lc = o.obj("lane_change", None) if ego else None
-    if lc is not None:
-        lc.check_keys({"start_s_m", "length_m", "to_offset_m"})
-        lane_change = LaneChange(start_s_m=lc.num("start_s_m", lo=0.0),
-                                 length_m=lc.num("length_m", lo=0.0, lo_open=True, hi=1e4),
-                                 to_offset_m=lc.num("to_offset_m"))
+    if ego:
+        lc, lc_planner = o.obj("lane_change", None), planner_obj.obj("lane_change", None)
+        if lc is not None and lc_planner is not None:
+            raise o.error("lane_change", "given twice (here and in planner.lane_change): give it once")
+        lc = lc if lc is not None else lc_planner
+        lane_change = None if lc is None else _lane_change(lc)
+    direction = "along" if ego else o.text("direction", "along", choices=DIRECTIONS)
+    path = None if ego or "path" not in o.data else _path(o, "path")
     return VehicleSpec(id=vid, lane_offset_m=o.num("lane_offset_m"), s_m=o.num("s_m", lo=0.0),
                        speed_mps=speed, params=params, planner=planner, behaviour=behaviour, load=load,
-                       lane_change=lane_change)
+                       lane_change=lane_change, direction=direction, path=path)
 
 
 def parse(data: Any, *, where: str = "scenario") -> Scenario:
@@ -396,6 +453,12 @@ def parse(data: Any, *, where: str = "scenario") -> Scenario:
     road = _road(top.obj("road"))
     ego = _vehicle(top.obj("ego"), ego=True)
     vehicles = tuple(_vehicle(_Obj(v, p, where), ego=False) for p, v in top.items("vehicles"))
+    for i, v in enumerate((ego, *vehicles)):
+        line = road.centerline_m if v.path is None else v.path
+        length = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
+        if v.s_m > length:
+            raise top.error("ego" if i == 0 else f"vehicles[{i - 1}]",
+                            f"s_m: {v.s_m} lies beyond the end of its reference line ({length:.1f} m)")
     ids = [v.id for v in vehicles]
     if len(set(ids)) != len(ids):
         raise top.error("vehicles", f"ids must be unique, got {ids}")

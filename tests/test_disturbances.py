@@ -7,7 +7,7 @@ import math
 import time
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from revisor.fleet_scenarios import DisturbanceSpec, load_scenario
@@ -16,13 +16,17 @@ from vehicle_agents.agent import VehicleAgent
 from vehicle_agents.disturbances import (
     FLEET_CUT_IN_LOOKAHEAD_SCALE,
     NO_EFFECT,
+    STOPPED_MPS,
     Brake,
     CutIn,
+    StopAndGo,
     Swerve,
     brake,
     effect,
     from_fleet_spec,
+    note_stop,
     smoothstep,
+    stop_and_go,
 )
 
 # Pure arithmetic: no deadline (a loaded shared machine would make the 200 ms default flaky).
@@ -220,3 +224,58 @@ def test_agent_swerve_goes_out_and_comes_back_to_its_lane() -> None:
         if t > 2.0:
             assert a.disturbance is None
     assert peak > 0.05 and abs(a.lane.project(a.state.x_m, a.state.y_m).d_m) < 0.05
+
+
+# ------------------------------------------------------------------------------------------ stop_and_go
+@st.composite
+def stop_and_gos(draw: st.DrawFn) -> StopAndGo:
+    return StopAndGo(start_s=draw(starts), decel_mps2=draw(st.floats(0.1, 10.0)), hold_s=draw(st.floats(0.0,
+                                                                                                          20.0)),
+                     accel_mps2=draw(st.floats(0.1, 5.0)), resume_speed_mps=draw(speeds))
+
+
+@laws
+@given(stop_and_gos(), times, speeds)
+def test_stop_and_go_brakes_until_it_has_stood_still(d, t, v):
+    """Before its standstill is known (stopped_s None) it brakes from start_s, whatever the speed."""
+    e = effect(d, t, v, None)
+    assert e == NO_EFFECT if t < d.start_s else e.accel_mps2 == -d.decel_mps2 and not e.over
+
+
+@laws
+@given(stop_and_gos(), st.floats(0.0, 30.0), st.floats(0.0, 60.0))
+def test_stop_and_go_stands_hold_s_then_drives_off_for_resume_over_accel_then_is_over(d, after_start, dt):
+    stopped = d.start_s + after_start
+    drive_s = d.resume_speed_mps / d.accel_mps2
+    assume(min(abs(dt - d.hold_s), abs(dt - d.hold_s - drive_s)) > 1e-6)  # not on a boundary's rounding
+    e = effect(d, stopped + dt, 0.0, stopped)
+    if dt < d.hold_s:
+        assert e.accel_mps2 == -d.decel_mps2  # standing (the vehicle model does not reverse)
+    elif dt <= d.hold_s + drive_s:
+        assert e.accel_mps2 == d.accel_mps2 and not e.over
+    else:
+        assert e.over and e.accel_mps2 is None
+
+
+@laws
+@given(stop_and_gos(), times, speeds)
+def test_note_stop_records_the_first_standstill_after_the_start_and_keeps_it(d, t, v):
+    got = note_stop(d, None, t, v)
+    assert got == (t if t >= d.start_s and v <= STOPPED_MPS else None)
+    assert note_stop(d, 3.0, t, v) == 3.0, "once known it never moves"
+    assert note_stop(brake(0.0, VehicleParams()), None, t, 0.0) is None, "other kinds keep nothing"
+
+
+@laws
+@given(vehicle_params(), st.floats(0.1, 20.0), st.floats(0.1, 10.0))
+def test_stop_and_go_stays_within_the_vehicle_s_limits(p, decel, accel):
+    d = stop_and_go(0.0, p, decel_mps2=decel, hold_s=1.0, accel_mps2=accel, resume_speed_mps=10.0)
+    assert d.decel_mps2 == min(decel, -p.accel_min_mps2) and d.accel_mps2 == min(accel, p.accel_max_mps2)
+
+
+def test_stop_and_go_rejects_non_positive_rates():
+    for bad in ({"decel_mps2": 0.0}, {"accel_mps2": -1.0}, {"hold_s": -1.0}):
+        kw = {"start_s": 0.0, "decel_mps2": 3.0, "hold_s": 1.0, "accel_mps2": 1.0, "resume_speed_mps": 5.0,
+              **bad}
+        with pytest.raises(ValueError):
+            StopAndGo(**kw)

@@ -1,4 +1,5 @@
-"""Scripted disturbances: the one library of what a disturbing vehicle does (brake, cut_in, swerve).
+"""Scripted disturbances: the one library of what a disturbing vehicle does (brake, cut_in, swerve,
+stop_and_go).
 
 Pure: frozen dataclasses and functions on plain numbers, no middleware and no clock of its own. A
 disturbance is a kind, a start time and its parameters; :func:`effect` says what it wants at time
@@ -30,6 +31,11 @@ use them):
   for ``hold_s``, back over ``ramp_s`` (``end_s = start_s + 2 ramp_s + hold_s``). ``shape="smoothstep"``
   ramps with smoothsteps (the scenarios); ``shape="half_sine"`` follows one half sine wave (the fleet:
   ``offset_m sin(pi t / (2 ramp_s))`` without a hold).
+* :class:`StopAndGo`: a leader that clears the way: ``-decel_mps2`` from ``start_s`` until the vehicle
+  stands still, stands ``hold_s``, then ``+accel_mps2`` for ``resume_speed_mps / accel_mps2`` (back to its
+  desired speed) and is over. The one thing a pure function cannot know is *when* the vehicle came to a
+  standstill: the caller keeps it (:func:`note_stop`, the first ``now_s >= start_s`` at which the speed is
+  at most :data:`STOPPED_MPS`) and passes it as ``stopped_s``; until then the brake phase lasts.
 
 :func:`from_fleet_spec` turns a fleet scenario's :class:`revisor.fleet_scenarios.DisturbanceSpec` into one
 of these (what ``vehicle_agents.agent`` runs); the in-process scenarios build theirs from
@@ -46,10 +52,13 @@ from revisor.errors import finite_number
 from revisor.fleet_scenarios import DEFAULT_DURATION_S, DisturbanceSpec
 from revisor.vehicle import VehicleParams
 
-__all__ = ["FLEET_CUT_IN_LOOKAHEAD_SCALE", "FLEET_DEFAULT_DURATION_S", "KINDS", "NO_EFFECT", "Brake", "CutIn",
-           "Disturbance", "Effect", "Swerve", "brake", "effect", "from_fleet_spec", "smoothstep"]
+__all__ = ["FLEET_CUT_IN_LOOKAHEAD_SCALE", "FLEET_DEFAULT_DURATION_S", "KINDS", "NO_EFFECT", "STOPPED_MPS",
+           "Brake", "CutIn", "Disturbance", "Effect", "StopAndGo", "Swerve", "brake", "effect",
+           "from_fleet_spec", "note_stop", "smoothstep", "stop_and_go"]
 
-KINDS = ("brake", "cut_in", "swerve")
+KINDS = ("brake", "cut_in", "swerve")  # the fleet's (from_fleet_spec); StopAndGo: the in-process scenarios
+#: A vehicle at most this fast stands still (the vehicle model stops at exactly 0; slack for others).
+STOPPED_MPS = 1e-3
 #: A fleet agent's cut-in steers with half its usual look-ahead: abrupt, blind to the vehicles there.
 FLEET_CUT_IN_LOOKAHEAD_SCALE = 0.5
 #: Durations of the fleet's disturbances when the scenario file (or an on-demand request) gives none.
@@ -185,13 +194,63 @@ class Swerve:
                                                                            1.0))
 
 
-Disturbance = Brake | CutIn | Swerve
+@dataclass(frozen=True)
+class StopAndGo:
+    """Brake to a standstill, stand ``hold_s``, drive off to ``resume_speed_mps`` (module docstring)."""
+
+    kind: ClassVar[Literal["stop_and_go"]] = "stop_and_go"
+    start_s: float
+    decel_mps2: float  # > 0: the braking
+    hold_s: float
+    accel_mps2: float  # > 0: the drive-off
+    resume_speed_mps: float  # the drive-off lasts resume_speed_mps / accel_mps2
+
+    def __post_init__(self) -> None:
+        for name in ("start_s", "decel_mps2", "hold_s", "accel_mps2", "resume_speed_mps"):
+            _finite(name, getattr(self, name))
+        if self.decel_mps2 <= 0.0 or self.accel_mps2 <= 0.0:
+            raise ValueError(f"decel_mps2 and accel_mps2 must be > 0, got {self.decel_mps2}, "
+                             f"{self.accel_mps2}")
+        if self.hold_s < 0.0 or self.resume_speed_mps < 0.0:
+            raise ValueError(f"hold_s and resume_speed_mps must be >= 0, got {self.hold_s}, "
+                             f"{self.resume_speed_mps}")
+
+    @property
+    def end_s(self) -> float:
+        """Unknown before the standstill (:meth:`end_s_after`): for ever, as far as the start tells."""
+        return math.inf
+
+    def go_s(self, stopped_s: float) -> float:
+        """When the drive-off starts, for a standstill reached at ``stopped_s``."""
+        return stopped_s + self.hold_s
+
+    def end_s_after(self, stopped_s: float) -> float:
+        """When the drive-off is over (back at the resume speed, lag aside)."""
+        return self.go_s(stopped_s) + self.resume_speed_mps / self.accel_mps2
 
 
-def effect(d: Disturbance, now_s: float, speed_mps: float = 0.0) -> Effect:
-    """What ``d`` wants at ``now_s`` from a vehicle driving at ``speed_mps`` (only a brake looks at it)."""
+Disturbance = Brake | CutIn | Swerve | StopAndGo
+
+
+def note_stop(d: Disturbance, stopped_s: float | None, now_s: float, speed_mps: float) -> float | None:
+    """The standstill time a :class:`StopAndGo` needs (``None`` while it has not stood still since its
+    start); the caller keeps the returned value and passes it back every step. Other kinds: ``None``."""
+    if not isinstance(d, StopAndGo) or stopped_s is not None:
+        return stopped_s
+    return now_s if now_s >= d.start_s and speed_mps <= STOPPED_MPS else None
+
+
+def effect(d: Disturbance, now_s: float, speed_mps: float = 0.0, stopped_s: float | None = None) -> Effect:
+    """What ``d`` wants at ``now_s`` from a vehicle driving at ``speed_mps`` (only a brake looks at it);
+    ``stopped_s``: a :class:`StopAndGo`'s standstill time (:func:`note_stop`), ignored by the others."""
     if now_s < d.start_s:
         return NO_EFFECT
+    if isinstance(d, StopAndGo):
+        if stopped_s is None or now_s < d.go_s(stopped_s):
+            return Effect(accel_mps2=-d.decel_mps2)  # braking, or standing (the model does not reverse)
+        if now_s <= d.end_s_after(stopped_s):
+            return Effect(accel_mps2=d.accel_mps2)
+        return Effect(over=True)
     active = now_s <= d.end_s
     if isinstance(d, Brake):
         if not active:
@@ -213,6 +272,14 @@ def brake(start_s: float, params: VehicleParams, *, accel_mps2: float | None = N
     a = params.accel_min_mps2 if accel_mps2 is None else accel_mps2
     a = min(max(a, params.accel_min_mps2), min(0.0, params.accel_max_mps2))
     return Brake(start_s=start_s, accel_mps2=a, duration_s=duration_s, until_speed_mps=until_speed_mps)
+
+
+def stop_and_go(start_s: float, params: VehicleParams, *, decel_mps2: float, hold_s: float,
+                accel_mps2: float, resume_speed_mps: float) -> StopAndGo:
+    """A stop-and-go within ``params``' limits: the braking at most ``-accel_min_mps2``, the drive-off at
+    most ``accel_max_mps2``."""
+    return StopAndGo(start_s=start_s, decel_mps2=min(decel_mps2, -params.accel_min_mps2), hold_s=hold_s,
+                     accel_mps2=min(accel_mps2, params.accel_max_mps2), resume_speed_mps=resume_speed_mps)
 
 
 def from_fleet_spec(spec: DisturbanceSpec, start_s: float, params: VehicleParams, *,
