@@ -68,6 +68,7 @@ _SLACK_Q = 1e-3  # tiny quadratic weight that turns the slack's penalty into a (
 _SMALL_ROWS = 16  # below this, plain Python beats numpy's per-call overhead
 GATEKEEPER = GatekeeperParams()
 _BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
+_LATER_S = 0.3  # an unverified command beats full braking only if it keeps clear this much longer
 
 
 def _satisfied(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
@@ -253,7 +254,7 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
             response.update(accel_mps2=a0, steer_rad=inp.nominal_steer_rad, status="passthrough", active=[])
             return response
         return _brake_in_lane(inp, road, gate, response, a0, "nominal not verified by the backup check "
-                              f"({gate.why()})")
+                              f"({gate.why()})", (a0, t0, gate.first_conflict_s()))
 
     u, status = _SOLVER.solve(u0, qp.q_diag, qp.G, qp.b, qp.u_min, qp.u_max)
     if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
@@ -263,7 +264,8 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
                             active=_active(qp.G, qp.b, u, qp.names))
             return response
         return _brake_in_lane(inp, road, gate, response, min(a_u, a0),
-                              f"revised command not verified by the backup check ({gate.why()})")
+                              f"revised command not verified by the backup check ({gate.why()})",
+                              (a_u, t_u, gate.first_conflict_s()))
     return _fallback(inp, qp, parts, gate, response, f"QP infeasible or unsolved (PIQP status {status})")
 
 
@@ -314,6 +316,10 @@ class _Gate:
     def ok(self, accel_mps2: float, tan_steer: float) -> bool:
         return bool(self.check(np.array([accel_mps2]), np.array([tan_steer])).verified[0])
 
+    def first_conflict_s(self) -> float:
+        """Of the last single-candidate check."""
+        return float(self.last.first_conflict_s[0]) if self.last is not None else math.inf
+
     def why(self) -> str:
         v = self.last
         if v is None or bool(v.verified.all()):
@@ -323,27 +329,40 @@ class _Gate:
 
 
 def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, accel_cap_mps2: float
-                   ) -> tuple[float | None, float]:
-    """Braking in lane, as little as verifies: ``(accel, steer)`` with the wheel following the road at the
-    current offset and the largest of a few acceleration levels from ``accel_cap_mps2`` (clamped into the
-    limits) down to full braking that the gatekeeper verifies; accel ``None`` if none does."""
+                   ) -> tuple[float | None, float, float]:
+    """Braking in lane, as little as verifies: ``(accel, steer, latest_conflict_s)`` with the wheel
+    following the road at the current offset and the largest of a few acceleration levels from
+    ``accel_cap_mps2`` (clamped into the limits) down to full braking that the gatekeeper verifies;
+    accel ``None`` if none does (then ``latest_conflict_s`` is the latest first conflict of any level)."""
     lim = inp.limits
     steer = braking_steer_rad(inp, road)
     top = min(max(accel_cap_mps2, lim.accel_min_mps2), lim.accel_max_mps2)
     levels = np.linspace(top, lim.accel_min_mps2, _BRAKE_LEVELS) if top > lim.accel_min_mps2 \
         else np.array([lim.accel_min_mps2])
-    ok = np.flatnonzero(gate.check(levels, np.full(levels.shape, math.tan(steer))).verified)
-    return (float(levels[ok[0]]) if ok.size else None), steer
+    verdict = gate.check(levels, np.full(levels.shape, math.tan(steer)))
+    ok = np.flatnonzero(verdict.verified)
+    if ok.size:
+        return float(levels[ok[0]]), steer, math.inf
+    return None, steer, float(verdict.first_conflict_s.max())
 
 
 def _brake_in_lane(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, response: dict[str, Any],
-                   accel_cap_mps2: float, reason: str) -> dict[str, Any]:
-    """:func:`_least_braking`, or the backup (full braking along the road) if nothing verifies."""
-    a, steer = _least_braking(inp, road, gate, accel_cap_mps2)
+                   accel_cap_mps2: float, reason: str, rejected: tuple[float, float, float]
+                   ) -> dict[str, Any]:
+    """:func:`_least_braking`; if nothing verifies, the backup (full braking along the road), unless the
+    rejected command ``(accel, tan_steer, first_conflict_s)`` keeps clear clearly longer than any braking
+    does (a threat from the side or behind that braking cannot escape): then that command, clamped."""
+    a, steer, latest = _least_braking(inp, road, gate, accel_cap_mps2)
     where = " along the road" if road is not None else ""
     if a is not None:
         response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
                         reason=f"{reason}; braking in lane{where} at {a:.2f} m/s^2 (verified)")
+        return response
+    a_r, t_r, conflict_r = rejected
+    if conflict_r > latest + _LATER_S:
+        response.update(accel_mps2=a_r, steer_rad=math.atan(t_r), status="fallback", active=[],
+                        reason=f"{reason}; no braking verified (first conflict {latest:.1f} s), kept the "
+                               f"command that stays clear longest ({conflict_r:.1f} s)")
         return response
     response.update(accel_mps2=inp.limits.accel_min_mps2, steer_rad=steer, status="fallback", active=[],
                     reason=f"{reason}; maximum braking{where} (no command verified)")
@@ -423,7 +442,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
                     return out
     # (c) braking in lane, as little as verifies.
     lim = inp.limits
-    a_c, steer_brake = _least_braking(inp, road, gate, float(qp.u0[0]))
+    a_c, steer_brake, _ = _least_braking(inp, road, gate, float(qp.u0[0]))
     where = " along the road" if road is not None else ""
     if a_c is not None:
         response.update(accel_mps2=a_c, steer_rad=steer_brake, status="fallback", active=[],

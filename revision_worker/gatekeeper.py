@@ -64,11 +64,11 @@ class GatekeeperParams:
     max_horizon_s: float = 8.0  # the rollout stops here even if the ego is still moving
     heading_tau_s: float = 0.5  # the backup's heading error decays with this time constant
     brake_ratio: float = 1.0  # others may brake up to this x the ego's own braking limit
-    lateral_ratio: float = 0.2  # others may drift sideways up to this x their width, each way ...
+    lateral_ratio: float = 0.1  # others may drift sideways up to this x their width, each way ...
     lateral_time_s: float = 1.0  # ... reached (smoothly) after this long
     sigma_k: float = 2.0  # velocity uncertainty counted in sigmas
     sigma_cap_ratio: float = 0.5  # ... but a sideways spread of at most this x the obstacle's width
-    clearance_ratio: float = 0.02  # rectangles must stay this x the ego length apart
+    clearance_ratio: float = 0.1  # rectangles must stay this x the ego length apart (model mismatch)
     aligned_rad: float = math.radians(30.0)  # moving along (or against) the road within this: follows it
     lane_change_ratio: float = 2.0  # ... keeping its sideways speed for up to this x its width
     follower_angle_rad: float = math.radians(40.0)  # same direction for the follower rule
