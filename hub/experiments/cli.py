@@ -1,4 +1,5 @@
-"""``revisor experiment sumo``: the paper's Table I (continuous traffic flow), with and without revision.
+"""``revisor experiment sumo``: the paper's Table I (continuous traffic flow), with and without revision;
+``revisor experiment encounters``: the falsification testbed of :mod:`hub.experiments.encounters`.
 
 Each run ``i`` uses seed ``S + i`` for both arms (SUMO's demand, the scripted disturbances and the
 perception misses draw from it), so the two arms face the same traffic until the ego's behaviour makes
@@ -8,6 +9,7 @@ the seed.
 
     revisor experiment sumo --runs 10 --seed 1 --out docs/sumo/runs10
     revisor experiment sumo --runs 1 --duration-s 30 --json
+    revisor experiment encounters --n 200 --seed 1 --out docs/encounters/n200
 """
 
 from __future__ import annotations
@@ -278,7 +280,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
     p.add_argument("--out", default=None, help="write results.json, results.md and network.png here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    e = sub.add_parser("encounters",
+                       help="randomised short encounters (falsification), with and without revision")
+    e.add_argument("--n", type=int, default=200,
+                   help="kept encounters, split over the families (default 200)")
+    e.add_argument("--seed", type=int, default=1, help="seed of the draws (default 1)")
+    e.add_argument("--jobs", type=int, default=None, help="worker processes (default: os.cpu_count())")
+    e.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
+    e.add_argument("--out", default=None,
+                   help="write results.json, results.md and the worst cases as scenario files (worst/) here")
+    e.add_argument("--worst", type=int, default=10, help="at most this many worst-case files (default 10)")
+    e.add_argument("--families", nargs="+", metavar="FAMILY", default=None, help="only these families")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     args = parser.parse_args(argv)
+    if args.experiment == "encounters":
+        from hub.experiments.encounters import command
+
+        if args.n < 0 or args.seed < 0:
+            parser.error("--n and --seed must be >= 0")
+        if args.jobs is not None and args.jobs < 1:
+            parser.error("--jobs must be >= 1")
+        return command(args)
     if args.runs < 0:
         parser.error("--runs must be >= 0")
     return _cmd_sumo(args)

@@ -1,0 +1,101 @@
+"""The encounter testbed (`revisor experiment encounters`): deterministic draws, the contact-free-policy
+filter checked against the world loop itself, and the command's JSON and worst-case scenario files."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from hub import scenario as scenario_mod
+from hub.closed_loop import run
+from hub.experiments import encounters as enc
+from hub.experiments.cli import main
+from hub.world import Perception, run_world
+
+FAMILIES = list(enc.FAMILIES)
+
+
+def test_draws_are_deterministic_and_valid_scenarios():
+    for fam in FAMILIES:
+        for k in range(3):
+            a, b = enc.encounter(7, fam, k), enc.encounter(7, fam, k)
+            assert a == b
+            sc = scenario_mod.parse(a, where=a["name"])
+            assert 1 <= len(sc.vehicles) <= 4
+            assert 5.0 <= sc.duration_s <= 8.0 and sc.dt_s == enc.DT_S
+            assert sc.grid is None  # detector-only perception
+        assert enc.encounter(7, fam, 0) != enc.encounter(7, fam, 1)
+        assert enc.encounter(7, fam, 0) != enc.encounter(8, fam, 0)
+    # Curved and straight roads both occur.
+    kinds = {isinstance(enc.encounter(1, "cut_in", k)["road"]["centerline"], dict) for k in range(12)}
+    assert kinds == {True, False}
+
+
+def _world_loop_outcome(sc: scenario_mod.Scenario, policy: str) -> tuple[bool, float]:
+    """(contact-free, max departure) of an open-loop policy run under hub.world.run_world in mode off."""
+    world = enc.OracleWorld(sc, policy)
+    depth = [0.0]
+
+    def observe(rec) -> None:
+        depth[0] = max(depth[0], rec.departure_m)
+
+    res = run_world(world, mode="off", perception=Perception(), duration_s=sc.duration_s, observer=observe)
+    return not res.contacts, depth[0]
+
+
+def test_every_kept_encounter_has_a_contact_free_policy_in_the_world_loop():
+    """The filter's direct loop against the world loop (perception, fusion, worker in mode off): the
+    policy that passed is contact-free there too, and a rejected draw fails every policy there as well."""
+    rejected_checked = False
+    for fam in FAMILIES:
+        kept = 0
+        for k in range(12):
+            f = enc.filter_draw(5, fam, k)
+            sc = scenario_mod.parse(enc.encounter(5, fam, k))
+            if f["kept"]:
+                free, depth = _world_loop_outcome(sc, f["passed"])
+                assert free and depth == 0.0, (fam, k, f)
+                kept += 1
+            elif not rejected_checked:
+                for pol in enc.POLICIES:
+                    free, depth = _world_loop_outcome(sc, pol)
+                    assert not free or depth > 0.0, (fam, k, pol)
+                rejected_checked = True
+            if kept == 1:
+                break
+        assert kept == 1, f"{fam}: no kept draw in 12"
+
+
+def test_command_json_worst_cases_and_jobs_invariance(tmp_path, capsys):
+    argv = ["encounters", "--n", "6", "--seed", "3", "--json", "--no-progress",
+            "--families", "cut_in", "swerve_brake", "oncoming_escape"]
+    assert main([*argv, "--jobs", "1", "--out", str(tmp_path)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["runs"] == 6 and doc["seed"] == 3
+    for arm in ("with_revision", "without_revision"):
+        for key in ("collisions", "at_fault_collisions", "road_departures", "standstill_runs",
+                    "min_distance_m", "mean_abs_delta_accel_mps2", "mean_abs_delta_steer_rad",
+                    "fallback_share"):
+            assert key in doc[arm], (arm, key)
+    assert doc["without_revision"]["mean_abs_delta_accel_mps2"] == 0.0  # off passes the nominal
+    assert {f: s["kept"] for f, s in doc["families"].items()} == {"cut_in": 2, "swerve_brake": 2,
+                                                                  "oncoming_escape": 2}
+    assert doc["drawn"] == 6 + doc["rejected"]
+    files = doc["worst_case_files"]
+    assert len(files) == 6
+    for path in files:
+        sc = scenario_mod.load(path)
+        assert sc.name.startswith("enc_")
+    assert (tmp_path / "results.md").read_text().startswith("# Encounters: 6 kept")
+    # The worst case replays as recorded (the same world loop, the same outcome).
+    first = enc.worst_cases(doc)[0]
+    replay = run(scenario_mod.load(files[0]), "full").metrics
+    assert replay["collision"] == first["with_revision"]["collision"]
+    assert replay["min_distance_m"] == pytest.approx(first["with_revision"]["min_distance_m"], abs=1e-3)
+    # The same seed gives the same encounters and results with two worker processes.
+    assert main([*argv, "--jobs", "2"]) == 0
+    doc2 = json.loads(capsys.readouterr().out)
+    assert doc2["encounters"] == doc["encounters"]
+    for arm in ("with_revision", "without_revision"):
+        assert doc2[arm] == doc[arm]
