@@ -37,6 +37,7 @@ import numpy as np
 from hub.scenario import Scenario, VehicleSpec
 from hub.world import Body, Contact, GridWindow, Perception, StepRecord, run_world, single_road_map
 from revision_worker.requests import RoadWindows
+from revisor import fault
 from revisor.contract import MODES
 from revisor.geometry import box_corners
 from revisor.reference_path import ReferencePath, wrap_angle
@@ -56,6 +57,9 @@ from vehicle_agents.disturbances import (
 from vehicle_agents.dynamics import VehicleState, step
 from vehicle_agents.planners import IdmParams, LaneFollower, Neighbour, idm_accel, pure_pursuit_steer
 
+#: The ego stands still below this speed (the standstill metrics).
+STANDSTILL_MPS = 0.1
+
 
 @dataclass
 class RunResult:
@@ -64,11 +68,14 @@ class RunResult:
     supplementary: bool
     metrics: dict[str, Any]
     trace: dict[str, np.ndarray] = field(repr=False)
+    #: The run's collisions (the contacts of its first contact step: the run ends there), each judged by
+    #: the one fault rule (:func:`judge`): ``{t_s, other, part, kind, ego_at_fault, reason}``.
+    collisions: list[dict[str, Any]] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
-        """JSON-ready: the run's identity and its metrics."""
+        """JSON-ready: the run's identity, its metrics and its judged collisions."""
         return {"scenario": self.scenario, "mode": self.mode, "supplementary": self.supplementary,
-                **self.metrics}
+                **self.metrics, "collisions": [dict(c) for c in self.collisions]}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -249,6 +256,7 @@ class ScenarioWorld:
         self.others = [d.initial_state() for d in self.drivers]
         self._extras = {v.id: load_extras(v) for v in scenario.vehicles}
         self.collision: Contact | None = None
+        self.contacts: list[Contact] = []  # every contact of the first contact step
 
     def egos(self) -> Mapping[str, VehicleParams]:
         return {"ego": self.sc.ego.params}
@@ -271,6 +279,7 @@ class ScenarioWorld:
     def on_contacts(self, contacts: list[Contact], t_s: float) -> bool:
         if contacts and self.collision is None:
             self.collision = contacts[0]
+            self.contacts = list(contacts)
         return bool(contacts)
 
     def finished(self, t_s: float) -> bool:
@@ -300,6 +309,78 @@ class ScenarioWorld:
         return self.road.project(state.x_m, state.y_m).d_m - self.sc.ego.lane_offset_m
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Who is at fault: the one rule (revisor.fault) on the scenario's road
+# ----------------------------------------------------------------------------------------------------------
+
+
+def lane_boundaries(scenario: Scenario) -> tuple[float, ...]:
+    """The road's edges and lane lines, sorted: the lanes are the intervals between them."""
+    r = scenario.road
+    return tuple(sorted({r.right_m, *r.lane_lines_m, r.left_m}))
+
+
+def direction_lanes(scenario: Scenario) -> dict[str, tuple[float, float] | None]:
+    """The lanes each direction of travel owns, as (right edge, left edge) offsets: the span of the lanes
+    its road vehicles start in (the ego included; a lane-change target is no claim: the ego may plan an
+    overtaking move into the other direction's lane). ``None``: no vehicle of that direction on the road,
+    or both directions start in a common lane (ownership unknown)."""
+    b = lane_boundaries(scenario)
+
+    def span(offsets: list[float]) -> tuple[float, float] | None:
+        lanes = {int(np.searchsorted(b, d)) for d in offsets if b[0] < d < b[-1]}
+        return None if not lanes else (b[min(lanes) - 1], b[max(lanes)])
+
+    road_bound = [v for v in scenario.vehicles if v.path is None]
+    along = [scenario.ego.lane_offset_m] + [v.lane_offset_m for v in road_bound if not v.oncoming]
+    out = {"along": span(along),
+           "oncoming": span([v.lane_offset_m for v in road_bound if v.oncoming])}
+    a, o = out["along"], out["oncoming"]
+    if a is not None and o is not None and a[1] > o[0] and o[1] > a[0]:
+        return {"along": None, "oncoming": None}
+    return out
+
+
+def _party(road: ReferencePath, scenario: Scenario, t: np.ndarray, pose: np.ndarray, speed: float,
+           length_m: float, width_m: float, lanes: tuple[float, float] | None) -> fault.Party:
+    x, y, yaw = (float(v) for v in pose[-1])
+    d = np.array([road.project(float(px), float(py)).d_m for px, py, _ in pose])
+    facts = fault.lane_facts(t, d, lane_boundaries(scenario), 0.5 * width_m)
+    corners = [road.project(float(cx), float(cy)).d_m for cx, cy in box_corners(x, y, length_m, width_m, yaw)]
+    return fault.Party(x, y, yaw, length_m, width_m, facts.lateral_speed_mps, facts.since_lane_change_s,
+                       facts.changing_lane, None, fault.outside_lanes((min(corners), max(corners)), lanes),
+                       speed)
+
+
+def judge(scenario: Scenario, trace: Mapping[str, np.ndarray], contact: Contact) -> dict[str, Any]:
+    """The verdict of the one fault rule (:func:`revisor.fault.classify`) on an ego contact of a run of
+    ``scenario``, from the run's ``trace`` up to the contact's time (the ego's ``x_m``, ``y_m``,
+    ``yaw_rad``, ``speed_mps`` and every vehicle's ``pose:{id}`` and ``speed:{id}``, per step ``t_s``).
+
+    The lane information comes from the vehicles' lateral offset histories on the scenario's road
+    (:func:`revisor.fault.lane_facts`; lanes between the road's edges and lane lines), a vehicle's own
+    direction's lanes from :func:`direction_lanes` (unknown for vehicles on their own ``path``); no
+    right-of-way links. ``{t_s, other, part, kind, ego_at_fault, reason}``."""
+    road = ReferencePath(scenario.road.centerline_m)
+    t = np.asarray(trace["t_s"], dtype=np.float64)
+    n = int(np.searchsorted(t, contact.t_s + 1e-9))
+    if n == 0:
+        raise ValueError(f"the trace has no step at or before the contact at {contact.t_s} s")
+    t = t[:n]
+    lanes = direction_lanes(scenario)
+    e, ep = scenario.ego, scenario.ego.params
+    ego_pose = np.column_stack([trace["x_m"][:n], trace["y_m"][:n], trace["yaw_rad"][:n]])
+    ego = _party(road, scenario, t, ego_pose, float(trace["speed_mps"][n - 1]), ep.length_m, ep.width_m,
+                 lanes["along"] if e.path is None else None)
+    spec = next(v for v in scenario.vehicles if v.id == contact.other)
+    own = None if spec.path is not None else lanes["oncoming" if spec.oncoming else "along"]
+    other = _party(road, scenario, t, np.asarray(trace[f"pose:{spec.id}"])[:n],
+                   float(trace[f"speed:{spec.id}"][n - 1]), spec.params.length_m, spec.params.width_m, own)
+    v = fault.classify(ego, other)
+    return {"t_s": round(float(contact.t_s), 6), "other": contact.other, "part": contact.part, "kind": v.kind,
+            "ego_at_fault": v.ego_at_fault, "reason": v.reason}
+
+
 def perception_of(scenario: Scenario, supplementary: bool) -> Perception:
     """The scenario's sensors: every vehicle detected (noise-free), plus its grid if it has one."""
     g = scenario.grid
@@ -325,6 +406,7 @@ def run(scenario: Scenario, mode: str, *, supplementary: bool = True,
     world = ScenarioWorld(scenario)
     tr: dict[str, list] = {k: [] for k in _TRACE_KEYS}
     poses: dict[str, list] = {v.id: [] for v in scenario.vehicles}
+    speeds: dict[str, list] = {v.id: [] for v in scenario.vehicles}
     min_dist = [math.inf]
 
     def observe(rec: StepRecord) -> None:
@@ -347,6 +429,7 @@ def run(scenario: Scenario, mode: str, *, supplementary: bool = True,
         for b in bodies:
             if b.id in poses:
                 poses[b.id].append((b.x_m, b.y_m, b.yaw_rad))
+                speeds[b.id].append(b.speed_mps)
 
     wall0 = time.perf_counter()
     res = run_world(world, mode=mode, perception=perception_of(scenario, supplementary),
@@ -356,16 +439,24 @@ def run(scenario: Scenario, mode: str, *, supplementary: bool = True,
     trace = {k: np.asarray(v, dtype=np.float64) for k, v in tr.items()}
     for vid, xy in poses.items():
         trace[f"pose:{vid}"] = np.asarray(xy, dtype=np.float64)  # (steps, [x_m, y_m, yaw_rad])
+        trace[f"speed:{vid}"] = np.asarray(speeds[vid], dtype=np.float64)
     acc_delta = np.abs(trace["accel_mps2"] - trace["accel0_mps2"])
     steer_delta = np.abs(trace["steer_rad"] - trace["steer0_rad"])
     max_depth = float(np.max(trace["departure_m"]))
     hs = trace["min_h"][np.isfinite(trace["min_h"])]
     collision = world.collision
+    collisions = [judge(scenario, trace, c) for c in world.contacts]
+    first = collisions[0] if collisions else None
     solve = np.asarray(res.solve_us) / 1e3
+    driven = np.isfinite(trace["accel0_mps2"])  # the final record carries no command
+    still = driven & (trace["speed_mps"] < STANDSTILL_MPS)
     metrics = {
         "collision": collision is not None,
         "collision_time_s": None if collision is None else round(collision.t_s, 6),
         "collision_with": None if collision is None else collision.part,
+        "collision_kind": None if first is None else first["kind"],
+        "ego_at_fault": None if first is None else first["ego_at_fault"],
+        "fault_reason": None if first is None else first["reason"],
         "min_distance_m": float(min_dist[0]) if math.isfinite(min_dist[0]) else None,
         "min_h": float(hs.min()) if len(hs) else None,
         "max_lateral_offset_m": float(np.max(np.abs(trace["lateral_offset_m"]))),
@@ -374,6 +465,10 @@ def run(scenario: Scenario, mode: str, *, supplementary: bool = True,
         "mean_abs_delta_accel_mps2": float(np.nanmean(acc_delta)) if len(acc_delta) > 1 else 0.0,
         "mean_abs_delta_steer_rad": float(np.nanmean(steer_delta)) if len(steer_delta) > 1 else 0.0,
         "min_speed_mps": float(np.min(trace["speed_mps"])),
+        # seconds below STANDSTILL_MPS; "held": of those, the ones in which the nominal asked to accelerate
+        # (the ego held still against its planner's wish: a frozen ego, if it lasts)
+        "standstill_s": float(np.count_nonzero(still)) * scenario.dt_s,
+        "held_standstill_s": float(np.count_nonzero(still & (trace["accel0_mps2"] > 0.0))) * scenario.dt_s,
         "fallbacks": res.statuses.get("fallback", 0),
         "revised_steps": res.statuses.get("revised", 0),
         "steps": res.steps,
@@ -384,4 +479,4 @@ def run(scenario: Scenario, mode: str, *, supplementary: bool = True,
         "failures": [f.to_json() for f in res.failures],
     }
     return RunResult(scenario=scenario.name, mode=mode, supplementary=supplementary, metrics=metrics,
-                     trace=trace)
+                     trace=trace, collisions=collisions)

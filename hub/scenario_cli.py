@@ -31,12 +31,14 @@ from revisor.geometry import box_corners
 # Columns of the printed table: (header, metric key, format).
 _COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("collision", "collision", ""),
+    ("at fault (why)", "ego_at_fault", ""),
     ("min dist [m]", "min_distance_m", ".2f"),
     ("min h", "min_h", ".3f"),
     ("max lat [m]", "max_lateral_offset_m", ".2f"),
     ("departure [m]", "road_departure_depth_m", ".2f"),
     ("mean|Δa| [m/s²]", "mean_abs_delta_accel_mps2", ".2f"),
     ("mean|Δδ| [rad]", "mean_abs_delta_steer_rad", ".3f"),
+    ("standstill [s]", "standstill_s", ""),
     ("fallbacks", "fallbacks", "d"),
     ("ms/step", "revise_ms_mean", ".2f"),
 )
@@ -48,6 +50,14 @@ def _cell(summary: dict[str, Any], key: str, fmt: str) -> str:
         if not value:
             return "no"
         return f"YES {summary['collision_time_s']:.2f} s ({summary['collision_with']})"
+    if key == "ego_at_fault":  # who was at fault and why (the one rule, revisor.fault)
+        if not summary.get("collision"):
+            return "-"
+        return f"{'ego' if value else 'other'} ({summary.get('fault_reason')})"
+    if key == "standstill_s":  # total, and held: while the nominal asked to accelerate
+        if value is None:
+            return "-"
+        return f"{value:.2f} (held {summary.get('held_standstill_s') or 0.0:.2f})"
     if value is None:
         return "-"
     return format(value, fmt)
@@ -89,6 +99,8 @@ def _jsonable(summary: dict[str, Any]) -> dict[str, Any]:
     for k, v in summary.items():
         if isinstance(v, float):
             out[k] = round(v, 4) if math.isfinite(v) else None
+        elif k == "collisions":
+            out[k] = [_jsonable(c) for c in v]
         else:
             out[k] = v
     return out

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from hub.experiments import fault
+from revisor import fault
 
 
 def _party(x, y, yaw=0.0, lat_v=0.0, since=math.inf, changing=False, prio=None, length=4.5, width=1.8):

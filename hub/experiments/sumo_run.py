@@ -28,7 +28,8 @@ code. Per step of ``step_s``:
    into SUMO with ``moveToXY(keepRoute=2)`` and ``setSpeed`` so SUMO's traffic reacts to the ego.
 6. **Collisions** are detected geometrically by the world loop (separating-axis overlap) between the
    ego's footprint and every vehicle; each first contact with a vehicle is one ego collision, classified
-   by :mod:`hub.experiments.fault`. The other vehicle is then removed (towed) and the run continues.
+   by the one fault rule :mod:`revisor.fault`. The other vehicle is then removed (towed) and the run
+   continues.
    Background-background collisions reported by SUMO remove both vehicles.
 
 Aggressive traffic: the vTypes of :mod:`hub.experiments.network` plus scripted disturbances aimed at
@@ -56,10 +57,10 @@ from typing import Any
 
 import numpy as np
 
-from hub.experiments import fault
 from hub.experiments.network import EGO_ROUTE, build_network, sumo_binary, write_routes
 from hub.world import Body, Contact, GridWindow, Perception, StepRecord, run_world
 from perception_bridge.camera import DetectorNoise
+from revisor import fault
 from revisor.reference_path import ReferencePath
 from vehicle_agents.dynamics import VehicleParams, VehicleState
 from vehicle_agents.planners import pure_pursuit_steer
