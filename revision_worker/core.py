@@ -254,7 +254,7 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
             response.update(accel_mps2=a0, steer_rad=inp.nominal_steer_rad, status="passthrough", active=[])
             return response
         return _brake_in_lane(inp, road, gate, response, a0, "nominal not verified by the backup check "
-                              f"({gate.why()})", (a0, t0, gate.first_conflict_s()))
+                              f"({gate.why()})", _clamped_alternative(inp, parts, gate, a0, t0))
 
     u, status = _SOLVER.solve(u0, qp.q_diag, qp.G, qp.b, qp.u_min, qp.u_max)
     if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
@@ -263,9 +263,10 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
             response.update(accel_mps2=a_u, steer_rad=math.atan(t_u), status="revised",
                             active=_active(qp.G, qp.b, u, qp.names))
             return response
+        why = gate.why()
         return _brake_in_lane(inp, road, gate, response, min(a_u, a0),
-                              f"revised command not verified by the backup check ({gate.why()})",
-                              (a_u, t_u, gate.first_conflict_s()))
+                              f"revised command not verified by the backup check ({why})",
+                              _clamped_alternative(inp, parts, gate, a_u, t_u))
     return _fallback(inp, qp, parts, gate, response, f"QP infeasible or unsolved (PIQP status {status})")
 
 
@@ -326,6 +327,14 @@ class _Gate:
             return "verified"
         j = int(np.argmin(v.first_conflict_s))
         return f"conflict at {float(v.first_conflict_s[j]):.1f} s with obstacle {int(v.obstacle[j])}"
+
+
+def _clamped_alternative(inp: RevisionInput, parts: Assembled, gate: _Gate, a: float, t: float
+                         ) -> tuple[float, float, float]:
+    """A rejected command made no more aggressive than the nominal or braking, with its first conflict."""
+    a_c, t_c = _no_more_aggressive(inp, parts, parts.road, a, t)
+    gate.ok(a_c, t_c)
+    return a_c, t_c, gate.first_conflict_s()
 
 
 def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, accel_cap_mps2: float
@@ -398,7 +407,9 @@ def _rear_followers(inp: RevisionInput, parts: Assembled, idx: np.ndarray) -> np
     speed = np.hypot(obs[:, 5], obs[:, 6])
     heading = np.where(speed > 1e-3, np.arctan2(obs[:, 6], obs[:, 5]), obs[:, 4])
     same = np.cos(heading - float(ego[2])) >= math.cos(GATEKEEPER.follower_angle_rad)
-    return same & (b.d1[idx] < -0.5 * float(ego[4])) & (np.abs(b.d2[idx]) < 0.5 * (float(ego[5]) + obs[:, 3]))
+    touch = 0.5 * (float(ego[5]) + obs[:, 3])
+    return same & (b.d1[idx] < -0.5 * float(ego[4])) & (np.abs(b.d2[idx]) < GATEKEEPER.follower_overlap_ratio
+                                                         * touch)
 
 
 def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate, response: dict[str, Any],

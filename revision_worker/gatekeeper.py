@@ -7,8 +7,10 @@ The backup-based safety filters (gatekeeper, model predictive shielding; Agrawal
 al. 2026, see ``../shared/notes/safety-filters.md``) certify a command instead by what follows it: a
 candidate command ``u`` is **verified** if the ego, holding ``u`` for ``hold_s`` (a lost cycle and the
 vehicles' watchdog) and then braking at its limit with the wheel following the road (the *backup*, the
-command the fallback sends), comes to a standstill without overlapping the predicted motion *set* of any
-obstacle it would be responsible for hitting.
+command the fallback sends), comes to a standstill, and stands there for ``standing_s``, without
+overlapping the predicted motion *set* of any obstacle it would be responsible for hitting. Checked again
+every cycle from the new state, this keeps a verified backup at hand at all times (the gatekeeper's
+recursion): a sideways move is allowed only while braking where it has led would still be safe.
 
 **Ego rollout** (pure kinematics, eq. (veh system)): constant ``(a, tan delta)`` on an exact circular arc
 for ``hold_s``; then the backup, whose deceleration builds up with the actuator lag ``lag_s``
@@ -30,7 +32,8 @@ oriented rectangle that contains every position the obstacle can be in:
   width (a cut-in in progress completes): oncoming traffic on a curve stays in its lane; anything else
   moves in a straight line along its velocity.
 
-**Responsibility.** A vehicle directly behind the ego in its lane, heading the same way, is left out: the
+**Responsibility.** A vehicle directly behind the ego (centres laterally within half the touching
+distance), heading the same way, is left out: the
 ego braking in its lane is never at fault for a follower (the fault rule, ``revisor.fault``), and counting
 it would freeze a stopped ego for good when a car creeps up behind. A follower in another lane is kept, so
 a lane change in front of a fast follower is not verified. Obstacles the ego already overlaps at ``t = 0``
@@ -61,7 +64,10 @@ class GatekeeperParams:
     hold_s: float = 0.2  # the command is held this long before the backup (the vehicles' watchdog time)
     lag_s: float = 0.1  # actuator lag of the backup's braking (``revisor.vehicle.VehicleParams``)
     dt_s: float = 0.1  # time step of the check
-    max_horizon_s: float = 8.0  # the rollout stops here even if the ego is still moving
+    # A standing ego is not safe by standing: it must not stand where traffic will run into it (in the
+    # oncoming lane, across a crossing). The check goes on this long after the backup has stopped.
+    standing_s: float = 2.0
+    max_horizon_s: float = 10.0  # the rollout stops here even if the ego is still moving
     heading_tau_s: float = 0.5  # the backup's heading error decays with this time constant
     brake_ratio: float = 1.0  # others may brake up to this x the ego's own braking limit
     lateral_ratio: float = 0.1  # others may drift sideways up to this x their width, each way ...
@@ -71,7 +77,11 @@ class GatekeeperParams:
     clearance_ratio: float = 0.1  # rectangles must stay this x the ego length apart (model mismatch)
     aligned_rad: float = math.radians(30.0)  # moving along (or against) the road within this: follows it
     lane_change_ratio: float = 2.0  # ... keeping its sideways speed for up to this x its width
-    follower_angle_rad: float = math.radians(40.0)  # same direction for the follower rule
+    follower_angle_rad: float = math.radians(40.0)  # same direction for the follower rule ...
+    # ... and directly behind: centres laterally within this fraction of the touching distance. Half: a
+    # car in the next lane that the ego is moving over in front of is never "directly behind" before the
+    # ego's body is well into its lane, and the check refuses that move before then (a cut-in).
+    follower_overlap_ratio: float = 0.5
 
 
 class Backup(NamedTuple):
@@ -101,9 +111,9 @@ class Verdict(NamedTuple):
 
 
 def horizon_steps(speed_mps: float, accel_min_mps2: float, prm: GatekeeperParams) -> int:
-    """Steps until the backup has certainly stopped (capped)."""
+    """Steps until the backup has certainly stopped, plus ``standing_s`` (capped)."""
     stop_s = prm.hold_s + 2.0 * prm.lag_s + max(speed_mps, 0.0) / max(-accel_min_mps2, 1e-3)
-    return max(1, math.ceil(min(stop_s, prm.max_horizon_s) / prm.dt_s))
+    return max(1, math.ceil(min(stop_s + prm.standing_s, prm.max_horizon_s) / prm.dt_s))
 
 
 def _arc(x0, y0, yaw0, v0, a, kappa, t):
@@ -236,18 +246,14 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
                 continue
             pr = road.project(float(x[i]), float(y[i]))
             dpsi = math.remainder(float(heading[i]) - pr.heading_rad, math.tau)
-            if abs(dpsi) <= prm.aligned_rad:
-                sign = 1.0
-            elif abs(dpsi) >= math.pi - prm.aligned_rad:
-                sign = -1.0
-            else:
-                continue
+            if prm.aligned_rad < abs(dpsi) < math.pi - prm.aligned_rad:
+                continue  # crossing the road: a straight line
             # Its sideways speed relative to the road persists (a cut-in in progress), up to a lane change
             # of ``lane_change_ratio`` x its width.
             v_d = float(speed[i]) * math.sin(dpsi)
             cap = prm.lane_change_ratio * float(width[i])
             d_t = pr.d_m + np.clip(v_d * t, -cap, cap)
-            rx, ry, th = road.poses_at(pr.s_m + sign * math.cos(dpsi) * s_mid[i], d_t)
+            rx, ry, th = road.poses_at(pr.s_m + math.cos(dpsi) * s_mid[i], d_t)  # cos < 0: oncoming
             px[i], py[i] = rx, ry
             pyaw[i] = th + (box_yaw[i] - pr.heading_rad)  # the box keeps its yaw relative to the road
     # Responsibility: followers in the ego's lane (module docstring).
@@ -256,7 +262,8 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     d_lon = c * (x - ex) + s * (y - ey)
     d_lat = c * (y - ey) - s * (x - ex)
     same_dir = np.cos(heading - eyaw) >= math.cos(prm.follower_angle_rad)
-    follower = same_dir & (d_lon < -0.5 * elen) & (np.abs(d_lat) < 0.5 * (ewid + width))
+    follower = same_dir & (d_lon < -0.5 * elen) & (np.abs(d_lat) < prm.follower_overlap_ratio * 0.5
+                                                     * (ewid + width))
     considered = ~follower
     return ObstacleSets(px, py, pyaw, half_l, half_w, considered)
 

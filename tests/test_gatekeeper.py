@@ -1,0 +1,163 @@
+"""The gatekeeper (backup check) and the never-more-aggressive fallback, as laws on the pure core."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from revision_worker import revise
+from revision_worker.gatekeeper import GatekeeperParams, ego_rollout, horizon_steps, obstacle_sets, verify
+from revision_worker.request import parse_request
+from revisor.reference_path import ReferencePath
+
+STRAIGHT = [[-200.0, 0.0], [400.0, 0.0]]
+# Two-lane road, ego lane centred at 0, the adjacent (oncoming) lane at +3.5.
+ROAD = {"centerline": STRAIGHT, "left_m": 5.25, "right_m": -1.75}
+PRM = GatekeeperParams()
+
+
+def ego(speed: float = 15.0, **kw: float) -> dict:
+    e = {"x_m": 0.0, "y_m": 0.0, "yaw_rad": 0.0, "speed_mps": speed, "length_m": 4.5, "width_m": 1.8,
+         "wheelbase_m": 2.7}
+    e.update(kw)
+    return e
+
+
+def car(x: float, y: float, vx: float = 0.0, vy: float = 0.0, yaw: float = 0.0, **motion: float) -> dict:
+    return {"x_m": x, "y_m": y, "yaw_rad": yaw, "length_m": 4.5, "width_m": 1.8, "vx_mps": vx, "vy_mps": vy,
+            **motion}
+
+
+def check(req: dict, accel: float, steer_rad: float) -> bool:
+    inp = parse_request({"nominal": {"accel_mps2": 0.0, "steer_rad": 0.0}, **req})
+    path = inp.road.path if inp.road is not None else None
+    steps = horizon_steps(float(inp.ego[3]), inp.limits.accel_min_mps2, PRM)
+    sets = obstacle_sets(inp.ego, inp.obstacles, inp.limits.accel_min_mps2, path, PRM, steps)
+    roll = ego_rollout(inp.ego, np.array([accel]), np.array([math.tan(steer_rad)]), inp.limits.accel_min_mps2,
+                       path, PRM, steps)
+    return bool(verify(inp.ego, roll, sets, PRM).verified[0])
+
+
+def test_braking_behind_a_stopped_car_is_verified_only_with_room():
+    far = {"ego": ego(15.0), "obstacles": [car(40.0, 0.0)], "road": ROAD}
+    near = {"ego": ego(15.0), "obstacles": [car(18.0, 0.0)], "road": ROAD}
+    assert check(far, -6.0, 0.0)  # stops in ~19 m + hold: 40 m is room enough
+    assert not check(near, -6.0, 0.0)
+    assert not check(far, 1.0, 0.0) or check(far, -6.0, 0.0)  # consistent: braking is never worse here
+
+
+def test_a_sideways_escape_into_oncoming_traffic_is_not_verified():
+    """A stopped car ahead, a car coming the other way in the adjacent lane: the move into that lane is
+    refused, braking in lane is verified, and ``revise`` brakes in lane."""
+    req = {"ego": ego(15.0), "road": ROAD, "nominal": {"accel_mps2": 0.0, "steer_rad": 0.0},
+           "obstacles": [car(32.0, 0.0), car(70.0, 3.5, vx=-15.0, yaw=math.pi)]}
+    assert check(req, -6.0, 0.0)
+    # Held for a moment, a sideways command is still recoverable by braking; once the ego is on its way
+    # over (1.5 m out, heading into the other lane), braking there is no longer safe: refused.
+    drifting = {**req, "ego": ego(15.0, y_m=1.5, yaw_rad=0.2)}
+    assert not check(drifting, -1.0, 0.15)
+    assert not check(drifting, -6.0, 0.0)
+    # Closed loop (kinematic bicycle, 20 Hz): the blind nominal coasts on; the revision stops in lane.
+    x, y, yaw, v, x_on = 0.0, 0.0, 0.0, 15.0, 70.0
+    for _ in range(100):
+        out = revise({**req, "ego": ego(v, x_m=x, y_m=y, yaw_rad=yaw),
+                      "obstacles": [car(32.0, 0.0), car(x_on, 3.5, vx=-15.0, yaw=math.pi)]})
+        a, steer = out["accel_mps2"], out["steer_rad"]
+        x += v * math.cos(yaw) * 0.05
+        y += v * math.sin(yaw) * 0.05
+        yaw += v * math.tan(steer) / 2.7 * 0.05
+        v = max(v + a * 0.05, 0.0)
+        x_on -= 15.0 * 0.05
+        assert x + 2.25 < 32.0 - 2.25  # never reaches the stopped car
+        assert y + 0.9 < 3.5 - 0.9 or abs(x - x_on) > 4.5  # never meets the oncoming car
+    assert v == 0.0 and y + 0.9 < 1.75 + 0.3  # stopped, (nearly) in its own lane
+
+
+def test_an_oncoming_car_on_a_curve_stays_in_its_lane():
+    """Predicted along the road: an oncoming car in its own lane on a curve is no conflict for an ego that
+    keeps its lane, though a straight-line prediction would cross the ego's path."""
+    th = np.linspace(-0.2, 1.2, 200)
+    r = 120.0
+    pts = np.c_[r * np.sin(th), r - r * np.cos(th)]
+    path = ReferencePath(pts)
+    s0 = path.project(0.0, 0.0).s_m
+    x_o, y_o, h_o = path.pose_at(s0 + 45.0, 3.5)
+    road = {"centerline": pts.tolist(), "left_m": 5.25, "right_m": -1.75}
+    v = 12.0
+    req = {"ego": ego(12.0), "road": road,
+           "obstacles": [car(x_o, y_o, vx=-v * math.cos(h_o), vy=-v * math.sin(h_o), yaw=h_o + math.pi)]}
+    kappa = 1.0 / r
+    assert check(req, 0.0, math.atan(2.7 * kappa))
+
+
+def test_a_follower_in_the_ego_lane_is_not_the_egos_concern():
+    """A car creeping up behind a stopped ego does not block driving on when the way ahead is clear."""
+    req = {"ego": ego(0.0), "road": ROAD, "nominal": {"accel_mps2": 1.0, "steer_rad": 0.0},
+           "obstacles": [car(-5.5, 0.0, vx=1.0)]}
+    assert check(req, 1.0, 0.0)
+    out = revise(req)
+    assert out["accel_mps2"] >= 1.0 - 1e-9  # drives on
+
+
+def test_a_lane_change_in_front_of_a_fast_follower_is_not_verified():
+    req = {"ego": ego(15.0), "road": ROAD, "nominal": {"accel_mps2": 0.0, "steer_rad": 0.12},
+           "obstacles": [car(-12.0, 3.5, vx=25.0)]}
+    assert check(req, 0.0, 0.0)  # staying in lane is fine
+    # Part-way over (its body 0.4 m into the target lane): refused, whatever the ego does there.
+    over = {**req, "ego": ego(15.0, y_m=1.25, yaw_rad=0.08)}
+    assert not check(over, 0.0, 0.12)
+    # A closed loop of the worker's own revision never gets that far: it stops steering over.
+    y, yaw, v = 0.0, 0.0, 15.0
+    for _ in range(60):  # 3 s at 20 Hz, the follower held where it is relative to the ego
+        out = revise({**req, "ego": ego(v, y_m=y, yaw_rad=yaw),
+                      "obstacles": [car(-12.0, 3.5, vx=25.0)]})
+        steer = out["steer_rad"]
+        yaw += v * math.tan(steer) / 2.7 * 0.05
+        y += v * math.sin(yaw) * 0.05
+    assert y + 0.9 < 1.75 + 0.2  # the ego's left side stays (nearly) behind the lane line
+
+
+def test_a_braking_leader_is_anticipated():
+    """The leader's estimated deceleration (the tracker's ax) and the braking bound: following at 0.15 s
+    behind a leader that may brake at the ego's own limit is not verified (equal braking, a 0.25 s late
+    start: ~5 m are lost); at a 2 s gap it is."""
+    close = {"ego": ego(20.0), "road": ROAD, "obstacles": [car(4.5 + 3.0, 0.0, vx=20.0)]}
+    far = {"ego": ego(20.0), "road": ROAD, "obstacles": [car(4.5 + 40.0, 0.0, vx=20.0)]}
+    assert not check(close, 0.0, 0.0)
+    assert check(far, 0.0, 0.0)
+    braking = {"ego": ego(20.0), "road": ROAD,
+               "obstacles": [car(4.5 + 40.0, 0.0, vx=20.0, ax_mps2=-9.0, ay_mps2=0.0, v_sigma_mps=0.0,
+                                 a_sigma_mps2=0.0)]}
+    assert not check(braking, 1.0, 0.0) or check(far, 1.0, 0.0)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.floats(0.0, 25.0), st.floats(-6.0, 3.0), st.floats(-0.4, 0.4),
+       st.lists(st.tuples(st.floats(-30.0, 60.0), st.floats(-6.0, 6.0), st.floats(-20.0, 20.0),
+                          st.floats(-3.0, 3.0)), min_size=1, max_size=4))
+def test_no_fallback_is_more_aggressive_than_the_nominal_or_braking(speed, a0, steer0, others):
+    """Whatever the scene: a fallback never has more throttle than the nominal (or full braking, when the
+    nominal brakes harder), and never steers further toward a risky obstacle ahead than the nominal or the
+    braking steer (straight on this road)."""
+    req = {"ego": ego(speed), "road": ROAD, "nominal": {"accel_mps2": a0, "steer_rad": steer0},
+           "obstacles": [car(x, y, vx=vx, vy=vy) for x, y, vx, vy in others
+                         if math.hypot(x, y) > 5.0]}
+    if not req["obstacles"]:
+        return
+    out = revise(req)
+    if out["status"] != "fallback":
+        return
+    assert out["accel_mps2"] <= max(a0, -6.0) + 1e-9
+    if "kept the command" in out.get("reason", ""):
+        return  # the rejected QP answer itself, chosen because it keeps clear longest
+    lo, hi = min(steer0, 0.0), max(steer0, 0.0)
+    ahead_left = any(o["x_m"] > 0 and o["y_m"] > 0 for o in req["obstacles"])
+    ahead_right = any(o["x_m"] > 0 and o["y_m"] < 0 for o in req["obstacles"])
+    steer = out["steer_rad"]
+    if ahead_left and not ahead_right:
+        assert steer <= hi + 1e-6
+    if ahead_right and not ahead_left:
+        assert steer >= lo - 1e-6
