@@ -222,7 +222,7 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     v_hi = (speed + prm.sigma_k * v_sig)[:, None]
     s_hi = v_hi * tt + 0.5 * np.maximum(a_along, 0.0)[:, None] * tt * tt
     s_mid = 0.5 * (s_lo + s_hi)
-    ramp = np.clip(tt / max(prm.lateral_time_s, 1e-6), 0.0, 1.0)
+    ramp = np.minimum(tt / max(prm.lateral_time_s, 1e-6), 1.0)
     ramp = ramp * ramp * (3.0 - 2.0 * ramp)  # smoothstep: no lateral jump at t = 0
     lat = (prm.lateral_ratio * width[:, None]
            + np.minimum(prm.sigma_k * v_sig[:, None] * prm.lateral_time_s,
@@ -241,21 +241,29 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     py = y[:, None] + s_mid * sh[:, None]
     pyaw = np.broadcast_to(np.where(sideways, heading, box_yaw)[:, None], px.shape).copy()
     if road is not None and n:
-        for i in range(n):
-            if not moving[i]:
-                continue
+        # Along the road (module docstring), all such obstacles in one vectorised pass.
+        rows, s0, d0, cos_psi, v_d, road_h = [], [], [], [], [], []
+        for i in np.flatnonzero(moving).tolist():
             pr = road.project(float(x[i]), float(y[i]))
             dpsi = math.remainder(float(heading[i]) - pr.heading_rad, math.tau)
             if prm.aligned_rad < abs(dpsi) < math.pi - prm.aligned_rad:
                 continue  # crossing the road: a straight line
+            rows.append(i)
+            s0.append(pr.s_m)
+            d0.append(pr.d_m)
+            cos_psi.append(math.cos(dpsi))  # < 0: oncoming
+            v_d.append(float(speed[i]) * math.sin(dpsi))
+            road_h.append(pr.heading_rad)
+        if rows:
+            r = np.array(rows)
             # Its sideways speed relative to the road persists (a cut-in in progress), up to a lane change
             # of ``lane_change_ratio`` x its width.
-            v_d = float(speed[i]) * math.sin(dpsi)
-            cap = prm.lane_change_ratio * float(width[i])
-            d_t = pr.d_m + np.clip(v_d * t, -cap, cap)
-            rx, ry, th = road.poses_at(pr.s_m + math.cos(dpsi) * s_mid[i], d_t)  # cos < 0: oncoming
-            px[i], py[i] = rx, ry
-            pyaw[i] = th + (box_yaw[i] - pr.heading_rad)  # the box keeps its yaw relative to the road
+            cap = (prm.lane_change_ratio * width[r])[:, None]
+            d_t = np.array(d0)[:, None] + np.minimum(np.maximum(np.array(v_d)[:, None] * tt, -cap), cap)
+            rx, ry, th = road.poses_at(np.array(s0)[:, None] + np.array(cos_psi)[:, None] * s_mid[r], d_t)
+            px[r], py[r] = rx, ry
+            # the box keeps its yaw relative to the road
+            pyaw[r] = th + (box_yaw[r] - np.array(road_h))[:, None]
     # Responsibility: followers in the ego's lane (module docstring).
     ex, ey, eyaw, _, elen, ewid = (float(v) for v in ego[:6])
     c, s = math.cos(eyaw), math.sin(eyaw)

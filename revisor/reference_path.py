@@ -199,17 +199,18 @@ class ReferencePath:
 
     def poses_at(self, s_m: np.ndarray, d_m: np.ndarray | float = 0.0
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`pose_at` for arrays of Frenet points (any shape; ``d_m`` broadcasts): world ``x, y, heading``.
+        """:meth:`pose_at` for arrays of Frenet points (any shape; ``d_m`` broadcasts): world x, y, heading.
 
         One vectorised pass (the gatekeeper predicts whole trajectories along the road at once). Beyond an
         open path's ends the end segments are extrapolated, as in :meth:`pose_at`."""
         s = np.asarray(s_m, dtype=np.float64)
         if self.closed:
             s = np.mod(s, self.length_m)
-        i = np.clip(np.searchsorted(self.cum_s_m, np.clip(s, 0.0, self.length_m), side="right") - 1,
-                    0, len(self._seg_len) - 1)
+        # np.minimum/np.maximum: np.clip's dispatch costs more than the work on arrays this small.
+        i = np.minimum(np.maximum(np.searchsorted(self.cum_s_m, s, side="right") - 1, 0),
+                       len(self._seg_len) - 1)
         along = s - self.cum_s_m[i]
-        f = np.clip(along / self._seg_len[i], 0.0, 1.0)
+        f = np.minimum(np.maximum(along / self._seg_len[i], 0.0), 1.0)
         heading = self._heading_v[i] + f * (self._heading_v[i + 1] - self._heading_v[i])
         d = np.asarray(d_m, dtype=np.float64)
         x = self._seg_start[i, 0] + along * self._seg_dir[i, 0] - d * np.sin(heading)
