@@ -81,6 +81,7 @@ class _Layout:
     duration_s: float = 5.0
     vehicles: list[dict[str, Any]] = field(default_factory=list)
     ego_extra: dict[str, Any] = field(default_factory=dict)
+    ego_planner: dict[str, Any] = field(default_factory=dict)  # overrides of the ego planner's settings
     oncoming_lanes: tuple[int, ...] = ()  # lanes of the other direction (no context traffic along them)
     curved: bool | None = None  # None: drawn
 
@@ -164,6 +165,11 @@ def _hard_brake(lay: _Layout) -> None:
     rng, v = lay.rng, lay.ego_speed
     speed = max(v + rng.uniform(-2.0, 1.0), 3.0)
     gap = max(v * rng.uniform(0.5, 1.4), 4.0)  # a time gap the ACC (3.5 m/s2) may not cope with
+    # The ego follows in the IDM's equilibrium at that gap (an ACC set to it, a little below its desired
+    # speed): it does not brake before the leader does.
+    desired = v + rng.uniform(1.0, 4.0)
+    headway = (gap * math.sqrt(1.0 - (v / desired) ** 4) - 2.0) / v
+    lay.ego_planner.update(desired_speed_mps=_r(desired), time_headway_s=_r(max(headway, 0.2), 2))
     decel = _r(rng.uniform(4.0, 6.0))  # up to the ego's own full braking (6 m/s2)
     at_s = _r(rng.uniform(0.2, 1.5))
     u = rng.random()
@@ -323,7 +329,7 @@ def encounter(seed: int, family: str, k: int) -> dict[str, Any]:
         "lane_offset_m": _r(lay.lane_d(lay.ego_lane)), "s_m": EGO_S_M, "speed_mps": _r(lay.ego_speed),
         "vehicle": {"preset": "car"},
         "planner": {"desired_speed_mps": _r(lay.ego_speed), "time_headway_s": _r(headway, 2),
-                    "brake_limit_mps2": 3.5},
+                    "brake_limit_mps2": 3.5, **lay.ego_planner},
         **lay.ego_extra,
     }
     road_kind = f"curve R {radius:.0f} m" if curved else "straight"
@@ -489,7 +495,9 @@ def judge(scenario: scenario_mod.Scenario, result: RunResult) -> dict[str, Any] 
 
 def run_summary(scenario: scenario_mod.Scenario, mode: str) -> dict[str, Any]:
     """One run of the encounter in ``mode`` reduced to what the experiment counts (picklable, JSON-ready)."""
+    c0 = time.process_time()
     res = run(scenario, mode)
+    cpu_s = time.process_time() - c0
     m, tr = res.metrics, res.trace
     driven = np.isfinite(tr["accel0_mps2"])  # the final record carries no command
     still = (tr["speed_mps"] < STANDSTILL_MPS) & driven
@@ -514,7 +522,7 @@ def run_summary(scenario: scenario_mod.Scenario, mode: str) -> dict[str, Any]:
         "stopped_at_end": bool(tr["speed_mps"][-1] < STANDSTILL_MPS),
         "revision_errors": len(m["failures"]),
         "simulated_s": _r(m["simulated_s"], 2),
-        "wall_s": _r(m["runtime_s"], 4),
+        "cpu_s": _r(cpu_s, 4),
     }
 
 
@@ -525,12 +533,12 @@ def run_summary(scenario: scenario_mod.Scenario, mode: str) -> dict[str, Any]:
 
 def filter_draw(seed: int, family: str, k: int) -> dict[str, Any]:
     """Draw and filter: the policies' outcomes and whether the encounter is kept."""
-    t0 = time.perf_counter()
+    c0 = time.process_time()
     sc = scenario_mod.parse(encounter(seed, family, k), where=f"encounter {family} #{k}")
     outcomes = oracle(sc)
     passed = next((o.policy for o in outcomes if o.ok), None)
     return {"family": family, "k": k, "kept": passed is not None, "passed": passed,
-            "outcomes": [asdict(o) for o in outcomes], "filter_wall_s": time.perf_counter() - t0}
+            "outcomes": [asdict(o) for o in outcomes], "filter_cpu_s": time.process_time() - c0}
 
 
 def run_draw(seed: int, family: str, k: int) -> dict[str, Any]:
@@ -638,8 +646,10 @@ def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequ
 
         counted = [0]
 
-        def filter_done(_: dict) -> None:
-            pass
+        def filter_done(r: dict) -> None:  # the bar counts kept draws as they come (exact after each round)
+            if bar is not None and r["kept"] and counted[0] < n:
+                counted[0] += 1
+                bar.update(1)
 
         while True:
             tasks = []
@@ -648,11 +658,12 @@ def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequ
                 need = quota[f] - have
                 if need <= 0:
                     continue
-                if next_k[f] >= max_draws_factor * max(quota[f], 1) + 20:
-                    continue  # this family keeps (almost) nothing: stop drawing it
+                cap = max_draws_factor * quota[f] + 20  # a family that keeps (almost) nothing stops here
                 tried = next_k[f]
                 rate = (have + 1) / (tried + 2)
-                batch = min(max(math.ceil(need / rate * 1.1), jobs), 4 * need + 2 * jobs)
+                batch = min(max(math.ceil(need / rate * 1.1), jobs), 4 * need + 2 * jobs, cap - tried)
+                if batch <= 0:
+                    continue
                 tasks += [("filter", seed, f, next_k[f] + i) for i in range(batch)]
                 next_k[f] += batch
             if not tasks:
@@ -660,7 +671,7 @@ def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequ
             for r in _map(tasks, jobs, pool, filter_done):
                 filtered[r["family"]][r["k"]] = r
             kept_now = sum(len(kept_prefix(f)) for f in fams)
-            if bar is not None:
+            if bar is not None and kept_now != counted[0]:
                 bar.update(kept_now - counted[0])
                 counted[0] = kept_now
         if bar is not None:
@@ -714,8 +725,10 @@ def assemble(n: int, seed: int, fams: Sequence[str], quota: Mapping[str, int],
         by_fam[f] = {"title": FAMILIES[f].title, "kept": len(ks), "drawn": len(drawn),
                      "rejected": len(drawn) - len(ks), "passing_policy": passed, "rejected_because": rej,
                      **{a: summarise([r[a] for r in fam_runs]) for a in ARMS}}
-    all_filter_s = sum(d["filter_wall_s"] for f in fams for d in filtered[f].values())
-    all_run_s = sum(r[a]["wall_s"] for r in runs for a in ARMS)
+    # CPU time of the worker processes (process_time: not inflated by other load on the machine); the
+    # filter's share includes the rejected draws and the kept ones beyond the quotas.
+    all_filter_s = sum(d["filter_cpu_s"] for f in fams for d in filtered[f].values())
+    all_run_s = sum(r[a]["cpu_s"] for r in runs for a in ARMS)
     n_runs = max(len(runs), 1)
     doc: dict[str, Any] = {
         "runs": len(runs), "seed": seed,
