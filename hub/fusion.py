@@ -1,31 +1,38 @@
-"""Multi-camera fusion: the cameras' boxes and supplementary boxes in, one obstacle list (the scene) out.
+"""Multi-camera fusion and tracking: the cameras' boxes and supplementary boxes in, one tracked obstacle
+list (the scene) out.
 
 Consumes one :class:`CameraObservation` per camera (its latest frame): the detector boxes (N, 8) in
-``revisor.geometry.BOX_COLUMNS`` order with per-row ``labels`` (vehicle id or ""), and the paper's
-supplementary
-boxes (K, 5) ``[x_m, y_m, length_m, width_m, yaw_rad]`` from that camera's occupancy grid.
-Produces a :class:`Scene`: obstacles (M, 8) in ``BOX_COLUMNS`` order, their labels, ``stamp_ns`` = the
+``revisor.geometry.BOX_COLUMNS`` order with per-row ``labels``, and the paper's supplementary boxes
+(K, 5) ``[x_m, y_m, length_m, width_m, yaw_rad]`` from that camera's occupancy grid. A BEV camera measures
+poses and sizes, not velocities nor identities: the fleet's cameras publish ``vx_mps = vy_mps = 0`` and
+empty labels, and the fusion never reads the camera velocity columns. Produces a :class:`Scene`:
+obstacles (M, 12) in ``SCENE_COLUMNS`` order (the boxes, the tracker's velocity, acceleration and their
+1-sigma uncertainty), one **track id** per row (``"t17"``, :mod:`hub.tracking`), ``stamp_ns`` = the
 **oldest** camera stamp used (a consumer judging staleness by it is never optimistic) and every used
 camera's stamp.
 
-Where fields of view overlap, the same vehicle must not become two obstacles:
+Where fields of view overlap, the same object must not become two obstacles:
 
 1. **Stale frames are dropped**: a camera whose frame is older than ``max_age_ms`` does not contribute
    (its stamp is reported under ``dropped``).
-2. **Labelled detections merge by label** (the tracker's vehicle id is the identity): one obstacle per
-   label, the mean of the cameras' boxes (circular mean of yaw). Two labels never merge, whatever their
-   boxes look like.
-3. **Absorption**: an unlabelled box (unlabelled detection or supplementary box) lying mostly
-   (``absorb_frac`` of its area) inside a labelled obstacle grown by ``absorb_margin_m`` is that vehicle's
-   body as another camera's grid saw it (a missed detection there, or the sliver a noisy box leaves
-   uncovered). The labelled box grows along its own axes over the part within the margin and the unlabelled
-   box disappears. An opened door or a protruding load lies mostly *outside* its vehicle's box and stays a
-   separate (kind = supplementary) obstacle, as in the paper.
-4. **Unlabelled boxes** left from *different* cameras merge when they overlap by at least ``merge_overlap``
-   of the smaller one's area (polygon intersection). In a merged group the largest box absorbs the others
-   as in step 3 (a field-of-view edge clips what one camera sees); if some are not absorbable, the group
-   becomes the minimum-area rectangle over all corners (the union is covered: conservative). Boxes of one
-   camera never merge with each other: the camera already told them apart.
+2. **Detections merge into one per object**: detections of *different* cameras overlapping by at least
+   ``merge_overlap`` of the smaller one's area (polygon intersection) are one object, the mean of the
+   cameras' boxes (circular mean of yaw). Two detections of one camera never merge (the detector told
+   them apart). Labelled detections (a source that knows identities) merge by label instead; two labels
+   never merge.
+3. **Absorption**: a supplementary box lying mostly (``absorb_frac`` of its area) inside a detection
+   grown by ``absorb_margin_m`` is that object's body as another camera's grid saw it (a missed detection
+   there, or the sliver a noisy box leaves uncovered). The detection grows along its own axes over the
+   part within the margin and the supplementary box disappears. An opened door or a protruding load lies
+   mostly *outside* its vehicle's box and stays a separate (kind = supplementary) obstacle, as in the paper.
+4. **Supplementary boxes** left from *different* cameras merge when they overlap by at least
+   ``merge_overlap`` of the smaller one's area. In a merged group the largest box absorbs the others as in
+   step 3 (a field-of-view edge clips what one camera sees); if some are not absorbable, the group becomes
+   the minimum-area rectangle over all corners (the union is covered: conservative). Boxes of one camera
+   never merge with each other: the camera already told them apart.
+5. **Tracking** (:class:`hub.tracking.Tracker`, kept across frames by the caller): the frame's fused boxes
+   (:func:`fuse_boxes`, steps 1-4) are associated with the tracks; each row of the scene is a track, with
+   its estimated motion. A car missed by every camera coasts a few frames at its predicted position.
 
 Pure numpy + shapely; no middleware, no clock (``now_ns`` is an argument). The thin Zenoh service around it
 is :mod:`hub.fusion_service`.
@@ -41,11 +48,20 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from revisor.geometry import BOX_COLUMNS, KIND_DETECTED, KIND_SUPPLEMENTARY, box_polygons, boxes_corners
+from hub.tracking import Tracker, TrackerParams, scale_of
+from revisor.geometry import (
+    BOX_COLUMNS,
+    KIND_DETECTED,
+    KIND_SUPPLEMENTARY,
+    SCENE_COLUMNS,
+    box_polygons,
+    boxes_corners,
+)
 
-__all__ = ["CameraObservation", "FusionParams", "Scene", "fuse", "min_area_box"]
+__all__ = ["CameraObservation", "FusionParams", "Scene", "fuse", "fuse_boxes", "min_area_box"]
 
 _N = len(BOX_COLUMNS)
+_NS = len(SCENE_COLUMNS)
 
 
 @dataclass(frozen=True)
@@ -100,11 +116,12 @@ class CameraObservation:
 class Scene:
     """The fused obstacles of all fresh cameras."""
 
-    obstacles: NDArray[np.float64]  # (M, 8) BOX_COLUMNS
-    labels: list[str]
+    obstacles: NDArray[np.float64]  # (M, 12) SCENE_COLUMNS (fuse); (M, 8) BOX_COLUMNS (fuse_boxes)
+    labels: list[str]  # track ids (fuse)
     stamp_ns: int | None  # oldest camera stamp used; None when no camera was fresh
     camera_stamps: dict[str, int]  # cameras used -> their frame stamps
     dropped: dict[str, int]  # stale cameras -> their frame stamps
+    centres: NDArray[np.float64] | None = None  # (M, 2) fuse_boxes: where each object was measured
 
 
 # ------------------------------------------------------------------------------------------ geometry
@@ -158,30 +175,66 @@ def _components(n: int, pairs: NDArray[np.intp]) -> list[list[int]]:
 
 
 # ------------------------------------------------------------------------------------------ fusion
-def _merge_labelled(obs: Sequence[CameraObservation]) -> tuple[NDArray[np.float64], list[str]]:
-    rows: dict[str, list[NDArray[np.float64]]] = {}
-    for o in obs:
-        for row, label in zip(o.boxes, o.labels, strict=True):
-            if label:
-                rows.setdefault(label, []).append(row)
-    labels = list(rows)
-    out = np.empty((len(labels), _N))
-    for i, label in enumerate(labels):
-        group = np.asarray(rows[label])
+def _mean_boxes(groups: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """One detection per group of the same object's boxes: the mean box (circular mean of yaw), no
+    velocity (the tracker estimates it)."""
+    out = np.empty((len(groups), _N))
+    for i, group in enumerate(groups):
         out[i] = group.mean(axis=0)
         out[i, 4] = math.atan2(np.sin(group[:, 4]).mean(), np.cos(group[:, 4]).mean())
-        out[i, 7] = KIND_DETECTED
-    return out, labels
+    out[:, 5:7] = 0.0
+    out[:, 7] = KIND_DETECTED
+    return out
+
+
+def _overlap_groups(rows: NDArray[np.float64], cams: NDArray[np.intp], min_overlap: float
+                    ) -> list[list[int]]:
+    """Connected groups of boxes of *different* cameras overlapping by ``min_overlap`` of the smaller."""
+    if len(rows) <= 1:
+        return [[i] for i in range(len(rows))]
+    polys = box_polygons(rows)
+    a, b = shapely.STRtree(polys).query(polys, predicate="intersects")
+    keep = (a < b) & (cams[a] != cams[b])
+    a, b = a[keep], b[keep]
+    if a.size == 0:
+        return [[i] for i in range(len(rows))]
+    inter = shapely.area(shapely.intersection(polys[a], polys[b]))
+    areas = shapely.area(polys)
+    linked = inter >= min_overlap * np.minimum(areas[a], areas[b])
+    return _components(len(rows), np.stack([a[linked], b[linked]], axis=1))
+
+
+def _merge_detections(obs: Sequence[CameraObservation], params: FusionParams
+                      ) -> tuple[NDArray[np.float64], list[str]]:
+    """The detections of all cameras, one per object: labelled ones by label, the others (what cameras
+    publish: no ids) by overlap across cameras; labels ("" for the unlabelled)."""
+    by_label: dict[str, list[NDArray[np.float64]]] = {}
+    rows, cams = [], []
+    for k, o in enumerate(obs):
+        for row, label in zip(o.boxes, o.labels, strict=True):
+            if label:
+                by_label.setdefault(label, []).append(row)
+            else:
+                rows.append(row)
+                cams.append(k)
+    labels = list(by_label)
+    groups = [np.asarray(by_label[label]) for label in labels]
+    if rows:
+        det, cam = np.asarray(rows), np.asarray(cams, dtype=np.intp)
+        for g in _overlap_groups(det, cam, params.merge_overlap):
+            if len(set(cam[g].tolist())) < len(g):  # two boxes of one camera: two objects, never merged
+                groups += [det[[i]] for i in g]
+                labels += [""] * len(g)
+            else:
+                groups.append(det[g])
+                labels.append("")
+    return _mean_boxes(groups), labels
 
 
 def _unlabelled(obs: Sequence[CameraObservation]) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
-    """All unlabelled boxes as (U, 8) rows and the index of the camera each came from."""
+    """All supplementary boxes as (U, 8) rows and the index of the camera each came from."""
     rows, cams = [], []
     for k, o in enumerate(obs):
-        mask = np.array([not lab for lab in o.labels], dtype=bool)
-        if mask.any():
-            rows.append(o.boxes[mask])
-            cams += [k] * int(mask.sum())
         s = o.supplementary
         if len(s):
             sup = np.zeros((len(s), _N))
@@ -196,21 +249,10 @@ def _unlabelled(obs: Sequence[CameraObservation]) -> tuple[NDArray[np.float64], 
 
 def _merge_unlabelled(rows: NDArray[np.float64], cams: NDArray[np.intp], params: FusionParams
                       ) -> NDArray[np.float64]:
-    if len(rows) <= 1:
-        return rows
-    polys = box_polygons(rows)
-    tree = shapely.STRtree(polys)
-    a, b = tree.query(polys, predicate="intersects")
-    keep = (a < b) & (cams[a] != cams[b])
-    a, b = a[keep], b[keep]
-    if a.size == 0:
-        return rows
-    inter = shapely.area(shapely.intersection(polys[a], polys[b]))
-    areas = shapely.area(polys)
-    linked = inter >= params.merge_overlap * np.minimum(areas[a], areas[b])
-    groups = _components(len(rows), np.stack([a[linked], b[linked]], axis=1))
+    groups = _overlap_groups(rows, cams, params.merge_overlap)
     if len(groups) == len(rows):
         return rows
+    areas = shapely.area(box_polygons(rows))
     corners = boxes_corners(rows)
     out = np.empty((len(groups), _N))
     for i, g in enumerate(groups):
@@ -270,23 +312,46 @@ def _absorb_mask(labelled: NDArray[np.float64], rows: NDArray[np.float64], param
     return ~absorbed
 
 
-def fuse(observations: Sequence[CameraObservation], now_ns: int,
-         params: FusionParams = FusionParams()) -> Scene:
-    """Fuse the cameras' latest frames into one scene (see the module docstring for the rules)."""
+def fuse_boxes(observations: Sequence[CameraObservation], now_ns: int,
+               params: FusionParams = FusionParams()) -> Scene:
+    """Steps 1-4 of the module docstring: one frame's fused boxes (M, 8) ``BOX_COLUMNS``, zero velocity,
+    labels "" unless the cameras gave some; no tracking."""
     max_age_ns = int(params.max_age_ms * 1e6)
     fresh = [o for o in observations if now_ns - o.stamp_ns <= max_age_ns]
     dropped = {o.camera: int(o.stamp_ns) for o in observations if now_ns - o.stamp_ns > max_age_ns}
     if not fresh:
         return Scene(np.empty((0, _N)), [], None, {}, dropped)
-    labelled, labels = _merge_labelled(fresh)
+    detections, labels = _merge_detections(fresh, params)
+    centres = detections[:, :2].copy()  # where the detectors saw them (absorption grows the boxes)
     rows, cams = _unlabelled(fresh)
     # Absorb each camera's own boxes first: merging a vehicle's grid clusters of several cameras first
-    # would make one box larger than the vehicle, only partly inside its labelled box.
+    # would make one box larger than the vehicle, only partly inside its detection.
     if len(rows):
-        keep = _absorb_mask(labelled, rows, params)
+        keep = _absorb_mask(detections, rows, params)
         rows, cams = rows[keep], cams[keep]
     rows = _merge_unlabelled(rows, cams, params)
-    obstacles = np.vstack([labelled, rows]) if len(rows) else labelled
+    if len(rows):
+        rows[:, 5:7] = 0.0
+    obstacles = np.vstack([detections, rows]) if len(rows) else detections
     return Scene(obstacles=obstacles, labels=labels + [""] * len(rows),
                  stamp_ns=min(int(o.stamp_ns) for o in fresh),
-                 camera_stamps={o.camera: int(o.stamp_ns) for o in fresh}, dropped=dropped)
+                 camera_stamps={o.camera: int(o.stamp_ns) for o in fresh}, dropped=dropped,
+                 centres=np.vstack([centres, rows[:, :2]]))
+
+
+def fuse(observations: Sequence[CameraObservation], now_ns: int,
+         params: FusionParams = FusionParams(), tracker: Tracker | None = None) -> Scene:
+    """Fuse the cameras' latest frames into one scene (see the module docstring for the rules) and track
+    it: obstacles (M, 12) ``SCENE_COLUMNS``, labels the track ids.
+
+    ``tracker`` keeps the tracks across frames (the hub's fusion service and the world loop hold one);
+    without one, a fresh tracker sees this frame alone: every object is new, velocity 0 with the large
+    prior uncertainty of an unknown velocity."""
+    boxes = fuse_boxes(observations, now_ns, params)
+    if boxes.stamp_ns is None:
+        return replace(boxes, obstacles=np.empty((0, _NS)))
+    if tracker is None:
+        tracker = Tracker(TrackerParams.for_scale(scale_of(boxes.obstacles)))
+    newest_ns = max(boxes.camera_stamps.values())
+    rows, ids = tracker.update(boxes.obstacles, newest_ns * 1e-9, boxes.centres)
+    return replace(boxes, obstacles=rows, labels=ids, centres=None)

@@ -7,7 +7,8 @@ newest payloads, hand them to :meth:`FusionPolicy.offer_payloads`, :func:`hub.fu
 
 The rules:
 
-* **A camera frame** is its boxes message (N, 8) (meta ``labels``, ``stamp_ns``, ``seq``) and its
+* **A camera frame** is its boxes message (N, 8) (meta ``labels``, ``stamp_ns``, ``seq``, optionally
+  ``pos_sigma_m``, the detector's noise: the tracker's measurement noise) and its
   supplementary message (K, 5) (same ``seq``, and ``resolution_m``). It is complete when both halves carry
   the same ``seq``; until then it is *waiting*. A ``seq`` already taken from that camera is a *duplicate*.
   Anything malformed (undecodable, non-integer ``stamp_ns``/``seq``, bad labels, bad shapes, NaN, a
@@ -37,6 +38,7 @@ from typing import Any, Literal
 import numpy as np
 
 from hub.fusion import CameraObservation, FusionParams
+from hub.tracking import TrackerParams
 from revisor import contract
 
 __all__ = ["ACCEPTED", "DUPLICATE", "REJECTED", "WAITING", "FuseNow", "FusionPolicy", "Message",
@@ -117,6 +119,7 @@ class FusionPolicy:
         self.cameras = None if cameras is None else frozenset(cameras)  # None: whoever publishes
         self.frames: dict[str, CameraObservation] = {}  # the latest accepted frame per camera
         self.resolution_m = 0.0  # the coarsest grid cell seen (m)
+        self.pos_sigma_m: float | None = None  # the noisiest detector seen (m; the ``pos_sigma_m`` meta)
         self._seq: dict[str, int] = {}  # the latest accepted seq per camera
         self._last_seen_ns: dict[str, int] = {}  # when each camera's latest frame was accepted
         self._pending: set[str] = set()  # cameras with a new frame since the last fusion
@@ -160,10 +163,16 @@ class FusionPolicy:
         res = hs.get("resolution_m")
         if isinstance(res, int | float) and not isinstance(res, bool) and not math.isfinite(res):
             return Verdict(camera, REJECTED, f"resolution_m must be finite, got {res}")
+        sigma = hb.get("pos_sigma_m")
+        if not (sigma is None or (isinstance(sigma, int | float) and not isinstance(sigma, bool)
+                                  and math.isfinite(sigma) and sigma >= 0)):
+            return Verdict(camera, REJECTED, f"pos_sigma_m must be a finite number >= 0, got {sigma!r}")
         sup = np.asarray(s, dtype=np.float64).reshape(-1, 5) if s.size else np.empty((0, 5))
         obs = CameraObservation(camera, stamp, np.asarray(b, dtype=np.float64), labels, sup)
         if isinstance(res, int | float) and not isinstance(res, bool):
             self.resolution_m = max(self.resolution_m, float(res))
+        if sigma is not None:
+            self.pos_sigma_m = max(self.pos_sigma_m or 0.0, float(sigma))
         self._seq[camera] = seq
         self.frames[camera] = obs
         self._last_seen_ns[camera] = now_ns
@@ -226,6 +235,13 @@ class FusionPolicy:
                              camera_stamps={o.camera: int(o.stamp_ns) for o in fresh}, dropped=dropped,
                              resolution_m=self.resolution_m or None)
         return FuseNow(fresh, now_ns, self.fusion_params(), header)
+
+    def tracker_params(self) -> TrackerParams:
+        """The tracker's parameters: the noisiest camera's ``pos_sigma_m`` and the coarsest grid; the map
+        scale from that grid (the cameras' default cell is 0.2 m x scale), full size before any grid."""
+        res = self.resolution_m or None
+        return TrackerParams.for_scale(res / 0.2 if res else 1.0, pos_sigma_m=self.pos_sigma_m,
+                                       resolution_m=res)
 
     def fusion_params(self) -> FusionParams:
         """The parameters for :func:`hub.fusion.fuse`: the absorption margin covers two cells of the

@@ -8,9 +8,11 @@ different worlds. The router's forwarding runs on zenoh's Rust threads, so the P
 process does not slow the routing down.
 
 Consumes (``revisor.contract``): ``revisor/perception/*/boxes`` (N, 8) with meta ``labels``, ``stamp_ns``,
-``seq``; ``revisor/perception/*/supplementary`` (K, 5) with the same ``stamp_ns``/``seq`` (and
-``resolution_m``). Produces ``revisor/scene/obstacles``: (M, 8) float64 ``BOX_COLUMNS`` with meta
-``labels``, ``stamp_ns`` = the oldest camera frame used, ``camera_stamps`` {camera: stamp_ns}, ``dropped``
+``seq`` (and ``pos_sigma_m``); ``revisor/perception/*/supplementary`` (K, 5) with the same
+``stamp_ns``/``seq`` (and ``resolution_m``). Produces ``revisor/scene/obstacles``: (M, 12) float64
+``SCENE_COLUMNS`` (boxes with the tracker's velocity, acceleration and their 1-sigma uncertainty; the
+service holds the :class:`hub.tracking.Tracker` across scenes) with meta ``labels`` (track ids, ``"t17"``),
+``stamp_ns`` = the oldest camera frame used, ``camera_stamps`` {camera: stamp_ns}, ``dropped``
 (stale cameras), ``seq``, ``fused_ns`` (when the fusion published), ``resolution_m`` (the coarsest camera
 grid: consumers size their margins by it).
 
@@ -37,6 +39,7 @@ import zenoh
 
 from hub.fusion import FusionParams, fuse
 from hub.fusion_policy import FuseNow, FusionPolicy
+from hub.tracking import Tracker
 from revisor import contract
 
 log = logging.getLogger("revisor.fusion")
@@ -53,6 +56,7 @@ class FusionService:
         self.params = self.policy.params
         self.period_s = self.policy.period_s
         self.cameras = list(cameras or ())
+        self.tracker = Tracker()  # the tracks live across scenes (parameters from the policy, per scene)
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -106,7 +110,8 @@ class FusionService:
 
     def publish(self, decision: FuseNow) -> None:
         """Fuse what the policy decided and publish the scene."""
-        scene = fuse(decision.observations, decision.now_ns, decision.params)
+        self.tracker.params = self.policy.tracker_params()
+        scene = fuse(decision.observations, decision.now_ns, decision.params, self.tracker)
         self.seq += 1
         self._pub.put(contract.encode_array(scene.obstacles,
                                             **decision.header.meta(self.seq, scene.labels, time.time_ns())))

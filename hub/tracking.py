@@ -21,7 +21,7 @@ operations over all tracks at once, well under a millisecond per frame for tens 
   so. The second frame gives the velocity (nearly the finite difference of the two positions: the prior
   is wide), the third the acceleration. A one-frame grid blob is thus static with a large uncertainty.
 * **Measurements**: detections with ``pos_sigma_m`` (the detector's noise), grid boxes with
-  ``grid_sigma_m`` (half a cell) plus half the change of the box's size since the last update: a blob that
+  ``grid_sigma_m`` (a cell) plus half the change of the box's size since the last update: a blob that
   grows (entering the field of view, a part being uncovered) moves its centre without moving, and must
   not look like a velocity.
 * **Association** (tracks x measurements, vectorised gating, then greedy by cost): a pair gates when the
@@ -39,8 +39,9 @@ operations over all tracks at once, well under a millisecond per frame for tens 
   take its object back after a longer miss; a miss does not drop a car from the scene. A grid track is
   reported only when its blob is there (a blob that disappears was absorbed into a detection or left),
   and kept ``grid_keep_frames`` frames for its id.
-* **Reported box**: a detection's size and yaw with the filtered position; a grid box as measured (the
-  cells' rectangle is the conservative cover; only its motion comes from the filter).
+* **Reported box**: a detection's size and yaw with the filtered position (and the box's offset from the
+  measured centre, see :meth:`Tracker.update`); a grid box as measured (the cells' rectangle is the
+  conservative cover; only its motion comes from the filter).
 
 Tuning scales with the map (:meth:`TrackerParams.for_scale`): lengths and noise with the scale, speeds
 with its square root (Froude similarity, as :meth:`revisor.vehicle.VehicleParams.scaled`), accelerations
@@ -57,7 +58,7 @@ from numpy.typing import NDArray
 
 from revisor.geometry import KIND_DETECTED, KIND_SUPPLEMENTARY, SCENE_COLUMNS
 
-__all__ = ["Tracker", "TrackerParams"]
+__all__ = ["Tracker", "TrackerParams", "scale_of"]
 
 _NC = len(SCENE_COLUMNS)
 _H = np.array([1.0, 0.0, 0.0])
@@ -68,7 +69,7 @@ class TrackerParams:
     """Tuning of :class:`Tracker`. Defaults are full size (4.5 m cars); :meth:`for_scale` for others."""
 
     pos_sigma_m: float = 0.05  # detector position noise, 1 sigma per axis
-    grid_sigma_m: float = 0.1  # grid box centre noise (half a 0.2 m cell)
+    grid_sigma_m: float = 0.2  # grid box centre noise (a 0.2 m cell: each side snaps to the cells)
     speed_sigma0_mps: float = 20.0  # velocity prior of a new track (unknown: any speed up to ~40 m/s)
     accel_sigma0_mps2: float = 4.0  # acceleration prior of a new track
     jerk_psd: float = 10.0  # white-jerk spectral density (m^2/s^5): acceleration drifts sqrt(q t)
@@ -80,6 +81,7 @@ class TrackerParams:
     coast_frames: int = 3  # a confirmed detection track is reported this many frames after its last update
     keep_frames: int = 8  # ... and kept (not reported) this many, to take its object back after a long miss
     grid_keep_frames: int = 2  # a grid track is kept (not reported) this many frames for its id
+    max_back_s: float = 1.0  # a frame this much older than the last restarts the tracks
     min_sigma_m: float = 1e-3  # floor of the measurement noise (a noise-free simulation still filters)
 
     def __post_init__(self) -> None:
@@ -88,7 +90,7 @@ class TrackerParams:
                 and self.accel_sigma0_mps2 > 0 and self.jerk_psd > 0 and self.gate_sigmas > 0
                 and self.near_frac >= 0 and self.max_jump_frac > 0 and self.size_ratio >= 1
                 and self.kind_penalty >= 0 and 0 <= self.coast_frames <= self.keep_frames
-                and self.grid_keep_frames >= 0):
+                and self.grid_keep_frames >= 0 and self.max_back_s >= 0):
             raise ValueError(f"bad tracker parameters {self}")
 
     @staticmethod
@@ -103,8 +105,16 @@ class TrackerParams:
         pos = 0.05 * scale if pos_sigma_m is None else float(pos_sigma_m)
         res = 0.2 * scale if not resolution_m else float(resolution_m)
         root = math.sqrt(scale)
-        return replace(d, pos_sigma_m=pos, grid_sigma_m=0.5 * res, speed_sigma0_mps=d.speed_sigma0_mps * root,
+        return replace(d, pos_sigma_m=pos, grid_sigma_m=res, speed_sigma0_mps=d.speed_sigma0_mps * root,
                        jerk_psd=d.jerk_psd / root, min_sigma_m=d.min_sigma_m * scale)
+
+
+def scale_of(boxes: NDArray[np.float64], default: float = 1.0) -> float:
+    """A map's scale from the detected boxes ``(M, >= 8)``: the median detection length / 4.5 m (a car);
+    ``default`` without detections."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, np.shape(boxes)[-1] if np.size(boxes) else 8)
+    lengths = b[b[:, 7] == KIND_DETECTED, 2]
+    return float(np.clip(np.median(lengths) / 4.5, 0.02, 5.0)) if len(lengths) else default
 
 
 def _transition(dt: float) -> NDArray[np.float64]:
@@ -128,6 +138,7 @@ class Tracker:
         self.x = np.empty((0, 3, 2))  # (T, [p, v, a], [x, y])
         self.P = np.empty((0, 3, 3))  # per-axis covariance (shared by x and y)
         self.box = np.empty((0, 5))  # last measured x, y, length, width, yaw
+        self.offset = np.empty((0, 2))  # last box centre minus the measured centre
         self.kind = np.empty(0)  # the kind of the track's first measurement
         self.hits = np.empty(0, dtype=np.int64)
         self.misses = np.empty(0, dtype=np.int64)  # consecutive frames without an update
@@ -140,38 +151,46 @@ class Tracker:
         self.__init__(self.params)  # type: ignore[misc]
 
     # ------------------------------------------------------------------ the frame
-    def update(self, boxes: NDArray[np.float64], t_s: float) -> tuple[NDArray[np.float64], list[str]]:
+    def update(self, boxes: NDArray[np.float64], t_s: float, centres: NDArray[np.float64] | None = None
+               ) -> tuple[NDArray[np.float64], list[str]]:
         """Take one frame's fused boxes ``(M, >= 8)`` at ``t_s``; return the scene rows ``(K, 12)``
-        (``SCENE_COLUMNS``) and their track ids. A frame at or before the previous one (a clock that
-        stepped back) restarts the tracks."""
+        (``SCENE_COLUMNS``) and their track ids. A frame stamped before the previous one (a late camera's)
+        updates without a prediction; more than ``max_back_s`` before (a clock that stepped back, a
+        replay) restarts the tracks.
+
+        ``centres`` (M, 2): where each object was measured, when its box is not centred there (the fusion
+        grows a detection over the grid cells of its body another camera saw: the box moves, the object
+        does not). The filter takes the centres; a box keeps its offset from the filtered position."""
         p = self.params
         z = np.asarray(boxes, dtype=np.float64)
         if z.size == 0:
             z = np.empty((0, 8))
         if z.ndim != 2 or z.shape[1] < 8:
             raise ValueError(f"tracker: boxes must be (M, >= 8), got {z.shape}")
-        if self.t_s is not None and t_s < self.t_s:
+        if self.t_s is not None and t_s < self.t_s - p.max_back_s:
             self.reset()
-        dt = 0.0 if self.t_s is None else t_s - self.t_s
-        self.t_s = t_s
+        dt = 0.0 if self.t_s is None else max(t_s - self.t_s, 0.0)
+        self.t_s = t_s if self.t_s is None else max(t_s, self.t_s)
         if dt > 0 and len(self):
             F = _transition(dt)
             self.x = F @ self.x
             self.P = F @ self.P @ F.T + _process_noise(dt, p.jerk_psd)
+        zc = z[:, :2] if centres is None else np.asarray(centres, dtype=np.float64).reshape(len(z), 2)
         grid_meas = z[:, 7] != KIND_DETECTED
         r2 = np.where(grid_meas, max(p.grid_sigma_m, p.min_sigma_m) ** 2,
                       max(p.pos_sigma_m, p.min_sigma_m) ** 2)
-        ti, mj, r_eff = self._associate(z, r2, grid_meas)
+        ti, mj, r_eff = self._associate(z, zc, r2, grid_meas)
         # Kalman update of the matched tracks (position measurement, both axes with one gain).
         updated = np.zeros(len(self), dtype=bool)
         if len(ti):
             P = self.P[ti]
             S = P[:, 0, 0] + r_eff
             K = P[:, :, 0] / S[:, None]  # (k, 3)
-            innov = z[mj, :2] - self.x[ti, 0, :]
+            innov = zc[mj] - self.x[ti, 0, :]
             self.x[ti] += K[:, :, None] * innov[:, None, :]
             self.P[ti] = P - K[:, :, None] * K[:, None, :] * S[:, None, None]
             self.box[ti] = z[mj, :5]
+            self.offset[ti] = z[mj, :2] - zc[mj]
             self.hits[ti] += 1
             self.kind[ti[z[mj, 7] == KIND_DETECTED]] = KIND_DETECTED  # a grid track a detector now sees
             updated[ti] = True
@@ -186,7 +205,7 @@ class Tracker:
         if len(nj):
             n = len(nj)
             x0 = np.zeros((n, 3, 2))
-            x0[:, 0, :] = z[nj, :2]
+            x0[:, 0, :] = zc[nj]
             P0 = np.zeros((n, 3, 3))
             P0[:, 0, 0] = r2[nj]
             P0[:, 1, 1] = p.speed_sigma0_mps ** 2
@@ -194,6 +213,7 @@ class Tracker:
             self.x = np.concatenate([self.x, x0])
             self.P = np.concatenate([self.P, P0])
             self.box = np.concatenate([self.box, z[nj, :5]])
+            self.offset = np.concatenate([self.offset, z[nj, :2] - zc[nj]])
             kinds = np.where(grid_meas[nj], KIND_SUPPLEMENTARY, KIND_DETECTED)
             self.kind = np.concatenate([self.kind, kinds])
             self.hits = np.concatenate([self.hits, np.ones(n, dtype=np.int64)])
@@ -207,13 +227,14 @@ class Tracker:
         det = self.kind == KIND_DETECTED
         alive = np.where(det, self.misses <= p.keep_frames, self.misses <= p.grid_keep_frames)
         if not alive.all():
-            for name in ("x", "P", "box", "kind", "hits", "misses", "ids"):
+            for name in ("x", "P", "box", "offset", "kind", "hits", "misses", "ids"):
                 setattr(self, name, getattr(self, name)[alive])
             meas_kind, det = meas_kind[alive], det[alive]
         out = (self.misses == 0) | (det & (self.hits >= 2) & (self.misses <= p.coast_frames))
         return self._rows(out, meas_kind), self.ids[out].tolist()
 
-    def _associate(self, z: NDArray[np.float64], r2: NDArray[np.float64], grid_meas: NDArray[np.bool_]
+    def _associate(self, z: NDArray[np.float64], zc: NDArray[np.float64], r2: NDArray[np.float64],
+                   grid_meas: NDArray[np.bool_]
                    ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
         """Matched (track, measurement) index pairs and each pair's measurement variance."""
         p = self.params
@@ -227,7 +248,7 @@ class Tracker:
         grow2 = 0.25 * ((zl[None, :] - bl[:, None]) ** 2 + (zw[None, :] - bw[:, None]) ** 2)
         r_pair = r2[None, :] + np.where(grid_meas[None, :], grow2, 0.0)
         S = self.P[:, 0, 0][:, None] + r_pair
-        d2 = ((z[None, :, 0] - self.x[:, None, 0, 0]) ** 2 + (z[None, :, 1] - self.x[:, None, 0, 1]) ** 2)
+        d2 = ((zc[None, :, 0] - self.x[:, None, 0, 0]) ** 2 + (zc[None, :, 1] - self.x[:, None, 0, 1]) ** 2)
         m2 = d2 / S
         near = p.near_frac * np.minimum(bw[:, None], zw[None, :])
         jump = p.max_jump_frac * np.maximum(bl[:, None], zl[None, :]) * (1.0 + self.misses[:, None])
@@ -259,7 +280,7 @@ class Tracker:
         rows = np.empty((len(idx), _NC))
         x, box, mk = self.x[idx], self.box[idx], meas_kind[idx]
         grid_now = mk == KIND_SUPPLEMENTARY  # updated by a grid box now: report the box as measured
-        rows[:, 0:2] = np.where(grid_now[:, None], box[:, 0:2], x[:, 0, :])
+        rows[:, 0:2] = np.where(grid_now[:, None], box[:, 0:2], x[:, 0, :] + self.offset[idx])
         rows[:, 2:5] = box[:, 2:5]
         rows[:, 5:7] = x[:, 1, :]
         rows[:, 7] = np.where(np.isnan(mk), self.kind[idx], mk)

@@ -13,13 +13,16 @@ the fleet:
    test of :func:`revisor.geometry.rectangles_overlap` (touching is no contact); the world decides what a
    contact means (:meth:`World.on_contacts`: end the run, or tow the other away);
 3. **perception** as the fleet builds it (:func:`perceive`): the detector's boxes in
-   :data:`revisor.geometry.BOX_COLUMNS` labelled with vehicle ids (egos included: the worker takes each
-   ego out of its own scene), missed and noised by a seeded :class:`perception_bridge.camera.DetectorNoise`;
+   :data:`revisor.geometry.BOX_COLUMNS` as a BEV camera measures them (poses and sizes, no velocity, no
+   id; egos included: the worker recognises each ego in its own scene by its footprint), missed and
+   noised by a seeded :class:`perception_bridge.camera.DetectorNoise`;
    if the world has an occupancy grid, one grid window around each ego rasterised by the fleet's camera
    (:func:`perception_bridge.camera.render_frame`: bodies and extras) and converted by the bridge's
    :func:`perception_bridge.camera.supplement_frame`; all of it fused by the hub's
-   :func:`hub.fusion.fuse` (absorption margin widened to two grid cells, as the hub does) and parsed by
-   the worker's :func:`revision_worker.requests.parse_scene`;
+   :func:`hub.fusion.fuse` (absorption margin widened to two grid cells, as the hub does),
+   tracked across frames by one :class:`hub.tracking.Tracker` per run (track ids, estimated velocity and
+   acceleration with their uncertainty) and parsed by the worker's
+   :func:`revision_worker.requests.parse_scene`;
 4. **the worker**: :class:`revision_worker.cycle.WorkerCycle`, the pure cycle of ``revisor worker``, fed
    with the egos' states, their planners' nominal commands (``world.nominal``) and the scene, on the
    simulated clock ``now_ns = t``: the same ego exclusion, obstacle selection, road window
@@ -48,6 +51,7 @@ import shapely
 from numpy.typing import NDArray
 
 from hub.fusion import CameraObservation, FusionParams, fuse
+from hub.tracking import Tracker, TrackerParams
 from perception_bridge.camera import (
     CameraFrame,
     CameraSpec,
@@ -65,8 +69,8 @@ from revisor.vehicle import VehicleParams
 from vehicle_agents.dynamics import VehicleState, step
 
 __all__ = ["NO_NOISE", "WATCHDOG_S", "Body", "Contact", "Failure", "GridWindow", "Perception", "StepRecord",
-           "World", "WorldResult", "ego_state_of", "failure_reason", "perceive", "run_world",
-           "single_road_map"]
+           "World", "WorldResult", "ego_state_of", "failure_reason", "perceive", "perception_tracker",
+           "run_world", "single_road_map"]
 
 WATCHDOG_S = 0.2  # the vehicles' watchdog time (vehicle_agents.agent)
 NO_NOISE = DetectorNoise(pos_sigma_m=0.0, yaw_sigma_rad=0.0, miss_prob=0.0)
@@ -214,8 +218,10 @@ class Perception:
 
 def _detect(bodies: Sequence[Body], centres: Sequence[tuple[float, float]], p: Perception,
             rng: np.random.Generator) -> tuple[NDArray[np.float64], list[str]]:
-    """The detector's boxes (N, 8), main body only, labelled; noise and misses drawn for every vehicle
-    in range, missed or not (one miss does not shift the others' random stream)."""
+    """The detector's boxes (N, 8), main body only, as a BEV camera measures them: noisy poses and sizes,
+    no velocity (``vx = vy = 0``) and no id (labels ""); noise and misses drawn for every vehicle in range,
+    missed or not (one miss does not shift the others' random stream). Also returns which vehicle each box
+    shows (ground truth, for metrics; never given to the fusion)."""
     seen = []
     for b in bodies:
         if p.detector_range_m is None or any(math.hypot(b.x_m - x, b.y_m - y) <= p.detector_range_m
@@ -225,24 +231,37 @@ def _detect(bodies: Sequence[Body], centres: Sequence[tuple[float, float]], p: P
     d_pos = rng.normal(0.0, nz.pos_sigma_m, (n, 2)) if nz.pos_sigma_m > 0 else np.zeros((n, 2))
     d_yaw = rng.normal(0.0, nz.yaw_sigma_rad, n) if nz.yaw_sigma_rad > 0 else np.zeros(n)
     hit = rng.random(n) >= nz.miss_prob if nz.miss_prob > 0 else np.ones(n, dtype=bool)
-    rows, labels = [], []
+    rows, truth = [], []
     for i in np.flatnonzero(hit).tolist():
         b = seen[i]
         yaw = math.remainder(b.yaw_rad + float(d_yaw[i]), math.tau)
-        rows.append([b.x_m + d_pos[i, 0], b.y_m + d_pos[i, 1], b.length_m, b.width_m, yaw,
-                     b.speed_mps * math.cos(b.yaw_rad), b.speed_mps * math.sin(b.yaw_rad), KIND_DETECTED])
-        labels.append(b.id)
-    return np.asarray(rows, dtype=np.float64).reshape(-1, _N_COLS), labels
+        rows.append([b.x_m + d_pos[i, 0], b.y_m + d_pos[i, 1], b.length_m, b.width_m, yaw, 0.0, 0.0,
+                     KIND_DETECTED])
+        truth.append(b.id)
+    return np.asarray(rows, dtype=np.float64).reshape(-1, _N_COLS), truth
+
+
+def perception_tracker(perception: Perception, vehicle_length_m: float) -> Tracker:
+    """The hub's tracker for a world whose vehicles are ``vehicle_length_m`` long (the map's scale), with
+    the detector's noise and the grid's resolution of ``perception``."""
+    res = perception.grid.resolution_m if perception.grid is not None else None
+    return Tracker(TrackerParams.for_scale(vehicle_length_m / 4.5, pos_sigma_m=perception.noise.pos_sigma_m,
+                                           resolution_m=res))
 
 
 def perceive(bodies: Sequence[Body], egos: Mapping[str, tuple[float, float]], p: Perception, now_ns: int,
-             rng: np.random.Generator, seq: int = 0) -> tuple[SceneArrays, NDArray[np.float64], list[str]]:
-    """One perception frame at ``now_ns``: the worker's :class:`SceneArrays`, and the fused scene's
-    (M, 8) rows and labels (for telemetry: ``kind`` tells the supplementary boxes apart).
+             rng: np.random.Generator, seq: int = 0, tracker: Tracker | None = None
+             ) -> tuple[SceneArrays, NDArray[np.float64], list[str]]:
+    """One perception frame at ``now_ns``: the worker's :class:`SceneArrays`, and the fused, tracked
+    scene's (M, 12) ``SCENE_COLUMNS`` rows and track ids (for telemetry: ``kind`` tells the supplementary
+    boxes apart).
 
-    ``egos``: id -> (x, y) of the vehicles the grid windows follow.
+    ``egos``: id -> (x, y) of the vehicles the grid windows follow. ``tracker``: the hub's tracks, kept
+    across frames by the caller (:func:`run_world`); without one every object of this frame is new
+    (velocity unknown).
     """
-    boxes, labels = _detect(bodies, list(egos.values()), p, rng)
+    boxes, _truth = _detect(bodies, list(egos.values()), p, rng)
+    labels = [""] * len(boxes)
     observations: list[CameraObservation] = []
     params = FusionParams()
     if p.grid is not None and p.supplementary:
@@ -257,7 +276,10 @@ def perceive(bodies: Sequence[Body], egos: Mapping[str, tuple[float, float]], p:
         params = params.for_grid(p.grid.resolution_m)  # as the hub's fusion policy does
     else:
         observations.append(CameraObservation("detector", now_ns, boxes, labels))
-    scene = fuse(observations, now_ns, params)
+    if tracker is None:
+        length = float(np.median(boxes[:, 2])) if len(boxes) else 4.5
+        tracker = perception_tracker(p, length)
+    scene = fuse(observations, now_ns, params, tracker)
     stamp = scene.stamp_ns if scene.stamp_ns is not None else now_ns
     header: dict[str, Any] = {"labels": list(scene.labels), "stamp_ns": stamp, "seq": seq}
     if p.grid is not None and p.supplementary:
@@ -397,6 +419,7 @@ def run_world(world: World, *, mode: str, perception: Perception, duration_s: fl
     ego_ids = list(ego_params)
     cyc = WorkerCycle(world.roads, mode=mode, stale_ms=stale_ms, params=params)
     rng = np.random.default_rng([perception.seed, 11])
+    tracker = perception_tracker(perception, max((p.length_m for p in ego_params.values()), default=4.5))
     result = WorldResult()
     last_cmd: dict[str, tuple[float, tuple[float, float]]] = {}
     period_ns = None if perception.period_s is None else round(perception.period_s * 1e9)
@@ -437,7 +460,7 @@ def run_world(world: World, *, mode: str, perception: Perception, duration_s: fl
             if period_ns is not None:
                 next_frame_ns += period_ns
             scene, rows, _ = perceive(bodies, {v: (states[v].x_m, states[v].y_m) for v in ego_ids},
-                                      perception, now_ns, rng, seq)
+                                      perception, now_ns, rng, seq, tracker)
             seq += 1
             n_sup = int(np.count_nonzero(rows[:, 7] == KIND_SUPPLEMENTARY)) if len(rows) else 0
             cyc.set_scene(scene, now_ns)

@@ -8,7 +8,10 @@ and the map's static objects (debris: world-frame polygons). Produces, per camer
   detector + tracker reports, i.e. the **main body only** of every vehicle whose body overlaps the field of
   view (the tracker keeps the full box of a vehicle half out of view). Position noise ``N(0, pos_sigma_m)``
   on x and y, yaw noise ``N(0, yaw_sigma_rad)``, and a vehicle is missed with probability ``miss_prob``.
-  Velocities are the true ones (standing in for the tracker's estimate); ``labels`` are the vehicle ids.
+  A BEV camera measures poses and sizes, nothing else: ``vx_mps = vy_mps = 0`` and ``labels`` are empty
+  strings (no vehicle ids); velocities and identities are the hub tracker's (:mod:`hub.tracking`). The
+  frame keeps which vehicle each box shows in ``truth_labels``, for tests and metrics only (never
+  published).
 * ``grid`` (H, W) uint8, 1 = occupied: what is **really** there, including the irregular parts a detector
   misses: the ``extras`` polygons a vehicle state declares in its own frame (an opened door, a load sticking
   out of a truck) and debris. Rasterisation is exact: a cell is occupied iff an object overlaps the cell's
@@ -142,6 +145,7 @@ class CameraFrame:
     grid: NDArray[np.uint8]  # (H, W), 1 = occupied
     resolution_m: float
     origin_xy_m: tuple[float, float]
+    truth_labels: tuple[str, ...] = ()  # the vehicle each box shows (simulation ground truth, not published)
 
 
 # ------------------------------------------------------------------------------------------ geometry
@@ -341,11 +345,10 @@ def render_frame(camera: CameraSpec, objects: Sequence[ObjectTruth],
         boxes[:, 0:2] = bodies[vis, 0:2] + d_pos
         boxes[:, 2:4] = bodies[vis, 2:4]
         boxes[:, 4] = np.remainder(bodies[vis, 4] + d_yaw + math.pi, math.tau) - math.pi
-        boxes[:, 5] = [near[i].vx_mps for i in vis]
-        boxes[:, 6] = [near[i].vy_mps for i in vis]
+        boxes[:, 5:7] = 0.0  # a camera does not measure velocity
         boxes[:, 7] = KIND_DETECTED
-    labels = [near[i].label for i in vis]
-    return CameraFrame(camera.name, boxes, labels, grid, res, origin)
+    truth = tuple(near[i].label for i in vis)
+    return CameraFrame(camera.name, boxes, [""] * len(vis), grid, res, origin, truth)
 
 
 def cover_boxes(boxes: NDArray[np.float64], noise: DetectorNoise, sigmas: float = 2.0) -> NDArray[np.float64]:

@@ -4,7 +4,9 @@ Consumes ``revisor/vehicle/*/state`` (the true poses; newest per vehicle) and th
 for the cameras' fields of view and the static objects such as debris). Produces, per camera and frame
 (default 20 Hz), in this order:
 
-* ``revisor/perception/{camera}/boxes``         (N, 8) float64 ``BOX_COLUMNS``, meta ``labels``
+* ``revisor/perception/{camera}/boxes``         (N, 8) float64 ``BOX_COLUMNS``, meta ``labels`` (all ""),
+  ``pos_sigma_m`` (the detector's position noise, for the hub's tracker): poses and sizes as a BEV camera
+  measures them, ``vx_mps = vy_mps = 0`` (a camera measures no velocity; the hub's tracker estimates it)
 * ``revisor/perception/{camera}/supplementary`` (K, 5) float64, ``perception_bridge.supplement`` of this
   frame's boxes and grid (run once per frame, not per vehicle; covered cells are deleted with the boxes
   grown by the detector's noise, :func:`perception_bridge.camera.cover_boxes`)
@@ -189,8 +191,8 @@ class PerceptionBridge:
                 continue
             meta = {"camera": cam.name, "stamp_ns": stamp_ns, "seq": self.seq}
             boxes_pub, sup_pub, grid_pub = self._pubs[cam.name]
-            boxes_pub.put(contract.encode_array(f.boxes, labels=f.labels, published_ns=time.time_ns(),
-                                                **meta))
+            boxes_pub.put(contract.encode_array(f.boxes, labels=f.labels, pos_sigma_m=self.noise.pos_sigma_m,
+                                                published_ns=time.time_ns(), **meta))
             sup_pub.put(contract.encode_array(sup, resolution_m=f.resolution_m, published_ns=time.time_ns(),
                                               **meta))
             grid_pub.put(contract.encode_array(f.grid, resolution_m=f.resolution_m,

@@ -57,7 +57,7 @@ __all__ = ["STALE_MS", "Roads", "WorkerCycle"]
 log = logging.getLogger("revisor.worker")
 
 STALE_MS = 200.0
-_NO_OBSTACLES = np.empty((0, 7))
+_NO_OBSTACLES = np.empty((0, 11))  # TRACKED_OBSTACLE_COLUMNS
 
 
 def _log_warning(message: str) -> None:

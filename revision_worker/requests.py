@@ -4,14 +4,17 @@ Consumes a vehicle's state message, its nominal command message, the fused scene
 as arrays) and the road map. Produces the request dict of :func:`revision_worker.revise`:
 
 * ``ego``: the state's pose, speed and size; ``limits`` from the state (the vehicle knows its actuators).
-* ``obstacles``: the scene **minus the ego itself**: rows labelled with the ego's id, and unlabelled rows
-  lying mostly (``own_frac``, default half of their area) inside the ego's own footprint grown by a margin.
+* ``obstacles``: the scene **minus the ego itself**: rows labelled with the ego's id, and every row not
+  labelled with another ego's id (the hub's track ids, unlabelled rows) lying mostly (``own_frac``,
+  default half of their area) inside the ego's own footprint grown by a margin: the hub's tracker does not
+  know which track is which vehicle, so the ego recognises itself by geometry.
   The footprint is the convex hull of the body rectangle and the ``extras`` polygons the ego's state
   declares (its own opened door or protruding load: a vehicle knows its own shape), so neither the ego's
   missed body nor its door becomes its obstacle. The margin covers a grid cell or two and the distance
   the ego moved since the perception frame. Rows that cannot come near the ego within ``horizon_s`` at
-  the current speeds are left out: they add barrier evaluations and telemetry but no active row.
-  Obstacles are passed as an (K, 7) array in ``OBSTACLE_COLUMNS`` order, not as dicts.
+  the current speeds (an obstacle's estimated speed plus two sigma of it) are left out: they add barrier
+  evaluations and telemetry but no active row. Obstacles are passed as an (K, 11) array in
+  ``TRACKED_OBSTACLE_COLUMNS`` order (the tracker's acceleration and uncertainty), not as dicts.
 * ``road``: a local window of the centerline of the road the ego is on (``revisor.maps.RoadMap.road_at``),
   as a :class:`revisor.reference_path.ReferencePath` prebuilt once per road and window
   (:class:`RoadWindows`), with
@@ -36,7 +39,13 @@ from revision_worker.request import RevisionInput, RevisionParams, parse_limits
 from revision_worker.request import Road as CoreRoad
 from revisor import messages
 from revisor.errors import InputError
-from revisor.geometry import BOX_COLUMNS, OBSTACLE_COLUMNS, box_polygons
+from revisor.geometry import (
+    BOX_COLUMNS,
+    OBSTACLE_COLUMNS,
+    SCENE_COLUMNS,
+    TRACKED_OBSTACLE_COLUMNS,
+    box_polygons,
+)
 from revisor.maps import Road, RoadMap
 from revisor.reference_path import ReferencePath
 
@@ -55,6 +64,7 @@ __all__ = [
     "shard_of",
 ]
 DEFAULT_PARAMS = RevisionParams()
+_N_TRACKED = len(TRACKED_OBSTACLE_COLUMNS)
 
 
 
@@ -117,30 +127,36 @@ def parse_nominal(msg: messages.Nominal | Mapping[str, Any] | bytes, vehicle_id:
 class SceneArrays:
     """The fused scene, prepared once per frame for every vehicle's request."""
 
-    obstacles: NDArray[np.float64]  # (M, 7) in the core's OBSTACLE_COLUMNS order
-    labels: NDArray[np.object_]  # (M,) vehicle id or ""
-    unlabelled: NDArray[np.bool_]  # (M,)
+    obstacles: NDArray[np.float64]  # (M, 11) in the core's TRACKED_OBSTACLE_COLUMNS order
+    labels: NDArray[np.object_]  # (M,) track id ("t17"), vehicle id or ""
+    unlabelled: NDArray[np.bool_]  # (M,) label "" (no identity at all)
     reach_m: NDArray[np.float64]  # (M,) half diagonal: no part of the box is farther from its centre
-    speed_mps: NDArray[np.float64]  # (M,)
+    speed_mps: NDArray[np.float64]  # (M,) estimated speed plus two sigma of it (how far it may get)
     stamp_ns: int
     seq: int | None
     resolution_m: float | None = None
 
     @staticmethod
     def empty(stamp_ns: int) -> SceneArrays:
-        return SceneArrays(np.empty((0, 7)), np.empty(0, dtype=object), np.empty(0, dtype=bool), np.empty(0),
-                           np.empty(0), stamp_ns, None)
+        return SceneArrays(np.empty((0, _N_TRACKED)), np.empty(0, dtype=object), np.empty(0, dtype=bool),
+                           np.empty(0), np.empty(0), stamp_ns, None)
 
 
 def parse_scene(arr: NDArray[Any], header: Mapping[str, Any]) -> SceneArrays:
-    """A decoded ``revisor/scene/obstacles`` message as :class:`SceneArrays` (``InputError`` if bad)."""
-    if arr.ndim != 2 or arr.shape[1] != len(BOX_COLUMNS):
-        raise InputError(f"scene: expected (M, {len(BOX_COLUMNS)}) boxes, got shape {arr.shape}")
+    """A decoded ``revisor/scene/obstacles`` message as :class:`SceneArrays` (``InputError`` if bad).
+
+    Rows of ``SCENE_COLUMNS`` (12: the hub's tracked scene) or of ``BOX_COLUMNS`` (8: motion unknown
+    beyond the velocity, read as zero acceleration and zero uncertainty)."""
+    if arr.ndim != 2 or arr.shape[1] not in (len(SCENE_COLUMNS), len(BOX_COLUMNS)):
+        raise InputError(f"scene: expected (M, {len(SCENE_COLUMNS)}) or (M, {len(BOX_COLUMNS)}) rows, "
+                         f"got shape {arr.shape}")
     boxes = np.asarray(arr, dtype=np.float64)
     if not np.isfinite(boxes).all():
         raise InputError("scene: non-finite box values")
     if (boxes[:, 2:4] < 0).any():
         raise InputError("scene: negative box size")
+    if boxes.shape[1] == len(SCENE_COLUMNS) and (boxes[:, 10:12] < 0).any():
+        raise InputError("scene: negative v_sigma_mps or a_sigma_mps2")
     labels = header.get("labels", [""] * len(boxes))
     if (not isinstance(labels, list) or len(labels) != len(boxes)
             or not all(isinstance(x, str) for x in labels)):
@@ -148,12 +164,16 @@ def parse_scene(arr: NDArray[Any], header: Mapping[str, Any]) -> SceneArrays:
     stamp = header.get("stamp_ns")
     if isinstance(stamp, bool) or not isinstance(stamp, int):
         raise InputError("scene: stamp_ns must be an integer")
-    obs = np.array(boxes[:, :len(OBSTACLE_COLUMNS)])
+    obs = np.zeros((len(boxes), _N_TRACKED))
+    obs[:, :len(OBSTACLE_COLUMNS)] = boxes[:, :len(OBSTACLE_COLUMNS)]
+    if boxes.shape[1] == len(SCENE_COLUMNS):
+        obs[:, len(OBSTACLE_COLUMNS):] = boxes[:, len(BOX_COLUMNS):]
     # The core wants positive sizes; a one-cell-thin grid box may have width 0: give it a hair.
     np.maximum(obs[:, 2:4], 1e-6, out=obs[:, 2:4])
-    lab = np.asarray(labels, dtype=object)
+    lab = np.asarray(labels, dtype=object).reshape(-1)
+    speed = np.hypot(obs[:, 5], obs[:, 6]) + 2.0 * obs[:, 9]
     return SceneArrays(obstacles=obs, labels=lab, unlabelled=lab == "",
-                       reach_m=0.5 * np.hypot(obs[:, 2], obs[:, 3]), speed_mps=np.hypot(obs[:, 5], obs[:, 6]),
+                       reach_m=0.5 * np.hypot(obs[:, 2], obs[:, 3]), speed_mps=speed,
                        stamp_ns=stamp, seq=header.get("seq") if isinstance(header.get("seq"), int) else None,
                        resolution_m=_positive(header.get("resolution_m")))
 
@@ -215,16 +235,15 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
     dist = np.hypot(obs[None, :, 0] - ex[:, None], obs[None, :, 1] - ey[:, None])
     touch = reach_e[:, None] + scene.reach_m[None, :] + margin[:, None]
     keep = dist <= touch + (speed[:, None] + scene.speed_mps[None, :]) * horizon_s
-    rows_of: dict[str, list[int]] = {}
-    for j, lab in enumerate(scene.labels.tolist()):
-        if lab:
-            rows_of.setdefault(lab, []).append(j)
-    for i, e in enumerate(egos):
-        own = rows_of.get(e.vehicle_id)
-        if own:
-            keep[i, own] = False
-    # Unlabelled rows touching an ego's footprint may be the ego's own body or parts.
-    near = keep & scene.unlabelled[None, :] & (dist <= touch)
+    # A row labelled with an ego's id is that ego (a scene from a source that knows identities): not its
+    # own obstacle, and not one of the others' own parts either.
+    ids = [e.vehicle_id for e in egos]
+    vehicle_row = np.isin(scene.labels, ids) if len(ids) else np.zeros(obs.shape[0], dtype=bool)
+    own_row = scene.labels[None, :] == np.asarray(ids, dtype=object)[:, None]
+    keep &= ~own_row
+    # Every other row touching an ego's footprint (track ids included: the hub's tracker does not know
+    # which track is which vehicle) may be the ego's own body or parts.
+    near = keep & ~vehicle_row[None, :] & (dist <= touch)
     for i in np.flatnonzero(near.any(axis=1)).tolist():
         idx = np.flatnonzero(near[i])
         foot = _footprint(egos[i], float(margin[i]))

@@ -90,7 +90,7 @@ def test_axis_aligned_rectangle_on_cell_lines_occupies_exactly_its_cells():
 def test_noise_free_detection_leaves_nothing_to_supplement(x, y, yaw):
     car = ObjectTruth("v1", x, y, yaw, 0.45, 0.18)
     frame = render_frame(CAM, [car], noise=NO_NOISE, rng=np.random.default_rng(0))
-    assert frame.labels == ["v1"]
+    assert frame.labels == [""] and frame.truth_labels == ("v1",)
     assert frame.grid.sum() > 0
     assert supplement(frame.boxes[:, :5], frame.grid, frame.resolution_m, frame.origin_xy_m).shape == (0, 5)
 
@@ -128,7 +128,7 @@ def test_detector_noise_and_misses_follow_the_seed_and_the_probabilities():
     a = render_frame(CAM, cars, noise=noise, rng=np.random.default_rng(7))
     b = render_frame(CAM, cars, noise=noise, rng=np.random.default_rng(7))
     np.testing.assert_array_equal(a.boxes, b.boxes)
-    assert a.labels == b.labels
+    assert a.truth_labels == b.truth_labels
     n_seen = []
     errors = []
     rng = np.random.default_rng(1)
@@ -136,7 +136,7 @@ def test_detector_noise_and_misses_follow_the_seed_and_the_probabilities():
         f = render_frame(CAM, cars, noise=noise, rng=rng)
         n_seen.append(len(f.labels))
         truth = {c.label: c for c in cars}
-        errors += [row[0] - truth[lab].x_m for row, lab in zip(f.boxes, f.labels, strict=True)]
+        errors += [row[0] - truth[lab].x_m for row, lab in zip(f.boxes, f.truth_labels, strict=True)]
         assert np.all(f.boxes[:, 7] == KIND_DETECTED)
     assert 0.70 < np.mean(n_seen) / 40 < 0.80
     assert 0.008 < np.std(errors) < 0.012
@@ -144,19 +144,21 @@ def test_detector_noise_and_misses_follow_the_seed_and_the_probabilities():
     assert np.array_equal(a.grid, render_frame(CAM, cars, noise=NO_NOISE).grid)
 
 
-def test_velocity_comes_from_the_true_state_and_labels_are_ids():
+def test_a_camera_measures_pose_and_size_but_no_velocity_and_no_id():
     msg = {"x_m": 1.0, "y_m": 0.7, "yaw_rad": math.pi / 2, "speed_mps": 0.8,
            "length_m": 0.45, "width_m": 0.18, "wheelbase_m": 0.27}
     car = vehicle_truth_from_state(decode(json.dumps(msg).encode(), State), "v7")
+    assert (car.vx_mps, car.vy_mps) == pytest.approx((0.0, 0.8))  # the truth knows it ...
     frame = render_frame(CAM, [car], noise=NO_NOISE)
-    assert frame.labels == ["v7"]
-    np.testing.assert_allclose(frame.boxes[0, 5:7], [0.0, 0.8], atol=1e-12)
+    assert frame.labels == [""] and frame.truth_labels == ("v7",)  # ... the camera does not
+    np.testing.assert_allclose(frame.boxes[0, :5], [1.0, 0.7, 0.45, 0.18, math.pi / 2], atol=1e-12)
+    np.testing.assert_array_equal(frame.boxes[0, 5:7], [0.0, 0.0])
 
 
 def test_partially_visible_vehicle_is_detected_whole_and_clipped_in_the_grid():
     car = ObjectTruth("v1", 1.98, 0.5, 0.0, 0.45, 0.18)  # mostly right of the field of view
     frame = render_frame(CAM, [car], noise=NO_NOISE)
-    assert frame.labels == ["v1"]
+    assert frame.truth_labels == ("v1",)
     assert frame.boxes[0, 2] == 0.45
     assert frame.grid[:, -1].sum() > 0 and frame.grid.shape == CAM.shape
     out = ObjectTruth("v2", 5.0, 0.5, 0.0, 0.45, 0.18)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from hub.fusion import CameraObservation, FusionParams, fuse
+from hub.tracking import Tracker, TrackerParams
 from perception_bridge import supplement
 from perception_bridge.camera import DetectorNoise, ObjectTruth, default_cameras, render_frame
 from revisor.geometry import KIND_DETECTED, KIND_SUPPLEMENTARY, box_polygons
@@ -71,25 +73,31 @@ def test_two_distinct_vehicles_never_merge(p, q, seed):
     assert len(scene.obstacles) >= 2
     for poly in box_polygons(scene.obstacles):
         assert not (poly.contains(shapely.Point(a.x_m, a.y_m)) and poly.contains(shapely.Point(b.x_m, b.y_m)))
-    # Without misses each is exactly one obstacle labelled with its id.
+    # Without misses each is exactly one detected obstacle, with its own track id.
     clean = fuse(observe([a, b], noise=DetectorNoise(0.005, 0.01, 0.0), seed=seed), NOW_NS)
-    assert sorted(clean.labels) == ["a", "b"]
+    assert len(clean.obstacles) == 2 and (clean.obstacles[:, 7] == KIND_DETECTED).all()
+    assert len(set(clean.labels)) == 2 and all(lab.startswith("t") for lab in clean.labels)
 
 
 def test_labels_are_identity_even_when_boxes_overlap():
-    obs = [CameraObservation("cam0", NOW_NS, np.array([[1.0, 1.0, 0.45, 0.18, 0.0, 0, 0, 0]]), ["a"]),
-           CameraObservation("cam1", NOW_NS, np.array([[1.0, 1.0, 0.45, 0.18, 0.0, 0, 0, 0]]), ["b"])]
-    assert sorted(fuse(obs, NOW_NS).labels) == ["a", "b"]
+    """A source that knows identities keeps them apart; cameras without ids: one camera's two boxes are
+    two objects, two cameras' overlapping boxes one."""
+    box = np.array([[1.0, 1.0, 0.45, 0.18, 0.0, 0, 0, 0]])
+    obs = [CameraObservation("cam0", NOW_NS, box, ["a"]), CameraObservation("cam1", NOW_NS, box, ["b"])]
+    assert len(fuse(obs, NOW_NS).obstacles) == 2
+    two = np.vstack([box, box + np.array([0.02, 0, 0, 0, 0, 0, 0, 0])])
+    assert len(fuse([CameraObservation("cam0", NOW_NS, two, ["", ""])], NOW_NS).obstacles) == 2
+    obs = [CameraObservation("cam0", NOW_NS, box, [""]), CameraObservation("cam1", NOW_NS, box, [""])]
+    assert len(fuse(obs, NOW_NS).obstacles) == 1
 
 
 def test_an_open_door_stays_a_separate_supplementary_obstacle_seen_once():
     door = np.array([[0.12, 0.09], [0.13, 0.09], [0.13, 0.21], [0.12, 0.21]])
     car = ObjectTruth("v1", 2.0, 1.5, 0.3, 0.45, 0.18, extras=(door,))  # in all four fields of view
     scene = fuse(observe([car], noise=DetectorNoise(0.005, 0.01, 0.0)), NOW_NS)
-    assert scene.labels.count("v1") == 1
     assert len(scene.obstacles) == 2
-    door_row = scene.obstacles[scene.labels.index("")]
-    assert door_row[7] == KIND_SUPPLEMENTARY
+    assert np.count_nonzero(scene.obstacles[:, 7] == KIND_DETECTED) == 1
+    door_row = scene.obstacles[scene.obstacles[:, 7] == KIND_SUPPLEMENTARY][0]
     tip = np.array([0.125, 0.2]) @ np.array([[math.cos(0.3), math.sin(0.3)], [-math.sin(0.3), math.cos(0.3)]])
     assert box_polygons(door_row[None])[0].buffer(0.01).contains(shapely.Point(tip + np.array([2.0, 1.5])))
 
@@ -97,7 +105,8 @@ def test_an_open_door_stays_a_separate_supplementary_obstacle_seen_once():
 def test_debris_in_the_overlap_is_one_obstacle():
     rock = np.array([[1.9, 1.4], [2.05, 1.42], [2.1, 1.55], [1.95, 1.6]])
     scene = fuse(observe([], static=[rock]), NOW_NS)
-    assert scene.labels == [""] and scene.obstacles[0, 7] == KIND_SUPPLEMENTARY
+    assert scene.labels == ["t1"] and scene.obstacles.shape == (1, 12)
+    assert scene.obstacles[0, 7] == KIND_SUPPLEMENTARY
     assert box_polygons(scene.obstacles)[0].buffer(1e-9).contains(shapely.Polygon(rock))
 
 
@@ -109,18 +118,47 @@ def test_stale_frames_are_dropped_and_the_stamp_is_the_oldest_used():
     assert set(scene.dropped) == {"cam2"}
     assert set(scene.camera_stamps) == {"cam0", "cam1", "cam3"}
     assert scene.stamp_ns == NOW_NS - 50_000_000
-    assert scene.labels == ["v1"] and scene.obstacles[0, 7] == KIND_DETECTED
+    assert len(scene.labels) == 1 and scene.obstacles[0, 7] == KIND_DETECTED
     nothing = fuse(obs, NOW_NS + 10**9)
     assert nothing.stamp_ns is None and len(nothing.obstacles) == 0 and len(nothing.dropped) == 4
 
 
-def test_merged_labelled_box_is_the_mean_and_keeps_the_velocity():
+@pytest.mark.parametrize("labels", [["v1"], [""]])
+def test_merged_detection_is_the_mean_and_its_velocity_the_trackers(labels):
     rows = [[1.0, 1.0, 0.45, 0.18, math.pi - 0.01, 0.5, 0.0, 0],
             [1.02, 1.0, 0.45, 0.18, -math.pi + 0.01, 0.5, 0, 0]]
-    obs = [CameraObservation(f"cam{i}", NOW_NS, np.array([r]), ["v1"]) for i, r in enumerate(rows)]
+    obs = [CameraObservation(f"cam{i}", NOW_NS, np.array([r]), labels) for i, r in enumerate(rows)]
     ob = fuse(obs, NOW_NS).obstacles[0]
-    np.testing.assert_allclose(ob[[0, 1, 5, 6]], [1.01, 1.0, 0.5, 0.0])
+    # A camera's velocity column is not read; one frame: velocity unknown (0 with a large sigma).
+    np.testing.assert_allclose(ob[[0, 1, 5, 6]], [1.01, 1.0, 0.0, 0.0])
+    assert ob[10] > 1.0
     assert abs(abs(ob[4]) - math.pi) < 1e-9  # circular mean across the +-pi seam
+
+
+@settings(max_examples=25, deadline=None)
+@given(p=pose, speed=st.floats(0.0, 1.0), heading=st.floats(-math.pi, math.pi), seed=st.integers(0, 10_000))
+def test_a_car_crossing_the_camera_seams_keeps_one_track_and_its_velocity(p, speed, heading, seed):
+    """Ten frames at 20 Hz through the overlaps of the four cameras (each missing it 30 % of the time):
+    one track id, the velocity within its reported uncertainty."""
+    tracker = Tracker(TrackerParams.for_scale(0.1, pos_sigma_m=NOISE.pos_sigma_m, resolution_m=0.02))
+    vx, vy = speed * math.cos(heading), speed * math.sin(heading)
+    ids, errors = set(), []
+    for k in range(10):
+        t = 0.05 * k
+        car = ObjectTruth("v1", p[0] + vx * t - 2.5 * vx * 0.05, p[1] + vy * t - 2.5 * vy * 0.05, heading,
+                          0.45, 0.18)
+        now = NOW_NS + round(t * 1e9)
+        obs = [replace(o, stamp_ns=now) for o in observe([car], seed=seed + k)]
+        scene = fuse(obs, now, FusionParams().for_grid(0.02), tracker)
+        assert len(scene.obstacles) == 1
+        ids.add(scene.labels[0])
+        if k >= 4:
+            ob = scene.obstacles[0]
+            errors.append(math.hypot(ob[5] - vx, ob[6] - vy))
+            assert errors[-1] <= 3.5 * ob[10], "the error is within the reported uncertainty"
+    assert len(ids) == 1
+    # 5 mm noise at 20 Hz is 0.14 m/s in a finite difference of two frames.
+    assert math.sqrt(np.mean(np.square(errors))) < 0.2
 
 
 @pytest.mark.parametrize("bad", [

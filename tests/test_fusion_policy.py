@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 from hub.fusion import FusionParams, fuse
 from hub.fusion_policy import ACCEPTED, DUPLICATE, REJECTED, WAITING, FusionPolicy
 from hub.fusion_service import FusionService
-from revisor import contract
+from hub.tracking import TrackerParams
+from revisor import contract, geometry
 from tests.membus import MemBus, key_matches
 
 MS = 1_000_000
@@ -259,12 +260,30 @@ def test_undecodable_payloads_are_rejected_with_a_reason(raw):
     (lambda hb, hs: hb.update(labels="v1"), "labels"),
     (lambda hb, hs: hb.update(labels=["v1", "v2"]), "labels"),
     (lambda hb, hs: hs.update(resolution_m=float("inf")), "resolution_m"),
+    (lambda hb, hs: hb.update(pos_sigma_m=-0.01), "pos_sigma_m"),
+    (lambda hb, hs: hb.update(pos_sigma_m="5 mm"), "pos_sigma_m"),
 ])
 def test_malformed_frames_are_rejected_with_their_reason(mutate, reason):
     (b, hb), (s, hs) = frame(1, T0)
     mutate(hb, hs)
     v = FusionPolicy().offer("cam0", (b, hb), (s, hs), T0)
     assert v.rejected and reason in v.reason
+
+
+def test_the_tracker_takes_the_noisiest_detector_and_the_grid_scale():
+    """Tracker tuning from what the cameras say: their ``pos_sigma_m``, the map's scale from their grid
+    (0.2 m x scale); full size with the detector's default noise before any camera said anything."""
+    policy = FusionPolicy()
+    assert policy.tracker_params() == TrackerParams.for_scale(1.0)
+    for cam, sigma in (("cam0", 0.004), ("cam1", 0.006)):
+        (b, hb), (s, hs) = frame(1, T0)
+        hb["pos_sigma_m"] = sigma
+        assert policy.offer(cam, (b, hb), (s, hs), T0).accepted
+    p = policy.tracker_params()
+    want = TrackerParams.for_scale(0.1, pos_sigma_m=0.006, resolution_m=0.02)
+    assert p.pos_sigma_m == 0.006 and p.grid_sigma_m == pytest.approx(0.02)
+    assert p.speed_sigma0_mps == pytest.approx(want.speed_sigma0_mps)
+    assert p.jerk_psd == pytest.approx(want.jerk_psd)
 
 
 def test_bad_and_unknown_camera_ids_are_rejected():
@@ -347,8 +366,10 @@ def test_the_service_fuses_on_new_frames_only_and_skips_garbage(caplog):
         obstacles, h = scenes[-1]
         assert h["camera_stamps"].keys() == {"cam0", "cam1"}  # camX's garbage never made it in
         assert h["stamp_ns"] == min(h["camera_stamps"].values())
-        assert h["labels"] == ["v1", ""]  # one vehicle seen by two cameras, one supplementary box
-        assert obstacles.shape == (2, 8)
+        # One vehicle seen by two cameras, one supplementary box: two tracks, the same over the scenes.
+        assert h["labels"] == ["t1", "t2"] and all(x["labels"] == h["labels"] for _, x in scenes)
+        assert obstacles.shape == (2, len(geometry.SCENE_COLUMNS))
+        assert list(obstacles[:, 7]) == [geometry.KIND_DETECTED, geometry.KIND_SUPPLEMENTARY]
         assert [x["seq"] for _, x in scenes] == list(range(1, len(scenes) + 1))
         assert h["resolution_m"] == 0.02 and h["dropped"] == {}
         assert h["fused_ns"] >= h["stamp_ns"]

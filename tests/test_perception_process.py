@@ -95,13 +95,14 @@ def test_every_camera_publishes_boxes_supplementary_and_grid_at_the_rate(bridge)
         header, grid = got[contract.key_grid(cam)][-1]
         assert header["resolution_m"] == pytest.approx(0.02) and len(header["origin_xy_m"]) == 2
         assert grid.dtype.name == "uint8" and grid.max() == 1
-    # v0 sits where all four views overlap: every camera detects it, labelled by its id.
+    # v0 sits where all four views overlap: every camera detects it, as a camera does: pose and size, no
+    # id, no velocity (its state says 0.5 m/s); the header gives the detector's noise for the tracker.
     for cam in CAMERAS:
         header, boxes = got[contract.key_boxes(cam)][-1]
-        assert "v0" in header["labels"] and boxes.shape[1] == len(geometry.BOX_COLUMNS)
-        i = header["labels"].index("v0")
-        assert math.hypot(boxes[i, 0] - 0.0, boxes[i, 1] + 0.6) < 0.03
-        assert boxes[i, 5] == pytest.approx(0.5)
+        assert boxes.shape[1] == len(geometry.BOX_COLUMNS) and set(header["labels"]) == {""}
+        assert header["pos_sigma_m"] == pytest.approx(0.005)
+        near = [b for b in boxes if math.hypot(b[0] - 0.0, b[1] + 0.6) < 0.03]
+        assert len(near) == 1 and near[0][5] == 0.0 and near[0][6] == 0.0
 
 
 def test_the_hub_fuses_one_obstacle_per_vehicle_plus_the_door(bridge):
@@ -110,13 +111,23 @@ def test_the_hub_fuses_one_obstacle_per_vehicle_plus_the_door(bridge):
     assert len(scenes) >= 25
     header, obstacles = scenes[-1]
     labels = header["labels"]
-    # Seen by four cameras, v0 is one obstacle; v1 one more; its door (and the map's debris) unlabelled.
-    assert labels.count("v0") == 1 and labels.count("v1") == 1
-    unlabelled = [o for o, lab in zip(obstacles, labels, strict=True) if lab == ""]
-    door = [o for o in unlabelled if math.hypot(o[0] - (-5.0 + 0.125), o[1] - (-2.7 + 0.15)) < 0.05]
-    assert len(door) == 1 and door[0][7] == geometry.KIND_SUPPLEMENTARY
+    assert obstacles.shape[1] == len(geometry.SCENE_COLUMNS)
+    assert len(set(labels)) == len(labels) and all(lab.startswith("t") for lab in labels)
+    # Seen by four cameras, v0 is one obstacle; v1 one more; its door (and the map's debris) supplementary.
+    for x, y, _yaw in VEHICLES.values():
+        near = [o for o in obstacles if math.hypot(o[0] - x, o[1] - y) < 0.03]
+        assert len(near) == 1 and near[0][7] == geometry.KIND_DETECTED
+    sup = [o for o in obstacles if o[7] == geometry.KIND_SUPPLEMENTARY]
+    door = [o for o in sup if math.hypot(o[0] - (-5.0 + 0.125), o[1] - (-2.7 + 0.15)) < 0.05]
+    assert len(door) == 1
     debris = SANDBOX.static_objects
-    assert len(unlabelled) == 1 + len(debris)
+    assert len(sup) == 1 + len(debris)
+    # Standing still for many frames: the tracks keep their ids and know they stand (the tracker's velocity,
+    # not the states' 0.5 m/s the cameras never saw).
+    before, _ = scenes[-10]
+    assert set(before["labels"]) == set(labels)
+    speed = (obstacles[:, 5] ** 2 + obstacles[:, 6] ** 2) ** 0.5
+    assert (obstacles[:, 10] < 0.3).all() and (speed <= 3.5 * obstacles[:, 10]).all(), obstacles[:, 5:]
     # The scene's stamp is the oldest camera frame it used.
     assert header["stamp_ns"] == min(header["camera_stamps"].values())
     assert set(header["camera_stamps"]) == {"cam0", "cam1", "cam2", "cam3"}

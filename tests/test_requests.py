@@ -29,6 +29,7 @@ from revision_worker.requests import (
     shard_of,
 )
 from revisor.errors import InputError
+from revisor.geometry import TRACKED_OBSTACLE_COLUMNS
 from revisor.maps import load_map
 
 SANDBOX = load_map("mcct_sandbox")
@@ -111,8 +112,35 @@ def test_far_obstacles_are_left_out_and_the_batch_equals_one_by_one():
     for ego, got in zip(egos, batch, strict=True):
         np.testing.assert_array_equal(got, obstacles_for(ego, scene, now_ns=NOW_NS))
     assert len(batch[0]) == 2 and len(batch[1]) == 2 and len(batch[2]) == 0
-    # Obstacle rows are the box rows' first seven columns: x, y, length, width, yaw, vx, vy.
-    np.testing.assert_array_equal(batch[0][0], [3.0, 1.5, 0.45, 0.18, 0.0, 0.0, 0.0])
+    # Obstacle rows are TRACKED_OBSTACLE_COLUMNS: an 8-column scene has no motion beyond its velocity.
+    np.testing.assert_array_equal(batch[0][0], [3.0, 1.5, 0.45, 0.18, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+
+def test_a_tracked_scene_keeps_its_motion_columns_and_bad_ones_are_refused():
+    row = [3.0, 1.5, 0.45, 0.18, 0.1, 0.4, 0.05, 0.0, -1.5, 0.2, 0.03, 0.4]
+    scene = parse_scene(np.array([row]), {"labels": ["t4"], "stamp_ns": NOW_NS})
+    assert scene.obstacles.shape == (1, len(TRACKED_OBSTACLE_COLUMNS))
+    np.testing.assert_array_equal(scene.obstacles[0], row[:7] + row[8:])
+    assert scene.speed_mps[0] == pytest.approx(math.hypot(0.4, 0.05) + 2 * 0.03)  # how far it may get
+    for bad in (np.zeros((1, 9)), np.array([[*row[:10], -0.1, 0.0]])):
+        with pytest.raises(InputError):
+            parse_scene(bad, {"labels": ["t4"], "stamp_ns": NOW_NS})
+
+
+@settings(max_examples=30, deadline=None)
+@given(x=st.floats(1.2, 2.6), gap=st.floats(0.01, 0.3), seed=st.integers(0, 1000))
+def test_two_egos_side_by_side_each_keeps_the_other_and_drops_itself(x, gap, seed):
+    """Track ids know no vehicle: each ego takes out the track that is its own body, never its neighbour's
+    (even touching it), and the batch gives the same."""
+    y_a, y_b = 1.2, 1.2 + 0.18 + gap
+    egos = [parse_state(_state("a", x, y_a, 0.0), "a"), parse_state(_state("b", x + 0.1, y_b, 0.0), "b")]
+    scene = _scene([_truth("a", x, y_a, 0.0), _truth("b", x + 0.1, y_b, 0.0)], 0.0, seed)
+    assert all(lab.startswith("t") for lab in scene.labels.tolist())
+    got = obstacles_for_all(egos, scene, now_ns=NOW_NS)
+    for ego, other, obs in zip(egos, egos[::-1], got, strict=True):
+        assert len(obs) >= 1
+        assert all(math.hypot(o[0] - ego.x_m, o[1] - ego.y_m) > 0.1 for o in obs), "never itself"
+        assert any(math.hypot(o[0] - other.x_m, o[1] - other.y_m) < 0.03 for o in obs), "always the other"
 
 
 def test_road_windows_are_local_prebuilt_and_carry_the_zone_offsets():

@@ -53,13 +53,16 @@ def _nominal(vid: str, accel: float = 0.5, steer: float = 0.0, stamp_ns: int | N
     return parse_nominal(msg, vid)
 
 
-def _scene(rows=(), labels=(), stamp_ns: int = NOW, seq: int = 3):
-    """Boxes (s_m, d_m, vx, vy) on the loop as the fused scene message decodes."""
+def _scene(rows=(), labels=(), stamp_ns: int = NOW, seq: int = 3, tracked: bool = False):
+    """Boxes (s_m, d_m, vx, vy) on the loop as the fused scene message decodes (``tracked``: with the
+    tracker's motion columns, zero acceleration, sigmas 0.05 m/s and 0.5 m/s^2)."""
     boxes = []
     for s_m, d_m, vx, vy in rows:
         x, y, yaw = ROAD.pose_at(s_m, d_m)
-        boxes.append([x, y, 0.45, 0.18, yaw, vx, vy, geometry.KIND_DETECTED])
-    arr = np.array(boxes, dtype=float).reshape(-1, len(geometry.BOX_COLUMNS))
+        motion = [0.0, 0.0, 0.05, 0.5] if tracked else []
+        boxes.append([x, y, 0.45, 0.18, yaw, vx, vy, geometry.KIND_DETECTED, *motion])
+    n = len(geometry.SCENE_COLUMNS if tracked else geometry.BOX_COLUMNS)
+    arr = np.array(boxes, dtype=float).reshape(-1, n)
     return parse_scene(arr, {"labels": list(labels), "stamp_ns": stamp_ns, "seq": seq, "resolution_m": 0.02})
 
 
@@ -105,7 +108,7 @@ def test_the_request_of_the_last_step_is_kept():
     cyc.step(NOW)
     req = cyc.last_requests()["v2"]
     assert req["mode"] == "full" and req["nominal"] == {"accel_mps2": 0.5, "steer_rad": 0.0}
-    assert "road" in req and req["obstacles"].shape == (0, 7)
+    assert "road" in req and req["obstacles"].shape == (0, len(geometry.TRACKED_OBSTACLE_COLUMNS))
     cyc.set_nominal("v2", _nominal("v2", stamp_ns=NOW - 10 * STALE_NS), NOW - 10 * STALE_NS)
     cyc.step(NOW)
     assert cyc.last_requests() == {}  # no command, no request
@@ -300,25 +303,27 @@ def test_revision_params_reach_every_revision_and_equal_the_core_with_those_para
 
 # ------------------------------------------------------------------------------------------ the ego itself
 @settings(max_examples=20, deadline=None)
-@given(s_m=st.floats(0.0, ROAD.length_m - 1e-3), labelled=st.booleans())
-def test_the_ego_is_not_its_own_obstacle(s_m, labelled):
+@given(s_m=st.floats(0.0, ROAD.length_m - 1e-3), label=st.sampled_from(["v2", "", "t3"]))
+def test_the_ego_is_not_its_own_obstacle(s_m, label):
+    """Labelled with its id, unlabelled, or a track of the hub's tracker (which knows no vehicle ids)."""
     cyc, _ = _cycle()
     cyc.set_state("v2", _state("v2", s_m), NOW)
     cyc.set_nominal("v2", _nominal("v2"), NOW)
     far = (s_m + 0.5 * ROAD.length_m) % ROAD.length_m
     cyc.set_scene(_scene([(s_m, LANE_D_M, 1.0, 0.0), (far, LANE_D_M, 0.0, 0.0)],
-                         ["v2" if labelled else "", "car9"]), NOW)
+                         [label, "car9"]), NOW)
     body = _only(cyc.step(NOW), "v2")
     obstacles = cyc.last_requests()["v2"]["obstacles"]
     assert obstacles.shape[0] == 0  # its own box gone, the far car out of reach
     assert body["barriers"] == [] and body["status"] != "fallback"
 
 
-def test_another_car_next_to_the_ego_stays_an_obstacle():
+@pytest.mark.parametrize("labels", [["v2", "car9"], ["t1", "t2"]])
+def test_another_car_next_to_the_ego_stays_an_obstacle(labels):
     cyc, _ = _cycle()
     cyc.set_state("v2", _state("v2", 23.0), NOW)
     cyc.set_nominal("v2", _nominal("v2"), NOW)
-    cyc.set_scene(_scene([(23.0, LANE_D_M, 1.0, 0.0), (23.8, LANE_D_M, 0.0, 0.0)], ["v2", "car9"]), NOW)
+    cyc.set_scene(_scene([(23.0, LANE_D_M, 1.0, 0.0), (23.8, LANE_D_M, 0.0, 0.0)], labels, tracked=True), NOW)
     cyc.step(NOW)
     obstacles = cyc.last_requests()["v2"]["obstacles"]
     x, y, _ = ROAD.pose_at(23.8, LANE_D_M)
