@@ -67,6 +67,19 @@ def test_every_kept_encounter_has_a_contact_free_policy_in_the_world_loop():
         assert kept == 1, f"{fam}: no kept draw in 12"
 
 
+def test_direct_off_arm_is_the_world_loop_off_run():
+    """--off-loop direct (the default) gives the same run as hub.closed_loop.run in mode off."""
+    collided = 0
+    for fam in FAMILIES:
+        for k in range(2):
+            sc = scenario_mod.parse(enc.encounter(2, fam, k))
+            world, direct = enc.run_summary(sc, "off"), enc.run_off_direct(sc)
+            world.pop("cpu_s"), direct.pop("cpu_s")
+            assert direct == world, (fam, k)
+            collided += world["collision"]
+    assert collided >= 3  # the comparison covers collisions and their verdicts too
+
+
 def test_command_json_worst_cases_and_jobs_invariance(tmp_path, capsys):
     argv = ["encounters", "--n", "6", "--seed", "3", "--json", "--no-progress",
             "--families", "cut_in", "swerve_brake", "oncoming_escape"]

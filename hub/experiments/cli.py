@@ -292,6 +292,9 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--worst", type=int, default=10, help="at most this many worst-case files (default 10)")
     e.add_argument("--families", nargs="+", metavar="FAMILY", default=None, help="only these families")
     e.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    e.add_argument("--off-loop", choices=("direct", "world"), default="direct",
+                   help="the run without revision: the world driven directly (default; the same run, "
+                        "checked by the tests) or through hub.closed_loop.run's idle perception and worker")
     args = parser.parse_args(argv)
     if args.experiment == "encounters":
         from hub.experiments.encounters import command

@@ -16,6 +16,11 @@ the vehicle model, ``advance``) without the fleet's perception and worker betwee
 worker passes the nominal through unchanged, so the ego's trajectory is the same (a test checks it against
 :func:`hub.world.run_world`); the direct loop costs a fraction.
 
+The ``off`` arm is by default driven the same way (:func:`run_off_direct`: the planner's nominal straight to
+the wheels): in mode ``off`` neither the perception nor the worker can change the run, and a test checks
+it equals :func:`hub.closed_loop.run` in mode ``off`` (``--off-loop world`` runs that instead); it costs a
+quarter.
+
 Draws are deterministic: draw ``k`` of family ``f`` uses ``numpy.random.default_rng([seed, code(f), k])``;
 the ``N`` kept encounters are split evenly over the families and each family keeps its first kept draws in
 ``k`` order, so the same ``--seed`` gives the same encounters and results whatever ``--jobs``.
@@ -39,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from hub import scenario as scenario_mod
-from hub.closed_loop import RunResult, ScenarioWorld, run
+from hub.closed_loop import STANDSTILL_MPS, RunResult, ScenarioWorld, run
 from hub.world import Body
 from revisor.errors import InputError
 from revisor.geometry import rectangles_overlap
@@ -57,7 +62,6 @@ POLICIES = ("brake", "hold", "throttle")
 #: Stable codes of the families (part of the draw's seed: never renumber).
 FAMILY_CODES = {"cut_in": 1, "hard_brake": 2, "swerve_brake": 3, "tailgater": 4, "lane_change_follower": 5,
                 "oncoming_escape": 6, "crossing": 7}
-STANDSTILL_MPS = 0.1
 STANDSTILL_MIN_S = 1.0
 
 
@@ -434,63 +438,18 @@ def oracle(scenario: scenario_mod.Scenario, policies: Iterable[str] = POLICIES, 
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _fault_module():
-    try:  # the one fault rule, when it has moved to the ground floor
-        from revisor import fault  # type: ignore[attr-defined]
-    except ImportError:
-        from hub.experiments import fault
-    return fault
-
-
-def _lane_history(road: ReferencePath, xy: np.ndarray, dt: float) -> tuple[float, bool]:
-    """(time since the lane index last changed, mid lane change now) of a trajectory (rows x, y)."""
-    d = np.array([road.project(float(x), float(y)).d_m for x, y in xy[:, :2]])
-    lane = np.round(d / LANE_W_M)
-    changes = np.flatnonzero(np.diff(lane) != 0)
-    since = math.inf if not len(changes) else (len(d) - 1 - (int(changes[-1]) + 1)) * dt
-    return since, bool(abs(d[-1] - LANE_W_M * lane[-1]) > 0.3)
-
-
-def judge(scenario: scenario_mod.Scenario, result: RunResult) -> dict[str, Any] | None:
-    """The run's collision with the verdict of the fault rule (``None``: no collision).
-
-    Uses the run's own judgement when :func:`hub.closed_loop.run` provides one (``result.collisions``);
-    otherwise applies :func:`hub.experiments.fault.classify` to the first contact here, with the SUMO
-    experiment's inputs: lateral speeds in the frame of the road at the ego, lane changes from the lane index
-    (lane width 3.5 m from the road's reference line) and being off a lane centre by more than 0.3 m."""
-    m = result.metrics
-    if not m["collision"]:
+def judge(result: RunResult) -> dict[str, Any] | None:
+    """The run's first collision as judged by the one fault rule (``RunResult.collisions``, from
+    :func:`hub.closed_loop.judge` and :mod:`revisor.fault`), or ``None``. A contact step with several
+    contacts counts once; the ego is at fault if it is at fault in any of them."""
+    cs = result.collisions
+    if not cs:
         return None
-    own = getattr(result, "collisions", None)
-    if own:
-        c = own[0]
-        get = c.get if isinstance(c, Mapping) else (lambda k, c=c: getattr(c, k, None))
-        return {"t_s": m["collision_time_s"], "other": get("other") or m["collision_with"],
-                "kind": get("kind"), "ego_at_fault": bool(get("ego_at_fault")), "reason": get("reason")}
-    fault = _fault_module()
-    tr, dt = result.trace, scenario.dt_s
-    road = ReferencePath(scenario.road.centerline_m)
-    other_id = str(m["collision_with"]).split(":")[0]
-    spec = next(v for v in scenario.vehicles if v.id == other_id)
-    ego_xy = np.column_stack([tr["x_m"], tr["y_m"]])
-    ex, ey, eyaw, ev = (float(tr[k][-1]) for k in ("x_m", "y_m", "yaw_rad", "speed_mps"))
-    heading = road.project(ex, ey).heading_rad
-    nx, ny = -math.sin(heading), math.cos(heading)
-    pose = tr[f"pose:{other_id}"]
-    ox, oy, oyaw = (float(v) for v in pose[-1])
-    px, py = (float(pose[-2][0]), float(pose[-2][1])) if len(pose) > 1 else (ox, oy)
-    o_lat = ((ox - px) * nx + (oy - py) * ny) / dt
-    e_lat = ev * (math.cos(eyaw) * nx + math.sin(eyaw) * ny)
-    e_since, e_changing = _lane_history(road, ego_xy, dt)
-    o_since, o_changing = _lane_history(road, pose, dt)
-    p = scenario.ego.params
-    ego = fault.Party(ex, ey, eyaw, p.length_m, p.width_m, e_lat, e_since,
-                      e_changing and e_lat * (1 if (ox - ex) * nx + (oy - ey) * ny > 0 else -1) > 0.3, None)
-    other = fault.Party(ox, oy, oyaw, spec.params.length_m, spec.params.width_m, o_lat, o_since, o_changing,
-                        None)
-    v = fault.classify(ego, other)
-    return {"t_s": m["collision_time_s"], "other": m["collision_with"], "kind": v.kind,
-            "ego_at_fault": v.ego_at_fault, "reason": v.reason}
+    first = cs[0]
+    fault = [c for c in cs if c["ego_at_fault"]]
+    c = fault[0] if fault else first
+    return {"t_s": c["t_s"], "other": c["other"], "part": c["part"], "kind": c["kind"],
+            "ego_at_fault": bool(c["ego_at_fault"]), "reason": c["reason"]}
 
 
 def run_summary(scenario: scenario_mod.Scenario, mode: str) -> dict[str, Any]:
@@ -499,12 +458,8 @@ def run_summary(scenario: scenario_mod.Scenario, mode: str) -> dict[str, Any]:
     res = run(scenario, mode)
     cpu_s = time.process_time() - c0
     m, tr = res.metrics, res.trace
-    driven = np.isfinite(tr["accel0_mps2"])  # the final record carries no command
-    still = (tr["speed_mps"] < STANDSTILL_MPS) & driven
-    wants = still & (tr["accel0_mps2"] > 0.0)  # stopped while the planner asks to drive
-    standstill_s = m.get("standstill_s", float(np.count_nonzero(still)) * scenario.dt_s)
-    held_s = m.get("held_standstill_s", float(np.count_nonzero(wants)) * scenario.dt_s)
-    col = judge(scenario, res)
+    standstill_s, held_s = m["standstill_s"], m["held_standstill_s"]  # below closed_loop.STANDSTILL_MPS
+    col = judge(res)
     return {
         "collision": col is not None,
         "at_fault": bool(col and col["ego_at_fault"]),
@@ -519,10 +474,90 @@ def run_summary(scenario: scenario_mod.Scenario, mode: str) -> dict[str, Any]:
         "revised_steps": int(m["revised_steps"]),
         "standstill_s": _r(standstill_s, 2),
         "held_standstill_s": _r(held_s, 2),
-        "stopped_at_end": bool(tr["speed_mps"][-1] < STANDSTILL_MPS),
+        "stopped_at_end": bool(tr["speed_mps"][-1] < STANDSTILL_MPS) and not m["collision"],
         "revision_errors": len(m["failures"]),
         "simulated_s": _r(m["simulated_s"], 2),
         "cpu_s": _r(cpu_s, 4),
+    }
+
+
+def run_off_direct(scenario: scenario_mod.Scenario) -> dict[str, Any]:
+    """The ``off`` arm without the fleet's perception and worker in between (``--off-loop direct``).
+
+    In mode ``off`` the worker passes the nominal through unchanged and the ego's planner
+    (:meth:`hub.closed_loop.ScenarioWorld.nominal`) reads the world's truth, not the perceived scene, so the
+    run is the same as :func:`hub.closed_loop.run` in mode ``off``: the same world, contact test (separating
+    axes; minimum distance with shapely, as :mod:`hub.world`), vehicle model and fault judgement
+    (:func:`hub.closed_loop.judge`); ``tests/test_encounters.py`` checks the two agree. What it saves is the
+    perception, fusion and worker cycle of every step, which cannot change an ``off`` run."""
+    import shapely
+
+    from hub.closed_loop import judge as judge_contact
+    from hub.world import Contact
+
+    c0 = time.process_time()
+    world = ScenarioWorld(scenario)
+    p, dt = scenario.ego.params, scenario.dt_s
+    n = round(scenario.duration_s / dt)
+    keys = ("t_s", "x_m", "y_m", "yaw_rad", "speed_mps", "accel0_mps2")
+    tr: dict[str, list[float]] = {k: [] for k in keys}
+    poses: dict[str, list] = {v.id: [] for v in scenario.vehicles}
+    speeds: dict[str, list] = {v.id: [] for v in scenario.vehicles}
+    min_dist, depth, contacts = math.inf, 0.0, []
+    for k in range(n + 1):
+        t = k * dt
+        bodies = world.bodies(t)
+        ego = next(b for b in bodies if b.id == "ego")
+        mine = ego.parts()
+        mine_poly = shapely.union_all(shapely.polygons([c for _, c in mine]))
+        for other in bodies:
+            if other.id == "ego":
+                continue
+            poses[other.id].append((other.x_m, other.y_m, other.yaw_rad))
+            speeds[other.id].append(other.speed_mps)
+            if math.hypot(other.x_m - ego.x_m, other.y_m - ego.y_m) > ego.reach_m + other.reach_m + 50.0:
+                continue
+            theirs = other.parts()
+            d = float(np.min(shapely.distance(mine_poly, shapely.polygons([c for _, c in theirs]))))
+            min_dist = min(min_dist, d)
+            if d <= 0.0:
+                hit = next((nm for nm, c in theirs if any(rectangles_overlap(m, c) for _, m in mine)), None)
+                if hit is not None:
+                    contacts.append(Contact(t, "ego", other.id, hit))
+        depth = max(depth, world.departure_m("ego"))
+        s = world.ego_state("ego")
+        stop = bool(contacts) or k == n
+        a0 = math.nan if stop else None
+        if not stop:
+            a0, d0 = world.nominal("ego", t, bodies)
+        for key, val in (("t_s", t), ("x_m", s.x_m), ("y_m", s.y_m), ("yaw_rad", s.yaw_rad),
+                         ("speed_mps", s.speed_mps), ("accel0_mps2", a0)):
+            tr[key].append(val)
+        if stop:
+            break
+        world.advance({"ego": step(s, p, a0, d0, dt)}, t)
+    trace = {k: np.asarray(v, dtype=np.float64) for k, v in tr.items()}
+    for vid in poses:
+        trace[f"pose:{vid}"] = np.asarray(poses[vid], dtype=np.float64)
+        trace[f"speed:{vid}"] = np.asarray(speeds[vid], dtype=np.float64)
+    driven = np.isfinite(trace["accel0_mps2"])
+    still = driven & (trace["speed_mps"] < STANDSTILL_MPS)
+    cs = [judge_contact(scenario, trace, c) for c in contacts]
+    fault = [c for c in cs if c["ego_at_fault"]]
+    c = (fault or cs or [None])[0]
+    col = None if c is None else {"t_s": c["t_s"], "other": c["other"], "part": c["part"], "kind": c["kind"],
+                                  "ego_at_fault": bool(c["ego_at_fault"]), "reason": c["reason"]}
+    return {
+        "collision": col is not None, "at_fault": bool(col and col["ego_at_fault"]), "collision_detail": col,
+        "road_departure": depth > 0.0, "departure_depth_m": _r(depth),
+        "min_distance_m": _r(min_dist) if math.isfinite(min_dist) else None,
+        "sum_abs_delta_accel": 0.0, "sum_abs_delta_steer": 0.0, "steps": int(np.count_nonzero(driven)),
+        "fallbacks": 0, "revised_steps": 0,
+        "standstill_s": _r(float(np.count_nonzero(still)) * dt, 2),
+        "held_standstill_s": _r(float(np.count_nonzero(still & (trace["accel0_mps2"] > 0.0))) * dt, 2),
+        "stopped_at_end": bool(trace["speed_mps"][-1] < STANDSTILL_MPS) and col is None,
+        "revision_errors": 0, "simulated_s": _r(float(trace["t_s"][-1]), 2),
+        "cpu_s": _r(time.process_time() - c0, 4),
     }
 
 
@@ -541,16 +576,21 @@ def filter_draw(seed: int, family: str, k: int) -> dict[str, Any]:
             "outcomes": [asdict(o) for o in outcomes], "filter_cpu_s": time.process_time() - c0}
 
 
-def run_draw(seed: int, family: str, k: int) -> dict[str, Any]:
-    """Both arms of one kept encounter."""
+OFF_LOOPS = ("direct", "world")
+
+
+def run_draw(seed: int, family: str, k: int, off_loop: str = "direct") -> dict[str, Any]:
+    """Both arms of one kept encounter; the ``off`` arm by :func:`run_off_direct` (``off_loop="direct"``)
+    or by :func:`hub.closed_loop.run` (``"world"``): the same run, the first without the idle
+    perception and worker."""
     sc = scenario_mod.parse(encounter(seed, family, k), where=f"encounter {family} #{k}")
-    return {"family": family, "k": k, "with_revision": run_summary(sc, "full"),
-            "without_revision": run_summary(sc, "off")}
+    off = run_off_direct(sc) if off_loop == "direct" else run_summary(sc, "off")
+    return {"family": family, "k": k, "with_revision": run_summary(sc, "full"), "without_revision": off}
 
 
-def _call(task: tuple[str, int, str, int]) -> dict[str, Any]:
-    what, seed, family, k = task
-    return (filter_draw if what == "filter" else run_draw)(seed, family, k)
+def _call(task: tuple[Any, ...]) -> dict[str, Any]:
+    what, *rest = task
+    return (filter_draw if what == "filter" else run_draw)(*rest)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -616,7 +656,8 @@ def _map(tasks: list[tuple[str, int, str, int]], jobs: int, pool: Any, on_done: 
 
 
 def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequence[str] | None = None,
-                   show_progress: bool = True, max_draws_factor: int = 20) -> dict[str, Any]:
+                   show_progress: bool = True, max_draws_factor: int = 20, off_loop: str = "direct"
+                   ) -> dict[str, Any]:
     """Draw and filter until ``n`` encounters are kept (split over the families), run both arms of each.
 
     Returns the result document (see :func:`markdown` and the module docstring). ``jobs``: worker
@@ -689,7 +730,7 @@ def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequ
                                     f"w/o {stats['collisions']['without_revision']}")
                 bar.update(1)
 
-        runs = _map([("run", seed, f, k) for f, k in chosen], jobs, pool, run_done)
+        runs = _map([("run", seed, f, k, off_loop) for f, k in chosen], jobs, pool, run_done)
         if bar is not None:
             bar.close()
     finally:
@@ -697,7 +738,7 @@ def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequ
             pool.shutdown()
     wall = time.perf_counter() - t0
     return assemble(n, seed, fams, quota, filtered, next_k, chosen, runs, wall_s=wall, filter_wall_s=t_filter,
-                    jobs=jobs, provenance=prov)
+                    jobs=jobs, provenance=prov, off_loop=off_loop)
 
 
 def assemble(n: int, seed: int, fams: Sequence[str], quota: Mapping[str, int],
@@ -744,6 +785,7 @@ def assemble(n: int, seed: int, fams: Sequence[str], quota: Mapping[str, int],
                    "wall_s": _r(extra.get("wall_s", 0.0), 2),
                    "filter_wall_s": _r(extra.get("filter_wall_s", 0.0), 2),
                    "jobs": extra.get("jobs")},
+        "off_loop": extra.get("off_loop"),
         "provenance": extra.get("provenance"),
         "encounters": [{"family": r["family"], "k": r["k"], **{a: _brief(r[a]) for a in ARMS}} for r in runs],
     }
@@ -872,7 +914,7 @@ def command(args: Any) -> int:
         return 2
     try:
         doc = run_experiment(args.n, args.seed, jobs=args.jobs, families=fams,
-                             show_progress=not args.no_progress)
+                             show_progress=not args.no_progress, off_loop=args.off_loop)
     except InputError as exc:  # a generated encounter the schema refuses: a bug of the generator
         print(f"revisor experiment encounters: {exc}", file=sys.stderr)
         return 2
