@@ -4,6 +4,13 @@
 - on the cut-in and ramp scenarios the full revision stays inside the drivable area and moves less
   sideways than the obstacles-only revision (the paper: 5.95 m -> 2.84 m);
 - the irregular obstacle is hit without supplementary boxes and avoided with them (the ablation);
+- the five scenarios of issue 9 (oncoming traffic in the only escape lane, a leader braking at the ego's
+  own limit, a swerve-in while braking, a fast follower in the target lane, a car creeping up behind a
+  stopped ego): each collides without revision as described (with the fault rule's verdict), each has a
+  safe option that a scripted ego driving the same world shows (braking in lane, keeping the lane, driving
+  on once clear), and the revision is safe, brakes in lane instead of escaping into the oncoming lane,
+  and does not freeze the stopped ego;
+- every collision is judged (who was at fault and why) and the table says so; standstill time is reported;
 - scenario files are validated: unknown keys are rejected with the key's path.
 
 Real closed loops (:func:`hub.world.run_world`: the shared vehicle model and planners, the fleet's
@@ -17,6 +24,7 @@ import io
 import json
 import re
 from contextlib import redirect_stdout
+from dataclasses import replace
 from functools import cache
 
 import numpy as np
@@ -24,12 +32,17 @@ import pytest
 import shapely
 
 from hub import closed_loop, scenario, scenario_cli
-from hub.world import ego_state_of, perceive
+from hub.world import ego_state_of, perceive, run_world
 from revision_worker.requests import obstacles_for
 from revisor.geometry import KIND_SUPPLEMENTARY, box_corners
+from vehicle_agents.planners import IdmParams
 
 ALL = scenario.list_names()
 LATERAL = ["cut_in_right", "cut_in_curve", "ramp_left", "ramp_behind", "mcct_cut_in"]
+#: Issue 9's scenarios: (the vehicle the unrevised ego collides with, the ego at fault?).
+ISSUE9 = {"oncoming_escape": ("stopped", True), "leader_brake_limit": ("leader", True),
+          "swerve_in_braking": ("swerver", False), "fast_follower_target_lane": ("follower", True),
+          "creeping_behind": ("creeper", False)}
 
 
 @cache
@@ -78,6 +91,111 @@ def test_full_stays_on_the_road_and_moves_less_sideways_than_obstacles_only(name
 def test_obstacles_only_escapes_by_leaving_the_road(name):
     """The physical reason the road rows matter here: the obstacle-only escape crosses the edge."""
     assert _run(name, "obstacles").metrics["road_departure"]
+
+
+# ------------------------------------------------------------------------------------- issue 9's five
+@pytest.mark.parametrize("name", ISSUE9)
+def test_issue9_scenarios_collide_without_revision_as_described(name):
+    other, at_fault = ISSUE9[name]
+    r = _run(name, "off")
+    assert r.metrics["collision"] and r.metrics["collision_with"] == other, r.metrics["collision_with"]
+    assert [c["other"] for c in r.collisions] == [other]
+    assert r.collisions[0]["ego_at_fault"] is at_fault, r.collisions[0]
+
+
+class _SafeOption(closed_loop.ScenarioWorld):
+    """The scenario's world with a scripted ego in place of its planner (run in mode off): ``brake`` =
+    the lane follower's steering with full braking from ``from_s``; ``keep_lane`` = the lane follower on the
+    ego's own lane (no lane change); ``follow`` = the lane follower with the car's full acceleration and a
+    1 m / 0.5 s gap to its leader (drive on as soon as the way ahead clears)."""
+
+    def __init__(self, sc, policy, from_s=0.0):
+        super().__init__(sc)
+        self.policy, self.from_s = policy, from_s
+        lane, p = self.planner.before, sc.ego.params
+        if policy == "follow":
+            lane = replace(lane, idm=IdmParams(desired_speed_mps=sc.ego.planner.desired_speed_mps,
+                                               time_headway_s=0.5, min_gap_m=1.0, accel_mps2=p.accel_max_mps2,
+                                               comfort_decel_mps2=3.0, max_decel_mps2=-p.accel_min_mps2))
+        self.lane = lane
+
+    def nominal(self, vehicle_id, t_s, bodies):
+        others = [closed_loop.Neighbour(s.x_m, s.y_m, s.yaw_rad, s.speed_mps, v.params.length_m,
+                                        v.params.width_m) for s, v in zip(self.others, self.sc.vehicles,
+                                                                           strict=True)]
+        accel, steer = self.lane.command(self.ego, self.sc.ego.params, others)
+        if self.policy == "brake" and t_s >= self.from_s:
+            accel = self.sc.ego.params.accel_min_mps2
+        return accel, steer
+
+
+#: The safe option of each (what a correct safety layer can do): policy, from when; 0.1 s after the
+#: disturbance starts where it starts later (a reaction, not foreknowledge).
+SAFE_OPTION = {"oncoming_escape": ("brake", 0.0), "leader_brake_limit": ("brake", 1.1),
+               "swerve_in_braking": ("brake", 0.6), "fast_follower_target_lane": ("keep_lane", 0.0),
+               "creeping_behind": ("follow", 0.0)}
+
+
+@pytest.mark.parametrize("name", ISSUE9)
+def test_issue9_scenarios_have_a_safe_option(name):
+    """The scenarios are fair: a scripted ego in the same world (same vehicles, same model) avoids every
+    contact and stays on the road, over the whole scenario."""
+    sc = scenario.load(name)
+    world = _SafeOption(sc, *SAFE_OPTION[name])
+    departure = [0.0]
+
+    def observe(rec):
+        departure[0] = max(departure[0], rec.departure_m)
+
+    res = run_world(world, mode="off", perception=closed_loop.perception_of(sc, True),
+                    duration_s=sc.duration_s, observer=observe)
+    assert world.collision is None, f"{name}: the safe option hit {world.collision}"
+    assert res.simulated_s == pytest.approx(sc.duration_s) and departure[0] == 0.0
+    if name == "creeping_behind":
+        assert world.ego.speed_mps > 5.0, "it drove on"
+
+
+def test_oncoming_escape_the_revision_brakes_in_lane_instead_of_escaping_into_the_oncoming_lane():
+    for mode in ("obstacles", "full"):
+        m = _run("oncoming_escape", mode).metrics
+        assert not m["collision"], (mode, m["collision_with"], m["fault_reason"])
+        # the body stays right of the centre line (1.75 m; half width 0.9 m)
+        assert m["max_lateral_offset_m"] < 0.85, (mode, m["max_lateral_offset_m"])
+
+
+def test_creeping_behind_the_stopped_ego_drives_on_once_the_way_ahead_is_clear():
+    r = _run("creeping_behind", "full")
+    m, tr = r.metrics, r.trace
+    assert not m["collision"], (m["collision_with"], m["fault_reason"])
+    assert m["held_standstill_s"] < 1.0, "not held still against its planner for long"
+    assert m["standstill_s"] < 4.0, "stands while the car ahead stands (3 s), then drives on"
+    # driving on at its own planner's gentle pace (IDM 1 m/s2): moving at the end, well clear of the start
+    assert tr["speed_mps"][-1] > 2.0 and tr["x_m"][-1] - tr["x_m"][0] > 5.0
+
+
+def test_standstill_counts_the_time_below_0_1_mps_and_held_the_part_against_the_nominal():
+    """Behind a car that never drives off (and no creeper), in mode off: standing the whole run, never
+    held (the IDM at its minimum gap asks for no acceleration)."""
+    data = _raw("creeping_behind")
+    data["vehicles"] = [data["vehicles"][0]]
+    data["vehicles"][0]["behaviour"]["hold_s"] = 600.0
+    sc = scenario.parse(data).shortened()
+    m = closed_loop.run(sc, "off").metrics
+    assert m["standstill_s"] == pytest.approx(sc.duration_s, abs=0.06) and m["held_standstill_s"] == 0.0
+    off = _run("creeping_behind", "off").metrics
+    assert 0.0 < off["held_standstill_s"] <= off["standstill_s"] < off["simulated_s"]
+
+
+def test_every_collision_in_the_table_says_who_was_at_fault_and_why():
+    runs = [_jsonable_summary(name, mode) for name in ("leader_brake", "ramp_behind") for mode in ("off",)]
+    rows = scenario_cli.table_rows(runs, {})
+    col = rows[0].index("at fault (why)")
+    assert [r[col] for r in rows[1:]] == ["ego (ego hit its leader)", "other (the follower hit the ego)"]
+    assert rows[0].index("standstill [s]") > col
+
+
+def _jsonable_summary(name, mode):
+    return scenario_cli._jsonable(_run(name, mode).summary())
 
 
 def test_irregular_load_is_hit_without_supplementary_boxes_and_avoided_with_them():
@@ -206,7 +324,9 @@ def test_cli_suite_writes_json_table_and_plots(tmp_path):
     for r in runs:
         assert {"scenario", "mode", "collision", "min_distance_m", "min_h", "max_lateral_offset_m",
                 "road_departure", "road_departure_depth_m", "mean_abs_delta_accel_mps2", "fallbacks",
-                "runtime_s"} <= set(r)
+                "runtime_s", "collisions", "ego_at_fault", "fault_reason", "collision_kind", "standstill_s",
+                "held_standstill_s"} <= set(r)
+    assert runs[0]["collisions"][0]["ego_at_fault"] is False and runs[0]["collisions"][0]["other"] == "bv"
     assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
     assert (tmp_path / "results.md").read_text().startswith("| scenario | mode |")
     assert (tmp_path / "mcct_cut_in.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
