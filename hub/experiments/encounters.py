@@ -701,7 +701,7 @@ def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequ
                     continue
                 cap = max_draws_factor * quota[f] + 20  # a family that keeps (almost) nothing stops here
                 tried = next_k[f]
-                rate = (have + 1) / (tried + 2)
+                rate = (have + 1) / (tried + 1)  # most draws are kept: start from "all", then measured
                 batch = min(max(math.ceil(need / rate * 1.1), jobs), 4 * need + 2 * jobs, cap - tried)
                 if batch <= 0:
                     continue
