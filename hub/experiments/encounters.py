@@ -1,9 +1,10 @@
 """``revisor experiment encounters``: a falsification testbed of randomised short encounters.
 
 Each encounter is a scenario of :mod:`hub.scenario` (plain data, parsed by :func:`hub.scenario.parse`) drawn
-from one *family* (a cut-in, a leader braking hard, ...) on a straight or curved road with 1-4 other full-size
-cars, a few seconds long at dt 0.05 s. It is run with revision (mode ``full``) and without (mode ``off``) by
-:func:`hub.closed_loop.run`, the world loop of the scenario suite: the fleet's perception, fusion and worker.
+from one *family* (a cut-in, a leader braking hard, ...) on a straight or curved road with 1-4 other road
+users (full-size cars; pedestrians and cyclists among the crossing traffic), 5-7 s at dt 0.05 s. It is run
+with revision (mode ``full``) by :func:`hub.closed_loop.run`, the world loop of the scenario suite (the
+fleet's perception, fusion and worker), and without (mode ``off``). Parameter ranges: docs/encounters.
 
 **Only encounters that some simple action survives are kept.** Before the two runs, a few open-loop ego
 policies are driven against the scripted other vehicles in the same world (:class:`OracleWorld`, a
