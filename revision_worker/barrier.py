@@ -221,3 +221,26 @@ def constraint_rows(st: BarrierState, speed: float, wheelbase: float, *, accel_m
     # (with the obstacle's acceleration: w_dot = (r_lon - a, r_lat - v^2 t / L))
     fs_b = hf_d1 * w1 + hf_d2 * w2 + hf_w1 * st.r1 + hf_w2 * st.r2 + beta * h_f
     return ObstacleTerms(h=h, h_dot=h_dot, cbf_G=cbf_G, cbf_b=cbf_b, fs_G=fs_G, fs_b=fs_b, h_f=h_f)
+
+
+def situation_gains(st: BarrierState, speed_mps: float | np.ndarray, wheelbase_m: float | np.ndarray,
+                    accel_min_mps2: float | np.ndarray, tan_steer_max: float | np.ndarray,
+                    alpha_gain: float, alpha_max: float) -> np.ndarray:
+    """Class-K gain ``alpha1 = alpha2`` of eq. (d cbf) per obstacle, scheduled on the situation.
+
+    The feasibility bound ``alpha <= 2 A / c`` (``revision_worker.core.class_k_gains``) holds for the speed
+    ``c`` at which the gap to *this* obstacle closes and the authority ``A`` the ego has *in that
+    direction*: braking along its heading (``|accel_min|``), steering across it (``v^2 tan(delta_max) / L``,
+    at most ``|accel_min|``: at low speed the wheel cannot push the ego sideways). With the obstacle at
+    bearing ``theta`` in the frozen frame, ``c = -(d . w) / |d|`` and
+    ``A = |accel_min| |cos theta| + A_lat |sin theta|``; ``alpha = min(alpha_max, alpha_gain A / c)``.
+    A stopped car straight ahead gives the speed-only schedule (``c = v``); a car alongside closing in
+    sideways gets a small gain (an early reaction) when the ego is slow; receding traffic gets
+    ``alpha_max``. Evaluated once per call and held constant in the derivatives, like the frozen frame.
+    """
+    dist = np.maximum(np.hypot(st.d1, st.d2), 1e-9)
+    closing = np.maximum(-(st.d1 * st.w1 + st.d2 * st.w2) / dist, 1e-3)
+    brake = np.abs(accel_min_mps2)
+    lat = np.minimum(brake, np.square(speed_mps) * tan_steer_max / wheelbase_m)
+    authority = brake * np.abs(st.d1) / dist + lat * np.abs(st.d2) / dist
+    return np.minimum(alpha_max, alpha_gain * authority / closing)

@@ -56,14 +56,20 @@ def revise_many(requests: Sequence[dict[str, Any] | RevisionInput]) -> list[dict
         risky = risky_obstacles(barrier.h, barrier.h_dot, per_row([p.risk_h_max for p in prm]),
                                 per_row([p.risk_time_s for p in prm]))
         if risky.any():
-            gains = [class_k_gains(p, lm.accel_min_mps2, float(inputs[i].ego[3]))
-                     for p, lm, i in zip(prm, lim, owners, strict=True)]
-            terms = constraint_rows(barrier, ego_rows[:, 3], ego_rows[:, 6],
-                                    accel_min_mps2=per_row([lm.accel_min_mps2 for lm in lim]),
+            a_min = per_row([lm.accel_min_mps2 for lm in lim])
+            tan_max = np.tan(per_row([lm.steer_max_rad for lm in lim]))
+            alpha1 = np.empty(len(obs))
+            alpha2 = np.empty(len(obs))
+            # Gains per vehicle through the one rule of ``revise`` (``core.class_k_gains``), on each
+            # vehicle's slice of the rows.
+            for p, i in zip(prm, owners, strict=True):
+                lo, hi = offsets[i], offsets[i + 1]
+                g1, g2 = class_k_gains(p, a_min[lo:hi], ego_rows[lo:hi, 3], _slice(barrier, lo, hi),
+                                       ego_rows[lo:hi, 6], tan_max[lo:hi])
+                alpha1[lo:hi], alpha2[lo:hi] = g1, g2
+            terms = constraint_rows(barrier, ego_rows[:, 3], ego_rows[:, 6], accel_min_mps2=a_min,
                                     accel_max_mps2=per_row([lm.accel_max_mps2 for lm in lim]),
-                                    alpha1=per_row([g[0] for g in gains]),
-                                    alpha2=per_row([g[1] for g in gains]),
-                                    beta=per_row([p.beta for p in prm]))
+                                    alpha1=alpha1, alpha2=alpha2, beta=per_row([p.beta for p in prm]))
     out = []
     for i, inp in enumerate(inputs):
         lo, hi = offsets[i], offsets[i + 1]

@@ -43,12 +43,14 @@ from revision_worker.barrier import (
     ObstacleTerms,
     barrier_state,
     constraint_rows,
+    situation_gains,
 )
 from revision_worker.gatekeeper import (
     GatekeeperParams,
     ObstacleSets,
     Verdict,
     ego_rollout,
+    followers_behind,
     horizon_steps,
     obstacle_sets,
     verify,
@@ -91,20 +93,29 @@ def _active(G: np.ndarray, b: np.ndarray, u: np.ndarray, names: list[str]) -> li
     return [n for n, s, bb in zip(names, slack, b.tolist(), strict=True) if s <= 1e-6 * max(1.0, abs(bb))]
 
 
-def class_k_gains(prm: RevisionParams, accel_min_mps2: float, speed_mps: float) -> tuple[float, float]:
-    """``(alpha1, alpha2)`` of eq. (d cbf): fixed when both are set, else speed-adaptive.
+def class_k_gains(prm: RevisionParams, accel_min_mps2: float | np.ndarray, speed_mps: float | np.ndarray,
+                  barrier: BarrierState | None = None, wheelbase_m: float | np.ndarray = 1.0,
+                  tan_steer_max: float | np.ndarray = 1.0) -> tuple[Any, Any]:
+    """``(alpha1, alpha2)`` of eq. (d cbf): fixed when both are set, else adaptive (scalars, or one per
+    obstacle row).
 
     Straight approach to a stopped obstacle at closing speed ``v`` with ``x = d_lon - l_lon``, braking
     authority ``A = |accel_min|`` and ``alpha1 = alpha2 = alpha``: ``h_F * l_lon = A - 2 alpha v + alpha^2 x``
     and, under full braking, ``d(h_F)/dt * l_lon = 2 alpha A - alpha^2 v``. On the boundary ``h_F = 0`` this
     is non-negative iff ``v <= 2 A / alpha``: the feasibility row of eq. (ob fs cons) can be met there only
-    while ``alpha <= 2 A / v``. The gain is evaluated once per call and held constant in the derivatives,
-    like the frozen ego frame.
+    while ``alpha <= 2 A / v``. With ``prm.situation_gains`` (the default) ``v`` and ``A`` are each
+    obstacle's own closing speed and the ego's authority toward it (:func:`barrier.situation_gains`);
+    otherwise ``v`` is the ego's speed for every obstacle. Evaluated once per call and held constant in the
+    derivatives, like the frozen ego frame.
     """
     if prm.alpha1 > 0.0 and prm.alpha2 > 0.0:
         return prm.alpha1, prm.alpha2
-    alpha = min(prm.alpha_max, prm.alpha_gain * abs(accel_min_mps2) / max(speed_mps, 1e-3))
-    return alpha, alpha
+    if prm.situation_gains and barrier is not None:
+        alpha = situation_gains(barrier, speed_mps, wheelbase_m, accel_min_mps2, tan_steer_max,
+                                prm.alpha_gain, prm.alpha_max)
+        return alpha, alpha
+    alpha = np.minimum(prm.alpha_max, prm.alpha_gain * np.abs(accel_min_mps2) / np.maximum(speed_mps, 1e-3))
+    return (float(alpha), float(alpha)) if np.ndim(alpha) == 0 else (alpha, alpha)
 
 
 def revise(request: dict[str, Any]) -> dict[str, Any]:
@@ -221,7 +232,8 @@ def assemble(inp: RevisionInput) -> Assembled:
         # Rows are computed (for all obstacles at once: numpy's cost is flat in N here) only when some
         # obstacle is risky; far, receding traffic costs just the barrier values.
         if inp.mode != "off" and risky.any():
-            alpha1, alpha2 = class_k_gains(prm, lim.accel_min_mps2, speed_mps)
+            alpha1, alpha2 = class_k_gains(prm, lim.accel_min_mps2, speed_mps, barrier, wheelbase_m,
+                                           math.tan(lim.steer_max_rad))
             terms = constraint_rows(barrier, speed_mps, wheelbase_m, accel_min_mps2=lim.accel_min_mps2,
                                     accel_max_mps2=lim.accel_max_mps2, alpha1=alpha1, alpha2=alpha2,
                                     beta=prm.beta)
@@ -246,7 +258,7 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
                         active=[])
         return response
 
-    gate = _Gate(inp, road)
+    gate = _Gate(inp, road) if inp.params.gatekeeper else _NO_GATE
     a0, t0 = u0.tolist()
     in_bounds = qp.u_min[0] <= a0 <= qp.u_max[0] and qp.u_min[1] <= t0 <= qp.u_max[1]
     if in_bounds and _satisfied(qp.G, qp.b, u0, inp.params.tolerance):
@@ -284,6 +296,7 @@ class _Gate:
         self.accel_min = inp.limits.accel_min_mps2
         self.steps = horizon_steps(float(ego[3]), self.accel_min, self.prm)
         self.road = inp.road.path if inp.road is not None else None
+        self.lateral_mps = _lateral_speed_mps(inp, road)
         obs = inp.obstacles
         if obs.shape[1] < len(TRACKED_OBSTACLE_COLUMNS):  # motion unknown: zero acceleration and sigma
             pad = np.zeros((obs.shape[0], len(TRACKED_OBSTACLE_COLUMNS) - obs.shape[1]))
@@ -308,7 +321,7 @@ class _Gate:
             return self.last
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,
-                                       self.steps)
+                                       self.steps, self.lateral_mps)
         roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, self.accel_min, self.road, self.prm,
                            self.steps)
         self.last = verify(self.inp.ego, roll, self._sets, self.prm)
@@ -335,6 +348,28 @@ def _clamped_alternative(inp: RevisionInput, parts: Assembled, gate: _Gate, a: f
     a_c, t_c = _no_more_aggressive(inp, parts, parts.road, a, t)
     gate.ok(a_c, t_c)
     return a_c, t_c, gate.first_conflict_s()
+
+
+class _NoGate:
+    """``params.gatekeeper = False``: every candidate counts as verified (the paper's plain CBF-QP)."""
+
+    last = None
+
+    def check(self, accel_mps2: np.ndarray, tan_steer: np.ndarray) -> Verdict:
+        c = len(accel_mps2)
+        return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
+
+    def ok(self, accel_mps2: float, tan_steer: float) -> bool:
+        return True
+
+    def first_conflict_s(self) -> float:
+        return math.inf
+
+    def why(self) -> str:
+        return "not checked"
+
+
+_NO_GATE = _NoGate()
 
 
 def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, accel_cap_mps2: float
@@ -398,18 +433,22 @@ def _no_more_aggressive(inp: RevisionInput, parts: Assembled, road: RoadTerms | 
     return a, t
 
 
+def _lateral_speed_mps(inp: RevisionInput, road: RoadTerms | None) -> float:
+    """The ego's sideways speed relative to its road (left positive; 0 without a road)."""
+    return float(inp.ego[3]) * math.sin(road.mu_rad) if road is not None else 0.0
+
+
 def _rear_followers(inp: RevisionInput, parts: Assembled, idx: np.ndarray) -> np.ndarray:
-    """Which of the obstacles ``idx`` are followers behind the ego in its lane, heading the same way (the
-    ego is not responsible for them; see ``revision_worker.gatekeeper``)."""
+    """Which of the obstacles ``idx`` the ego is not responsible for: followers behind it
+    (:func:`revision_worker.gatekeeper.followers_behind`, the gatekeeper's rule)."""
     b = parts.barrier
     obs = inp.obstacles[idx]
     ego = inp.ego
     speed = np.hypot(obs[:, 5], obs[:, 6])
     heading = np.where(speed > 1e-3, np.arctan2(obs[:, 6], obs[:, 5]), obs[:, 4])
     same = np.cos(heading - float(ego[2])) >= math.cos(GATEKEEPER.follower_angle_rad)
-    touch = 0.5 * (float(ego[5]) + obs[:, 3])
-    return same & (b.d1[idx] < -0.5 * float(ego[4])) & (np.abs(b.d2[idx]) < GATEKEEPER.follower_overlap_ratio
-                                                         * touch)
+    return followers_behind(b.d1[idx], b.d2[idx], same, float(ego[4]), float(ego[5]), obs[:, 3],
+                            _lateral_speed_mps(inp, parts.road), GATEKEEPER)
 
 
 def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate, response: dict[str, Any],

@@ -32,11 +32,12 @@ oriented rectangle that contains every position the obstacle can be in:
   width (a cut-in in progress completes): oncoming traffic on a curve stays in its lane; anything else
   moves in a straight line along its velocity.
 
-**Responsibility.** A vehicle directly behind the ego (centres laterally within half the touching
-distance), heading the same way, is left out: the
+**Responsibility.** A vehicle behind the ego, overlapping it sideways and heading the same way, is left
+out unless the ego moves sideways toward it (``toward_ratio``): the
 ego braking in its lane is never at fault for a follower (the fault rule, ``revisor.fault``), and counting
-it would freeze a stopped ego for good when a car creeps up behind. A follower in another lane is kept, so
-a lane change in front of a fast follower is not verified. Obstacles the ego already overlaps at ``t = 0``
+it would freeze a stopped ego for good when a car creeps up behind. A follower in another lane, or one the
+ego is moving over toward, is kept, so a lane change in front of a fast follower is not verified.
+Obstacles the ego already overlaps at ``t = 0``
 are left out too: no command can undo a contact, and they must not block every other check.
 
 Pure numpy, vectorised over candidates x obstacles x time steps (a cheap bounding-circle pass first, the
@@ -77,12 +78,10 @@ class GatekeeperParams:
     clearance_ratio: float = 0.1  # rectangles must stay this x the ego length apart (model mismatch)
     aligned_rad: float = math.radians(30.0)  # moving along (or against) the road within this: follows it
     lane_change_ratio: float = 2.0  # ... keeping its sideways speed for up to this x its width
-    follower_angle_rad: float = math.radians(40.0)  # same direction for the follower rule ...
-    # ... and directly behind: centres laterally within this fraction of the touching distance. Half: a
-    # car in the next lane that the ego is moving over in front of is never "directly behind" before the
-    # ego's body is well into its lane, and the check refuses that move before then (a cut-in).
-    follower_overlap_ratio: float = 0.5
-
+    follower_angle_rad: float = math.radians(40.0)  # same direction for the follower rule
+    # The ego moving sideways toward a follower faster than this x its width per second is cutting in
+    # front of it: the follower counts (the fault rule's 0.3 m/s for a car).
+    toward_ratio: float = 0.15
 
 class Backup(NamedTuple):
     """The ego's rollouts of C candidates over K + 1 time steps (arrays (C, K + 1))."""
@@ -195,8 +194,19 @@ def _frenet_many(road: ReferencePath, x: np.ndarray, y: np.ndarray, yaw: np.ndar
     return s, d, mu
 
 
+def followers_behind(d_lon: np.ndarray, d_lat: np.ndarray, same_dir: np.ndarray, ego_length_m: float,
+                     ego_width_m: float, width_m: np.ndarray, ego_lateral_mps: float,
+                     prm: GatekeeperParams) -> np.ndarray:
+    """The obstacles the ego is not responsible for (the responsibility rule of the module docstring):
+    heading its way, behind it, overlapping it sideways, and the ego is not moving sideways toward them
+    (faster than ``toward_ratio`` x its width per second: a cut-in in progress makes them count)."""
+    toward = ego_lateral_mps * np.sign(d_lat) > prm.toward_ratio * ego_width_m
+    return (same_dir & (d_lon < -0.5 * ego_length_m) & (np.abs(d_lat) < 0.5 * (ego_width_m + width_m))
+            & ~toward)
+
+
 def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road: ReferencePath | None,
-                  prm: GatekeeperParams, steps: int) -> ObstacleSets:
+                  prm: GatekeeperParams, steps: int, ego_lateral_mps: float = 0.0) -> ObstacleSets:
     """Each obstacle's motion set over the horizon (module docstring). ``obs``: (N, 7) or (N, 11)
     (``revisor.geometry.TRACKED_OBSTACLE_COLUMNS``: with acceleration and sigmas)."""
     n = obs.shape[0]
@@ -270,8 +280,7 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     d_lon = c * (x - ex) + s * (y - ey)
     d_lat = c * (y - ey) - s * (x - ex)
     same_dir = np.cos(heading - eyaw) >= math.cos(prm.follower_angle_rad)
-    follower = same_dir & (d_lon < -0.5 * elen) & (np.abs(d_lat) < prm.follower_overlap_ratio * 0.5
-                                                     * (ewid + width))
+    follower = followers_behind(d_lon, d_lat, same_dir, elen, ewid, width, ego_lateral_mps, prm)
     considered = ~follower
     return ObstacleSets(px, py, pyaw, half_l, half_w, considered)
 

@@ -47,6 +47,12 @@ class RevisionParams:
     risk_h_max: float = 3.0  # an obstacle enters the QP when h <= risk_h_max ...
     risk_time_s: float = 4.0  # ... or when it closes in, reaching h = 0 within risk_time_s at h_dot
     feasibility: bool = True  # include eq. (ob fs cons)
+    # Class-K gains per obstacle from its closing speed and the ego's authority toward it
+    # (``barrier.situation_gains``); False: the speed-only schedule above (for comparison).
+    situation_gains: bool = True
+    # Certify every command by the braking backup (``revision_worker.gatekeeper``); False: the plain
+    # CBF-QP of the paper (for comparison; the fallbacks are still never more aggressive than the nominal).
+    gatekeeper: bool = True
     road_slack_weight: float = 10.0  # linear penalty per unit of road-row slack when rows are softened
     tolerance: float = 1e-7  # row slack accepted as satisfied (passthrough and solution checks)
 
@@ -218,6 +224,7 @@ def _validated_limits(raw: dict) -> Limits:
 _DEFAULT_LIMITS = Limits()
 _DEFAULT_PARAMS = RevisionParams()
 _PARAM_NAMES = {f.name for f in fields(RevisionParams)}
+_BOOL_PARAMS = {"feasibility", "situation_gains", "gatekeeper"}
 
 
 def parse_params(raw: Any) -> RevisionParams:
@@ -233,7 +240,7 @@ def parse_params(raw: Any) -> RevisionParams:
         raise InputError(f"unknown field params.{sorted(unknown)[0]}")
     values = {}
     for k, v in raw.items():
-        values[k] = bool(v) if k == "feasibility" else _number(v, f"params.{k}")
+        values[k] = bool(v) if k in _BOOL_PARAMS else _number(v, f"params.{k}")
     return RevisionParams(**values)
 
 
