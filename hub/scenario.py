@@ -7,7 +7,8 @@ A scenario file holds (every length in metres, every time in seconds, angles as 
 
     name, title, paper, description            strings; name equals the file's stem
     dt_s (0.005..0.1), duration_s, short_duration_s (optional: the CI form)
-    road: {centerline, left_m (> 0), right_m (< 0), lane_lines_m: [d, ...] (drawing only)}
+    road: {centerline, left_m (> 0), right_m (< 0), lane_lines_m: [d, ...] (plots; with the edges the lanes
+          of the fault rule, revisor.fault)}
         centerline: [[x, y], ...]  or  {start_xy_m, heading_deg, step_m, segments: [{length_m, radius_m?}]}
         (a segment with radius_m is an arc, left turn positive; arcs are sampled every step_m)
     ego: {lane_offset_m, s_m, speed_mps, vehicle, planner, lane_change (optional)}
