@@ -623,7 +623,8 @@ class FleetModel:
 
     def obstacles_near(self, vehicle_id: str, now_ns: int, radius_m: float) -> list[dict[str, float]]:
         """The obstacles the worker would consider for ``vehicle_id``: the fused scene minus the ego when
-        present (labels), else the other vehicles' states; within ``radius_m``, nearest first."""
+        present (its label, or, the hub's rows being track ids, a row centred on the ego's own body), else
+        the other vehicles' states; within ``radius_m``, nearest first."""
         entry = self.vehicles.get(vehicle_id)
         if entry is None:
             return []
@@ -631,8 +632,13 @@ class FleetModel:
         out: list[dict[str, float]] = []
         if self.scene is not None and now_ns - self.scene[2] <= self.stale_s * 1e9:
             rows, labels, _ = self.scene
+            c, sn = math.cos(ego.yaw_rad), math.sin(ego.yaw_rad)
             for row, label in zip(rows, labels + [""] * (len(rows) - len(labels)), strict=False):
-                if label == vehicle_id:
+                dx, dy = row[0] - ego.x_m, row[1] - ego.y_m
+                lon, lat = dx * c + dy * sn, dy * c - dx * sn
+                own = (label not in self.vehicles  # a track (or an unlabelled row) where the ego's body is
+                       and abs(lon) < 0.25 * ego.length_m and abs(lat) < 0.5 * ego.width_m)
+                if label == vehicle_id or own:
                     continue
                 out.append({"x_m": row[0], "y_m": row[1], "length_m": row[2], "width_m": row[3],
                             "yaw_rad": row[4]})

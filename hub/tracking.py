@@ -148,7 +148,10 @@ class Tracker:
         return len(self.ids)
 
     def reset(self) -> None:
+        """Forget every track; ids keep counting (a consumer never sees an old id on a new object)."""
+        next_id = self.next_id
         self.__init__(self.params)  # type: ignore[misc]
+        self.next_id = next_id
 
     # ------------------------------------------------------------------ the frame
     def update(self, boxes: NDArray[np.float64], t_s: float, centres: NDArray[np.float64] | None = None
