@@ -210,9 +210,9 @@ def _reacting(lay: _Layout, car: dict[str, Any], share: float) -> None:
 
 def _tailgater(lay: _Layout) -> None:
     rng, v = lay.rng, lay.ego_speed
-    speed = v + rng.uniform(2.0, 8.0)
-    car = lay.car("tailgater", lay.lane_d(lay.ego_lane) + rng.uniform(-0.5, 0.5),
-                  _behind(rng.uniform(3.0, 20.0)), speed)
+    dv = rng.uniform(2.0, 8.0)
+    gap = min(max(dv * rng.uniform(1.2, 3.5), 3.0), 25.0)  # 1.2-3.5 s to contact at the start: room to react
+    car = lay.car("tailgater", lay.lane_d(lay.ego_lane) + rng.uniform(-0.5, 0.5), _behind(gap), v + dv)
     _reacting(lay, car, 0.3)
     if rng.random() < 0.5:  # something ahead that makes the ego slow down
         lay.car("leader", lay.ego_lane, _ahead(max(v * rng.uniform(1.0, 2.5), 8.0)),
