@@ -751,7 +751,7 @@ def assemble(n: int, seed: int, fams: Sequence[str], quota: Mapping[str, int],
     for f in fams:
         # Drawn = the draws up to the last one kept (later draws were evaluated but are not part of the set).
         ks = [k for ff, k in chosen if ff == f]
-        upto = (max(ks) + 1) if len(ks) == quota[f] else next_k[f]
+        upto = max(ks) + 1 if ks and len(ks) == quota[f] else next_k[f]
         drawn = [filtered[f][k] for k in range(upto)]
         rej: dict[str, int] = {}
         for d in drawn:
