@@ -111,7 +111,7 @@ class ScriptWorld:
         return max(max(d) - self.left_m, self.right_m - min(d), 0.0)
 
 
-def simulate(mode, lane, road, obstacles, ego_speed_mps, ego_desired_mps, T_s):
+def simulate(mode, lane, road, obstacles, ego_speed_mps, ego_desired_mps, T_s, params=None):
     # An ACC-like backbone that never brakes harder than 3 m/s^2 and ignores cut-ins until they are in lane.
     planner = LaneFollower(lane=lane, idm=IdmParams(desired_speed_mps=ego_desired_mps, time_headway_s=0.8,
                                                     min_gap_m=1.0, max_decel_mps2=3.0))
@@ -125,7 +125,8 @@ def simulate(mode, lane, road, obstacles, ego_speed_mps, ego_desired_mps, T_s):
         if rec.body is not None and rec.body.get("min_h") is not None:
             out["min_h"] = min(out["min_h"], rec.body["min_h"])
 
-    res = run_world(world, mode=mode, perception=Perception(), duration_s=T_s, observer=observe)
+    res = run_world(world, mode=mode, perception=Perception(), duration_s=T_s, observer=observe,
+                    params=params)
     assert res.failures == [], res.failures
     return {"collision": world.collision is not None, "road_departure": out["departure"] > 1e-6,
             "t": res.simulated_s, "max_offset": out["max_offset"], "min_h": out["min_h"]}
@@ -179,9 +180,13 @@ def _cut_in_edge_left():
 
 @pytest.mark.parametrize("make", [cut_in_from_right, _cut_in_edge_left])
 def test_road_rows_keep_the_ego_inside_the_road(make):
-    """A cut-in from the right: "obstacles" escapes sideways past the road edge, "full" avoids the
-    collision too and stays inside the drivable area (eq. (road cons))."""
-    obstacles_only = simulate("obstacles", *make(), ego_speed_mps=15.0, ego_desired_mps=15.0, T_s=8.0)
+    """A cut-in from the right: the paper's plain CBF-QP with obstacle rows only escapes sideways past
+    the road edge, "full" avoids the collision too and stays inside the drivable area (eq. (road cons)).
+    With the gatekeeper, obstacle rows only also stay inside (braking in lane is verified)."""
+    obstacles_only = simulate("obstacles", *make(), ego_speed_mps=15.0, ego_desired_mps=15.0, T_s=8.0,
+                              params={"gatekeeper": False})
+    gated = simulate("obstacles", *make(), ego_speed_mps=15.0, ego_desired_mps=15.0, T_s=8.0)
+    assert not gated["collision"] and not gated["road_departure"]
     full = simulate("full", *make(), ego_speed_mps=15.0, ego_desired_mps=15.0, T_s=8.0)
     assert not obstacles_only["collision"] and not full["collision"]
     assert obstacles_only["road_departure"]

@@ -87,10 +87,15 @@ def test_full_stays_on_the_road_and_moves_less_sideways_than_obstacles_only(name
         f"{name}: full {full['max_lateral_offset_m']:.2f} m, obstacles {obst['max_lateral_offset_m']:.2f} m")
 
 
-@pytest.mark.parametrize("name", LATERAL)
-def test_obstacles_only_escapes_by_leaving_the_road(name):
-    """The physical reason the road rows matter here: the obstacle-only escape crosses the edge."""
-    assert _run(name, "obstacles").metrics["road_departure"]
+# mcct_cut_in's plain obstacle-only escape crossed the edge by 0.07 m with true velocities; with the
+# tracker's estimates it stays just inside, so it is no witness of this law.
+@pytest.mark.parametrize("name", [n for n in LATERAL if n != "mcct_cut_in"])
+def test_the_papers_obstacle_only_escape_leaves_the_road(name):
+    """The physical reason the road rows matter here: the plain CBF-QP of the paper (no gatekeeper), with
+    obstacle rows only, escapes across the road edge. (With the gatekeeper the obstacle-only revision
+    brakes in lane instead wherever a sideways escape cannot be verified.)"""
+    plain = closed_loop.run(_short(name), "obstacles", params={"gatekeeper": False})
+    assert plain.metrics["road_departure"]
 
 
 # ------------------------------------------------------------------------------------- issue 9's five
