@@ -265,8 +265,8 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
         if gate.ok(a0, t0):
             response.update(accel_mps2=a0, steer_rad=inp.nominal_steer_rad, status="passthrough", active=[])
             return response
-        return _brake_in_lane(inp, road, gate, response, a0, "nominal not verified by the backup check "
-                              f"({gate.why()})", _clamped_alternative(inp, parts, gate, a0, t0))
+        return _brake_in_lane(inp, parts, gate, response, a0, "nominal not verified by the backup check "
+                              f"({gate.why()})", (a0, t0))
 
     u, status = _SOLVER.solve(u0, qp.q_diag, qp.G, qp.b, qp.u_min, qp.u_max)
     if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
@@ -276,9 +276,8 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
                             active=_active(qp.G, qp.b, u, qp.names))
             return response
         why = gate.why()
-        return _brake_in_lane(inp, road, gate, response, min(a_u, a0),
-                              f"revised command not verified by the backup check ({why})",
-                              _clamped_alternative(inp, parts, gate, a_u, t_u))
+        return _brake_in_lane(inp, parts, gate, response, min(a_u, a0),
+                              f"revised command not verified by the backup check ({why})", (a_u, t_u))
     return _fallback(inp, qp, parts, gate, response, f"QP infeasible or unsolved (PIQP status {status})")
 
 
@@ -342,14 +341,6 @@ class _Gate:
         return f"conflict at {float(v.first_conflict_s[j]):.1f} s with obstacle {int(v.obstacle[j])}"
 
 
-def _clamped_alternative(inp: RevisionInput, parts: Assembled, gate: _Gate, a: float, t: float
-                         ) -> tuple[float, float, float]:
-    """A rejected command made no more aggressive than the nominal or braking, with its first conflict."""
-    a_c, t_c = _no_more_aggressive(inp, parts, parts.road, a, t)
-    gate.ok(a_c, t_c)
-    return a_c, t_c, gate.first_conflict_s()
-
-
 class _NoGate:
     """``params.gatekeeper = False``: every candidate counts as verified (the paper's plain CBF-QP)."""
 
@@ -372,41 +363,51 @@ class _NoGate:
 _NO_GATE = _NoGate()
 
 
-def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, accel_cap_mps2: float
-                   ) -> tuple[float | None, float, float]:
-    """Braking in lane, as little as verifies: ``(accel, steer, latest_conflict_s)`` with the wheel
-    following the road at the current offset and the largest of a few acceleration levels from
-    ``accel_cap_mps2`` (clamped into the limits) down to full braking that the gatekeeper verifies;
-    accel ``None`` if none does (then ``latest_conflict_s`` is the latest first conflict of any level)."""
+def _brake_levels(inp: RevisionInput, accel_cap_mps2: float) -> np.ndarray:
+    """A few accelerations from ``accel_cap_mps2`` (clamped into the limits) down to full braking."""
     lim = inp.limits
-    steer = braking_steer_rad(inp, road)
     top = min(max(accel_cap_mps2, lim.accel_min_mps2), lim.accel_max_mps2)
-    levels = np.linspace(top, lim.accel_min_mps2, _BRAKE_LEVELS) if top > lim.accel_min_mps2 \
+    return np.linspace(top, lim.accel_min_mps2, _BRAKE_LEVELS) if top > lim.accel_min_mps2 \
         else np.array([lim.accel_min_mps2])
-    verdict = gate.check(levels, np.full(levels.shape, math.tan(steer)))
-    ok = np.flatnonzero(verdict.verified)
-    if ok.size:
-        return float(levels[ok[0]]), steer, math.inf
-    return None, steer, float(verdict.first_conflict_s.max())
 
 
-def _brake_in_lane(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, response: dict[str, Any],
-                   accel_cap_mps2: float, reason: str, rejected: tuple[float, float, float]
-                   ) -> dict[str, Any]:
-    """:func:`_least_braking`; if nothing verifies, the backup (full braking along the road), unless the
-    rejected command ``(accel, tan_steer, first_conflict_s)`` keeps clear clearly longer than any braking
-    does (a threat from the side or behind that braking cannot escape): then that command, clamped."""
-    a, steer, latest = _least_braking(inp, road, gate, accel_cap_mps2)
+def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, accel_cap_mps2: float
+                   ) -> tuple[float | None, float]:
+    """Braking in lane, as little as verifies: ``(accel, steer)`` with the wheel following the road at the
+    current offset and the largest of :func:`_brake_levels` that the gatekeeper verifies (accel ``None``
+    if none does)."""
+    steer = braking_steer_rad(inp, road)
+    levels = _brake_levels(inp, accel_cap_mps2)
+    ok = np.flatnonzero(gate.check(levels, np.full(levels.shape, math.tan(steer))).verified)
+    return (float(levels[ok[0]]) if ok.size else None), steer
+
+
+def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: dict[str, Any],
+                   accel_cap_mps2: float, reason: str, rejected: tuple[float, float]) -> dict[str, Any]:
+    """Braking in lane as little as verifies (the levels of :func:`_least_braking`); else the rejected
+    command ``(accel, tan_steer)`` made no more aggressive than the nominal or braking
+    (:func:`_no_more_aggressive`), if that verifies or keeps clear clearly longer than any braking does (a
+    threat from the side or behind that braking cannot escape); else the backup (full braking along the
+    road). All candidates are checked in one pass."""
+    road = parts.road
+    steer = braking_steer_rad(inp, road)
+    levels = _brake_levels(inp, accel_cap_mps2)
+    a_r, t_r = _no_more_aggressive(inp, parts, road, *rejected)
+    verdict = gate.check(np.r_[levels, a_r], np.r_[np.full(levels.shape, math.tan(steer)), t_r])
     where = " along the road" if road is not None else ""
-    if a is not None:
+    ok = np.flatnonzero(verdict.verified[:-1])
+    if ok.size:
+        a = float(levels[ok[0]])
         response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
                         reason=f"{reason}; braking in lane{where} at {a:.2f} m/s^2 (verified)")
         return response
-    a_r, t_r, conflict_r = rejected
+    latest = float(verdict.first_conflict_s[:-1].max())
+    conflict_r = float(verdict.first_conflict_s[-1])
     if conflict_r > latest + _LATER_S:
+        what = "verified" if verdict.verified[-1] else f"keeps clear longest: {conflict_r:.1f} s"
         response.update(accel_mps2=a_r, steer_rad=math.atan(t_r), status="fallback", active=[],
-                        reason=f"{reason}; no braking verified (first conflict {latest:.1f} s), kept the "
-                               f"command that stays clear longest ({conflict_r:.1f} s)")
+                        reason=f"{reason}; no braking verified (first conflict {latest:.1f} s), the command "
+                               f"made no more aggressive than the nominal ({what})")
         return response
     response.update(accel_mps2=inp.limits.accel_min_mps2, steer_rad=steer, status="fallback", active=[],
                     reason=f"{reason}; maximum braking{where} (no command verified)")
@@ -492,7 +493,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
                     return out
     # (c) braking in lane, as little as verifies.
     lim = inp.limits
-    a_c, steer_brake, _ = _least_braking(inp, road, gate, float(qp.u0[0]))
+    a_c, steer_brake = _least_braking(inp, road, gate, float(qp.u0[0]))
     where = " along the road" if road is not None else ""
     if a_c is not None:
         response.update(accel_mps2=a_c, steer_rad=steer_brake, status="fallback", active=[],

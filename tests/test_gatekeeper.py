@@ -151,8 +151,6 @@ def test_no_fallback_is_more_aggressive_than_the_nominal_or_braking(speed, a0, s
     if out["status"] != "fallback":
         return
     assert out["accel_mps2"] <= max(a0, -6.0) + 1e-9
-    if "kept the command" in out.get("reason", ""):
-        return  # the rejected QP answer itself, chosen because it keeps clear longest
     lo, hi = min(steer0, 0.0), max(steer0, 0.0)
     ahead_left = any(o["x_m"] > 0 and o["y_m"] > 0 for o in req["obstacles"])
     ahead_right = any(o["x_m"] > 0 and o["y_m"] < 0 for o in req["obstacles"])
