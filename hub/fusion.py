@@ -69,9 +69,9 @@ class FusionParams:
     """Tuning of :func:`fuse`. Lengths in metres; defaults suit the 1:10 sandbox (scale the margin)."""
 
     max_age_ms: float = 200.0  # a camera frame older than this is dropped
-    merge_overlap: float = 0.3  # unlabelled boxes of two cameras merge above this overlap / smaller area
-    absorb_frac: float = 0.6  # an unlabelled box this much inside a labelled one (grown) is its body
-    absorb_margin_m: float = 0.04  # growth of the labelled box for absorption (noise + a grid cell)
+    merge_overlap: float = 0.3  # boxes of two cameras merge above this overlap / smaller area
+    absorb_frac: float = 0.6  # a supplementary box this much inside a detection (grown) is its body
+    absorb_margin_m: float = 0.04  # growth of the detection for absorption (noise + a grid cell)
 
     def __post_init__(self) -> None:
         if not (self.max_age_ms > 0 and 0 < self.merge_overlap <= 1 and 0 < self.absorb_frac <= 1
@@ -231,7 +231,7 @@ def _merge_detections(obs: Sequence[CameraObservation], params: FusionParams
     return _mean_boxes(groups), labels
 
 
-def _unlabelled(obs: Sequence[CameraObservation]) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+def _supplementary(obs: Sequence[CameraObservation]) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
     """All supplementary boxes as (U, 8) rows and the index of the camera each came from."""
     rows, cams = [], []
     for k, o in enumerate(obs):
@@ -247,7 +247,7 @@ def _unlabelled(obs: Sequence[CameraObservation]) -> tuple[NDArray[np.float64], 
     return np.vstack(rows), np.asarray(cams, dtype=np.intp)
 
 
-def _merge_unlabelled(rows: NDArray[np.float64], cams: NDArray[np.intp], params: FusionParams
+def _merge_supplementary(rows: NDArray[np.float64], cams: NDArray[np.intp], params: FusionParams
                       ) -> NDArray[np.float64]:
     groups = _overlap_groups(rows, cams, params.merge_overlap)
     if len(groups) == len(rows):
@@ -260,7 +260,7 @@ def _merge_unlabelled(rows: NDArray[np.float64], cams: NDArray[np.intp], params:
             out[i] = rows[g[0]]
             continue
         # The largest box is the object as the camera that sees most of it saw it; the others are
-        # absorbed into it like bodies into a labelled box (a field-of-view edge clips them). Whatever
+        # absorbed into it like bodies into a detection (a field-of-view edge clips them). Whatever
         # is not absorbable makes the group the minimum-area rectangle over all corners.
         g_arr = np.asarray(g)
         anchor = int(g_arr[np.argmax(areas[g_arr])])
@@ -276,22 +276,22 @@ def _merge_unlabelled(rows: NDArray[np.float64], cams: NDArray[np.intp], params:
     return out
 
 
-def _absorb_mask(labelled: NDArray[np.float64], rows: NDArray[np.float64], params: FusionParams
+def _absorb_mask(detections: NDArray[np.float64], rows: NDArray[np.float64], params: FusionParams
                  ) -> NDArray[np.bool_]:
-    """Grow labelled boxes over the unlabelled boxes that are their bodies; mask of the rows left.
+    """Grow detections over the supplementary boxes that are their bodies (in place); mask of the rows left.
 
-    A labelled box grows only over the part of the absorbed box within ``absorb_margin_m`` of it: that
+    A detection grows only over the part of the absorbed box within ``absorb_margin_m`` of it: that
     is the body a noisy detection left out; the rest is the hull-to-rectangle over-approximation of a
     grid cluster (e.g. a body clipped by a field-of-view edge), not the vehicle.
     """
-    if len(labelled) == 0 or len(rows) == 0:
+    if len(detections) == 0 or len(rows) == 0:
         return np.ones(len(rows), dtype=bool)
-    grown = labelled.copy()
+    grown = detections.copy()
     grown[:, 2:4] += 2.0 * params.absorb_margin_m
     lab_polys = box_polygons(grown)
     polys = box_polygons(rows)
     tree = shapely.STRtree(lab_polys)
-    u, v = tree.query(polys, predicate="intersects")  # u: unlabelled index, v: labelled index
+    u, v = tree.query(polys, predicate="intersects")  # u: supplementary index, v: detection index
     if u.size == 0:
         return np.ones(len(rows), dtype=bool)
     common = shapely.intersection(polys[u], lab_polys[v])
@@ -300,13 +300,13 @@ def _absorb_mask(labelled: NDArray[np.float64], rows: NDArray[np.float64], param
     u, v, inside, common = u[ok], v[ok], inside[ok], common[ok]
     if u.size == 0:
         return np.ones(len(rows), dtype=bool)
-    # An unlabelled box between two vehicles goes to the one that contains more of it.
+    # A supplementary box between two vehicles goes to the one that contains more of it.
     order = np.lexsort((-inside, u))
     u, v, common = u[order], v[order], common[order]
     first = np.ones(u.size, dtype=bool)
     first[1:] = u[1:] != u[:-1]
     for vi, poly in zip(v[first].tolist(), common[first], strict=True):
-        _grow_to_cover(labelled[vi], shapely.get_coordinates(poly))
+        _grow_to_cover(detections[vi], shapely.get_coordinates(poly))
     absorbed = np.zeros(len(rows), dtype=bool)
     absorbed[u[first]] = True
     return ~absorbed
@@ -323,13 +323,13 @@ def fuse_boxes(observations: Sequence[CameraObservation], now_ns: int,
         return Scene(np.empty((0, _N)), [], None, {}, dropped)
     detections, labels = _merge_detections(fresh, params)
     centres = detections[:, :2].copy()  # where the detectors saw them (absorption grows the boxes)
-    rows, cams = _unlabelled(fresh)
+    rows, cams = _supplementary(fresh)
     # Absorb each camera's own boxes first: merging a vehicle's grid clusters of several cameras first
     # would make one box larger than the vehicle, only partly inside its detection.
     if len(rows):
         keep = _absorb_mask(detections, rows, params)
         rows, cams = rows[keep], cams[keep]
-    rows = _merge_unlabelled(rows, cams, params)
+    rows = _merge_supplementary(rows, cams, params)
     if len(rows):
         rows[:, 5:7] = 0.0
     obstacles = np.vstack([detections, rows]) if len(rows) else detections

@@ -67,8 +67,10 @@ def test_one_vehicle_seen_by_two_to_four_cameras_is_exactly_one_obstacle(p, seed
 def test_two_distinct_vehicles_never_merge(p, q, seed):
     a = ObjectTruth("a", p[0], p[1], p[2], 0.45, 0.18)
     b = ObjectTruth("b", q[0], q[1], q[2], 0.45, 0.18)
-    # Physically distinct: their bodies are at least two grid cells apart.
-    assume(shapely.Polygon(a.body_world()).distance(shapely.Polygon(b.body_world())) >= 0.04)
+    # Physically distinct: their bodies are at least three grid cells apart. (At two cells, rotated bodies
+    # can leave no empty cell between them in the 8-neighbourhood the grid conversion links: a camera that
+    # misses both sees one blob covering both, which no fusion can split; conservative, but not two.)
+    assume(shapely.Polygon(a.body_world()).distance(shapely.Polygon(b.body_world())) >= 0.06)
     scene = fuse(observe([a, b], seed=seed), NOW_NS)
     assert len(scene.obstacles) >= 2
     for poly in box_polygons(scene.obstacles):
