@@ -346,7 +346,18 @@ def fuse(observations: Sequence[CameraObservation], now_ns: int,
 
     ``tracker`` keeps the tracks across frames (the hub's fusion service and the world loop hold one);
     without one, a fresh tracker sees this frame alone: every object is new, velocity 0 with the large
-    prior uncertainty of an unknown velocity."""
+    prior uncertainty of an unknown velocity.
+
+    A camera frame the tracker has already seen (stamped at or before its last update: a late camera's
+    previous frame, still fresh) gives no detections to the tracker a second time: the same old position
+    at a newer time would read as a car slowing down. Its objects coast at their predicted positions
+    instead; its supplementary boxes stay (a grid track is reported only when its box is there)."""
+    if tracker is not None and tracker.t_s is not None:
+        t_last = tracker.t_s
+        new = [o.stamp_ns * 1e-9 > t_last for o in observations]
+        if any(new):
+            observations = [o if n else replace(o, boxes=np.empty((0, _N)), labels=[])
+                            for o, n in zip(observations, new, strict=True)]
     boxes = fuse_boxes(observations, now_ns, params)
     if boxes.stamp_ns is None:
         return replace(boxes, obstacles=np.empty((0, _NS)))

@@ -172,3 +172,23 @@ def test_a_car_crossing_the_camera_seams_keeps_one_track_and_its_velocity(p, spe
 def test_malformed_observations_are_rejected(bad):
     with pytest.raises(ValueError):
         CameraObservation("cam0", NOW_NS, **bad)
+
+
+def test_a_late_cameras_old_frame_does_not_slow_the_car_down():
+    """Two cameras see a car at 1 m/s; one is late: its previous frame is still fresh and fused again. The
+    tracker does not take that old position at the new time (it would read as braking): the car keeps its
+    velocity, and stays one obstacle."""
+    exact = DetectorNoise(0.0, 0.0, 0.0)
+    tracker = Tracker(TrackerParams.for_scale(0.1, pos_sigma_m=0.001, resolution_m=0.02))
+    frames = {}
+    for k in range(12):
+        now = NOW_NS + k * 50_000_000
+        car = ObjectTruth("v1", 1.8 + 0.05 * k, 1.5, 0.0, 0.45, 0.18)
+        for o in observe([car], noise=exact):
+            if o.camera != "cam1" or k < 10:  # cam1 is late from frame 10 on
+                frames[o.camera] = replace(o, stamp_ns=now)
+        scene = fuse(list(frames.values()), now, FusionParams().for_grid(0.02), tracker)
+        assert len(scene.obstacles) == 1, k
+    assert scene.camera_stamps["cam1"] < max(scene.camera_stamps.values())  # the old frame was used
+    assert scene.obstacles[0, 5] == pytest.approx(1.0, abs=0.05)
+    assert scene.obstacles[0, 0] == pytest.approx(1.8 + 0.05 * 11, abs=0.01)
