@@ -58,6 +58,7 @@ class FusionService:
         self.cameras = list(cameras or ())
         self.tracker = Tracker()  # the tracks live across scenes (parameters from the policy, per scene)
         self._lock = threading.Lock()
+        self._fuse_lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._raw_boxes: dict[str, bytes] = {}
@@ -109,13 +110,14 @@ class FusionService:
                         del self._raw_boxes[cam]
 
     def publish(self, decision: FuseNow) -> None:
-        """Fuse what the policy decided and publish the scene."""
-        self.tracker.params = self.policy.tracker_params()
-        scene = fuse(decision.observations, decision.now_ns, decision.params, self.tracker)
-        self.seq += 1
-        self._pub.put(contract.encode_array(scene.obstacles,
-                                            **decision.header.meta(self.seq, scene.labels, time.time_ns())))
-        self.fused_count += 1
+        """Fuse what the policy decided, track it and publish the scene."""
+        with self._fuse_lock:  # the tracker's state: one frame at a time (the thread, fuse_and_publish)
+            self.tracker.params = self.policy.tracker_params()
+            scene = fuse(decision.observations, decision.now_ns, decision.params, self.tracker)
+            self.seq += 1
+            meta = decision.header.meta(self.seq, scene.labels, time.time_ns())
+            self._pub.put(contract.encode_array(scene.obstacles, **meta))
+            self.fused_count += 1
 
     def fuse_and_publish(self) -> bool:
         """Fuse the cameras' latest frames now, whatever is pending; False when no frame is fresh."""
