@@ -399,7 +399,7 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
     if ok.size:
         a = float(levels[ok[0]])
         response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
-                        reason=f"{reason}; braking in lane{where} at {a:.2f} m/s^2 (verified)")
+                        reason=f"{reason}; in lane{where} at {a:+.2f} m/s^2 (verified)")
         return response
     latest = float(verdict.first_conflict_s[:-1].max())
     conflict_r = float(verdict.first_conflict_s[-1])
@@ -497,7 +497,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
     where = " along the road" if road is not None else ""
     if a_c is not None:
         response.update(accel_mps2=a_c, steer_rad=steer_brake, status="fallback", active=[],
-                        reason=f"{reason}; braking in lane{where} at {a_c:.2f} m/s^2 (verified)")
+                        reason=f"{reason}; in lane{where} at {a_c:+.2f} m/s^2 (verified)")
         return response
     t_b = math.tan(steer_brake)
     # (d) collision rows hard, road rows softened by one slack s >= 0:  G_road u - s <= b_road: a sideways

@@ -37,6 +37,11 @@ out unless the ego moves sideways toward it (``toward_ratio``): the
 ego braking in its lane is never at fault for a follower (the fault rule, ``revisor.fault``), and counting
 it would freeze a stopped ego for good when a car creeps up behind. A follower in another lane, or one the
 ego is moving over toward, is kept, so a lane change in front of a fast follower is not verified.
+Once the rollout stands, an overlap counts only if standing still *where the ego is now* would not
+overlap the same set at the same time: a standing ego is responsible only for the conflicts its own motion
+created (it stopped in the oncoming lane, or in front of a follower in a lane it moved into), never for
+traffic that would run into it where it already is (a car changing lanes into a waiting ego, a truck
+passing it closely). Without this a waiting ego could never verify driving off again.
 Obstacles the ego already overlaps at ``t = 0``
 are left out too: no command can undo a contact, and they must not block every other check.
 
@@ -53,6 +58,8 @@ from typing import NamedTuple
 import numpy as np
 
 from revisor.reference_path import ReferencePath
+
+_STANDING_MPS = 1e-6  # the rollout has stopped
 
 __all__ = ["Backup", "GatekeeperParams", "ObstacleSets", "Verdict", "ego_rollout", "obstacle_sets",
            "verify"]
@@ -90,6 +97,7 @@ class Backup(NamedTuple):
     x_m: np.ndarray
     y_m: np.ndarray
     yaw_rad: np.ndarray
+    speed_mps: np.ndarray
 
 
 class ObstacleSets(NamedTuple):
@@ -171,7 +179,8 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
         dd = np.where(tb > 0.0, dd - _dist_at_hold(dd, t, hold), 0.0)
         xb, yb, theta = road.poses_at(s1[:, None] + ds, d1[:, None] + dd)
         yawb = theta + mu
-    return Backup(t, np.where(after, xb, x), np.where(after, yb, y), np.where(after, yawb, yaw))
+    speed = np.where(after, v, np.maximum(v0 + a * th, 0.0))
+    return Backup(t, np.where(after, xb, x), np.where(after, yb, y), np.where(after, yawb, yaw), speed)
 
 
 def _index_at(t: np.ndarray, hold: float) -> int:
@@ -326,6 +335,13 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
         hit[ci, ni, ki] = _overlap(rollout.x_m[ci, ki], rollout.y_m[ci, ki], rollout.yaw_rad[ci, ki], ehl,
                                    ehw, ox[0, ni, ki], oy[0, ni, ki], oyaw[ni, ki], ohl[0, ni, ki],
                                    ohw[0, ni, ki])
+    # Standing, the ego is responsible only for conflicts its motion created: a standing rollout counts
+    # an overlap only where the ego standing still where it is now would not overlap (module docstring).
+    standing = rollout.speed_mps <= _STANDING_MPS  # (C, K + 1)
+    if standing.any():
+        stay = _overlap(float(ego[0]), float(ego[1]), float(ego[2]), ehl, ehw, ox[0], oy[0],
+                        sets.yaw_rad[idx], ohl[0], ohw[0])  # (N', K + 1)
+        hit &= ~(standing[:, None, :] & stay[None, :, :])
     any_k = hit.any(axis=1)  # (C, K + 1)
     verified = ~any_k.any(axis=1)
     first_k = np.where(verified, -1, np.argmax(any_k, axis=1))
