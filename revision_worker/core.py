@@ -69,6 +69,13 @@ _SLACK_MAX = 1e6  # an upper bound PIQP can live with (inf bounds make it warn)
 _SLACK_Q = 1e-3  # tiny quadratic weight that turns the slack's penalty into a (nearly) linear one
 _SMALL_ROWS = 16  # below this, plain Python beats numpy's per-call overhead
 GATEKEEPER = GatekeeperParams()
+try:  # the compiled check (same verdicts as the numpy reference in revision_worker.gatekeeper)
+    from revision_worker import gatekeeper_kernel as _kernel
+    _KERNEL_PARAMS = _kernel.params_vector(GATEKEEPER)
+except ImportError:  # pragma: no cover - numba missing: the numpy reference, slower
+    _kernel = None
+USE_KERNEL = True  # False: the numpy reference (the kernel's equivalence tests switch it)
+_NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
 _BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
 _LATER_S = 0.3  # an unverified command beats full braking only if it keeps clear this much longer
 
@@ -317,6 +324,14 @@ class _Gate:
         if self.obs.shape[0] == 0:
             c = len(accel_mps2)
             self.last = Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
+            return self.last
+        if _kernel is not None and USE_KERNEL:
+            road = self.road.arrays() if self.road is not None else _NO_ROAD
+            v, first, which = _kernel.check(self.inp.ego, self.accel_min,
+                                            np.asarray(accel_mps2, dtype=np.float64),
+                                            np.asarray(tan_steer, dtype=np.float64), self.obs,
+                                            self.road is not None, *road, _KERNEL_PARAMS, self.lateral_mps)
+            self.last = Verdict(v, first, which)
             return self.last
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,

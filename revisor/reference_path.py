@@ -217,6 +217,12 @@ class ReferencePath:
         y = self._seg_start[i, 1] + along * self._seg_dir[i, 1] + d * np.cos(heading)
         return x, y, heading
 
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, float]:
+        """``(segment starts, unit directions, lengths, vertex headings, cumulative s, closed, length)``: the
+        path as plain arrays for compiled code (``revision_worker.gatekeeper_kernel``)."""
+        return (self._seg_start, self._seg_dir, self._seg_len, self._heading_v, self.cum_s_m, self.closed,
+                self.length_m)
+
     def offset_polyline(self, d_m: float) -> np.ndarray:
         """The polyline shifted laterally by ``d_m`` (left positive), e.g. a road edge for drawing."""
         nx = -np.sin(self._heading_v)

@@ -1,0 +1,292 @@
+"""The gatekeeper's check (:mod:`revision_worker.gatekeeper`) compiled with numba: the same rollouts, sets
+and rule, as plain loops.
+
+Why compiled: the numpy formulation is a few hundred small array operations per call, and numpy's fixed
+cost per operation (a few microseconds) made the check cost several times a PIQP solve, for every vehicle
+and every cycle. Here the loops run in tens of microseconds and stop at a candidate's first conflict.
+:mod:`revision_worker.gatekeeper` stays the reference; ``tests/test_gatekeeper_kernel.py`` checks that both
+give the same verdicts on random scenes.
+
+Compiled once per machine (``cache=True`` writes the machine code next to this file's bytecode) and
+loaded at import by :func:`warm_up`, so no control cycle ever waits for the compiler.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from revision_worker.gatekeeper import GatekeeperParams
+
+__all__ = ["check", "params_vector", "warm_up"]
+
+
+def params_vector(prm: GatekeeperParams) -> np.ndarray:
+    """The parameters in the kernel's order."""
+    return np.array([prm.hold_s, prm.lag_s, prm.dt_s, prm.max_horizon_s, prm.heading_tau_s, prm.brake_ratio,
+                     prm.lateral_ratio, prm.lateral_time_s, prm.sigma_k, prm.sigma_cap_ratio,
+                     prm.clearance_ratio, prm.aligned_rad, prm.lane_change_ratio, prm.follower_angle_rad,
+                     prm.toward_ratio, prm.standing_s], dtype=np.float64)
+
+
+@njit(cache=True)
+def _arc(x0, y0, yaw0, v0, a, kappa, t):
+    t_move = t
+    if a < 0.0:
+        t_move = min(t, v0 / max(-a, 1e-9))
+    sigma = max(v0 * t_move + 0.5 * a * t_move * t_move, 0.0)
+    dyaw = kappa * sigma
+    if abs(dyaw) < 1e-6:
+        sx = sigma * math.cos(yaw0 + 0.5 * dyaw)
+        sy = sigma * math.sin(yaw0 + 0.5 * dyaw)
+    else:
+        sx = (math.sin(yaw0 + dyaw) - math.sin(yaw0)) / kappa
+        sy = (math.cos(yaw0) - math.cos(yaw0 + dyaw)) / kappa
+    return x0 + sx, y0 + sy, yaw0 + dyaw, max(v0 + a * t, 0.0)
+
+
+@njit(cache=True)
+def _project(px, py, start, seg_dir, seg_len, heading_v, cum, closed):
+    """``ReferencePath.project``: (s, d, heading) of the nearest segment (exhaustive search)."""
+    nseg = seg_len.shape[0]
+    best = 0
+    best_d2 = np.inf
+    for k in range(nseg):
+        rx = px - start[k, 0]
+        ry = py - start[k, 1]
+        t = rx * seg_dir[k, 0] + ry * seg_dir[k, 1]
+        t = min(max(t, 0.0), seg_len[k])
+        dx = rx - t * seg_dir[k, 0]
+        dy = ry - t * seg_dir[k, 1]
+        d2 = dx * dx + dy * dy
+        if d2 < best_d2:
+            best_d2 = d2
+            best = k
+    i = best
+    ux, uy = seg_dir[i, 0], seg_dir[i, 1]
+    along = (px - start[i, 0]) * ux + (py - start[i, 1]) * uy
+    along_c = min(max(along, 0.0), seg_len[i])
+    d = -(px - start[i, 0]) * uy + (py - start[i, 1]) * ux
+    f = along_c / seg_len[i]
+    heading = heading_v[i] + f * (heading_v[i + 1] - heading_v[i])
+    extrapolate = (not closed) and ((i == 0 and along < 0.0) or (i == nseg - 1 and along > seg_len[i]))
+    s = cum[i] + (along if extrapolate else along_c)
+    return s, d, heading
+
+
+@njit(cache=True)
+def _pose_at(s, d, start, seg_dir, seg_len, heading_v, cum, closed, length):
+    """``ReferencePath.poses_at`` for one point."""
+    nseg = seg_len.shape[0]
+    if closed:
+        s = s % length
+    i = np.searchsorted(cum, s, side="right") - 1
+    i = min(max(i, 0), nseg - 1)
+    along = s - cum[i]
+    f = min(max(along / seg_len[i], 0.0), 1.0)
+    heading = heading_v[i] + f * (heading_v[i + 1] - heading_v[i])
+    x = start[i, 0] + along * seg_dir[i, 0] - d * math.sin(heading)
+    y = start[i, 1] + along * seg_dir[i, 1] + d * math.cos(heading)
+    return x, y, heading
+
+
+@njit(cache=True)
+def _remainder(a):
+    """``math.remainder(a, 2 pi)``: into [-pi, pi]."""
+    return a - 2.0 * math.pi * math.floor(a / (2.0 * math.pi) + 0.5)
+
+
+@njit(cache=True)
+def _overlap(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw):
+    tx, ty = bx - ax, by - ay
+    ca, sa, cb, sb = math.cos(ayaw), math.sin(ayaw), math.cos(byaw), math.sin(byaw)
+    for q in range(4):
+        if q == 0:
+            ux, uy = ca, sa
+        elif q == 1:
+            ux, uy = -sa, ca
+        elif q == 2:
+            ux, uy = cb, sb
+        else:
+            ux, uy = -sb, cb
+        dist = abs(tx * ux + ty * uy)
+        ra = ahl * abs(ca * ux + sa * uy) + ahw * abs(-sa * ux + ca * uy)
+        rb = bhl * abs(cb * ux + sb * uy) + bhw * abs(-sb * ux + cb * uy)
+        if dist > ra + rb:
+            return False
+    return True
+
+
+@njit(cache=True)
+def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len, heading_v, cum, closed,
+          length, p, lateral_mps):
+    """Verdicts ``(verified, first_conflict_s, obstacle)`` of the candidates ``(cand_a, cand_t)``; the
+    arguments are :func:`revision_worker.gatekeeper` inputs as arrays (road: ``ReferencePath`` arrays,
+    ignored when ``has_road`` is False; ``p``: :func:`params_vector`)."""
+    hold, lag, dt, max_h, tau_mu = p[0], p[1], p[2], p[3], p[4]
+    brake_ratio, lat_ratio, lat_time, sigma_k, sigma_cap = p[5], p[6], p[7], p[8], p[9]
+    clear_ratio, aligned, lc_ratio, foll_angle, toward_ratio = p[10], p[11], p[12], p[13], p[14]
+    standing_s = p[15]
+    x0, y0, yaw0, v0, elen, ewid, wheelbase = ego[0], ego[1], ego[2], ego[3], ego[4], ego[5], ego[6]
+    stop_s = hold + 2.0 * lag + max(v0, 0.0) / max(-accel_min, 1e-3)
+    steps = max(1, math.ceil(min(stop_s + standing_s, max_h) / dt))
+    nk = steps + 1
+    c_n = cand_a.shape[0]
+    n = obs.shape[0]
+    verified = np.ones(c_n, dtype=np.bool_)
+    first = np.full(c_n, np.inf)
+    which = np.full(c_n, -1, dtype=np.int64)
+    if n == 0:
+        return verified, first, which
+    # ---- obstacle sets (N, K + 1)
+    sx_ = np.empty((n, nk))
+    sy_ = np.empty((n, nk))
+    syaw = np.empty((n, nk))
+    shl = np.empty((n, nk))
+    shw = np.empty((n, nk))
+    considered = np.ones(n, dtype=np.bool_)
+    ce, se = math.cos(yaw0), math.sin(yaw0)
+    for i in range(n):
+        x, y, length_o, width, yaw = obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3], obs[i, 4]
+        vx, vy = obs[i, 5], obs[i, 6]
+        ax, ay, v_sig = obs[i, 7], obs[i, 8], obs[i, 9]
+        speed = math.hypot(vx, vy)
+        moving = speed > 1e-3
+        heading = math.atan2(vy, vx) if moving else yaw
+        ch, sh = math.cos(heading), math.sin(heading)
+        a_along = ax * ch + ay * sh
+        brake = max(brake_ratio * -accel_min, -a_along)
+        v_lo = max(speed - sigma_k * v_sig, 0.0)
+        t_stop = v_lo / max(brake, 1e-6)
+        v_hi = speed + sigma_k * v_sig
+        rel = abs(_remainder(yaw - heading))
+        box_yaw = yaw + math.pi if rel > 0.5 * math.pi else yaw
+        sideways = rel > 0.25 * math.pi and rel < 0.75 * math.pi and moving
+        l_along = width if sideways else length_o
+        w_across = length_o if sideways else width
+        aligned_road = False
+        s0 = d0 = cos_psi = v_d = road_h = 0.0
+        if has_road and moving:
+            s0, d0, road_h = _project(x, y, start, seg_dir, seg_len, heading_v, cum, closed)
+            dpsi = _remainder(heading - road_h)
+            if not (aligned < abs(dpsi) < math.pi - aligned):
+                aligned_road = True
+                cos_psi = math.cos(dpsi)
+                v_d = speed * math.sin(dpsi)
+        cap = lc_ratio * width
+        for k in range(nk):
+            tt = k * dt
+            tm = min(tt, t_stop)
+            s_lo = v_lo * tm - 0.5 * brake * tm * tm
+            s_hi = v_hi * tt + 0.5 * max(a_along, 0.0) * tt * tt
+            s_mid = 0.5 * (s_lo + s_hi)
+            ramp = min(tt / max(lat_time, 1e-6), 1.0)
+            ramp = ramp * ramp * (3.0 - 2.0 * ramp)
+            lat = (lat_ratio * width + min(sigma_k * v_sig * lat_time, sigma_cap * width)) * ramp
+            shl[i, k] = 0.5 * l_along + 0.5 * (s_hi - s_lo)
+            shw[i, k] = 0.5 * w_across + lat
+            if aligned_road:
+                d_t = d0 + min(max(v_d * tt, -cap), cap)
+                rx, ry, th = _pose_at(s0 + cos_psi * s_mid, d_t, start, seg_dir, seg_len, heading_v, cum,
+                                      closed, length)
+                sx_[i, k] = rx
+                sy_[i, k] = ry
+                syaw[i, k] = th + (box_yaw - road_h)
+            else:
+                sx_[i, k] = x + s_mid * ch
+                sy_[i, k] = y + s_mid * sh
+                syaw[i, k] = heading if sideways else box_yaw
+        # responsibility: followers behind (gatekeeper.followers_behind)
+        d_lon = ce * (x - x0) + se * (y - y0)
+        d_lat = ce * (y - y0) - se * (x - x0)
+        same_dir = math.cos(heading - yaw0) >= math.cos(foll_angle)
+        sgn = 1.0 if d_lat > 0.0 else (-1.0 if d_lat < 0.0 else 0.0)
+        toward = lateral_mps * sgn > toward_ratio * ewid
+        if same_dir and d_lon < -0.5 * elen and abs(d_lat) < 0.5 * (ewid + width) and not toward:
+            considered[i] = False
+    clear = clear_ratio * elen
+    ehl, ehw = 0.5 * elen + clear, 0.5 * ewid + clear
+    for i in range(n):  # already overlapping at t = 0
+        if considered[i] and _overlap(x0, y0, yaw0, 0.5 * elen, 0.5 * ewid, sx_[i, 0], sy_[i, 0], syaw[i, 0],
+                                      shl[i, 0], shw[i, 0]):
+            considered[i] = False
+    r_e = math.hypot(ehl, ehw)
+    # ---- the ego's rollouts, candidate by candidate, stopping at the first conflict
+    lag_ = max(lag, 1e-6)
+    road_s1 = road_d1 = road_mu1 = 0.0
+    for c in range(c_n):
+        a = cand_a[c]
+        kappa = cand_t[c] / wheelbase
+        x1, y1, yaw1, v1 = _arc(x0, y0, yaw0, v0, a, kappa, hold)
+        if has_road:
+            road_s1, road_d1, h1 = _project(x1, y1, start, seg_dir, seg_len, heading_v, cum, closed)
+            road_mu1 = _remainder(yaw1 - h1)
+        dist = 0.0
+        dd = 0.0
+        v_prev = v1
+        sinmu_prev = math.sin(road_mu1)
+        stopped = v1 <= 0.0
+        for k in range(nk):
+            tt = k * dt
+            if tt <= hold:
+                ex, ey, eyaw, _ = _arc(x0, y0, yaw0, v0, a, kappa, tt)
+                ev = max(v0 + a * tt, 0.0)
+            else:
+                tb = tt - hold
+                v = max(v1 + accel_min * tb + (a - accel_min) * lag_ * (1.0 - math.exp(-tb / lag_)), 0.0)
+                if stopped or v <= 0.0:
+                    stopped = True
+                    v = 0.0
+                mu = road_mu1 * math.exp(-tb / max(tau_mu, 1e-6))
+                sinmu = math.sin(mu)
+                dist += 0.5 * (v + v_prev) * dt
+                dd += 0.5 * (v * sinmu + v_prev * sinmu_prev) * dt
+                v_prev = v
+                sinmu_prev = sinmu
+                ev = v
+                if has_road:
+                    ex, ey, th = _pose_at(road_s1 + dist, road_d1 + dd, start, seg_dir, seg_len, heading_v,
+                                          cum, closed, length)
+                    eyaw = th + mu
+                else:
+                    ex = x1 + dist * math.cos(yaw1)
+                    ey = y1 + dist * math.sin(yaw1)
+                    eyaw = yaw1
+            standing = ev <= 1e-6
+            hit = -1
+            for i in range(n):
+                if not considered[i]:
+                    continue
+                if math.hypot(sx_[i, k] - ex, sy_[i, k] - ey) > r_e + math.hypot(shl[i, k], shw[i, k]):
+                    continue
+                if not _overlap(ex, ey, eyaw, ehl, ehw, sx_[i, k], sy_[i, k], syaw[i, k], shl[i, k],
+                                shw[i, k]):
+                    continue
+                if standing and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k], syaw[i, k], shl[i, k],
+                                         shw[i, k]):
+                    continue  # standing where it is now would overlap too: not the ego's doing
+                hit = i
+                break
+            if hit >= 0:
+                verified[c] = False
+                first[c] = tt
+                which[c] = hit
+                break
+    return verified, first, which
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) now, with a tiny scene, not in the first control cycle."""
+    ego = np.array([0.0, 0.0, 0.0, 10.0, 4.5, 1.8, 2.7])
+    obs = np.array([[30.0, 0.0, 4.5, 1.8, 0.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    pts = np.array([[-10.0, 0.0], [100.0, 0.0]])
+    seg = np.diff(pts, axis=0)
+    seg_len = np.hypot(seg[:, 0], seg[:, 1])
+    check(ego, -6.0, np.array([0.0]), np.array([0.0]), obs, True, pts[:-1], seg / seg_len[:, None],
+          seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]),
+          params_vector(GatekeeperParams()), 0.0)
+
+
+warm_up()

@@ -1,0 +1,74 @@
+"""The compiled gatekeeper gives the numpy reference's verdicts (random scenes, straight and curved roads)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from revision_worker import gatekeeper_kernel
+from revision_worker.gatekeeper import GatekeeperParams, ego_rollout, horizon_steps, obstacle_sets, verify
+from revisor.reference_path import ReferencePath
+
+PRM = GatekeeperParams()
+
+
+def _road(curved: bool) -> ReferencePath:
+    if not curved:
+        return ReferencePath(np.c_[np.linspace(-100.0, 300.0, 81), np.zeros(81)])
+    th = np.linspace(-0.4, 1.6, 200)
+    return ReferencePath(np.c_[150.0 * np.sin(th), 150.0 - 150.0 * np.cos(th)])
+
+
+def _scene(rng: np.random.Generator, road: ReferencePath | None):
+    s0 = 60.0
+    if road is not None:
+        x, y, h = road.pose_at(s0, rng.uniform(-1.0, 4.5))
+    else:
+        x, y, h = 0.0, 0.0, 0.0
+    yaw = h + rng.uniform(-0.2, 0.2)
+    ego = np.array([x, y, yaw, rng.uniform(0.0, 25.0), 4.5, 1.8, 2.7])
+    n = int(rng.integers(1, 7))
+    obs = np.zeros((n, 11))
+    for i in range(n):
+        if road is not None:
+            lane = rng.choice([0.0, 3.5]) + rng.normal(0, 0.3)
+            ox, oy, oh = road.pose_at(s0 + rng.uniform(-30.0, 70.0), lane)
+        else:
+            ox, oy, oh = rng.uniform(-30, 70), rng.uniform(-6, 6), 0.0
+        direction = rng.choice([0.0, math.pi, rng.uniform(-math.pi, math.pi)], p=[0.6, 0.25, 0.15])
+        oyaw = oh + direction
+        speed = rng.uniform(0.0, 25.0) * (rng.random() > 0.2)
+        lat = rng.normal(0.0, 1.0) * (rng.random() < 0.3)
+        c, s = math.cos(oyaw), math.sin(oyaw)
+        obs[i, :7] = [ox, oy, rng.uniform(0.5, 10.0), rng.uniform(0.5, 2.5), oyaw, speed * c - lat * s,
+                      speed * s + lat * c]
+        obs[i, 7:9] = rng.normal(0.0, 2.0, 2) * (rng.random() < 0.5)
+        obs[i, 9:11] = np.abs(rng.normal(0.0, 0.5, 2))
+    c = int(rng.integers(1, 8))
+    cand_a = rng.uniform(-6.0, 3.0, c)
+    cand_t = np.tan(rng.uniform(-0.3, 0.3, c))
+    return ego, obs, cand_a, cand_t, rng.normal(0.0, 0.5)
+
+
+@pytest.mark.parametrize("road_kind", ["none", "straight", "curved"])
+def test_kernel_matches_the_numpy_reference(road_kind):
+    rng = np.random.default_rng({"none": 1, "straight": 2, "curved": 3}[road_kind])
+    road = None if road_kind == "none" else _road(road_kind == "curved")
+    params = gatekeeper_kernel.params_vector(PRM)
+    no_road = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
+    arrays = road.arrays() if road is not None else no_road
+    n_conflicts = 0
+    for _ in range(300):
+        ego, obs, cand_a, cand_t, lateral = _scene(rng, road)
+        steps = horizon_steps(float(ego[3]), -6.0, PRM)
+        sets = obstacle_sets(ego, obs, -6.0, road, PRM, steps, lateral)
+        ref = verify(ego, ego_rollout(ego, cand_a, cand_t, -6.0, road, PRM, steps), sets, PRM)
+        got = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays, params,
+                                      lateral)
+        assert np.array_equal(ref.verified, got[0]), (ego, obs, cand_a, cand_t)
+        assert np.allclose(ref.first_conflict_s, got[1])
+        assert np.array_equal(ref.obstacle, got[2])
+        n_conflicts += int((~ref.verified).sum())
+    assert n_conflicts > 50  # the scenes exercise both verdicts
