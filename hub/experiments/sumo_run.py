@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from hub.closed_loop import STANDSTILL_MPS
 from hub.experiments.network import EGO_ROUTE, build_network, sumo_binary, write_routes
 from hub.world import Body, Contact, GridWindow, Perception, StepRecord, run_world
 from perception_bridge.camera import DetectorNoise
@@ -129,6 +130,8 @@ class RunResult:
     bg_collisions: int
     trajectory_xy: list[list[float]]
     failures: list[dict[str, Any]] = field(default_factory=list)
+    standstill_s: float = 0.0  # ego below STANDSTILL_MPS
+    held_standstill_s: float = 0.0  # ... while its nominal asked to accelerate
 
     @property
     def accident(self) -> bool:
@@ -639,7 +642,7 @@ class SumoWorld:
         misses = DetectorNoise(pos_sigma_m=0.0, yaw_sigma_rad=0.0, miss_prob=cfg.miss_prob)
         perception = Perception(detector_range_m=cfg.perception_range_m, noise=misses, grid=grid,
                                 seed=cfg.seed)
-        excursion = {"max": 0.0, "offroad_s": 0.0, "supp": 0}
+        excursion = {"max": 0.0, "offroad_s": 0.0, "supp": 0, "still": 0.0, "held": 0.0}
 
         def observe(rec: StepRecord) -> None:
             if rec.body is None and math.isnan(rec.command[0]):
@@ -648,6 +651,10 @@ class SumoWorld:
             if rec.departure_m > 0.3:
                 excursion["offroad_s"] += self.dt
             excursion["supp"] += rec.n_supplementary
+            if rec.state.speed_mps < STANDSTILL_MPS:
+                excursion["still"] += self.dt
+                if rec.nominal[0] > 0.0:
+                    excursion["held"] += self.dt
 
         arm = "with" if cfg.revision else "without"
         res = run_world(self, mode="full" if cfg.revision else "off", perception=perception,
@@ -664,7 +671,8 @@ class SumoWorld:
             revised_steps=res.statuses.get("revised", 0), fallback_steps=res.statuses.get("fallback", 0),
             revision_errors=len(res.failures), offroad_s=round(excursion["offroad_s"], 2),
             max_road_excursion_m=round(excursion["max"], 3), events=events, bg_collisions=self.bg_coll,
-            trajectory_xy=self.traj, failures=[f.to_json() for f in res.failures])
+            trajectory_xy=self.traj, failures=[f.to_json() for f in res.failures],
+            standstill_s=round(excursion["still"], 2), held_standstill_s=round(excursion["held"], 2))
 
     def _classify(self, ego: VehicleState, o: _Veh, ego_lane: str, t: float, dt: float) -> Collision:
         p = self.cfg.ego
