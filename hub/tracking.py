@@ -39,13 +39,19 @@ operations over all tracks at once, well under a millisecond per frame for tens 
   take its object back after a longer miss; a miss does not drop a car from the scene. A grid track is
   reported only when its blob is there (a blob that disappears was absorbed into a detection or left),
   and kept ``grid_keep_frames`` frames for its id.
+* **No "standing" shortcut**: a parked car's velocity sigma stays at the filter's steady state (about
+  0.3 m/s full size, 0.08 m/s in the sandbox at the default noise). However long it has stood, it may
+  pull out now: with accelerations up to ``accel_sigma0_mps2``, a car that has not yet left its noise
+  band can already move at ``sqrt(2 a band)``, more than the filter's sigma, so no bound from standing
+  still is tighter than the filter.
 * **Reported box**: a detection's size and yaw with the filtered position (and the box's offset from the
   measured centre, see :meth:`Tracker.update`); a grid box as measured (the cells' rectangle is the
   conservative cover; only its motion comes from the filter).
 
 Tuning scales with the map (:meth:`TrackerParams.for_scale`): lengths and noise with the scale, speeds
 with its square root (Froude similarity, as :meth:`revisor.vehicle.VehicleParams.scaled`), accelerations
-not at all. Pure numpy; no middleware, no clock (the frame time is an argument).
+and jerks not at all (the scaled vehicles keep their accelerations and actuator lag). Pure numpy; no
+middleware, no clock (the frame time is an argument).
 """
 
 from __future__ import annotations
@@ -98,7 +104,9 @@ class TrackerParams:
                   resolution_m: float | None = None) -> TrackerParams:
         """Parameters for a map at ``scale`` (vehicle length / 4.5 m; 0.1 in the sandbox): the detector's
         ``pos_sigma_m`` (default 0.05 m x scale, the perception bridge's) and the grid's ``resolution_m``
-        (default 0.2 m x scale); speeds scale with sqrt(scale), the jerk density with 1/sqrt(scale)."""
+        (default 0.2 m x scale); speeds scale with sqrt(scale); accelerations and jerks not at all (a
+        scaled vehicle keeps its accelerations and actuator lag,
+        :meth:`revisor.vehicle.VehicleParams.scaled`)."""
         if not (scale > 0 and math.isfinite(scale)):
             raise ValueError(f"scale must be > 0, got {scale}")
         d = TrackerParams()
@@ -106,7 +114,7 @@ class TrackerParams:
         res = 0.2 * scale if not resolution_m else float(resolution_m)
         root = math.sqrt(scale)
         return replace(d, pos_sigma_m=pos, grid_sigma_m=res, speed_sigma0_mps=d.speed_sigma0_mps * root,
-                       jerk_psd=d.jerk_psd / root, min_sigma_m=d.min_sigma_m * scale)
+                       min_sigma_m=d.min_sigma_m * scale)
 
 
 def scale_of(boxes: NDArray[np.float64], default: float = 1.0) -> float:
