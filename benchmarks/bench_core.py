@@ -2,6 +2,7 @@
 
 - ``revise`` (validation + rows + solve) for one vehicle with 0, 8 and 32 obstacles plus a curved road,
   once with an unsafe nominal (a revising call) and once with a safe one (passthrough);
+- the same request without the gatekeeper's backup check (``params.gatekeeper = false``): the check's cost;
 - the bare PIQP ``update`` + ``solve`` of exactly the same QP (the floor ``revise`` is measured against);
 - the same QP through cvxpy with parameters (what a researcher would write), if cvxpy is installed;
 - ``perception_bridge.supplement`` on the 500 x 500 working-size grid against a direct scipy-linkage
@@ -126,13 +127,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     rows = []
     print(f"# revise vs the same QP (µs, median p99; {args.repeats} interleaved calls each)")
-    print(f"{'case':<22} {'revise':>17} {'bare PIQP':>17} {'cvxpy':>17}  ratio revise/PIQP  rows status")
+    print(f"{'case':<22} {'revise':>17} {'no check':>17} {'bare PIQP':>17} {'cvxpy':>17}  revise/PIQP "
+          " revise/no-check  rows status")
     for n in (0, 8, 32):
         for unsafe in (True, False):
             req = scene(n, unsafe)
             out = revise(req)
             qp = same_qp(req)
-            fns: dict[str, Callable[[], object]] = {"revise": lambda req=req: revise(req)}
+            plain = {**req, "params": {"gatekeeper": False}}  # the paper's CBF-QP without the backup check
+            fns: dict[str, Callable[[], object]] = {"revise": lambda req=req: revise(req),
+                                                    "plain": lambda plain=plain: revise(plain)}
             piqp_fn = bare_piqp(qp) if qp.G.shape[0] else None
             if piqp_fn is not None:
                 fns["piqp"] = piqp_fn
@@ -142,10 +146,12 @@ def main(argv: list[str] | None = None) -> int:
             t = interleaved(fns, args.repeats if cvx is None else min(args.repeats, 400))
             ratio = np.median(t["revise"]) / np.median(t["piqp"]) if "piqp" in t else math.nan
             name = f"{n:2d} obstacles {'revising' if unsafe else 'safe'}"
-            print(f"{name:<22} {fmt(t['revise'])} {fmt(t['piqp']) if 'piqp' in t else ' ' * 17} "
-                  f"{fmt(t['cvxpy']) if 'cvxpy' in t else ' ' * 17}  {ratio:17.2f}  {qp.G.shape[0]:4d} "
-                  f"{out['status']}")
-            rows.append((name, t, ratio, out["status"], qp.G.shape[0]))
+            check = np.median(t["revise"]) / np.median(t["plain"])
+            piqp_cell = fmt(t["piqp"]) if "piqp" in t else " " * 17
+            print(f"{name:<22} {fmt(t['revise'])} {fmt(t['plain'])} {piqp_cell} "
+                  f"{fmt(t['cvxpy']) if 'cvxpy' in t else ' ' * 17}  {ratio:11.2f}  {check:15.2f}  "
+                  f"{qp.G.shape[0]:4d} {out['status']}")
+            rows.append((name, t, ratio, out["status"], qp.G.shape[0], check))
 
     # The fleet path: one revise_many per frame. Per-vehicle cost against the bare PIQP solves the
     # same vehicles need (only the revising ones solve).
@@ -175,21 +181,21 @@ def main(argv: list[str] | None = None) -> int:
           f"speed-up {np.median(t['scipy']) / np.median(t['supplement']):.1f}x")
 
     print("\n# markdown")
-    print("| case | revise median / p99 (µs) | bare PIQP update+solve (µs) | cvxpy (µs) | revise / PIQP | "
-          "QP rows | status |")
-    print("|---|---|---|---|---|---|---|")
-    for name, tt, ratio, status, nrows in rows:
+    print("| case | revise median / p99 (µs) | without the backup check (µs) | bare PIQP update+solve (µs) | "
+          "cvxpy (µs) | revise / PIQP | revise / without check | QP rows | status |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, tt, ratio, status, nrows, check in rows:
         def cell(k, tt=tt):
             return f"{np.median(tt[k]):.0f} / {np.percentile(tt[k], 99):.0f}" if k in tt else "—"
-        print(f"| {name} | {cell('revise')} | {cell('piqp')} | {cell('cvxpy')} | "
-              f"{'—' if math.isnan(ratio) else f'{ratio:.2f}'} | {nrows} | {status} |")
+        print(f"| {name} | {cell('revise')} | {cell('plain')} | {cell('piqp')} | {cell('cvxpy')} | "
+              f"{'—' if math.isnan(ratio) else f'{ratio:.2f}'} | {check:.2f} | {nrows} | {status} |")
     for n, per, n_solve in batch_rows:
         print(f"| revise_many, 100 vehicles × {n} obstacles ({n_solve} revising), per vehicle | "
-              f"{per['many']:.0f} | {per['piqp']:.0f} | | {per['many'] / per['piqp']:.2f} | | |")
+              f"{per['many']:.0f} | | {per['piqp']:.0f} | | {per['many'] / per['piqp']:.2f} | | | |")
     sup = t["supplement"]
     print(f"| supplement 500×500 | {np.median(sup):.0f} / {np.percentile(sup, 99):.0f}"
-          f" | scipy linkage {np.median(t['scipy']):.0f} | | "
-          f"{np.median(t['supplement']) / np.median(t['scipy']):.2f} of baseline | | |")
+          f" | | scipy linkage {np.median(t['scipy']):.0f} | | "
+          f"{np.median(t['supplement']) / np.median(t['scipy']):.2f} of baseline | | | |")
     return 0
 
 
