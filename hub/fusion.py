@@ -190,7 +190,7 @@ def _mean_boxes(groups: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
 def _overlap_groups(rows: NDArray[np.float64], cams: NDArray[np.intp], min_overlap: float
                     ) -> list[list[int]]:
     """Connected groups of boxes of *different* cameras overlapping by ``min_overlap`` of the smaller."""
-    if len(rows) <= 1:
+    if len(rows) <= 1 or (cams == cams[0]).all():  # one camera: it told its boxes apart
         return [[i] for i in range(len(rows))]
     polys = box_polygons(rows)
     a, b = shapely.STRtree(polys).query(polys, predicate="intersects")
@@ -211,24 +211,45 @@ def _merge_detections(obs: Sequence[CameraObservation], params: FusionParams
     by_label: dict[str, list[NDArray[np.float64]]] = {}
     rows, cams = [], []
     for k, o in enumerate(obs):
-        for row, label in zip(o.boxes, o.labels, strict=True):
-            if label:
+        if not len(o.boxes):
+            continue
+        mask = np.fromiter((not lab for lab in o.labels), dtype=bool, count=len(o.labels))
+        if not mask.all():
+            for row, label in zip(o.boxes[~mask], [lab for lab in o.labels if lab], strict=True):
                 by_label.setdefault(label, []).append(row)
-            else:
-                rows.append(row)
-                cams.append(k)
+        if mask.any():
+            rows.append(o.boxes[mask])
+            cams.append(np.full(int(mask.sum()), k, dtype=np.intp))
     labels = list(by_label)
-    groups = [np.asarray(by_label[label]) for label in labels]
+    out = [_mean_boxes([np.asarray(by_label[label]) for label in labels])]
     if rows:
-        det, cam = np.asarray(rows), np.asarray(cams, dtype=np.intp)
-        for g in _overlap_groups(det, cam, params.merge_overlap):
-            if len(set(cam[g].tolist())) < len(g):  # two boxes of one camera: two objects, never merged
-                groups += [det[[i]] for i in g]
-                labels += [""] * len(g)
-            else:
-                groups.append(det[g])
-                labels.append("")
-    return _mean_boxes(groups), labels
+        det, cam = np.concatenate(rows), np.concatenate(cams)
+        if len(rows) == 1:  # one camera: it told its boxes apart
+            out.append(_single(det))
+            labels += [""] * len(det)
+        elif all(len(r) == len(rows[0]) and np.array_equal(r, rows[0]) for r in rows[1:]):
+            # Every camera with the very same boxes (one detector behind several grid windows, as in the
+            # world loop): each box is one object, no overlap test needed.
+            out.append(_single(rows[0]))
+            labels += [""] * len(rows[0])
+        else:
+            groups = []
+            for g in _overlap_groups(det, cam, params.merge_overlap):
+                if len(set(cam[g].tolist())) < len(g):  # two boxes of one camera: two objects, never merged
+                    groups += [det[[i]] for i in g]
+                else:
+                    groups.append(det[g])
+            out.append(_mean_boxes(groups))
+            labels += [""] * len(groups)
+    return np.vstack(out), labels
+
+
+def _single(det: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Boxes that are one object each, as :func:`_mean_boxes` gives them."""
+    out = np.array(det, dtype=np.float64)
+    out[:, 5:7] = 0.0
+    out[:, 7] = KIND_DETECTED
+    return out
 
 
 def _supplementary(obs: Sequence[CameraObservation]) -> tuple[NDArray[np.float64], NDArray[np.intp]]:

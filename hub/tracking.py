@@ -151,6 +151,7 @@ class Tracker:
         self.hits = np.empty(0, dtype=np.int64)
         self.misses = np.empty(0, dtype=np.int64)  # consecutive frames without an update
         self.ids = np.empty(0, dtype=object)
+        self._fq: tuple[tuple[float, float], NDArray[np.float64], NDArray[np.float64]] | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -183,9 +184,11 @@ class Tracker:
         dt = 0.0 if self.t_s is None else max(t_s - self.t_s, 0.0)
         self.t_s = t_s if self.t_s is None else max(t_s, self.t_s)
         if dt > 0 and len(self):
-            F = _transition(dt)
+            if self._fq is None or self._fq[0] != (dt, p.jerk_psd):
+                self._fq = ((dt, p.jerk_psd), _transition(dt), _process_noise(dt, p.jerk_psd))
+            _, F, Q = self._fq
             self.x = F @ self.x
-            self.P = F @ self.P @ F.T + _process_noise(dt, p.jerk_psd)
+            self.P = F @ self.P @ F.T + Q
         zc = z[:, :2] if centres is None else np.asarray(centres, dtype=np.float64).reshape(len(z), 2)
         grid_meas = z[:, 7] != KIND_DETECTED
         r2 = np.where(grid_meas, max(p.grid_sigma_m, p.min_sigma_m) ** 2,
@@ -274,7 +277,7 @@ class Tracker:
             return none, none, np.empty(0)
         order = np.argsort(cost[ii, jj], kind="stable")
         ii, jj = ii[order], jj[order]
-        if len(ii) == 1 or (len(np.unique(ii)) == len(ii) and len(np.unique(jj)) == len(jj)):
+        if len(ii) == 1 or (np.bincount(ii).max() == 1 and np.bincount(jj).max() == 1):
             return ii, jj, r_pair[ii, jj]  # no conflicts: every gated pair is a match
         t_used = np.zeros(T, dtype=bool)
         m_used = np.zeros(M, dtype=bool)

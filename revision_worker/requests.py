@@ -45,6 +45,7 @@ from revisor.geometry import (
     SCENE_COLUMNS,
     TRACKED_OBSTACLE_COLUMNS,
     box_polygons,
+    boxes_corners,
 )
 from revisor.maps import Road, RoadMap
 from revisor.reference_path import ReferencePath
@@ -237,16 +238,33 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
     keep = dist <= touch + (speed[:, None] + scene.speed_mps[None, :]) * horizon_s
     # A row labelled with an ego's id is that ego (a scene from a source that knows identities): not its
     # own obstacle, and not one of the others' own parts either.
-    ids = [e.vehicle_id for e in egos]
-    vehicle_row = np.isin(scene.labels, ids) if len(ids) else np.zeros(obs.shape[0], dtype=bool)
-    own_row = scene.labels[None, :] == np.asarray(ids, dtype=object)[:, None]
-    keep &= ~own_row
+    ids = {e.vehicle_id: i for i, e in enumerate(egos)}
+    vehicle_row = np.fromiter((lab in ids for lab in scene.labels.tolist()), dtype=bool, count=obs.shape[0])
+    for j in np.flatnonzero(vehicle_row).tolist():
+        keep[ids[scene.labels[j]], j] = False
     # Every other row touching an ego's footprint (track ids included: the hub's tracker does not know
     # which track is which vehicle) may be the ego's own body or parts.
     near = keep & ~vehicle_row[None, :] & (dist <= touch)
     for i in np.flatnonzero(near.any(axis=1)).tolist():
         idx = np.flatnonzero(near[i])
-        foot = _footprint(egos[i], float(margin[i]))
+        e = egos[i]
+        if not e.extras and own_frac >= 0.5:
+            # The footprint is the body grown by the margin, a rectangle: a box with every corner inside it
+            # is inside; a box whose centre is outside has at most half its area inside (a line through its
+            # centre separates it from the convex footprint, and a box is symmetric about its centre).
+            # Only the boxes in between need the polygon areas.
+            c, s = math.cos(e.yaw_rad), math.sin(e.yaw_rad)
+            hl, hw = 0.5 * e.length_m + margin[i], 0.5 * e.width_m + margin[i]
+            rel = boxes_corners(obs[idx]) - (e.x_m, e.y_m)
+            u, v = rel @ (c, s), rel @ (-s, c)
+            inside_all = ((np.abs(u) <= hl) & (np.abs(v) <= hw)).all(axis=1)
+            du, dv = obs[idx, 0] - e.x_m, obs[idx, 1] - e.y_m
+            centre_in = (np.abs(du * c + dv * s) <= hl) & (np.abs(dv * c - du * s) <= hw)
+            keep[i, idx[inside_all]] = False
+            idx = idx[centre_in & ~inside_all]
+            if len(idx) == 0:
+                continue
+        foot = _footprint(e, float(margin[i]))
         polys = box_polygons(obs[idx])
         areas = np.maximum(shapely.area(polys), 1e-12)
         inside = shapely.area(shapely.intersection(polys, foot)) / areas
