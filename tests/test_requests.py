@@ -217,3 +217,17 @@ def test_a_missed_car_just_ahead_is_never_taken_for_the_ego_itself(length, width
     row = np.array([[length + gap, 0.0, length, width, 0.0, 0.0, 0.0, 1.0]])
     scene = parse_scene(row, {"labels": [""], "stamp_ns": NOW_NS - 50_000_000, "resolution_m": res})
     assert len(obstacles_for(ego, scene, now_ns=NOW_NS)) == 1
+
+
+@settings(max_examples=60, deadline=None)
+@given(dx=st.floats(-0.5, 0.5), dy=st.floats(-0.3, 0.3), dyaw=st.floats(-math.pi, math.pi),
+       length=st.floats(0.05, 0.6), width=st.floats(0.02, 0.3))
+def test_the_quick_own_body_test_equals_the_polygon_areas(dx, dy, dyaw, length, width):
+    """Without extras the own-part test decides most rows without polygons (a box inside the grown body,
+    or centred outside it); it must decide as the polygon areas do. An extra inside the body changes no
+    footprint but takes the polygon path."""
+    row = [2.0 + dx, 1.5 + dy, length, width, dyaw, 0.0, 0.0, 0.0, 0.0, 0.0, 0.05, 0.5]
+    scene = parse_scene(np.array([row]), {"labels": ["t1"], "stamp_ns": NOW_NS, "resolution_m": 0.02})
+    plain = parse_state(_state("ego", 2.0, 1.5, 0.3), "ego")
+    inner = parse_state(_state("ego", 2.0, 1.5, 0.3, extras=[[[0.0, 0.0], [0.01, 0.0], [0.0, 0.01]]]), "ego")
+    assert len(obstacles_for(plain, scene, now_ns=NOW_NS)) == len(obstacles_for(inner, scene, now_ns=NOW_NS))
