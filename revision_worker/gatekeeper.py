@@ -42,6 +42,8 @@ overlap the same set at the same time: a standing ego is responsible only for th
 created (it stopped in the oncoming lane, or in front of a follower in a lane it moved into), never for
 traffic that would run into it where it already is (a car changing lanes into a waiting ego, a truck
 passing it closely). Without this a waiting ego could never verify driving off again.
+Where an obstacle is already inside the clearance at ``t = 0`` (a car stopped close beside), only contact
+counts for it: the clearance is kept where it exists, and a move away is not refused for want of it.
 Obstacles the ego already overlaps at ``t = 0``
 are left out too: no command can undo a contact, and they must not block every other check.
 
@@ -323,6 +325,12 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
     idx = np.flatnonzero(keep)
     if idx.size == 0:
         return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
+    # Where the clearance is already eaten at t = 0 (a car stopped close beside), only contact counts:
+    # else no move at all, even away from it, could be verified.
+    eaten = _overlap(float(ego[0]), float(ego[1]), float(ego[2]), ehl, ehw, sets.x_m[idx, 0],
+                     sets.y_m[idx, 0], sets.yaw_rad[idx, 0], sets.half_length_m[idx, 0],
+                     sets.half_width_m[idx, 0])
+    clear_n = np.where(eaten, 0.0, clear)[None, :, None]  # (1, N', 1)
     ox, oy = sets.x_m[idx][None], sets.y_m[idx][None]
     ohl, ohw = sets.half_length_m[idx][None], sets.half_width_m[idx][None]
     ex, ey = rollout.x_m[:, None, :], rollout.y_m[:, None, :]
@@ -332,9 +340,10 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
     ci, ni, ki = np.nonzero(near)
     if ci.size:
         oyaw = sets.yaw_rad[idx]
-        hit[ci, ni, ki] = _overlap(rollout.x_m[ci, ki], rollout.y_m[ci, ki], rollout.yaw_rad[ci, ki], ehl,
-                                   ehw, ox[0, ni, ki], oy[0, ni, ki], oyaw[ni, ki], ohl[0, ni, ki],
-                                   ohw[0, ni, ki])
+        cl = clear_n[0, ni, 0]
+        hit[ci, ni, ki] = _overlap(rollout.x_m[ci, ki], rollout.y_m[ci, ki], rollout.yaw_rad[ci, ki],
+                                   0.5 * elen + cl, 0.5 * ewid + cl, ox[0, ni, ki], oy[0, ni, ki],
+                                   oyaw[ni, ki], ohl[0, ni, ki], ohw[0, ni, ki])
     # Standing, the ego is responsible only for conflicts its motion created: a standing rollout counts
     # an overlap only where the ego standing still where it is now would not overlap (module docstring).
     standing = rollout.speed_mps <= _STANDING_MPS  # (C, K + 1)

@@ -212,6 +212,11 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
         if considered[i] and _overlap(x0, y0, yaw0, 0.5 * elen, 0.5 * ewid, sx_[i, 0], sy_[i, 0], syaw[i, 0],
                                       shl[i, 0], shw[i, 0]):
             considered[i] = False
+    clear_n = np.full(n, clear)  # where the clearance is already eaten at t = 0, only contact counts
+    for i in range(n):
+        if considered[i] and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, 0], sy_[i, 0], syaw[i, 0], shl[i, 0],
+                                      shw[i, 0]):
+            clear_n[i] = 0.0
     r_e = math.hypot(ehl, ehw)
     # ---- the ego's rollouts, candidate by candidate, stopping at the first conflict
     lag_ = max(lag, 1e-6)
@@ -261,8 +266,8 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                     continue
                 if math.hypot(sx_[i, k] - ex, sy_[i, k] - ey) > r_e + math.hypot(shl[i, k], shw[i, k]):
                     continue
-                if not _overlap(ex, ey, eyaw, ehl, ehw, sx_[i, k], sy_[i, k], syaw[i, k], shl[i, k],
-                                shw[i, k]):
+                if not _overlap(ex, ey, eyaw, 0.5 * elen + clear_n[i], 0.5 * ewid + clear_n[i], sx_[i, k],
+                                sy_[i, k], syaw[i, k], shl[i, k], shw[i, k]):
                     continue
                 if standing and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k], syaw[i, k], shl[i, k],
                                          shw[i, k]):
