@@ -24,7 +24,10 @@ oriented rectangle that contains every position the obstacle can be in:
 * along its direction of travel (its velocity; the box's heading if it stands still), between the *slow*
   bound -- braking at ``brake_ratio`` x the ego's own braking limit (or harder if it is already braking
   harder), from its speed minus ``sigma_k`` velocity sigmas, until it stands -- and the *fast* bound --
-  its speed plus ``sigma_k`` sigmas with its estimated acceleration if positive;
+  its speed plus ``sigma_k`` sigmas with its estimated acceleration if positive -- except that a vehicle
+  behind the ego heading its way responds properly (RSS): after ``response_s`` it brakes at
+  ``response_brake_ratio`` x the ego's limit (so a lane change needs RSS's safe gap to the follower in the
+  target lane, not an infinite one);
 * sideways by up to ``lateral_ratio`` x its width each way, reached smoothly over ``lateral_time_s``
   (a car alongside drifting toward the ego), plus the velocity uncertainty over the same time;
 * an obstacle on the road heading along it or against it (within ``aligned_rad``) moves along the road
@@ -91,6 +94,10 @@ class GatekeeperParams:
     # The ego moving sideways toward a follower faster than this x its width per second is cutting in
     # front of it: the follower counts (the fault rule's 0.3 m/s for a car).
     toward_ratio: float = 0.15
+    # A vehicle behind the ego heading its way responds properly (RSS): it may keep its speed for this long
+    # and then brakes at least at this x the ego's own braking limit (RSS's reaction time and b_min).
+    response_s: float = 0.5
+    response_brake_ratio: float = 0.5
 
 class Backup(NamedTuple):
     """The ego's rollouts of C candidates over K + 1 time steps (arrays (C, K + 1))."""
@@ -239,9 +246,25 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     t_stop = v_lo / np.maximum(brake[:, None], 1e-6)
     tm = np.minimum(tt, t_stop)
     s_lo = v_lo * tm - 0.5 * brake[:, None] * tm * tm
-    # Fast bound: speed + k sigma with its acceleration if positive.
+    # Fast bound: speed + k sigma with its acceleration if positive; a vehicle behind the ego heading its
+    # way responds properly (RSS): after ``response_s`` it brakes at ``response_brake_ratio`` x the ego's
+    # limit, until it stands.
+    ex, ey, eyaw, _, elen, ewid = (float(v) for v in ego[:6])
+    c, s = math.cos(eyaw), math.sin(eyaw)
+    d_lon = c * (x - ex) + s * (y - ey)
+    d_lat = c * (y - ey) - s * (x - ex)
+    same_dir = np.cos(heading - eyaw) >= math.cos(prm.follower_angle_rad)
+    behind = same_dir & (d_lon < 0.0)
     v_hi = (speed + prm.sigma_k * v_sig)[:, None]
-    s_hi = v_hi * tt + 0.5 * np.maximum(a_along, 0.0)[:, None] * tt * tt
+    a_hi = np.maximum(a_along, 0.0)[:, None]
+    t_r = np.minimum(tt, prm.response_s)
+    s_hi = v_hi * t_r + 0.5 * a_hi * t_r * t_r
+    v_r = v_hi + a_hi * prm.response_s
+    b_r = prm.response_brake_ratio * -accel_min_mps2
+    tb = np.minimum(np.maximum(tt - prm.response_s, 0.0), v_r / max(b_r, 1e-6))
+    s_resp = s_hi + v_r * tb - 0.5 * b_r * tb * tb
+    s_free = v_hi * tt + 0.5 * a_hi * tt * tt
+    s_hi = np.where(behind[:, None], np.maximum(s_resp, s_lo), s_free)
     s_mid = 0.5 * (s_lo + s_hi)
     ramp = np.minimum(tt / max(prm.lateral_time_s, 1e-6), 1.0)
     ramp = ramp * ramp * (3.0 - 2.0 * ramp)  # smoothstep: no lateral jump at t = 0
@@ -286,11 +309,6 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
             # the box keeps its yaw relative to the road
             pyaw[r] = th + (box_yaw[r] - np.array(road_h))[:, None]
     # Responsibility: followers in the ego's lane (module docstring).
-    ex, ey, eyaw, _, elen, ewid = (float(v) for v in ego[:6])
-    c, s = math.cos(eyaw), math.sin(eyaw)
-    d_lon = c * (x - ex) + s * (y - ey)
-    d_lat = c * (y - ey) - s * (x - ex)
-    same_dir = np.cos(heading - eyaw) >= math.cos(prm.follower_angle_rad)
     follower = followers_behind(d_lon, d_lat, same_dir, elen, ewid, width, ego_lateral_mps, prm)
     considered = ~follower
     return ObstacleSets(px, py, pyaw, half_l, half_w, considered)

@@ -28,7 +28,8 @@ def params_vector(prm: GatekeeperParams) -> np.ndarray:
     return np.array([prm.hold_s, prm.lag_s, prm.dt_s, prm.max_horizon_s, prm.heading_tau_s, prm.brake_ratio,
                      prm.lateral_ratio, prm.lateral_time_s, prm.sigma_k, prm.sigma_cap_ratio,
                      prm.clearance_ratio, prm.aligned_rad, prm.lane_change_ratio, prm.follower_angle_rad,
-                     prm.toward_ratio, prm.standing_s], dtype=np.float64)
+                     prm.toward_ratio, prm.standing_s, prm.response_s, prm.response_brake_ratio],
+                    dtype=np.float64)
 
 
 @njit(cache=True)
@@ -128,7 +129,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     hold, lag, dt, max_h, tau_mu = p[0], p[1], p[2], p[3], p[4]
     brake_ratio, lat_ratio, lat_time, sigma_k, sigma_cap = p[5], p[6], p[7], p[8], p[9]
     clear_ratio, aligned, lc_ratio, foll_angle, toward_ratio = p[10], p[11], p[12], p[13], p[14]
-    standing_s = p[15]
+    standing_s, resp_s, b_r = p[15], p[16], p[17] * -accel_min
     x0, y0, yaw0, v0, elen, ewid, wheelbase = ego[0], ego[1], ego[2], ego[3], ego[4], ego[5], ego[6]
     stop_s = hold + 2.0 * lag + max(v0, 0.0) / max(-accel_min, 1e-3)
     steps = max(1, math.ceil(min(stop_s + standing_s, max_h) / dt))
@@ -161,6 +162,12 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
         v_lo = max(speed - sigma_k * v_sig, 0.0)
         t_stop = v_lo / max(brake, 1e-6)
         v_hi = speed + sigma_k * v_sig
+        a_hi = max(a_along, 0.0)
+        d_lon = ce * (x - x0) + se * (y - y0)
+        d_lat = ce * (y - y0) - se * (x - x0)
+        same_dir = math.cos(heading - yaw0) >= math.cos(foll_angle)
+        behind = same_dir and d_lon < 0.0
+        v_r = v_hi + a_hi * resp_s
         rel = abs(_remainder(yaw - heading))
         box_yaw = yaw + math.pi if rel > 0.5 * math.pi else yaw
         sideways = rel > 0.25 * math.pi and rel < 0.75 * math.pi and moving
@@ -180,7 +187,13 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
             tt = k * dt
             tm = min(tt, t_stop)
             s_lo = v_lo * tm - 0.5 * brake * tm * tm
-            s_hi = v_hi * tt + 0.5 * max(a_along, 0.0) * tt * tt
+            if behind:
+                t_r = min(tt, resp_s)
+                s_hi = v_hi * t_r + 0.5 * a_hi * t_r * t_r
+                tb = min(max(tt - resp_s, 0.0), v_r / max(b_r, 1e-6))
+                s_hi = max(s_hi + v_r * tb - 0.5 * b_r * tb * tb, s_lo)
+            else:
+                s_hi = v_hi * tt + 0.5 * a_hi * tt * tt
             s_mid = 0.5 * (s_lo + s_hi)
             ramp = min(tt / max(lat_time, 1e-6), 1.0)
             ramp = ramp * ramp * (3.0 - 2.0 * ramp)
@@ -199,9 +212,6 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 sy_[i, k] = y + s_mid * sh
                 syaw[i, k] = heading if sideways else box_yaw
         # responsibility: followers behind (gatekeeper.followers_behind)
-        d_lon = ce * (x - x0) + se * (y - y0)
-        d_lat = ce * (y - y0) - se * (x - x0)
-        same_dir = math.cos(heading - yaw0) >= math.cos(foll_angle)
         sgn = 1.0 if d_lat > 0.0 else (-1.0 if d_lat < 0.0 else 0.0)
         toward = lateral_mps * sgn > toward_ratio * ewid
         if same_dir and d_lon < -0.5 * elen and abs(d_lat) < 0.5 * (ewid + width) and not toward:
