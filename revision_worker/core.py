@@ -5,28 +5,38 @@
 3. Only *risky* obstacles enter the QP: ``h <= risk_h_max`` (within a few ellipses of the ego), or closing
    in so fast that ``h`` would reach 0 within ``risk_time_s`` at the current ``h_dot``. Far, receding
    obstacles add rows that are slack anyway and only cost solve time.
-4. Rows: eq. (d cbf) and eq. (ob fs cons) per risky obstacle (modes "obstacles" and "full"), eq. (road cons)
-   for both road edges (mode "full" with a road).
+4. Rows: eq. (d cbf) and eq. (ob fs cons) per risky obstacle (modes "obstacles" and "full"), with the
+   obstacle's estimated acceleration (the hub's tracker) and class-K gains scheduled per obstacle on its
+   closing speed and the ego's authority toward it (:func:`class_k_gains`); eq. (road cons) for both road
+   edges (mode "full" with a road).
 5. If the nominal command already satisfies every row and the actuator bounds it is returned unchanged
    (``passthrough``, no solve). Otherwise PIQP solves the QP (``revised``).
 6. Fail safe, never silent. If the QP is infeasible or the solver fails, the rows are relaxed in order of
    what they protect, each stage a new solve, and the answer comes back as ``fallback`` with a ``reason``
-   (the raw nominal never does):
+   (the raw nominal never does). Every stage's command is first made *no more aggressive* than the
+   nominal or full braking along the road (:func:`_no_more_aggressive`: no more throttle than the
+   nominal, no more steering toward a risky obstacle ahead than the nominal or the braking steer), and
+   must pass step 7, else the next stage runs:
 
    a. drop the feasibility rows (eq. (ob fs cons) only helps keep the QP feasible; with linear class-K
       gains it can itself become infeasible at speed) -- keep collision and road rows;
-   b. keep the collision rows hard but make the road rows *soft*: one slack variable ``s >= 0`` with a
-      *linear* penalty ``road_slack_weight * s`` (an exact penalty: the pull back to the road does not
-      grow with how far off it the car already is, so it never swamps the nominal). Collision avoidance
-      outranks lane keeping, and a car already off the road drives back rather than standing there (at
-      standstill the wheel has no authority, and braking, or a quadratic slack whose gradient grows with
-      the violation, kept cars stopped off the road for good in the SUMO experiment). What the QP aims at
-      depends on why the road rows had to give: if they cannot be met even on their own (the car is
-      already off the road or about to be), at the nominal, so the planner drives it back; if they only
-      conflict with the collision rows, at *full braking along the road*, so a sideways escape off the
-      road is taken only as far as braking cannot avoid the obstacle;
-   c. maximum braking with a steer that follows the road at the current offset (on a curve, braking with
-      the wheel straight drives off the road; without a road the wheel is held straight).
+   b. also drop the collision rows of followers the ego is not responsible for (behind it, heading its
+      way, and the ego not moving over toward them): liveness, a car creeping up behind a stopped ego
+      must not freeze it for good once the way ahead is clear;
+   c. in lane: the wheel following the road at the current offset, the largest of a few accelerations
+      from the nominal's down to full braking that step 7 verifies;
+   d. collision rows hard, road rows *soft* (one slack, a linear exact penalty): a sideways escape off
+      the road, taken only if step 7 verifies it;
+   e. the backup: maximum braking with the wheel following the road at the current offset (straight
+      without a road).
+
+7. **The gatekeeper** (:mod:`revision_worker.gatekeeper`, compiled in
+   :mod:`revision_worker.gatekeeper_kernel`): in modes "obstacles" and "full" every command that goes
+   out -- the passthrough nominal, the QP's answer, each fallback stage -- is certified by a braking
+   backup over a short horizon against the predicted motion sets of every nearby obstacle (oncoming and
+   rear traffic included, RSS-style bounds). A passthrough or revised command that fails goes to braking
+   in lane as in (c); a sideways escape is sent only when verified. ``params.gatekeeper = false`` gives
+   the paper's plain CBF-QP (for comparison).
 
 Mode "off" returns the nominal command untouched (status ``passthrough``) with the barriers still reported.
 """
