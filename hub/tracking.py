@@ -28,11 +28,13 @@ operations over all tracks at once, well under a millisecond per frame for tens 
   measurement lies within ``gate_sigmas`` of the predicted position (Mahalanobis, with the innovation
   variance) or within ``near_frac`` of the smaller width of the two boxes (nothing else can be that close:
   two bodies do not overlap), and never farther than ``max_jump_frac`` of the larger length per frame
-  since the track's last update, and when
-  the areas are within ``size_ratio`` of each other. The cost is the Mahalanobis distance, plus a penalty
-  when the kinds differ (detection vs grid), so that a car missed by every detector but seen by the grid
-  keeps its track (and velocity) through the miss. All gates are fractions of the objects' own sizes
-  or of the noise: the same numbers hold in the 1:10 sandbox and full size.
+  since the track's last update, and when the areas are within ``size_ratio`` of each other. The cost is
+  the Mahalanobis distance, plus a penalty when the kinds differ (detection vs grid), so that a car missed
+  by every detector but seen by the grid keeps its track (and velocity) through the miss. A track and a
+  measurement left over after that, each the other's nearest within the jump gate, are paired too (a
+  manoeuvre ending faster than the motion model foresaw, e.g. a sandbox lane change in a dozen frames).
+  All gates are fractions of the objects' own sizes or of the noise: the same numbers hold in the 1:10
+  sandbox and full size.
 * **Life cycle**: a measurement no track takes starts a track. A detection track not updated in a frame
   *coasts*: it is reported at its predicted position, with its growing uncertainty, for up to
   ``coast_frames`` frames once confirmed (two updates), and kept ``keep_frames`` frames (unreported) to
@@ -273,20 +275,34 @@ class Tracker:
               & (ratio <= p.size_ratio))
         cost = m2 + np.where((self.kind[:, None] == KIND_DETECTED) & grid_meas[None, :], p.kind_penalty, 0.0)
         ii, jj = np.nonzero(ok)
-        if len(ii) == 0:
-            return none, none, np.empty(0)
-        order = np.argsort(cost[ii, jj], kind="stable")
-        ii, jj = ii[order], jj[order]
-        if len(ii) == 1 or (np.bincount(ii).max() == 1 and np.bincount(jj).max() == 1):
-            return ii, jj, r_pair[ii, jj]  # no conflicts: every gated pair is a match
-        t_used = np.zeros(T, dtype=bool)
-        m_used = np.zeros(M, dtype=bool)
-        keep = np.zeros(len(ii), dtype=bool)
-        for k, (i, j) in enumerate(zip(ii.tolist(), jj.tolist(), strict=True)):
-            if not (t_used[i] or m_used[j]):
-                t_used[i] = m_used[j] = True
-                keep[k] = True
-        ii, jj = ii[keep], jj[keep]
+        if len(ii):
+            order = np.argsort(cost[ii, jj], kind="stable")
+            ii, jj = ii[order], jj[order]
+            if len(ii) > 1 and (np.bincount(ii).max() > 1 or np.bincount(jj).max() > 1):
+                t_used = np.zeros(T, dtype=bool)
+                m_used = np.zeros(M, dtype=bool)
+                keep = np.zeros(len(ii), dtype=bool)
+                for k, (i, j) in enumerate(zip(ii.tolist(), jj.tolist(), strict=True)):
+                    if not (t_used[i] or m_used[j]):
+                        t_used[i] = m_used[j] = True
+                        keep[k] = True
+                ii, jj = ii[keep], jj[keep]
+        # Second chance: a track and a measurement both left over, each the other's nearest, within the
+        # jump gate and of a size: the same object after a manoeuvre the motion model did not foresee (a
+        # lane change ending in fewer frames than the filter needs), not a new one.
+        t_free = np.ones(T, dtype=bool)
+        m_free = np.ones(M, dtype=bool)
+        t_free[ii] = False
+        m_free[jj] = False
+        if t_free.any() and m_free.any():
+            loose = (d2 <= jump * jump) & (ratio <= p.size_ratio) & t_free[:, None] & m_free[None, :]
+            if loose.any():
+                d = np.where(loose, d2, np.inf)
+                ti = np.flatnonzero(np.isfinite(d).any(axis=1))
+                mj = np.argmin(d[ti], axis=1)
+                mutual = np.argmin(d[:, mj], axis=0) == ti
+                ii = np.concatenate([ii, ti[mutual]])
+                jj = np.concatenate([jj, mj[mutual]])
         return ii, jj, r_pair[ii, jj]
 
     def _rows(self, out: NDArray[np.bool_], meas_kind: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -236,3 +236,13 @@ def test_the_scale_comes_from_the_detections():
         TrackerParams(coast_frames=9, keep_frames=8)
     with pytest.raises(ValueError):
         Tracker().update(np.zeros((2, 5)), 0.0)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.1])
+def test_no_id_switch_over_forty_seeds_with_frequent_misses(scale):
+    """15 % misses, both manoeuvres: the sandbox's Froude-scaled lane change ends within a dozen frames,
+    faster than the motion model foresees (the filter overshoots by most of a car width); the track still
+    takes its car back (second-chance pairing), never a new id."""
+    switches = sum(run(script, scale=scale, seed=seed, miss=0.15)[2]
+                   for script in (braking_leader, cut_in) for seed in range(40))
+    assert switches == 0
