@@ -230,7 +230,8 @@ def test_the_load_only_shows_up_as_a_supplementary_box_covering_it():
 
     without, n0, labels0 = worker_view(False)
     with_, n1, labels1 = worker_view(True)
-    assert "ego" in labels0 and "ego" in labels1, "the ego is in the scene; the worker takes it out"
+    assert len(labels0) == 1 + len(without) and len(labels1) == 1 + len(with_), \
+        "the ego is in the scene (a track); the worker takes it out"
     assert n0 == 0 and len(without) == 1
     assert n1 >= 1 and len(with_) == 1 + n1
     load = shapely.Polygon(world.bodies(0.0)[1].parts()[1][1])

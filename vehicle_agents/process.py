@@ -195,8 +195,17 @@ class FleetProcess:
             self._warn("scene", f"ignoring malformed scene: {exc}")
             self._scene = None
             return np.zeros((0, 8)), []
-        keep = [i for i, lb in enumerate(labels) if not (isinstance(lb, str) and lb in self.agents)]
-        return arr[keep], [labels[i] for i in keep]
+        keep = np.array([not (isinstance(lb, str) and lb in self.agents) for lb in labels], dtype=bool)
+        # The hub's rows are track ids: an own vehicle is the row centred on its body.
+        for a in self.agents.values():
+            if not keep.any():
+                break
+            c, s = math.cos(a.state.yaw_rad), math.sin(a.state.yaw_rad)
+            dx, dy = arr[:, 0] - a.state.x_m, arr[:, 1] - a.state.y_m
+            keep &= ~((np.abs(dx * c + dy * s) < 0.5 * a.params.length_m)
+                      & (np.abs(dy * c - dx * s) < 0.5 * a.params.width_m))
+        idx = np.flatnonzero(keep)
+        return arr[idx], [labels[i] for i in idx.tolist()]
 
     def _candidates(self, now_s: float) -> np.ndarray:
         """All vehicles a planner may see, one (K, 7) array per cycle: this process's own vehicles
