@@ -8,10 +8,12 @@ key expression                             codec      what
 =========================================  =========  =====================================================
 ``revisor/map``                            JSON       the road map (queryable on the hub, for late joiners)
 ``revisor/vehicle/{id}/state``             JSON       true pose + actuator state, published by the vehicle
-``revisor/perception/{camera}/boxes``      array      detector boxes (N, 8) f8 ``BOX_COLUMNS``, meta "labels"
+``revisor/perception/{camera}/boxes``      array      detector boxes (N, 8) f8 ``BOX_COLUMNS`` (poses, sizes
+                                                      only: vx = vy = 0, labels ""), meta "pos_sigma_m"
 ``revisor/perception/{camera}/grid``       array      occupancy grid (H, W) uint8, meta: resolution, origin
 ``revisor/perception/{camera}/supplementary``  array  supplementary boxes (K, 5) float64 (paper III-A)
-``revisor/scene/obstacles``                array      fused obstacles of all cameras (M, 8), meta "labels"
+``revisor/scene/obstacles``                array      fused, tracked obstacles (M, 12) ``SCENE_COLUMNS``,
+                                                      meta "labels" (track ids "t17")
 ``revisor/vehicle/{id}/cmd/nominal``       JSON       the planner's command (built-in or external)
 ``revisor/vehicle/{id}/cmd/revised``       JSON       the revised command + telemetry (status, barriers...)
 ``revisor/control/worker/mode``            JSON       ``{"mode": "off"|"obstacles"|"full"}`` (run-time switch)
@@ -60,10 +62,11 @@ from revisor.errors import InputError
 SCHEMA_VERSION = 1
 PREFIX = "revisor"
 
-# Columns of a box row on ``.../boxes`` and ``scene/obstacles``; velocities are the tracker's estimate.
-# ``kind`` is KIND_DETECTED (a detector box) or KIND_SUPPLEMENTARY (from the occupancy grid, paper III-A).
-# The header's "labels" list gives, row by row, the tracked vehicle id or "" for an unknown object; the
-# worker uses it to leave each ego out of its own obstacle list.
+# Columns of a box row on ``.../boxes``: BOX_COLUMNS (a camera measures poses and sizes, not velocities:
+# vx = vy = 0). ``scene/obstacles`` rows: SCENE_COLUMNS = BOX_COLUMNS + MOTION_COLUMNS, with the hub
+# tracker's velocity, acceleration and their 1-sigma. ``kind`` is KIND_DETECTED (a detector box) or
+# KIND_SUPPLEMENTARY (from the occupancy grid, paper III-A). The header's "labels" list gives, row by
+# row, the track id ("t17"); the worker recognises each ego in its own scene by its footprint.
 # (Defined in revisor.geometry, the one box type; re-exported here as part of the wire contract.)
 # Revision modes, as sent on ``revisor/control/worker/mode`` and reported in every revised command:
 # "off" (the unrevised baseline), "obstacles" (obstacle rows only), "full" (obstacles + road), in that
