@@ -125,6 +125,7 @@ def barrier_state(ego: np.ndarray | list, obs: np.ndarray, margin_m: float | np.
 
 
 STOP_TIME_S = 1.0  # a braking obstacle is assumed to decelerate by at most its speed per this time
+ACCEL_SIGMAS = 2.0  # an estimated acceleration within this many of its sigmas is taken as none
 
 
 def _obstacle_accel(obs: np.ndarray, yaw_rad: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -140,6 +141,9 @@ def _obstacle_accel(obs: np.ndarray, yaw_rad: float | np.ndarray) -> tuple[np.nd
         z = np.zeros(n)
         return z, z
     ax, ay = obs[:, 7], obs[:, 8]
+    if obs.shape[1] >= 11:  # counted only where it stands out of the tracker's noise (2 sigma)
+        sig = np.hypot(ax, ay) > ACCEL_SIGMAS * obs[:, 10]
+        ax, ay = np.where(sig, ax, 0.0), np.where(sig, ay, 0.0)
     vx, vy = obs[:, 5], obs[:, 6]
     speed = np.hypot(vx, vy)
     ux = np.where(speed > 1e-6, vx / np.maximum(speed, 1e-12), 0.0)

@@ -232,6 +232,9 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     x, y, length, width, yaw, vx, vy = (obs[:, k] for k in range(7))
     if obs.shape[1] >= 11:
         ax, ay, v_sig = obs[:, 7], obs[:, 8], obs[:, 9]
+        # The tracker's acceleration counts only where it stands out of its noise (sigma_k sigmas).
+        sig = np.hypot(ax, ay) > prm.sigma_k * obs[:, 10]
+        ax, ay = np.where(sig, ax, 0.0), np.where(sig, ay, 0.0)
     else:
         ax = ay = v_sig = np.zeros(n)
     speed = np.hypot(vx, vy)

@@ -153,6 +153,9 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
         x, y, length_o, width, yaw = obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3], obs[i, 4]
         vx, vy = obs[i, 5], obs[i, 6]
         ax, ay, v_sig = obs[i, 7], obs[i, 8], obs[i, 9]
+        if math.hypot(ax, ay) <= sigma_k * obs[i, 10]:  # within its noise: no acceleration
+            ax = 0.0
+            ay = 0.0
         speed = math.hypot(vx, vy)
         moving = speed > 1e-3
         heading = math.atan2(vy, vx) if moving else yaw
