@@ -85,7 +85,7 @@ try:  # the compiled check (same verdicts as the numpy reference in revision_wor
 except ImportError:  # pragma: no cover - numba missing: the numpy reference, slower
     _kernel = None
 USE_KERNEL = True  # False: the numpy reference (the kernel's equivalence tests switch it)
-_NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
+_NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0, np.zeros(2))
 _BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
 _LATER_S = 0.3  # an unverified command beats full braking only if it keeps clear this much longer
 
@@ -336,18 +336,19 @@ class _Gate:
             self.last = Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
             return self.last
         if _kernel is not None and USE_KERNEL:
-            road = self.road.arrays() if self.road is not None else _NO_ROAD
+            road = (*self.road.arrays(), self.road.curvatures()) if self.road is not None else _NO_ROAD
             v, first, which = _kernel.check(self.inp.ego, self.accel_min,
                                             np.asarray(accel_mps2, dtype=np.float64),
                                             np.asarray(tan_steer, dtype=np.float64), self.obs,
-                                            self.road is not None, *road, _KERNEL_PARAMS, self.lateral_mps)
+                                            self.road is not None, *road, _KERNEL_PARAMS, self.lateral_mps,
+                                            self.inp.limits.steer_max_rad)
             self.last = Verdict(v, first, which)
             return self.last
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,
                                        self.steps, self.lateral_mps)
         roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, self.accel_min, self.road, self.prm,
-                           self.steps)
+                           self.steps, self.inp.limits.steer_max_rad)
         self.last = verify(self.inp.ego, roll, self._sets, self.prm)
         return self.last
 

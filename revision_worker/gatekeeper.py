@@ -14,9 +14,11 @@ recursion): a sideways move is allowed only while braking where it has led would
 
 **Ego rollout** (pure kinematics, eq. (veh system)): constant ``(a, tan delta)`` on an exact circular arc
 for ``hold_s``; then the backup, whose deceleration builds up with the actuator lag ``lag_s``
-(``a(t) = a_min + (a_hold - a_min) exp(-t / lag_s)``) and, on a road, runs in the Frenet frame: the
-heading error decays to the road's (``mu(t) = mu_1 exp(-t / heading_tau_s)``, the lane-keeping steer of
-the fallback) at the offset it has, so on a curve the backup follows the curve.
+(``a(t) = a_min + (a_hold - a_min) exp(-t / lag_s)``) and, on a road, runs in the Frenet frame
+(eq. (frenet system)) with the fallback's lane-keeping steer (curvature feed-forward minus the heading
+error, at the offset it has) reached from the candidate's wheel angle at ``steer_rate_radps``: the heading
+keeps turning while the wheel comes round, which at low speed is most of the story. Without a road the
+wheel returns to straight at the same rate.
 
 **Obstacle motion sets** (RSS-style bounds, Shalev-Shwartz et al. 2017), per obstacle and time step, one
 oriented rectangle that contains every position the obstacle can be in:
@@ -81,7 +83,7 @@ class GatekeeperParams:
     # oncoming lane, across a crossing). The check goes on this long after the backup has stopped.
     standing_s: float = 2.0
     max_horizon_s: float = 10.0  # the rollout stops here even if the ego is still moving
-    heading_tau_s: float = 0.5  # the backup's heading error decays with this time constant
+    steer_rate_radps: float = 1.0  # the backup's wheel turns at most this fast (a full-size car's)
     brake_ratio: float = 1.0  # others may brake up to this x the ego's own braking limit
     lateral_ratio: float = 0.1  # others may drift sideways up to this x their width, each way ...
     lateral_time_s: float = 1.0  # ... reached (smoothly) after this long
@@ -146,10 +148,13 @@ def _arc(x0, y0, yaw0, v0, a, kappa, t):
 
 
 def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, accel_min_mps2: float,
-                road: ReferencePath | None, prm: GatekeeperParams, steps: int) -> Backup:
+                road: ReferencePath | None, prm: GatekeeperParams, steps: int,
+                steer_max_rad: float = 0.5) -> Backup:
     """Hold each candidate ``(a, tan delta)`` for ``hold_s``, then the backup (module docstring).
 
-    ``ego``: ``EGO_FIELDS`` (x, y, yaw, v, length, width, wheelbase); candidates are arrays (C,).
+    ``ego``: ``EGO_FIELDS`` (x, y, yaw, v, length, width, wheelbase); candidates are arrays (C,). This is
+    the reference implementation (a loop over time steps); ``gatekeeper_kernel.check`` is the same,
+    compiled.
     """
     x0, y0, yaw0, v0, _, _, wheelbase = (float(v) for v in ego[:7])
     a = np.asarray(accel_mps2, dtype=np.float64)[:, None]
@@ -159,7 +164,7 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     th = np.minimum(t, hold)[None, :]
     x, y, yaw, _ = _arc(x0, y0, yaw0, v0, a, kappa, th)
     x1, y1, yaw1, v1 = _arc(x0, y0, yaw0, v0, a, kappa, np.array([[hold]]))
-    # Backup after the hold: speed from the lagged deceleration, travelled distance by trapezoids.
+    # Backup after the hold: speed from the lagged deceleration.
     tb = np.maximum(t - hold, 0.0)[None, :]
     lag = max(prm.lag_s, 1e-6)
     integral_a = accel_min_mps2 * tb + (a - accel_min_mps2) * lag * (1.0 - np.exp(-tb / lag))
@@ -167,39 +172,50 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     # Once stopped it stays stopped (the lagged acceleration may be positive at first).
     stopped = np.maximum.accumulate(v <= 0.0, axis=1)
     v = np.where(stopped, 0.0, v)
-    dist = np.concatenate([np.zeros((v.shape[0], 1)),
-                           np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * prm.dt_s, axis=1)], axis=1)
-    # Distance counted from the end of the hold: subtract what lies before it (tb == 0 there).
-    dist = np.where(tb > 0.0, dist - _dist_at_hold(dist, t, hold), 0.0)
     after = (t > hold)[None, :]
-    if road is None:
-        xb = x1 + dist * np.cos(yaw1)
-        yb = y1 + dist * np.sin(yaw1)
-        yawb = np.broadcast_to(yaw1, dist.shape)
+    # The wheel turns from the candidate's angle toward the backup's at the steering rate: the heading
+    # keeps turning meanwhile (at low speed a heading error takes long to remove).
+    delta = np.arctan(np.asarray(tan_steer, dtype=np.float64))
+    rate = prm.steer_rate_radps * prm.dt_s
+    xb, yb, yawb = np.array(x), np.array(y), np.array(yaw)
+    if road is not None:
+        s_f, d_f, mu = _frenet_many(road, x1[:, 0], y1[:, 0], yaw1[:, 0])
+        _, _, seg_len, _, cum, closed, length = road.arrays()
+        kappa_v = road.curvatures()
     else:
-        s1, d1, mu1 = _frenet_many(road, x1[:, 0], y1[:, 0], yaw1[:, 0])
-        decay = np.exp(-tb / max(prm.heading_tau_s, 1e-6))
-        mu = mu1[:, None] * decay
-        # Lateral drift of the decaying heading error: integral of v sin(mu) ~ mean speed x tau x mu1.
-        ds = dist  # |mu| small after a few tenths: along-road progress ~ distance
-        dd = np.concatenate([np.zeros((v.shape[0], 1)),
-                             np.cumsum(0.5 * (v[:, 1:] * np.sin(mu[:, 1:]) + v[:, :-1] * np.sin(mu[:, :-1]))
-                                       * prm.dt_s, axis=1)], axis=1)
-        dd = np.where(tb > 0.0, dd - _dist_at_hold(dd, t, hold), 0.0)
-        xb, yb, theta = road.poses_at(s1[:, None] + ds, d1[:, None] + dd)
-        yawb = theta + mu
+        px, py, pyaw = x1[:, 0].copy(), y1[:, 0].copy(), yaw1[:, 0].copy()
+    for k in range(steps + 1):
+        if t[k] <= hold:
+            continue
+        vm = 0.5 * (v[:, k] + v[:, k - 1])
+        if road is not None:
+            kap = _curvature_at(s_f, cum, seg_len, kappa_v, closed, length)
+            metric = np.maximum(1.0 - d_f * kap, 0.1)
+            target = np.clip(np.arctan(wheelbase * kap / metric) - mu, -steer_max_rad, steer_max_rad)
+            delta = delta + np.clip(target - delta, -rate, rate)
+            mu = mu + (vm * np.tan(delta) / wheelbase - kap * vm * np.cos(mu) / metric) * prm.dt_s
+            s_f = s_f + vm * np.cos(mu) / metric * prm.dt_s
+            d_f = d_f + vm * np.sin(mu) * prm.dt_s
+            xk, yk, thk = road.poses_at(s_f, d_f)
+            xb[:, k], yb[:, k], yawb[:, k] = xk, yk, thk + mu
+        else:
+            delta = delta + np.clip(0.0 - delta, -rate, rate)
+            pyaw = pyaw + vm * np.tan(delta) / wheelbase * prm.dt_s
+            px = px + vm * np.cos(pyaw) * prm.dt_s
+            py = py + vm * np.sin(pyaw) * prm.dt_s
+            xb[:, k], yb[:, k], yawb[:, k] = px, py, pyaw
     speed = np.where(after, v, np.maximum(v0 + a * th, 0.0))
-    return Backup(t, np.where(after, xb, x), np.where(after, yb, y), np.where(after, yawb, yaw), speed)
+    return Backup(t, xb, yb, yawb, speed)
 
 
-def _index_at(t: np.ndarray, hold: float) -> int:
-    return int(np.searchsorted(t, hold, side="right") - 1)
-
-
-def _dist_at_hold(dist: np.ndarray, t: np.ndarray, hold: float) -> np.ndarray:
-    """The cumulative value at the last step not after the hold (rows (C, 1))."""
-    k = _index_at(t, hold)
-    return dist[:, k:k + 1]
+def _curvature_at(s: np.ndarray, cum: np.ndarray, seg_len: np.ndarray, kappa_v: np.ndarray, closed: bool,
+                  length: float) -> np.ndarray:
+    """The path's smoothed curvature at arc lengths ``s`` (as ``ReferencePath.project`` interpolates)."""
+    if closed:
+        s = np.mod(s, length)
+    i = np.minimum(np.maximum(np.searchsorted(cum, s, side="right") - 1, 0), len(seg_len) - 1)
+    f = np.minimum(np.maximum((s - cum[i]) / seg_len[i], 0.0), 1.0)
+    return kappa_v[i] + f * (kappa_v[i + 1] - kappa_v[i])
 
 
 def _frenet_many(road: ReferencePath, x: np.ndarray, y: np.ndarray, yaw: np.ndarray

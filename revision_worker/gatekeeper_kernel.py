@@ -25,8 +25,8 @@ __all__ = ["check", "params_vector", "warm_up"]
 
 def params_vector(prm: GatekeeperParams) -> np.ndarray:
     """The parameters in the kernel's order."""
-    return np.array([prm.hold_s, prm.lag_s, prm.dt_s, prm.max_horizon_s, prm.heading_tau_s, prm.brake_ratio,
-                     prm.lateral_ratio, prm.lateral_time_s, prm.sigma_k, prm.sigma_cap_ratio,
+    return np.array([prm.hold_s, prm.lag_s, prm.dt_s, prm.max_horizon_s, prm.steer_rate_radps,
+                     prm.brake_ratio, prm.lateral_ratio, prm.lateral_time_s, prm.sigma_k, prm.sigma_cap_ratio,
                      prm.clearance_ratio, prm.aligned_rad, prm.lane_change_ratio, prm.follower_angle_rad,
                      prm.toward_ratio, prm.standing_s, prm.response_s, prm.response_brake_ratio],
                     dtype=np.float64)
@@ -94,6 +94,18 @@ def _pose_at(s, d, start, seg_dir, seg_len, heading_v, cum, closed, length):
 
 
 @njit(cache=True)
+def _curvature_at(s, seg_len, kappa_v, cum, closed, length):
+    """``gatekeeper._curvature_at`` for one point."""
+    nseg = seg_len.shape[0]
+    if closed:
+        s = s % length
+    i = np.searchsorted(cum, s, side="right") - 1
+    i = min(max(i, 0), nseg - 1)
+    f = min(max((s - cum[i]) / seg_len[i], 0.0), 1.0)
+    return kappa_v[i] + f * (kappa_v[i + 1] - kappa_v[i])
+
+
+@njit(cache=True)
 def _remainder(a):
     """``math.remainder(a, 2 pi)``: into [-pi, pi]."""
     return a - 2.0 * math.pi * math.floor(a / (2.0 * math.pi) + 0.5)
@@ -122,11 +134,11 @@ def _overlap(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw):
 
 @njit(cache=True)
 def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len, heading_v, cum, closed,
-          length, p, lateral_mps):
+          length, kappa_v, p, lateral_mps, steer_max):
     """Verdicts ``(verified, first_conflict_s, obstacle)`` of the candidates ``(cand_a, cand_t)``; the
-    arguments are :func:`revision_worker.gatekeeper` inputs as arrays (road: ``ReferencePath`` arrays,
-    ignored when ``has_road`` is False; ``p``: :func:`params_vector`)."""
-    hold, lag, dt, max_h, tau_mu = p[0], p[1], p[2], p[3], p[4]
+    arguments are :func:`revision_worker.gatekeeper` inputs as arrays (road: ``ReferencePath.arrays()``
+    and ``curvatures()``, ignored when ``has_road`` is False; ``p``: :func:`params_vector`)."""
+    hold, lag, dt, max_h, steer_rate = p[0], p[1], p[2], p[3], p[4]
     brake_ratio, lat_ratio, lat_time, sigma_k, sigma_cap = p[5], p[6], p[7], p[8], p[9]
     clear_ratio, aligned, lc_ratio, foll_angle, toward_ratio = p[10], p[11], p[12], p[13], p[14]
     standing_s, resp_s, b_r = p[15], p[16], p[17] * -accel_min
@@ -233,18 +245,18 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     r_e = math.hypot(ehl, ehw)
     # ---- the ego's rollouts, candidate by candidate, stopping at the first conflict
     lag_ = max(lag, 1e-6)
-    road_s1 = road_d1 = road_mu1 = 0.0
+    rate = steer_rate * dt
     for c in range(c_n):
         a = cand_a[c]
         kappa = cand_t[c] / wheelbase
         x1, y1, yaw1, v1 = _arc(x0, y0, yaw0, v0, a, kappa, hold)
+        delta = math.atan(cand_t[c])
+        s_f = d_f = mu = 0.0
+        px, py, pyaw = x1, y1, yaw1
         if has_road:
-            road_s1, road_d1, h1 = _project(x1, y1, start, seg_dir, seg_len, heading_v, cum, closed)
-            road_mu1 = _remainder(yaw1 - h1)
-        dist = 0.0
-        dd = 0.0
+            s_f, d_f, h1 = _project(x1, y1, start, seg_dir, seg_len, heading_v, cum, closed)
+            mu = _remainder(yaw1 - h1)
         v_prev = v1
-        sinmu_prev = math.sin(road_mu1)
         stopped = v1 <= 0.0
         for k in range(nk):
             tt = k * dt
@@ -257,21 +269,25 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 if stopped or v <= 0.0:
                     stopped = True
                     v = 0.0
-                mu = road_mu1 * math.exp(-tb / max(tau_mu, 1e-6))
-                sinmu = math.sin(mu)
-                dist += 0.5 * (v + v_prev) * dt
-                dd += 0.5 * (v * sinmu + v_prev * sinmu_prev) * dt
+                vm = 0.5 * (v + v_prev)
                 v_prev = v
-                sinmu_prev = sinmu
                 ev = v
                 if has_road:
-                    ex, ey, th = _pose_at(road_s1 + dist, road_d1 + dd, start, seg_dir, seg_len, heading_v,
-                                          cum, closed, length)
+                    kap = _curvature_at(s_f, seg_len, kappa_v, cum, closed, length)
+                    metric = max(1.0 - d_f * kap, 0.1)
+                    target = min(max(math.atan(wheelbase * kap / metric) - mu, -steer_max), steer_max)
+                    delta = delta + min(max(target - delta, -rate), rate)
+                    mu = mu + (vm * math.tan(delta) / wheelbase - kap * vm * math.cos(mu) / metric) * dt
+                    s_f = s_f + vm * math.cos(mu) / metric * dt
+                    d_f = d_f + vm * math.sin(mu) * dt
+                    ex, ey, th = _pose_at(s_f, d_f, start, seg_dir, seg_len, heading_v, cum, closed, length)
                     eyaw = th + mu
                 else:
-                    ex = x1 + dist * math.cos(yaw1)
-                    ey = y1 + dist * math.sin(yaw1)
-                    eyaw = yaw1
+                    delta = delta + min(max(0.0 - delta, -rate), rate)
+                    pyaw = pyaw + vm * math.tan(delta) / wheelbase * dt
+                    px = px + vm * math.cos(pyaw) * dt
+                    py = py + vm * math.sin(pyaw) * dt
+                    ex, ey, eyaw = px, py, pyaw
             standing = ev <= 1e-6
             hit = -1
             for i in range(n):
@@ -303,8 +319,8 @@ def warm_up() -> None:
     seg = np.diff(pts, axis=0)
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
     check(ego, -6.0, np.array([0.0]), np.array([0.0]), obs, True, pts[:-1], seg / seg_len[:, None],
-          seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]),
-          params_vector(GatekeeperParams()), 0.0)
+          seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]), np.zeros(2),
+          params_vector(GatekeeperParams()), 0.0, 0.5)
 
 
 warm_up()

@@ -83,8 +83,14 @@ def test_full_stays_on_the_road_and_moves_less_sideways_than_obstacles_only(name
     full = _run(name, "full").metrics
     obst = _run(name, "obstacles").metrics
     assert not full["road_departure"], f"{name}: full left the road by {full['road_departure_depth_m']:.3f} m"
-    assert full["max_lateral_offset_m"] < obst["max_lateral_offset_m"], (
+    # With the gatekeeper both may simply brake in lane (then both offsets are ~0): never more sideways.
+    tol = 0.01 * _short(name).ego.params.length_m
+    assert full["max_lateral_offset_m"] <= obst["max_lateral_offset_m"] + tol, (
         f"{name}: full {full['max_lateral_offset_m']:.2f} m, obstacles {obst['max_lateral_offset_m']:.2f} m")
+    # The paper's plain CBF-QP: the road rows strictly cut the sideways move.
+    plain_full = closed_loop.run(_short(name), "full", params={"gatekeeper": False}).metrics
+    plain_obst = closed_loop.run(_short(name), "obstacles", params={"gatekeeper": False}).metrics
+    assert plain_full["max_lateral_offset_m"] < plain_obst["max_lateral_offset_m"]
 
 
 # mcct_cut_in's plain obstacle-only escape crossed the edge by 0.07 m with true velocities; with the
