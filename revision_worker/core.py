@@ -313,6 +313,7 @@ class _Gate:
         self.steps = horizon_steps(float(ego[3]), self.accel_min, self.prm)
         self.road = inp.road.path if inp.road is not None else None
         self.lateral_mps = _lateral_speed_mps(inp, road)
+        self.heading_error_rad = road.mu_rad if road is not None else 0.0
         obs = inp.obstacles
         if obs.shape[1] < len(TRACKED_OBSTACLE_COLUMNS):  # motion unknown: zero acceleration and sigma
             pad = np.zeros((obs.shape[0], len(TRACKED_OBSTACLE_COLUMNS) - obs.shape[1]))
@@ -341,12 +342,12 @@ class _Gate:
                                             np.asarray(accel_mps2, dtype=np.float64),
                                             np.asarray(tan_steer, dtype=np.float64), self.obs,
                                             self.road is not None, *road, _KERNEL_PARAMS, self.lateral_mps,
-                                            self.inp.limits.steer_max_rad)
+                                            self.inp.limits.steer_max_rad, self.heading_error_rad)
             self.last = Verdict(v, first, which)
             return self.last
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,
-                                       self.steps, self.lateral_mps)
+                                       self.steps, self.lateral_mps, self.heading_error_rad)
         roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, self.accel_min, self.road, self.prm,
                            self.steps, self.inp.limits.steer_max_rad)
         self.last = verify(self.inp.ego, roll, self._sets, self.prm)
@@ -474,8 +475,10 @@ def _rear_followers(inp: RevisionInput, parts: Assembled, idx: np.ndarray) -> np
     speed = np.hypot(obs[:, 5], obs[:, 6])
     heading = np.where(speed > 1e-3, np.arctan2(obs[:, 6], obs[:, 5]), obs[:, 4])
     same = np.cos(heading - float(ego[2])) >= math.cos(GATEKEEPER.follower_angle_rad)
+    road = parts.road
+    mu = road.mu_rad if road is not None else 0.0
     return followers_behind(b.d1[idx], b.d2[idx], same, float(ego[4]), float(ego[5]), obs[:, 3],
-                            _lateral_speed_mps(inp, parts.road), GATEKEEPER)
+                            _lateral_speed_mps(inp, road), GATEKEEPER, mu)
 
 
 def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate, response: dict[str, Any],

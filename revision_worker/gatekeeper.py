@@ -46,7 +46,10 @@ Once the rollout stands, an overlap counts only if standing still *where the ego
 overlap the same set at the same time: a standing ego is responsible only for the conflicts its own motion
 created (it stopped in the oncoming lane, or in front of a follower in a lane it moved into), never for
 traffic that would run into it where it already is (a car changing lanes into a waiting ego, a truck
-passing it closely). Without this a waiting ego could never verify driving off again.
+passing it closely). Without this a waiting ego could never verify driving off again. The exception: a
+vehicle behind in the lane the ego is moving over into (sideways speed or heading toward it, also while
+standing: stopped half-way through a lane change) counts even then; the fault rule holds a cut-in
+responsible.
 Where an obstacle is already inside the clearance at ``t = 0`` (a car stopped close beside), only contact
 counts for it: the clearance is kept where it exists, and a move away is not refused for want of it.
 Obstacles the ego already overlaps at ``t = 0``
@@ -96,6 +99,7 @@ class GatekeeperParams:
     # The ego moving sideways toward a follower faster than this x its width per second is cutting in
     # front of it: the follower counts (the fault rule's 0.3 m/s for a car).
     toward_ratio: float = 0.15
+    toward_heading_rad: float = math.radians(3.0)  # ... or heading toward it by more than this
     # A vehicle behind the ego heading its way responds properly (RSS): it may keep its speed for this long
     # and then brakes at least at this x the ego's own braking limit (RSS's reaction time and b_min).
     response_s: float = 0.5
@@ -120,6 +124,7 @@ class ObstacleSets(NamedTuple):
     half_length_m: np.ndarray
     half_width_m: np.ndarray
     considered: np.ndarray  # (N,) bool: not a follower in the ego's lane, not overlapping at t = 0
+    cut_in: np.ndarray  # (N,) bool: behind, in the lane the ego moves over into (counted even standing)
 
 
 class Verdict(NamedTuple):
@@ -228,19 +233,30 @@ def _frenet_many(road: ReferencePath, x: np.ndarray, y: np.ndarray, yaw: np.ndar
     return s, d, mu
 
 
+def moving_toward(d_lat: np.ndarray, ego_width_m: float, ego_lateral_mps: float, ego_heading_error_rad: float,
+                  prm: GatekeeperParams) -> np.ndarray:
+    """The ego is moving over toward the obstacle's side: sideways faster than ``toward_ratio`` x its width
+    per second, or heading toward it by more than ``toward_heading_rad`` relative to the road (a lane change
+    in progress, also while it stands)."""
+    side = np.sign(d_lat)
+    return ((ego_lateral_mps * side > prm.toward_ratio * ego_width_m)
+            | (math.sin(ego_heading_error_rad) * side > math.sin(prm.toward_heading_rad)))
+
+
 def followers_behind(d_lon: np.ndarray, d_lat: np.ndarray, same_dir: np.ndarray, ego_length_m: float,
                      ego_width_m: float, width_m: np.ndarray, ego_lateral_mps: float,
-                     prm: GatekeeperParams) -> np.ndarray:
+                     prm: GatekeeperParams, ego_heading_error_rad: float = 0.0) -> np.ndarray:
     """The obstacles the ego is not responsible for (the responsibility rule of the module docstring):
-    heading its way, behind it, overlapping it sideways, and the ego is not moving sideways toward them
-    (faster than ``toward_ratio`` x its width per second: a cut-in in progress makes them count)."""
-    toward = ego_lateral_mps * np.sign(d_lat) > prm.toward_ratio * ego_width_m
+    heading its way, behind it, overlapping it sideways, and the ego not moving over toward them
+    (:func:`moving_toward`: a cut-in in progress makes them count)."""
+    toward = moving_toward(d_lat, ego_width_m, ego_lateral_mps, ego_heading_error_rad, prm)
     return (same_dir & (d_lon < -0.5 * ego_length_m) & (np.abs(d_lat) < 0.5 * (ego_width_m + width_m))
             & ~toward)
 
 
 def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road: ReferencePath | None,
-                  prm: GatekeeperParams, steps: int, ego_lateral_mps: float = 0.0) -> ObstacleSets:
+                  prm: GatekeeperParams, steps: int, ego_lateral_mps: float = 0.0,
+                  ego_heading_error_rad: float = 0.0) -> ObstacleSets:
     """Each obstacle's motion set over the horizon (module docstring). ``obs``: (N, 7) or (N, 11)
     (``revisor.geometry.TRACKED_OBSTACLE_COLUMNS``: with acceleration and sigmas)."""
     n = obs.shape[0]
@@ -328,9 +344,12 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
             # the box keeps its yaw relative to the road
             pyaw[r] = th + (box_yaw[r] - np.array(road_h))[:, None]
     # Responsibility: followers in the ego's lane (module docstring).
-    follower = followers_behind(d_lon, d_lat, same_dir, elen, ewid, width, ego_lateral_mps, prm)
+    follower = followers_behind(d_lon, d_lat, same_dir, elen, ewid, width, ego_lateral_mps, prm,
+                                ego_heading_error_rad)
     considered = ~follower
-    return ObstacleSets(px, py, pyaw, half_l, half_w, considered)
+    # Vehicles behind in the lane the ego is moving over into: standing does not absolve it of them.
+    cut_in = behind & moving_toward(d_lat, ewid, ego_lateral_mps, ego_heading_error_rad, prm)
+    return ObstacleSets(px, py, pyaw, half_l, half_w, considered, cut_in)
 
 
 def _overlap(ax_, ay_, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> np.ndarray:
@@ -387,7 +406,7 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
     if standing.any():
         stay = _overlap(float(ego[0]), float(ego[1]), float(ego[2]), ehl, ehw, ox[0], oy[0],
                         sets.yaw_rad[idx], ohl[0], ohw[0])  # (N', K + 1)
-        hit &= ~(standing[:, None, :] & stay[None, :, :])
+        hit &= ~(standing[:, None, :] & stay[None, :, :] & ~sets.cut_in[idx][None, :, None])
     any_k = hit.any(axis=1)  # (C, K + 1)
     verified = ~any_k.any(axis=1)
     first_k = np.where(verified, -1, np.argmax(any_k, axis=1))
