@@ -29,7 +29,7 @@ def params_vector(prm: GatekeeperParams) -> np.ndarray:
                      prm.brake_ratio, prm.lateral_ratio, prm.lateral_time_s, prm.sigma_k, prm.sigma_cap_ratio,
                      prm.clearance_ratio, prm.aligned_rad, prm.lane_change_ratio, prm.follower_angle_rad,
                      prm.toward_ratio, prm.standing_s, prm.response_s, prm.response_brake_ratio,
-                     prm.toward_heading_rad],
+                     prm.toward_heading_rad, float(prm.cut_in_counts_standing)],
                     dtype=np.float64)
 
 
@@ -143,6 +143,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     brake_ratio, lat_ratio, lat_time, sigma_k, sigma_cap = p[5], p[6], p[7], p[8], p[9]
     clear_ratio, aligned, lc_ratio, foll_angle, toward_ratio = p[10], p[11], p[12], p[13], p[14]
     standing_s, resp_s, b_r, toward_h = p[15], p[16], p[17] * -accel_min, p[18]
+    cut_in_standing = p[19] > 0.5
     x0, y0, yaw0, v0, elen, ewid, wheelbase = ego[0], ego[1], ego[2], ego[3], ego[4], ego[5], ego[6]
     stop_s = hold + 2.0 * lag + max(v0, 0.0) / max(-accel_min, 1e-3)
     steps = max(1, math.ceil(min(stop_s + standing_s, max_h) / dt))
@@ -301,8 +302,9 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 if not _overlap(ex, ey, eyaw, 0.5 * elen + clear_n[i], 0.5 * ewid + clear_n[i], sx_[i, k],
                                 sy_[i, k], syaw[i, k], shl[i, k], shw[i, k]):
                     continue
-                if standing and not cut_in[i] and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k],
-                                                           syaw[i, k], shl[i, k], shw[i, k]):
+                absolvable = not (cut_in_standing and cut_in[i])
+                if standing and absolvable and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k],
+                                                        syaw[i, k], shl[i, k], shw[i, k]):
                     continue  # standing where it is now would overlap too: not the ego's doing
                 hit = i
                 break
