@@ -411,24 +411,36 @@ def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, acce
 
 def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: dict[str, Any],
                    accel_cap_mps2: float, reason: str, rejected: tuple[float, float]) -> dict[str, Any]:
-    """Braking in lane as little as verifies (the levels of :func:`_least_braking`); else the rejected
-    command ``(accel, tan_steer)`` made no more aggressive than the nominal or braking
-    (:func:`_no_more_aggressive`), if that verifies or keeps clear clearly longer than any braking does (a
-    threat from the side or behind that braking cannot escape); else the backup (full braking along the
-    road). All candidates are checked in one pass."""
+    """For a rejected passthrough or QP answer ``rejected = (accel, tan_steer)``, in this order, all
+    checked in one gatekeeper pass:
+
+    1. its acceleration with the wheel following the road instead (the revision's answer without its
+       sideways move: e.g. speeding up away from a tailgater is kept, the swerve is not) -- ``revised``;
+    2. braking in lane as little as verifies (the levels of :func:`_least_braking` from ``accel_cap_mps2``);
+    3. if nothing verifies: the rejected command made no more aggressive than the nominal
+       (:func:`_no_more_aggressive`) if it keeps clear clearly longer than any braking does (a threat from
+       the side or behind that braking cannot escape), else the backup (full braking along the road). A
+       fallback never has more throttle than the nominal: only a verified revision (1) may speed up.
+    """
     road = parts.road
     steer = braking_steer_rad(inp, road)
+    t_lane = math.tan(steer)
     levels = _brake_levels(inp, accel_cap_mps2)
+    a_q = min(max(rejected[0], inp.limits.accel_min_mps2), inp.limits.accel_max_mps2)
     a_r, t_r = _no_more_aggressive(inp, parts, road, *rejected)
-    verdict = gate.check(np.r_[levels, a_r], np.r_[np.full(levels.shape, math.tan(steer)), t_r])
+    verdict = gate.check(np.r_[a_q, levels, a_r], np.r_[t_lane, np.full(levels.shape, t_lane), t_r])
     where = " along the road" if road is not None else ""
-    ok = np.flatnonzero(verdict.verified[:-1])
+    if verdict.verified[0] and a_q > float(levels[0]):
+        response.update(accel_mps2=a_q, steer_rad=steer, status="revised", active=[],
+                        reason=f"{reason}; its acceleration {a_q:+.2f} m/s^2 kept in lane{where} (verified)")
+        return response
+    ok = np.flatnonzero(verdict.verified[1:-1])
     if ok.size:
         a = float(levels[ok[0]])
         response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
                         reason=f"{reason}; in lane{where} at {a:+.2f} m/s^2 (verified)")
         return response
-    latest = float(verdict.first_conflict_s[:-1].max())
+    latest = float(verdict.first_conflict_s[1:-1].max())
     conflict_r = float(verdict.first_conflict_s[-1])
     if conflict_r > latest + _LATER_S:
         what = "verified" if verdict.verified[-1] else f"keeps clear longest: {conflict_r:.1f} s"

@@ -238,12 +238,15 @@ def _frenet_many(road: ReferencePath, x: np.ndarray, y: np.ndarray, yaw: np.ndar
 
 def moving_toward(d_lat: np.ndarray, ego_width_m: float, ego_lateral_mps: float, ego_heading_error_rad: float,
                   prm: GatekeeperParams) -> np.ndarray:
-    """The ego is moving over toward the obstacle's side: sideways faster than ``toward_ratio`` x its width
-    per second, or heading toward it by more than ``toward_heading_rad`` relative to the road (a lane change
-    in progress, also while it stands)."""
+    """The ego is moving over toward an obstacle off to its side: sideways faster than ``toward_ratio`` x
+    its width per second, or heading toward it by more than ``toward_heading_rad`` relative to the road (a
+    lane change in progress, also while it stands)."""
     side = np.sign(d_lat)
-    return ((ego_lateral_mps * side > prm.toward_ratio * ego_width_m)
-            | (math.sin(ego_heading_error_rad) * side > math.sin(prm.toward_heading_rad)))
+    # Only a vehicle off to one side (centre beyond half the ego's width) can be moved toward: from one
+    # right behind, any sideways move leaves its path.
+    return (((ego_lateral_mps * side > prm.toward_ratio * ego_width_m)
+             | (math.sin(ego_heading_error_rad) * side > math.sin(prm.toward_heading_rad)))
+            & (np.abs(d_lat) > 0.5 * ego_width_m))
 
 
 def followers_behind(d_lon: np.ndarray, d_lat: np.ndarray, same_dir: np.ndarray, ego_length_m: float,

@@ -231,7 +231,9 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 syaw[i, k] = heading if sideways else box_yaw
         # responsibility: followers behind (gatekeeper.followers_behind)
         sgn = 1.0 if d_lat > 0.0 else (-1.0 if d_lat < 0.0 else 0.0)
-        toward = lateral_mps * sgn > toward_ratio * ewid or math.sin(heading_err) * sgn > math.sin(toward_h)
+        sideways = lateral_mps * sgn > toward_ratio * ewid
+        turned = math.sin(heading_err) * sgn > math.sin(toward_h)
+        toward = (sideways or turned) and abs(d_lat) > 0.5 * ewid
         cut_in[i] = behind and toward
         if same_dir and d_lon < -0.5 * elen and abs(d_lat) < 0.5 * (ewid + width) and not toward:
             considered[i] = False
