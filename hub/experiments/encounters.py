@@ -805,16 +805,21 @@ def _brief(r: dict[str, Any]) -> dict[str, Any]:
 
 
 def worst_cases(doc: dict[str, Any], cap: int = 10) -> list[dict[str, Any]]:
-    """Every collision with revision (at fault first, then by time), then the lowest min-distance runs with
-    revision, up to ``cap``."""
+    """The runs with revision that went worst, up to ``cap``: collisions with the ego at fault (by time),
+    road departures (deepest first), the other collisions (by time), then the smallest minimum distances."""
+    def w(e: dict[str, Any]) -> dict[str, Any]:
+        return e["with_revision"]
+
     encs = doc["encounters"]
-    hits = [e for e in encs if e["with_revision"]["collision"]]
-    hits.sort(key=lambda e: (not e["with_revision"]["at_fault"],
-                             e["with_revision"]["collision_detail"]["t_s"]))
-    rest = sorted((e for e in encs if not e["with_revision"]["collision"]),
-                  key=lambda e: (math.inf if e["with_revision"]["min_distance_m"] is None
-                                 else e["with_revision"]["min_distance_m"]))
-    return (hits + rest)[:cap]
+    at_fault = sorted((e for e in encs if w(e)["at_fault"]), key=lambda e: w(e)["collision_detail"]["t_s"])
+    off_road = sorted((e for e in encs if not w(e)["at_fault"] and w(e)["road_departure"]),
+                      key=lambda e: -w(e)["departure_depth_m"])
+    hits = sorted((e for e in encs
+                   if w(e)["collision"] and not w(e)["at_fault"] and not w(e)["road_departure"]),
+                  key=lambda e: w(e)["collision_detail"]["t_s"])
+    rest = sorted((e for e in encs if not w(e)["collision"] and not w(e)["road_departure"]),
+                  key=lambda e: math.inf if w(e)["min_distance_m"] is None else w(e)["min_distance_m"])
+    return (at_fault + off_road + hits + rest)[:cap]
 
 
 def write_worst(doc: dict[str, Any], out: Path, cap: int = 10) -> list[Path]:
@@ -828,7 +833,8 @@ def write_worst(doc: dict[str, Any], out: Path, cap: int = 10) -> list[Path]:
         def said(r: dict[str, Any]) -> str:
             c = r["collision_detail"]
             if c is None:
-                return f"no collision, min distance {r['min_distance_m']} m"
+                off = f", left the road {r['departure_depth_m']} m deep" if r["road_departure"] else ""
+                return f"no collision, min distance {r['min_distance_m']} m{off}"
             return (f"collision at {c['t_s']} s with {c['other']} ({c['kind']}, "
                     f"{'ego at fault' if c['ego_at_fault'] else 'not at fault'}: {c['reason']})")
 
@@ -891,6 +897,16 @@ def markdown(doc: dict[str, Any]) -> str:
             lines.append(f"| {e['family']} #{e['k']} | {c['t_s']} | {c['other']} | {c['kind']} "
                          f"| {'yes' if c['ego_at_fault'] else 'no'} | {c['reason']} "
                          f"| {'collision ' + str(wo['t_s']) + ' s' if wo else 'no collision'} |")
+    lines += ["", "## Road departures with revision", ""]
+    offs = [e for e in doc["encounters"] if e["with_revision"]["road_departure"]]
+    if not offs:
+        lines.append("None.")
+    else:
+        lines += ["| Encounter | Depth [m] | Collision | w/o revision: depth [m] |", "|---|---|---|---|"]
+        for e in offs:
+            w, wo = e["with_revision"], e["without_revision"]
+            lines.append(f"| {e['family']} #{e['k']} | {w['departure_depth_m']} | "
+                         f"{'yes' if w['collision'] else 'no'} | {wo['departure_depth_m']} |")
     if doc.get("worst_case_files"):
         lines += ["", "## Worst cases (replay: `revisor scenario run FILE --mode full`)", ""]
         lines += [f"- `{p}`" for p in doc["worst_case_files"]]
