@@ -62,6 +62,7 @@ from revision_worker.gatekeeper import (
     ego_rollout,
     followers_behind,
     horizon_steps,
+    lookahead_curvature,
     obstacle_sets,
     verify,
 )
@@ -85,7 +86,7 @@ try:  # the compiled check (same verdicts as the numpy reference in revision_wor
 except ImportError:  # pragma: no cover - numba missing: the numpy reference, slower
     _kernel = None
 USE_KERNEL = True  # False: the numpy reference (the kernel's equivalence tests switch it)
-_NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0, np.zeros(2))
+_NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
 _BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
 _LATER_S = 0.3  # an unverified command beats full braking only if it keeps clear this much longer
 
@@ -182,8 +183,11 @@ def braking_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float:
     if road is None or inp.road is None:
         return 0.0
     ego = inp.ego
+    _, _, seg_len, heading_v, cum, closed, length = inp.road.path.arrays()
+    kappa = float(lookahead_curvature(np.array(road.s_m), float(ego[4]), cum, seg_len, heading_v, closed,
+                                      length))
     return lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]), float(ego[3]),
-                                  float(ego[6]), inp.limits.steer_max_rad)
+                                  float(ego[6]), inp.limits.steer_max_rad, curvature_1pm=kappa)
 
 
 def _telemetry(barrier: BarrierState | None, road: RoadTerms | None) -> dict[str, Any]:
@@ -337,7 +341,7 @@ class _Gate:
             self.last = Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
             return self.last
         if _kernel is not None and USE_KERNEL:
-            road = (*self.road.arrays(), self.road.curvatures()) if self.road is not None else _NO_ROAD
+            road = self.road.arrays() if self.road is not None else _NO_ROAD
             v, first, which = _kernel.check(self.inp.ego, self.accel_min,
                                             np.asarray(accel_mps2, dtype=np.float64),
                                             np.asarray(tan_steer, dtype=np.float64), self.obs,

@@ -15,10 +15,10 @@ recursion): a sideways move is allowed only while braking where it has led would
 **Ego rollout** (pure kinematics, eq. (veh system)): constant ``(a, tan delta)`` on an exact circular arc
 for ``hold_s``; then the backup, whose deceleration builds up with the actuator lag ``lag_s``
 (``a(t) = a_min + (a_hold - a_min) exp(-t / lag_s)``) and, on a road, runs in the Frenet frame
-(eq. (frenet system)) with the fallback's lane-keeping steer (curvature feed-forward minus the heading
-error, at the offset it has) reached from the candidate's wheel angle at ``steer_rate_radps``: the heading
-keeps turning while the wheel comes round, which at low speed is most of the story. Without a road the
-wheel returns to straight at the same rate.
+(eq. (frenet system)) with the fallback's lane-keeping steer (feed-forward of the curvature over the next
+car length, :func:`lookahead_curvature`, minus the heading error, at the offset it has), reached from the
+candidate's wheel angle at ``steer_rate_radps``: the heading keeps turning while the wheel comes round,
+which at low speed is most of the story. Without a road the wheel returns to straight at the same rate.
 
 **Obstacle motion sets** (RSS-style bounds, Shalev-Shwartz et al. 2017), per obstacle and time step, one
 oriented rectangle that contains every position the obstacle can be in:
@@ -188,8 +188,8 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     xb, yb, yawb = np.array(x), np.array(y), np.array(yaw)
     if road is not None:
         s_f, d_f, mu = _frenet_many(road, x1[:, 0], y1[:, 0], yaw1[:, 0])
-        _, _, seg_len, _, cum, closed, length = road.arrays()
-        kappa_v = road.curvatures()
+        _, _, seg_len, heading_v, cum, closed, length = road.arrays()
+        ell = float(ego[4])
     else:
         px, py, pyaw = x1[:, 0].copy(), y1[:, 0].copy(), yaw1[:, 0].copy()
     for k in range(steps + 1):
@@ -197,7 +197,7 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
             continue
         vm = 0.5 * (v[:, k] + v[:, k - 1])
         if road is not None:
-            kap = _curvature_at(s_f, cum, seg_len, kappa_v, closed, length)
+            kap = lookahead_curvature(s_f, ell, cum, seg_len, heading_v, closed, length)
             metric = np.maximum(1.0 - d_f * kap, 0.1)
             target = np.clip(np.arctan(wheelbase * kap / metric) - mu, -steer_max_rad, steer_max_rad)
             delta = delta + np.clip(target - delta, -rate, rate)
@@ -216,14 +216,26 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     return Backup(t, xb, yb, yawb, speed)
 
 
-def _curvature_at(s: np.ndarray, cum: np.ndarray, seg_len: np.ndarray, kappa_v: np.ndarray, closed: bool,
-                  length: float) -> np.ndarray:
-    """The path's smoothed curvature at arc lengths ``s`` (as ``ReferencePath.project`` interpolates)."""
+def lookahead_curvature(s: np.ndarray, ell_m: float, cum: np.ndarray, seg_len: np.ndarray,
+                        heading_v: np.ndarray, closed: bool, length: float) -> np.ndarray:
+    """The curvature a car must steer to follow the path over its next ``ell_m`` (its own length): the
+    heading change from ``s`` to ``s + ell_m`` over ``ell_m``. A polyline's vertex curvature is turn over
+    segment length, which a kink between two short segments (a lane's first metre at a merge) makes
+    huge; over a car length it is what the car meets. Beyond the path's ends the heading is held."""
+    return _remainder(_heading_at(s + ell_m, cum, seg_len, heading_v, closed, length)
+                      - _heading_at(s, cum, seg_len, heading_v, closed, length)) / ell_m
+
+
+def _heading_at(s, cum, seg_len, heading_v, closed, length):
     if closed:
         s = np.mod(s, length)
     i = np.minimum(np.maximum(np.searchsorted(cum, s, side="right") - 1, 0), len(seg_len) - 1)
     f = np.minimum(np.maximum((s - cum[i]) / seg_len[i], 0.0), 1.0)
-    return kappa_v[i] + f * (kappa_v[i + 1] - kappa_v[i])
+    return heading_v[i] + f * (heading_v[i + 1] - heading_v[i])
+
+
+def _remainder(a):
+    return a - 2.0 * math.pi * np.floor(a / (2.0 * math.pi) + 0.5)
 
 
 def _frenet_many(road: ReferencePath, x: np.ndarray, y: np.ndarray, yaw: np.ndarray

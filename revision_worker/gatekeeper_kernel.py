@@ -95,15 +95,22 @@ def _pose_at(s, d, start, seg_dir, seg_len, heading_v, cum, closed, length):
 
 
 @njit(cache=True)
-def _curvature_at(s, seg_len, kappa_v, cum, closed, length):
-    """``gatekeeper._curvature_at`` for one point."""
+def _heading_at(s, seg_len, heading_v, cum, closed, length):
     nseg = seg_len.shape[0]
     if closed:
         s = s % length
     i = np.searchsorted(cum, s, side="right") - 1
     i = min(max(i, 0), nseg - 1)
     f = min(max((s - cum[i]) / seg_len[i], 0.0), 1.0)
-    return kappa_v[i] + f * (kappa_v[i + 1] - kappa_v[i])
+    return heading_v[i] + f * (heading_v[i + 1] - heading_v[i])
+
+
+@njit(cache=True)
+def _lookahead_curvature(s, ell, seg_len, heading_v, cum, closed, length):
+    """``gatekeeper.lookahead_curvature`` for one point."""
+    d = (_heading_at(s + ell, seg_len, heading_v, cum, closed, length)
+         - _heading_at(s, seg_len, heading_v, cum, closed, length))
+    return (d - 2.0 * math.pi * math.floor(d / (2.0 * math.pi) + 0.5)) / ell
 
 
 @njit(cache=True)
@@ -135,10 +142,10 @@ def _overlap(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw):
 
 @njit(cache=True)
 def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len, heading_v, cum, closed,
-          length, kappa_v, p, lateral_mps, steer_max, heading_err):
+          length, p, lateral_mps, steer_max, heading_err):
     """Verdicts ``(verified, first_conflict_s, obstacle)`` of the candidates ``(cand_a, cand_t)``; the
-    arguments are :func:`revision_worker.gatekeeper` inputs as arrays (road: ``ReferencePath.arrays()``
-    and ``curvatures()``, ignored when ``has_road`` is False; ``p``: :func:`params_vector`)."""
+    arguments are :func:`revision_worker.gatekeeper` inputs as arrays (road: ``ReferencePath.arrays()``,
+    ignored when ``has_road`` is False; ``p``: :func:`params_vector`)."""
     hold, lag, dt, max_h, steer_rate = p[0], p[1], p[2], p[3], p[4]
     brake_ratio, lat_ratio, lat_time, sigma_k, sigma_cap = p[5], p[6], p[7], p[8], p[9]
     clear_ratio, aligned, lc_ratio, foll_angle, toward_ratio = p[10], p[11], p[12], p[13], p[14]
@@ -279,7 +286,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 v_prev = v
                 ev = v
                 if has_road:
-                    kap = _curvature_at(s_f, seg_len, kappa_v, cum, closed, length)
+                    kap = _lookahead_curvature(s_f, elen, seg_len, heading_v, cum, closed, length)
                     metric = max(1.0 - d_f * kap, 0.1)
                     target = min(max(math.atan(wheelbase * kap / metric) - mu, -steer_max), steer_max)
                     delta = delta + min(max(target - delta, -rate), rate)
@@ -326,7 +333,7 @@ def warm_up() -> None:
     seg = np.diff(pts, axis=0)
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
     check(ego, -6.0, np.array([0.0]), np.array([0.0]), obs, True, pts[:-1], seg / seg_len[:, None],
-          seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]), np.zeros(2),
+          seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]),
           params_vector(GatekeeperParams()), 0.0, 0.5, 0.0)
 
 

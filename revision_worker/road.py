@@ -70,17 +70,20 @@ def road_terms(path: ReferencePath, left_m: float, right_m: float, x_m: float, y
 
 
 def lane_keeping_steer_rad(terms: RoadTerms, left_m: float, right_m: float, width_m: float,
-                           speed_mps: float, wheelbase_m: float, steer_max_rad: float) -> float:
+                           speed_mps: float, wheelbase_m: float, steer_max_rad: float,
+                           curvature_1pm: float | None = None) -> float:
     """Steer that follows the road's curvature at the current offset.
 
     Used by the braking fallback and the gatekeeper's backup: on a curve, braking with the wheel straight
     leaves the road, so the backup steers along the road (curvature feed-forward and heading feedback,
-    Stanley-like) at the offset it has, even off the drivable band: steering back onto the road while
+    Stanley-like; ``curvature_1pm``: the curvature to feed forward, by default the road's at the ego) at
+    the offset it has, even off the drivable band: steering back onto the road while
     braking hard would cross the traffic there, and the gatekeeper certifies the backup as "brake where
     you are" (``left_m``/``right_m`` are kept for the caller's signature).
     """
     d_target = terms.d_m
-    kappa_here = terms.curvature_1pm / max(1.0 - terms.d_m * terms.curvature_1pm, _MIN_METRIC)
+    kappa = terms.curvature_1pm if curvature_1pm is None else curvature_1pm  # the caller's (smoother)
+    kappa_here = kappa / max(1.0 - terms.d_m * kappa, _MIN_METRIC)
     steer = (math.atan(wheelbase_m * kappa_here) - terms.mu_rad
              - math.atan2(1.0 * (terms.d_m - d_target), speed_mps + 0.5))
     return min(max(steer, -steer_max_rad), steer_max_rad)

@@ -57,9 +57,8 @@ def test_kernel_matches_the_numpy_reference(road_kind):
     rng = np.random.default_rng({"none": 1, "straight": 2, "curved": 3}[road_kind])
     road = None if road_kind == "none" else _road(road_kind == "curved")
     params = gatekeeper_kernel.params_vector(PRM)
-    no_road = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0,
-               np.zeros(2))
-    arrays = (*road.arrays(), road.curvatures()) if road is not None else no_road
+    no_road = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
+    arrays = road.arrays() if road is not None else no_road
     n_conflicts = 0
     for _ in range(300):
         ego, obs, cand_a, cand_t, lateral = _scene(rng, road)
