@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "vehicles": ("vehicle_agents.process", "run simulated mini-vehicles"),
     "dashboard": ("dashboard.app", "run the viser web dashboard"),
     "scenario": ("hub.scenario_cli", "list / run the paper's scenarios in-process"),
-    "experiment": ("hub.experiments.cli", "run the paper's experiments (SUMO traffic flow)"),
+    "experiment": ("hub.experiments.cli", "experiments: SUMO traffic flow (Table I), randomised encounters"),
 }
 
 

@@ -5,6 +5,6 @@ sources in ``sumo_net/`` (built with netconvert at run time), SUMO's driver mode
 backbone, ``perception_bridge.supplement`` for the perception conversion, ``revision_worker.revise``
 for the revision and ``vehicle_agents.dynamics`` for the ego's motion. Produces per-run results and the
 accident / at-fault table with and without revision (``hub.experiments.cli``). The fault rule is in
-:mod:`hub.experiments.fault`; the loop, the perception and the aggressive traffic in
+:mod:`revisor.fault`; the loop, the perception and the aggressive traffic in
 :mod:`hub.experiments.sumo_run`.
 """

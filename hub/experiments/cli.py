@@ -4,7 +4,7 @@
 Each run ``i`` uses seed ``S + i`` for both arms (SUMO's demand, the scripted disturbances and the
 perception misses draw from it), so the two arms face the same traffic until the ego's behaviour makes
 them diverge. A run is an *accident run* if the ego touches any vehicle, an *at-fault run* if at least one
-of those contacts is the ego's fault under :mod:`hub.experiments.fault`. Everything is deterministic given
+of those contacts is the ego's fault under :mod:`revisor.fault`. Everything is deterministic given
 the seed.
 
     revisor experiment sumo --runs 10 --seed 1 --out docs/sumo/runs10
@@ -24,7 +24,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from hub.experiments import fault
+from revisor import fault
 
 ARMS = (("without_revision", False), ("with_revision", True))
 
@@ -67,6 +67,8 @@ def summarise(results: Iterable[Any]) -> dict[str, Any]:
         "mean_distance_m": round(sum(r.distance_m for r in rs) / n, 1),
         "mean_sim_s": round(sum(r.sim_s for r in rs) / n, 1),
         "mean_offroad_s": round(sum(r.offroad_s for r in rs) / n, 2),
+        "mean_standstill_s": round(sum(r.standstill_s for r in rs) / n, 2),
+        "mean_held_standstill_s": round(sum(r.held_standstill_s for r in rs) / n, 2),
         "max_road_excursion_m": round(max((r.max_road_excursion_m for r in rs), default=0.0), 2),
         "revised_step_share": round(sum(r.revised_steps for r in rs) / max(sum(r.steps for r in rs), 1), 4),
         "fallback_step_share": round(sum(r.fallback_steps for r in rs) / max(sum(r.steps for r in rs), 1), 4),
@@ -84,8 +86,8 @@ def markdown(doc: dict[str, Any]) -> str:
         f"at most {doc['duration_s']:.0f} s of driving per run; step {doc['step_s']} s.",
         "",
         "| Method | Accident number | At-fault accident number | Reached goal | Collisions (at fault) "
-        "| Mean distance [m] | Mean off-road [s] | Max road excursion [m] |",
-        "|---|---|---|---|---|---|---|---|",
+        "| Mean distance [m] | Mean off-road [s] | Max road excursion [m] | Mean standstill (held) [s] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for key, label in (("without_revision", "w/o control revision"), ("with_revision", "w control revision")):
         s = doc[key]
@@ -93,7 +95,8 @@ def markdown(doc: dict[str, Any]) -> str:
         lines.append(
             f"| {label} | {s['accident_runs']}/{m} | {s['at_fault_runs']}/{m} | {s['reached_goal_runs']}/{m} "
             f"| {s['collisions']} ({s['at_fault_collisions']}) | {s['mean_distance_m']} "
-            f"| {s['mean_offroad_s']} | {s['max_road_excursion_m']} |")
+            f"| {s['mean_offroad_s']} | {s['max_road_excursion_m']} "
+            f"| {s.get('mean_standstill_s', 0.0)} ({s.get('mean_held_standstill_s', 0.0)}) |")
     lines += [
         "",
         "Paper (Table I): w/o revision 10/10 accidents, 3/10 at fault; with revision 4/10 and 0/10.",
