@@ -314,7 +314,7 @@ class _Gate:
         self.prm = GATEKEEPER
         ego = inp.ego
         self.accel_min = inp.limits.accel_min_mps2
-        self.steps = horizon_steps(float(ego[3]), self.accel_min, self.prm)
+        self.steps = horizon_steps(float(ego[3]), self.accel_min, self.prm, ego, inp.obstacles)
         self.road = inp.road.path if inp.road is not None else None
         self.lateral_mps = _lateral_speed_mps(inp, road)
         self.heading_error_rad = road.mu_rad if road is not None else 0.0
@@ -346,7 +346,8 @@ class _Gate:
                                             np.asarray(accel_mps2, dtype=np.float64),
                                             np.asarray(tan_steer, dtype=np.float64), self.obs,
                                             self.road is not None, *road, _KERNEL_PARAMS, self.lateral_mps,
-                                            self.inp.limits.steer_max_rad, self.heading_error_rad)
+                                            self.inp.limits.steer_max_rad, self.heading_error_rad,
+                                            self.steps)
             self.last = Verdict(v, first, which)
             return self.last
         if self._sets is None:

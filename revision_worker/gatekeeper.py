@@ -46,7 +46,10 @@ Once the rollout stands, an overlap counts only if standing still *where the ego
 overlap the same set at the same time: a standing ego is responsible only for the conflicts its own motion
 created (it stopped in the oncoming lane, or in front of a follower in a lane it moved into), never for
 traffic that would run into it where it already is (a car changing lanes into a waiting ego, a truck
-passing it closely). Without this a waiting ego could never verify driving off again.
+passing it closely). Without this a waiting ego could never verify driving off again. Oncoming traffic is
+never absolved, and the horizon runs until it could have arrived (:func:`horizon_steps`): an ego that has
+crept into the oncoming lane and stands there is the one outside its lanes (the fault rule's head-on
+case), wherever it stopped and however far off the oncoming car still is.
 (``cut_in_counts_standing`` makes a vehicle behind in the lane the ego is moving over into count even
 then; with it, 11 of 20 SUMO runs reached the goal against 20 of 20 without, at no fewer at-fault
 runs: it is off.)
@@ -128,6 +131,7 @@ class ObstacleSets(NamedTuple):
     half_width_m: np.ndarray
     considered: np.ndarray  # (N,) bool: not a follower in the ego's lane, not overlapping at t = 0
     cut_in: np.ndarray  # (N,) bool: behind, in the lane the ego moves over into (counted even standing)
+    oncoming: np.ndarray  # (N,) bool: moving against the ego's heading (never absolved while standing)
 
 
 class Verdict(NamedTuple):
@@ -136,10 +140,22 @@ class Verdict(NamedTuple):
     obstacle: np.ndarray  # (C,) index of the obstacle of the first overlap (-1 if none)
 
 
-def horizon_steps(speed_mps: float, accel_min_mps2: float, prm: GatekeeperParams) -> int:
-    """Steps until the backup has certainly stopped, plus ``standing_s`` (capped)."""
+def horizon_steps(speed_mps: float, accel_min_mps2: float, prm: GatekeeperParams,
+                  ego: np.ndarray | None = None, obs: np.ndarray | None = None) -> int:
+    """Steps until the backup has certainly stopped, plus ``standing_s``, and, with oncoming traffic
+    (``ego``, ``obs`` given), until the nearest oncoming obstacle could have reached the ego: a stop in
+    its lane must be seen as the conflict it is, however far off the car still is (capped)."""
     stop_s = prm.hold_s + 2.0 * prm.lag_s + max(speed_mps, 0.0) / max(-accel_min_mps2, 1e-3)
-    return max(1, math.ceil(min(stop_s + prm.standing_s, prm.max_horizon_s) / prm.dt_s))
+    stand_s = prm.standing_s
+    if ego is not None and obs is not None and obs.shape[0]:
+        speed = np.hypot(obs[:, 5], obs[:, 6])
+        heading = np.arctan2(obs[:, 6], obs[:, 5])
+        onc = (speed > 1e-3) & (np.cos(heading - float(ego[2])) <= -math.cos(prm.follower_angle_rad))
+        if onc.any():
+            dist = np.hypot(obs[onc, 0] - float(ego[0]), obs[onc, 1] - float(ego[1]))
+            v_hi = speed[onc] + (prm.sigma_k * obs[onc, 9] if obs.shape[1] >= 11 else 0.0)
+            stand_s = max(stand_s, float(np.max(dist / np.maximum(v_hi, 1e-3))) - stop_s)
+    return max(1, math.ceil(min(stop_s + stand_s, prm.max_horizon_s) / prm.dt_s))
 
 
 def _arc(x0, y0, yaw0, v0, a, kappa, t):
@@ -367,7 +383,8 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     considered = ~follower
     # Vehicles behind in the lane the ego is moving over into: standing does not absolve it of them.
     cut_in = behind & moving_toward(d_lat, ewid, ego_lateral_mps, ego_heading_error_rad, prm)
-    return ObstacleSets(px, py, pyaw, half_l, half_w, considered, cut_in)
+    oncoming = moving & (np.cos(heading - eyaw) <= -math.cos(prm.follower_angle_rad))
+    return ObstacleSets(px, py, pyaw, half_l, half_w, considered, cut_in, oncoming)
 
 
 def _overlap(ax_, ay_, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> np.ndarray:
@@ -424,7 +441,7 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
     if standing.any():
         stay = _overlap(float(ego[0]), float(ego[1]), float(ego[2]), ehl, ehw, ox[0], oy[0],
                         sets.yaw_rad[idx], ohl[0], ohw[0])  # (N', K + 1)
-        absolved = stay[None, :, :]
+        absolved = stay[None, :, :] & ~sets.oncoming[idx][None, :, None]
         if prm.cut_in_counts_standing:
             absolved = absolved & ~sets.cut_in[idx][None, :, None]
         hit &= ~(standing[:, None, :] & absolved)

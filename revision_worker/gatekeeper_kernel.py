@@ -142,18 +142,17 @@ def _overlap(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw):
 
 @njit(cache=True)
 def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len, heading_v, cum, closed,
-          length, p, lateral_mps, steer_max, heading_err):
+          length, p, lateral_mps, steer_max, heading_err, n_steps):
     """Verdicts ``(verified, first_conflict_s, obstacle)`` of the candidates ``(cand_a, cand_t)``; the
     arguments are :func:`revision_worker.gatekeeper` inputs as arrays (road: ``ReferencePath.arrays()``,
     ignored when ``has_road`` is False; ``p``: :func:`params_vector`)."""
-    hold, lag, dt, max_h, steer_rate = p[0], p[1], p[2], p[3], p[4]
+    hold, lag, dt, steer_rate = p[0], p[1], p[2], p[4]
     brake_ratio, lat_ratio, lat_time, sigma_k, sigma_cap = p[5], p[6], p[7], p[8], p[9]
     clear_ratio, aligned, lc_ratio, foll_angle, toward_ratio = p[10], p[11], p[12], p[13], p[14]
-    standing_s, resp_s, b_r, toward_h = p[15], p[16], p[17] * -accel_min, p[18]
+    resp_s, b_r, toward_h = p[16], p[17] * -accel_min, p[18]
     cut_in_standing = p[19] > 0.5
     x0, y0, yaw0, v0, elen, ewid, wheelbase = ego[0], ego[1], ego[2], ego[3], ego[4], ego[5], ego[6]
-    stop_s = hold + 2.0 * lag + max(v0, 0.0) / max(-accel_min, 1e-3)
-    steps = max(1, math.ceil(min(stop_s + standing_s, max_h) / dt))
+    steps = n_steps  # gatekeeper.horizon_steps (with the oncoming traffic's arrival)
     nk = steps + 1
     c_n = cand_a.shape[0]
     n = obs.shape[0]
@@ -170,6 +169,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     shw = np.empty((n, nk))
     considered = np.ones(n, dtype=np.bool_)
     cut_in = np.zeros(n, dtype=np.bool_)
+    oncoming_ = np.zeros(n, dtype=np.bool_)
     ce, se = math.cos(yaw0), math.sin(yaw0)
     for i in range(n):
         x, y, length_o, width, yaw = obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3], obs[i, 4]
@@ -242,6 +242,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
         turned = math.sin(heading_err) * sgn > math.sin(toward_h)
         toward = (sideways or turned) and abs(d_lat) > 0.5 * ewid
         cut_in[i] = behind and toward
+        oncoming_[i] = moving and math.cos(heading - yaw0) <= -math.cos(foll_angle)
         if same_dir and d_lon < -0.5 * elen and abs(d_lat) < 0.5 * (ewid + width) and not toward:
             considered[i] = False
     clear = clear_ratio * elen
@@ -311,7 +312,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 if not _overlap(ex, ey, eyaw, 0.5 * elen + clear_n[i], 0.5 * ewid + clear_n[i], sx_[i, k],
                                 sy_[i, k], syaw[i, k], shl[i, k], shw[i, k]):
                     continue
-                absolvable = not (cut_in_standing and cut_in[i])
+                absolvable = not (cut_in_standing and cut_in[i]) and not oncoming_[i]
                 if standing and absolvable and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k],
                                                         syaw[i, k], shl[i, k], shw[i, k]):
                     continue  # standing where it is now would overlap too: not the ego's doing
@@ -334,7 +335,7 @@ def warm_up() -> None:
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
     check(ego, -6.0, np.array([0.0]), np.array([0.0]), obs, True, pts[:-1], seg / seg_len[:, None],
           seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]),
-          params_vector(GatekeeperParams()), 0.0, 0.5, 0.0)
+          params_vector(GatekeeperParams()), 0.0, 0.5, 0.0, 40)
 
 
 warm_up()

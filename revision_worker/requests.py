@@ -35,6 +35,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from revision_worker.gatekeeper import GatekeeperParams
 from revision_worker.request import RevisionInput, RevisionParams, parse_limits
 from revision_worker.request import Road as CoreRoad
 from revisor import messages
@@ -65,6 +66,7 @@ __all__ = [
     "shard_of",
 ]
 DEFAULT_PARAMS = RevisionParams()
+GATEKEEPER = GatekeeperParams()  # the core's (revision_worker.core.GATEKEEPER): how far ahead it looks
 _N_TRACKED = len(TRACKED_OBSTACLE_COLUMNS)
 
 
@@ -235,7 +237,13 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
         margin = np.full(len(egos), float(own_margin_m))
     dist = np.hypot(obs[None, :, 0] - ex[:, None], obs[None, :, 1] - ey[:, None])
     touch = reach_e[:, None] + scene.reach_m[None, :] + margin[:, None]
-    keep = dist <= touch + (speed[:, None] + scene.speed_mps[None, :]) * horizon_s
+    # At least ``horizon_s``, and for each ego as long as the gatekeeper looks ahead: its stop from the
+    # current speed at its own braking limit plus the standing time (the core certifies commands against
+    # every obstacle that can meet the ego before then, oncoming traffic far ahead included).
+    brake = np.array([abs((e.limits or {}).get("accel_min_mps2", -6.0)) for e in egos])
+    look = np.maximum(horizon_s, GATEKEEPER.hold_s + 2.0 * GATEKEEPER.lag_s + speed / np.maximum(brake, 1e-3)
+                      + GATEKEEPER.standing_s)
+    keep = dist <= touch + (speed[:, None] + scene.speed_mps[None, :]) * look[:, None]
     # A row labelled with an ego's id is that ego (a scene from a source that knows identities): not its
     # own obstacle, and not one of the others' own parts either.
     ids = {e.vehicle_id: i for i, e in enumerate(egos)}
