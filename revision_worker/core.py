@@ -183,9 +183,7 @@ def braking_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float:
     if road is None or inp.road is None:
         return 0.0
     ego = inp.ego
-    _, _, seg_len, heading_v, cum, closed, length = inp.road.path.arrays()
-    kappa = float(lookahead_curvature(np.array(road.s_m), float(ego[4]), cum, seg_len, heading_v, closed,
-                                      length))
+    kappa = float(lookahead_curvature(inp.road.path, road.s_m, float(ego[4])))
     return lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]), float(ego[3]),
                                   float(ego[6]), inp.limits.steer_max_rad, curvature_1pm=kappa)
 

@@ -204,7 +204,6 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     xb, yb, yawb = np.array(x), np.array(y), np.array(yaw)
     if road is not None:
         s_f, d_f, mu = _frenet_many(road, x1[:, 0], y1[:, 0], yaw1[:, 0])
-        _, _, seg_len, heading_v, cum, closed, length = road.arrays()
         ell = float(ego[4])
     else:
         px, py, pyaw = x1[:, 0].copy(), y1[:, 0].copy(), yaw1[:, 0].copy()
@@ -213,7 +212,7 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
             continue
         vm = 0.5 * (v[:, k] + v[:, k - 1])
         if road is not None:
-            kap = lookahead_curvature(s_f, ell, cum, seg_len, heading_v, closed, length)
+            kap = lookahead_curvature(road, s_f, ell)
             metric = np.maximum(1.0 - d_f * kap, 0.1)
             target = np.clip(np.arctan(wheelbase * kap / metric) - mu, -steer_max_rad, steer_max_rad)
             delta = delta + np.clip(target - delta, -rate, rate)
@@ -232,26 +231,14 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     return Backup(t, xb, yb, yawb, speed)
 
 
-def lookahead_curvature(s: np.ndarray, ell_m: float, cum: np.ndarray, seg_len: np.ndarray,
-                        heading_v: np.ndarray, closed: bool, length: float) -> np.ndarray:
+def lookahead_curvature(road: ReferencePath, s: np.ndarray | float, ell_m: float) -> np.ndarray:
     """The curvature a car must steer to follow the path over its next ``ell_m`` (its own length): the
     heading change from ``s`` to ``s + ell_m`` over ``ell_m``. A polyline's vertex curvature is turn over
     segment length, which a kink between two short segments (a lane's first metre at a merge) makes
     huge; over a car length it is what the car meets. Beyond the path's ends the heading is held."""
-    return _remainder(_heading_at(s + ell_m, cum, seg_len, heading_v, closed, length)
-                      - _heading_at(s, cum, seg_len, heading_v, closed, length)) / ell_m
-
-
-def _heading_at(s, cum, seg_len, heading_v, closed, length):
-    if closed:
-        s = np.mod(s, length)
-    i = np.minimum(np.maximum(np.searchsorted(cum, s, side="right") - 1, 0), len(seg_len) - 1)
-    f = np.minimum(np.maximum((s - cum[i]) / seg_len[i], 0.0), 1.0)
-    return heading_v[i] + f * (heading_v[i + 1] - heading_v[i])
-
-
-def _remainder(a):
-    return a - 2.0 * math.pi * np.floor(a / (2.0 * math.pi) + 0.5)
+    s = np.asarray(s, dtype=np.float64)
+    d = road.poses_at(s + ell_m)[2] - road.poses_at(s)[2]
+    return (d - 2.0 * math.pi * np.floor(d / (2.0 * math.pi) + 0.5)) / ell_m
 
 
 def _frenet_many(road: ReferencePath, x: np.ndarray, y: np.ndarray, yaw: np.ndarray

@@ -223,10 +223,6 @@ class ReferencePath:
         return (self._seg_start, self._seg_dir, self._seg_len, self._heading_v, self.cum_s_m, self.closed,
                 self.length_m)
 
-    def curvatures(self) -> np.ndarray:
-        """The smoothed curvature at every vertex (what :meth:`project` interpolates)."""
-        return self._kappa_v
-
     def offset_polyline(self, d_m: float) -> np.ndarray:
         """The polyline shifted laterally by ``d_m`` (left positive), e.g. a road edge for drawing."""
         nx = -np.sin(self._heading_v)
