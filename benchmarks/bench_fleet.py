@@ -14,7 +14,13 @@ Measured at the vehicles (``revisor vehicles --stats-out``), after a warm-up:
 * **missed cycles**: per vehicle, gaps between revised commands longer than 1.5 periods count
   ``round(gap / period) - 1`` missed cycles; reported as a share of the expected cycles;
 * **floor**: the raw Zenoh hop (client -> router -> client, 400 B, 200 Hz) measured alongside under the same
-  load, and the ratio e2e / floor.
+  load, and the ratio e2e / floor;
+* **CPU per role** (cores, from ``/proc/PID/stat`` over the measured window): hub (router + fusion),
+  perception, worker(s), vehicles; the cloud side (hub + workers) separately, since on a real deployment the
+  vehicles and cameras are elsewhere; RSS per role at the window's end;
+* ``--profile DIR``: every role is also sampled by py-spy (``py-spy record --format raw``) over the window,
+  and ``benchmarks/profile_summary.py DIR`` turns the stacks into the per-stage table of
+  ``docs/performance.md``.
 
 Usage: ``python benchmarks/bench_fleet.py [--sizes 10,50,100,200] [--measure 10] [--workers 1]``.
 """
@@ -118,6 +124,32 @@ class SceneProbe:
         self._sub.undeclare()
 
 
+class Recorder:
+    """With ``--record FILE``: every state, nominal and scene payload of the measured window with its arrival
+    time, pickled for ``benchmarks/bench_worker_cycle.py`` (the worker's cycle replayed on real frames)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.items: list[tuple[str, str, bytes, int]] = []
+        self.recording = False
+        self._subs = [session.declare_subscriber(key, self._cb(kind)) for kind, key in
+                      (("state", contract.ALL_STATES), ("nominal", contract.ALL_NOMINAL),
+                       ("scene", contract.key_scene()))]
+
+    def _cb(self, kind: str):
+        def on(sample: zenoh.Sample) -> None:
+            if self.recording:
+                payload = bytes(sample.payload.to_bytes())
+                self.items.append((kind, str(sample.key_expr), payload, time.time_ns()))
+        return on
+
+    def close(self, path: str) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        import pickle
+        with open(path, "wb") as fh:
+            pickle.dump(self.items, fh)
+
+
 class HopProbe:
     """The floor: one-way latency of a 400 B message client -> router -> client, at ``rate_hz``."""
 
@@ -154,6 +186,25 @@ class HopProbe:
         self.rx.close()
 
 
+def _proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (threads included) from ``/proc``; 0 if it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _proc_rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
 def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
@@ -188,12 +239,26 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
                 "--stats-out", str(out / f"g{g}.json")))
         probe = HopProbe(endpoint)
         scene_probe = SceneProbe(probe.rx)
+        recorder = Recorder(probe.rx) if args.record else None
         time.sleep(args.warmup)
         probe.recording = scene_probe.recording = True
+        if recorder is not None:
+            recorder.recording = True
+        roles = [(name, p.pid) for name, p, _ in group.procs]
+        spies = _start_spies(roles, args, n) if args.profile else []
+        cpu_a = {pid: _proc_cpu_s(pid) for _, pid in roles}
         t_a = time.monotonic()  # CLOCK_MONOTONIC is shared by all processes: compares with the vehicles' rx_s
         time.sleep(args.measure)
         t_b = time.monotonic()
+        cpu_b = {pid: _proc_cpu_s(pid) for _, pid in roles}
+        rss = {pid: _proc_rss_mb(pid) for _, pid in roles}
         probe.recording = scene_probe.recording = False
+        if recorder is not None:
+            recorder.recording = False
+            recorder.close(args.record)
+        for spy in spies:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                spy.wait(timeout=15)
         scene_probe.close()
         for p in vehicle_procs:
             p.wait(timeout=60)
@@ -217,6 +282,11 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
         long_gaps = gaps[gaps > 1.5 * PERIOD_S]
         missed += int(np.sum(np.maximum(np.round(long_gaps / PERIOD_S) - 1, 0)))
     floor = probe.samples_ms if probe else []
+    cores: dict[str, float] = {}
+    rss_mb: dict[str, float] = {}
+    for name, pid in roles:
+        cores[name] = cores.get(name, 0.0) + (cpu_b[pid] - cpu_a[pid]) / (t_b - t_a)
+        rss_mb[name] = max(rss_mb.get(name, 0.0), rss[pid])
     res = {
         "vehicles": n, "workers": args.workers, "bridges": args.bridges,
         "load_avg_1min": os.getloadavg()[0],
@@ -230,10 +300,28 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
         "received_hz_per_vehicle": received / max(1, len(stats)) / (t_b - t_a),
         "missed_cycles": missed, "expected_cycles": expected,
         "missed_pct": 100.0 * missed / max(1, expected),
+        "cores": {k: round(v, 3) for k, v in cores.items()},
+        "cloud_cores": round(cores.get("hub", 0.0) + cores.get("worker", 0.0), 3),
+        "rss_mb_max": {k: round(v, 1) for k, v in rss_mb.items()},
     }
     res["e2e_over_floor_p50"] = res["e2e_p50_ms"] / res["floor_p50_ms"] if floor else float("nan")
     res["e2e_over_floor_p99"] = res["e2e_p99_ms"] / res["floor_p99_ms"] if floor else float("nan")
     return res
+
+
+def _start_spies(roles: list[tuple[str, int]], args: argparse.Namespace, n: int) -> list[subprocess.Popen]:
+    """py-spy on every role for the measured window (raw collapsed stacks, one file per process)."""
+    out = Path(args.profile)
+    out.mkdir(parents=True, exist_ok=True)
+    spy_bin = Path(sys.executable).with_name("py-spy")
+    spies = []
+    for k, (name, pid) in enumerate(roles):
+        path = out / f"n{n}-{name}-{k}.txt"
+        spies.append(subprocess.Popen(
+            [str(spy_bin), "record", "--pid", str(pid), "--duration", str(int(args.measure)), "--rate",
+             str(args.profile_rate), "--format", "raw", "--nonblocking", "--output", str(path)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    return spies
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -246,6 +334,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bridges", type=int, default=1, help="perception processes (the 4 cameras split)")
     p.add_argument("--resolution-m", type=float, default=1.0, help="perception grid cell side (m)")
     p.add_argument("--json", default="", help="also write the results here")
+    p.add_argument("--record", default="", help="pickle the window's states, nominals, scenes here")
+    p.add_argument("--profile", default="", help="py-spy every role into this directory (needs ptrace)")
+    p.add_argument("--profile-rate", type=int, default=100, help="py-spy samples per second")
     args = p.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_fleet_") as tmp:
@@ -265,6 +356,16 @@ def main(argv: list[str] | None = None) -> int:
               f"| {r['e2e_over_floor_p50']:.0f}x / {r['e2e_over_floor_p99']:.0f}x "
               f"| {r['received_hz_per_vehicle']:.1f} | {r['missed_cycles']} / {r['expected_cycles']} "
               f"({r['missed_pct']:.1f} %) | {r['load_avg_1min']:.1f} |")
+    print()
+    print("| vehicles | workers | hub | perception | worker(s) | vehicles | cloud (hub + workers) | "
+          "RSS MB hub / worker / perception / vehicles |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        c, m = r["cores"], r["rss_mb_max"]
+        print(f"| {r['vehicles']} | {r['workers']} | {c.get('hub', 0):.2f} | {c.get('perception', 0):.2f} "
+              f"| {c.get('worker', 0):.2f} | {c.get('vehicles', 0):.2f} | {r['cloud_cores']:.2f} "
+              f"| {m.get('hub', 0):.0f} / {m.get('worker', 0):.0f} / {m.get('perception', 0):.0f} / "
+              f"{m.get('vehicles', 0):.0f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0

@@ -307,22 +307,28 @@ class _Gate:
     on both motions); with none left every candidate is verified at the cost of that bound.
     """
 
-    def __init__(self, inp: RevisionInput, road: RoadTerms | None) -> None:
+    def __init__(self, inp: RevisionInput, road: RoadTerms | None,
+                 prepared: tuple[int, np.ndarray] | None = None) -> None:
+        """``prepared``: ``(steps, near obstacles)`` computed for many vehicles at once by
+        :mod:`revision_worker.batch` (the same arithmetic as below, row by row)."""
         self.inp = inp
         self.prm = GATEKEEPER
         ego = inp.ego
         self.accel_min = inp.limits.accel_min_mps2
-        self.steps = horizon_steps(float(ego[3]), self.accel_min, self.prm, ego, inp.obstacles)
         self.road = inp.road.path if inp.road is not None else None
         self.lateral_mps = _lateral_speed_mps(inp, road)
         self.heading_error_rad = road.mu_rad if road is not None else 0.0
+        self._sets: ObstacleSets | None = None
+        self.last: Verdict | None = None
+        if prepared is not None:
+            self.steps, self.obs = prepared
+            return
+        self.steps = horizon_steps(float(ego[3]), self.accel_min, self.prm, ego, inp.obstacles)
         obs = inp.obstacles
         if obs.shape[1] < len(TRACKED_OBSTACLE_COLUMNS):  # motion unknown: zero acceleration and sigma
             pad = np.zeros((obs.shape[0], len(TRACKED_OBSTACLE_COLUMNS) - obs.shape[1]))
             obs = np.concatenate([obs, pad], axis=1)
         self.obs = obs
-        self._sets: ObstacleSets | None = None
-        self.last: Verdict | None = None
         if obs.shape[0]:
             horizon = self.steps * self.prm.dt_s
             speed_o = np.hypot(obs[:, 5], obs[:, 6]) + self.prm.sigma_k * obs[:, 9]

@@ -20,6 +20,8 @@ import threading
 import numpy as np
 import piqp
 
+SOLVE_COUNT = [0]  # PIQP solves so far in this process (benchmarks compare a revision with its solves)
+
 
 class QpSolver:
     """PIQP dense solvers, one per (row count, Q) and per thread, set up once and then only updated."""
@@ -64,6 +66,7 @@ class QpSolver:
             return None, piqp.PIQP_INVALID_SETTINGS
         if not fresh:
             solver.update(c=c, G=G_f, h_u=b, x_l=u_min, x_u=u_max)
+        SOLVE_COUNT[0] += 1
         status = solver.solve()
         if status != piqp.PIQP_SOLVED:
             return None, int(status)

@@ -253,30 +253,47 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
     # Every other row touching an ego's footprint (track ids included: the hub's tracker does not know
     # which track is which vehicle) may be the ego's own body or parts.
     near = keep & ~vehicle_row[None, :] & (dist <= touch)
-    for i in np.flatnonzero(near.any(axis=1)).tolist():
-        idx = np.flatnonzero(near[i])
-        e = egos[i]
-        if not e.extras and own_frac >= 0.5:
-            # The footprint is the body grown by the margin, a rectangle: a box with every corner inside it
-            # is inside; a box whose centre is outside has at most half its area inside (a line through its
-            # centre separates it from the convex footprint, and a box is symmetric about its centre).
-            # Only the boxes in between need the polygon areas.
-            c, s = math.cos(e.yaw_rad), math.sin(e.yaw_rad)
-            hl, hw = 0.5 * e.length_m + margin[i], 0.5 * e.width_m + margin[i]
-            rel = boxes_corners(obs[idx]) - (e.x_m, e.y_m)
-            u, v = rel @ (c, s), rel @ (-s, c)
-            inside_all = ((np.abs(u) <= hl) & (np.abs(v) <= hw)).all(axis=1)
-            du, dv = obs[idx, 0] - e.x_m, obs[idx, 1] - e.y_m
-            centre_in = (np.abs(du * c + dv * s) <= hl) & (np.abs(dv * c - du * s) <= hw)
-            keep[i, idx[inside_all]] = False
-            idx = idx[centre_in & ~inside_all]
-            if len(idx) == 0:
-                continue
-        foot = _footprint(e, float(margin[i]))
-        polys = box_polygons(obs[idx])
-        areas = np.maximum(shapely.area(polys), 1e-12)
-        inside = shapely.area(shapely.intersection(polys, foot)) / areas
-        keep[i, idx[inside >= own_frac]] = False
+    pair_i, pair_j = np.nonzero(near)
+    if pair_i.size == 0:
+        return [obs[k] for k in keep]
+    # Every ego sees its own body in the scene, so nearly every ego has such rows: the rectangle tests
+    # below run for all (ego, row) pairs in one pass (the same arithmetic as one ego at a time), and only
+    # the pairs left undecided go to the polygon areas, ego by ego.
+    if own_frac >= 0.5:
+        simple = np.fromiter((not egos[i].extras for i in pair_i.tolist()), dtype=bool, count=pair_i.size)
+    else:
+        simple = np.zeros(pair_i.size, dtype=bool)
+    undecided = ~simple
+    if simple.any():
+        # The footprint is the body grown by the margin, a rectangle: a box with every corner inside it
+        # is inside; a box whose centre is outside has at most half its area inside (a line through its
+        # centre separates it from the convex footprint, and a box is symmetric about its centre).
+        # Only the boxes in between need the polygon areas.
+        si, sj = pair_i[simple], pair_j[simple]
+        yaw = np.array([e.yaw_rad for e in egos])[si]
+        c, s = np.cos(yaw), np.sin(yaw)
+        m = margin[si]
+        lengths_e = np.array([e.length_m for e in egos])
+        widths_e = np.array([e.width_m for e in egos])
+        hl, hw = 0.5 * lengths_e[si] + m, 0.5 * widths_e[si] + m
+        corners = boxes_corners(obs[sj])
+        rel_x, rel_y = corners[:, :, 0] - ex[si, None], corners[:, :, 1] - ey[si, None]
+        u, v = rel_x * c[:, None] + rel_y * s[:, None], rel_x * (-s[:, None]) + rel_y * c[:, None]
+        inside_all = ((np.abs(u) <= hl[:, None]) & (np.abs(v) <= hw[:, None])).all(axis=1)
+        du, dv = obs[sj, 0] - ex[si], obs[sj, 1] - ey[si]
+        centre_in = (np.abs(du * c + dv * s) <= hl) & (np.abs(dv * c - du * s) <= hw)
+        keep[si[inside_all], sj[inside_all]] = False
+        undecided[np.flatnonzero(simple)[centre_in & ~inside_all]] = True
+    if undecided.any():
+        ui, uj = pair_i[undecided], pair_j[undecided]
+        for i in np.unique(ui).tolist():
+            idx = uj[ui == i]
+            e = egos[i]
+            foot = _footprint(e, float(margin[i]))
+            polys = box_polygons(obs[idx])
+            areas = np.maximum(shapely.area(polys), 1e-12)
+            inside = shapely.area(shapely.intersection(polys, foot)) / areas
+            keep[i, idx[inside >= own_frac]] = False
     return [obs[k] for k in keep]
 
 
