@@ -5,6 +5,8 @@
 - the same request without the gatekeeper's backup check (``params.gatekeeper = false``): the check's cost;
 - the bare PIQP ``update`` + ``solve`` of exactly the same QP (the floor ``revise`` is measured against);
 - the same QP through cvxpy with parameters (what a researcher would write), if cvxpy is installed;
+- ``revise_many`` on frames of 100 vehicles against the batch of an older git revision (``--baseline``,
+  loaded beside today's core), ``revise`` one by one, and the bare PIQP solves the frame needs (counted);
 - ``perception_bridge.supplement`` on the 500 x 500 working-size grid against a direct scipy-linkage
   clustering baseline (``benchmarks/bench_supplement.py``).
 
@@ -26,8 +28,9 @@ from pathlib import Path
 import numpy as np
 import piqp
 
+from revision_worker import qp as qp_module
 from revision_worker import revise, revise_many
-from revision_worker.core import assemble
+from revision_worker.core import assemble, revise_parsed
 from revision_worker.request import parse_request
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -64,6 +67,27 @@ def scene(n_obstacles: int, unsafe: bool, seed: int = 3) -> dict:
         "road": curved_road(),
         "mode": "full",
     }
+
+
+def _baseline_revise_many(rev: str) -> Callable | None:
+    """``revise_many`` of ``revision_worker/batch.py`` at git revision ``rev``, loaded beside today's core
+    (so it runs the same decisions through the old plumbing); None if git or the revision is missing."""
+    if not rev:
+        return None
+    import importlib.util
+    import subprocess
+    import tempfile
+    try:
+        src = subprocess.run(["git", "show", f"{rev}:revision_worker/batch.py"],
+                             cwd=Path(__file__).parents[1], capture_output=True, check=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    path = Path(tempfile.mkdtemp(prefix="bench_core_")) / "baseline_batch.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("baseline_batch", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.revise_many
 
 
 def same_qp(request: dict):
@@ -124,6 +148,8 @@ def fmt(us: np.ndarray) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3000)
+    ap.add_argument("--baseline", default="e01d204",
+                    help="git revision whose revision_worker/batch.py is the baseline batch ('' for none)")
     args = ap.parse_args(argv)
     rows = []
     print(f"# revise vs the same QP (µs, median p99; {args.repeats} interleaved calls each)")
@@ -153,23 +179,34 @@ def main(argv: list[str] | None = None) -> int:
                   f"{qp.G.shape[0]:4d} {out['status']}")
             rows.append((name, t, ratio, out["status"], qp.G.shape[0], check))
 
-    # The fleet path: one revise_many per frame. Per-vehicle cost against the bare PIQP solves the
-    # same vehicles need (only the revising ones solve).
-    print("\n# revise_many: a frame of 100 vehicles, each its own scene (µs per vehicle, median of frames)")
+    # The fleet path: one revise_many per frame, against the batch of git revision --baseline (its
+    # batch.py loaded beside today's core: the same decisions, the old plumbing) and the bare PIQP solves
+    # the frame needs (counted in revision_worker.qp, each costed at the bare update+solve measured above).
+    old_many = _baseline_revise_many(args.baseline)
+    bare_us = float(np.median(next(t for name, t, *_ in rows if name.startswith(" 8 obstacles rev"))["piqp"]))
+    print(f"\n# revise_many: a frame of 100 vehicles, each its own scene (µs per vehicle, median of frames); "
+          f"baseline batch: {args.baseline}")
     batch_rows = []
-    for n in (8, 32):
-        reqs = [scene(n, unsafe=(k % 4 == 0), seed=k) for k in range(100)]
-        qps = [same_qp(r) for r in reqs]
-        statuses = [o["status"] for o in revise_many(reqs)]
-        solvers = [bare_piqp(q) for q, st in zip(qps, statuses, strict=True) if st == "revised"]
-        t = interleaved({"many": lambda reqs=reqs: revise_many(reqs),
-                         "loop": lambda reqs=reqs: [revise(r) for r in reqs],
-                         "piqp": lambda solvers=solvers: [f() for f in solvers]}, max(args.repeats // 60, 20))
+    for n, share in ((8, 4), (32, 4), (8, 0)):
+        reqs = [scene(n, unsafe=(share > 0 and k % share == 0), seed=k) for k in range(100)]
+        inputs = [parse_request(r) for r in reqs]
+        c0 = qp_module.SOLVE_COUNT[0]
+        statuses = [o["status"] for o in revise_many(inputs)]
+        solves = qp_module.SOLVE_COUNT[0] - c0
+        fns = {"many": lambda inputs=inputs: revise_many(inputs),
+               "loop": lambda inputs=inputs: [revise_parsed(x) for x in inputs]}
+        if old_many is not None:
+            fns["old"] = lambda inputs=inputs: old_many(inputs)
+        t = interleaved(fns, max(args.repeats // 60, 20))
         per = {k: np.median(v) / len(reqs) for k, v in t.items()}
-        print(f"{n:2d} obstacles: revise_many {per['many']:6.1f}  revise loop {per['loop']:6.1f}  "
-              f"bare PIQP of the {len(solvers)} revising vehicles {per['piqp']:6.1f}  "
-              f"ratio many/PIQP {per['many'] / per['piqp']:.2f}")
-        batch_rows.append((n, per, len(solvers)))
+        per["piqp"] = solves * bare_us / len(reqs)
+        kinds = ", ".join(f"{statuses.count(k)} {k}" for k in ("passthrough", "revised", "fallback")
+                          if statuses.count(k))
+        old_cell = f"baseline batch {per['old']:6.1f}  " if "old" in per else ""
+        print(f"{n:2d} obstacles ({kinds}; {solves} PIQP solves): revise_many {per['many']:6.1f}  {old_cell}"
+              f"revise loop {per['loop']:6.1f}  bare PIQP of those solves {per['piqp']:6.1f}  "
+              f"many/PIQP {per['many'] / per['piqp'] if per['piqp'] else math.nan:.2f}")
+        batch_rows.append((n, per, kinds, solves))
 
     boxes, grid = bench_supplement.build_scene()
     res, origin = bench_supplement.RES_M, bench_supplement.ORIGIN_XY_M
@@ -189,9 +226,13 @@ def main(argv: list[str] | None = None) -> int:
             return f"{np.median(tt[k]):.0f} / {np.percentile(tt[k], 99):.0f}" if k in tt else "—"
         print(f"| {name} | {cell('revise')} | {cell('plain')} | {cell('piqp')} | {cell('cvxpy')} | "
               f"{'—' if math.isnan(ratio) else f'{ratio:.2f}'} | {check:.2f} | {nrows} | {status} |")
-    for n, per, n_solve in batch_rows:
-        print(f"| revise_many, 100 vehicles × {n} obstacles ({n_solve} revising), per vehicle | "
-              f"{per['many']:.0f} | | {per['piqp']:.0f} | | {per['many'] / per['piqp']:.2f} | | | |")
+    for n, per, kinds, solves in batch_rows:
+        ratio = f"{per['many'] / per['piqp']:.2f}" if per["piqp"] else "— (no solve)"
+        base = f"{per['old']:.0f}" if "old" in per else "—"
+        print(f"| revise_many, 100 vehicles × {n} obstacles ({kinds}; {solves} solves), per vehicle | "
+              f"{per['many']:.0f} (baseline batch {base}, one by one {per['loop']:.0f}) | | "
+              f"{per['piqp']:.0f} | | "
+              f"{ratio} | | | |")
     sup = t["supplement"]
     print(f"| supplement 500×500 | {np.median(sup):.0f} / {np.percentile(sup, 99):.0f}"
           f" | | scipy linkage {np.median(t['scipy']):.0f} | | "

@@ -55,6 +55,7 @@ import struct
 import time
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from revisor.errors import InputError
@@ -166,9 +167,25 @@ def stamp(msg: dict[str, Any], seq: int, vehicle_id: str | None = None) -> dict[
     return msg
 
 
+_FAST_JSON = msgspec.json.Encoder()
+
+
 def encode_json(msg: dict[str, Any]) -> bytes:
-    # allow_nan=False: NaN is not JSON, and a NaN must never leave a process silently.
-    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+    """Compact JSON of a message; ``ValueError`` for NaN or infinity (not JSON, and a NaN must never leave
+    a process silently).
+
+    msgspec's encoder (about 10x the standard library's speed on a revised command: every vehicle's
+    state and command goes through here 20-50 times a second) writes NaN and infinity as ``null``, so any
+    ``null`` in its output (a None field, or a NaN) sends the message through ``json.dumps`` with
+    ``allow_nan=False``, which raises for the NaN; so does anything msgspec cannot encode.
+    """
+    try:
+        out = _FAST_JSON.encode(msg)
+    except (TypeError, OverflowError, msgspec.EncodeError):
+        out = None
+    if out is None or b"null" in out:
+        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+    return out
 
 
 def decode_json(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
