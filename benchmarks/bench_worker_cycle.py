@@ -11,12 +11,18 @@ arrive, one :meth:`~revision_worker.cycle.WorkerCycle.step` per scene at the sce
   one vehicle at a time, the path every single-vehicle caller takes), interleaved, with the number of PIQP
   solves each frame needs and what those solves cost bare; and that both give the same commands.
 
-Usage: ``python benchmarks/bench_worker_cycle.py FILE [--shards 1] [--repeats 5] [--profile OUT.prof]``.
+Times are this thread's CPU time (``time.thread_time``): on a shared, loaded machine wall time mostly
+measures the other processes. The stages are timed by wrapping the functions that do them (a fraction of a
+microsecond per call), so the same script measures an older tree too (run it with that tree's
+``PYTHONPATH``): same recording, same stages.
+
+Usage: ``python benchmarks/bench_worker_cycle.py FILE [--repeats 5] [--profile OUT.prof] [--json OUT]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pickle
 import sys
@@ -50,7 +56,7 @@ class Replay:
     def run(self) -> None:
         cyc = self.cycle
         for kind, key, payload, rx_ns in self.items:
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             if kind == "scene":
                 arr, header = contract.decode_array(payload)
                 cyc.set_scene(parse_scene(arr, header), rx_ns)
@@ -62,19 +68,81 @@ class Replay:
                     cyc.set_state(vid, parse_state(payload, vid), rx_ns)
                 else:
                     cyc.set_nominal(vid, parse_nominal(payload, vid), rx_ns)
-            t1 = time.perf_counter()
+            t1 = time.thread_time()
             self.t_decode += t1 - t0
             if kind != "scene":
                 continue
             out = cyc.step(rx_ns)
-            t2 = time.perf_counter()
+            t2 = time.thread_time()
             for vid, body in out:
                 contract.encode_json(contract.stamp(body, 1, vid))
-            t3 = time.perf_counter()
+            t3 = time.thread_time()
             self.t_step += t2 - t1
             self.t_encode += t3 - t2
             self.served += len(out)
             self.cycles += 1
+
+
+class Stages:
+    """CPU seconds spent inside a few functions, by wrapping them where the callers look them up."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._undo: list[tuple[object, str, object]] = []
+
+    def wrap(self, owner: object, attr: str, stage: str) -> None:
+        real = getattr(owner, attr, None)
+        if real is None:
+            return
+        seconds = self.seconds
+        seconds.setdefault(stage, 0.0)
+
+        def timed(*a, **kw):
+            t0 = time.thread_time()
+            try:
+                return real(*a, **kw)
+            finally:
+                seconds[stage] += time.thread_time() - t0
+        setattr(owner, attr, timed)
+        self._undo.append((owner, attr, real))
+
+    def restore(self) -> None:
+        for owner, attr, real in reversed(self._undo):
+            setattr(owner, attr, real)
+        self._undo.clear()
+
+
+def stage_split(items: list) -> tuple[dict[str, float], Replay]:
+    """One replay with the stages timed (nested stages are subtracted from the ones around them)."""
+    import revision_worker.batch as batch
+    import revision_worker.cycle as cycle_module
+    import revision_worker.gatekeeper_kernel as kernel
+    st = Stages()
+    st.wrap(cycle_module, "obstacles_for_all", "request building: scene minus ego (obstacles_for_all)")
+    st.wrap(WorkerCycle, "_request", "request building: road window + request (road_for)")
+    st.wrap(cycle_module, "build_input", "request building: core input (build_input)")
+    st.wrap(cycle_module, "revise_many", "core total")
+    st.wrap(batch, "road_terms_of", "rows: road (road_terms)")
+    st.wrap(batch, "barrier_state", "rows: barrier values (barrier_state)")
+    st.wrap(batch, "constraint_rows", "rows: obstacle rows + gains")
+    st.wrap(batch, "class_k_gains", "rows: obstacle rows + gains")
+    st.wrap(kernel, "check", "gatekeeper check (numba kernel)")
+    st.wrap(qp_module.QpSolver, "solve", "solve (PIQP update + solve)")
+    st.wrap(cycle_module.WorkerCycle, "_fallback", "stale/rejected fallbacks (fallback_command)")
+    rp = Replay(items)
+    try:
+        rp.run()
+    finally:
+        st.restore()
+    sec = dict(st.seconds)
+    inner = [k for k in sec if k.startswith(("rows:", "gatekeeper", "solve"))]
+    sec["core: decide, batching, passthrough test (rest of revise_many)"] = (
+        sec.pop("core total") - sum(sec[k] for k in inner))
+    sec["decode (states, nominals, scene)"] = rp.t_decode
+    sec["encode (envelope + JSON)"] = rp.t_encode
+    accounted = sum(v for k, v in sec.items() if not k.startswith(("decode", "encode")))
+    sec["cycle: plan, telemetry, rest of step"] = rp.t_step - accounted
+    return sec, rp
 
 
 def _frames(items: list) -> list[list]:
@@ -100,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("recording")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--profile", default="", help="cProfile the replay into this file")
+    ap.add_argument("--json", default="", help="also write the figures here")
     args = ap.parse_args(argv)
     items = pickle.loads(Path(args.recording).read_bytes())
     print(f"# {len(items)} messages, {sum(k == 'scene' for k, *_ in items)} scenes; load average "
@@ -109,9 +178,14 @@ def main(argv: list[str] | None = None) -> int:
         import cProfile
         rp = Replay(items)
         cProfile.runctx("rp.run()", globals(), locals(), args.profile)
-    rp = Replay(items)
-    rp.run()
+    sec, rp = stage_split(items)
     n = max(rp.served, 1)
+    print("| stage | µs CPU per vehicle per cycle |")
+    print("|---|---|")
+    for k, v in sec.items():
+        print(f"| {k} | {v * 1e6 / n:.1f} |")
+    total = sum(sec.values())
+    print(f"| **total** | **{total * 1e6 / n:.1f}** |")
     print(f"replay: {rp.cycles} cycles, {rp.served / max(rp.cycles, 1):.0f} commands per cycle; µs per "
           f"vehicle per cycle: decode {rp.t_decode * 1e6 / n:.1f}, step (requests + core) "
           f"{rp.t_step * 1e6 / n:.1f}, encode {rp.t_encode * 1e6 / n:.1f}")
@@ -124,18 +198,18 @@ def main(argv: list[str] | None = None) -> int:
         for a, b in zip(revise_many(f), [revise_parsed(x) for x in f], strict=True):
             if a != b:
                 mismatches += 1
-    counter = qp_module.SOLVE_COUNT
+    counter = getattr(qp_module, "SOLVE_COUNT", [0])
     solves = 0
     t_many = t_ref = 0.0
     for _ in range(args.repeats):
         for f in frames:
             c0 = counter[0]
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             revise_many(f)
-            t1 = time.perf_counter()
+            t1 = time.thread_time()
             solves += counter[0] - c0
             [revise_parsed(x) for x in f]
-            t2 = time.perf_counter()
+            t2 = time.thread_time()
             t_many += t1 - t0
             t_ref += t2 - t1
     per = vehicles * args.repeats
@@ -143,6 +217,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{t_many * 1e6 / per:.1f} µs per vehicle, revise one by one {t_ref * 1e6 / per:.1f} "
           f"(ratio {t_ref / t_many:.2f}x); PIQP solves per frame {solves / args.repeats / len(frames):.1f}; "
           f"responses differing from the reference: {mismatches}; load average {os.getloadavg()[0]:.2f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"stages_us": {k: v * 1e6 / n for k, v in sec.items()},
+                                               "many_us": t_many * 1e6 / per, "ref_us": t_ref * 1e6 / per,
+                                               "solves_per_frame": solves / args.repeats / len(frames),
+                                               "mismatches": mismatches, "load": os.getloadavg()[0]}))
     return 0
 
 
