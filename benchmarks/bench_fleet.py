@@ -298,6 +298,7 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
         "camera_to_scene_rx_p50_ms": _pct(scene_probe.arrive_ms, 50),
         "camera_to_scene_rx_p99_ms": _pct(scene_probe.arrive_ms, 99),
         "received_hz_per_vehicle": received / max(1, len(stats)) / (t_b - t_a),
+        "scene_hz": len(scene_probe.arrive_ms) / (t_b - t_a),
         "missed_cycles": missed, "expected_cycles": expected,
         "missed_pct": 100.0 * missed / max(1, expected),
         "cores": {k: round(v, 3) for k, v in cores.items()},

@@ -6,10 +6,15 @@ its frames (so a PIQP solve inside a fallback counts as "solve", the fallback's 
 else to "other python". Native threads without Python frames (zenoh's Rust runtime) are not sampled: the
 difference between the process's CPU (``bench_fleet``'s ``cores``) and the sampled total is theirs.
 
-Prints, per role: seconds of CPU per second (cores) and microseconds per vehicle per cycle
-(``cores / (vehicles * 20 Hz)``) for every stage, then the top leaf functions.
+py-spy (``--nonblocking``) also samples threads that wait in native code (zenoh's callbacks, condition
+variables) as if busy; stacks whose innermost frame is such a wait are dropped, and with ``--fleet-json``
+(``bench_fleet.py --json``) each stage's share of the remaining samples is scaled to the role's measured CPU
+(``/proc``), which is what the table reports. Without it, the sampled seconds are shown as they are.
 
-Usage: ``python benchmarks/profile_summary.py DIR --vehicles 200 [--rate 100] [--seconds 10]``.
+Prints, per role: cores and microseconds per vehicle per cycle (``cores / (vehicles * 20 Hz)``) for every
+stage, then the top leaf functions.
+
+Usage: ``python benchmarks/profile_summary.py DIR --vehicles 200 [--fleet-json FILE] [--rate 100]``.
 """
 
 from __future__ import annotations
@@ -60,6 +65,26 @@ STAGES: dict[str, list[tuple[str, str]]] = {
     ],
 }
 _FRAME = re.compile(r"^(.*) (\d+)$")
+# Innermost frames that are waits, not work (sampled as active by a non-blocking py-spy).
+_IDLE = re.compile(r"^(Thread\.run|Condition\.wait|Event\.wait|wait|_wait_for_tstate_lock|select|sleep)"
+                   r" \(")
+
+
+_REPO = Path(__file__).resolve().parents[1]
+_LOC = re.compile(r"\(([\w/.]+\.py):(\d+)\)$")
+
+
+def _is_put(frame: str) -> bool:
+    """Whether the innermost Python frame is a line calling a zenoh ``put`` (native, so py-spy shows the
+    calling line as the leaf)."""
+    m = _LOC.search(frame)
+    if not m:
+        return False
+    try:
+        line = (_REPO / m.group(1)).read_text().splitlines()[int(m.group(2)) - 1]
+    except (OSError, IndexError):
+        return False
+    return ".put(" in line
 
 
 def summarise(path: Path, role: str) -> tuple[collections.Counter, collections.Counter, int]:
@@ -74,11 +99,14 @@ def summarise(path: Path, role: str) -> tuple[collections.Counter, collections.C
         stack, count = m.group(1).split(";"), int(m.group(2))
         # py-spy puts the thread ("thread (0x...)" / "process ...") first; Python frames follow, root first.
         frames = [f for f in stack if " (" in f and not f.startswith(("process ", "thread "))]
-        if not frames:
+        if not frames or _IDLE.match(frames[-1]):
             continue
         total += count
         leaves[frames[-1]] += count
         stage = "other python"
+        if _is_put(frames[-1]):
+            per_stage["publish (put)"] += count
+            continue
         for f in reversed(frames):
             hit = next((name for name, rx in stages if rx.search(f)), None)
             if hit is not None:
@@ -95,11 +123,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--top", type=int, default=8)
+    ap.add_argument("--fleet-json", default="", help="bench_fleet.py --json output of the same run")
     args = ap.parse_args(argv)
     by_role: dict[str, list[Path]] = collections.defaultdict(list)
     for f in sorted(Path(args.dir).glob("*.txt")):
         by_role[f.stem.split("-")[1]].append(f)
     cycles = args.vehicles * 20.0  # vehicle-cycles per second at 20 Hz
+    measured: dict[str, float] = {}
+    if args.fleet_json:
+        import json
+        runs = json.loads(Path(args.fleet_json).read_text())
+        run = next(r for r in runs if r["vehicles"] == args.vehicles)
+        measured = run["cores"]
     for role, files in by_role.items():
         per_stage: collections.Counter = collections.Counter()
         leaves: collections.Counter = collections.Counter()
@@ -110,7 +145,11 @@ def main(argv: list[str] | None = None) -> int:
             leaves.update(lv)
             total += t
         norm = args.rate * args.seconds  # samples per second of one busy thread over the window
-        print(f"\n## {role} ({len(files)} process(es)): sampled Python {total / norm:.2f} cores")
+        label = f"sampled Python {total / norm:.2f} cores"
+        if role in measured and total:
+            norm = total / measured[role]  # shares of the measured CPU
+            label = f"measured {measured[role]:.2f} cores (/proc), split by py-spy's busy samples"
+        print(f"\n## {role} ({len(files)} process(es)): {label}")
         print("| stage | cores | µs per vehicle per cycle |")
         print("|---|---|---|")
         for name, n in per_stage.most_common():

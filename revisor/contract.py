@@ -175,17 +175,40 @@ def encode_json(msg: dict[str, Any]) -> bytes:
     a process silently).
 
     msgspec's encoder (about 10x the standard library's speed on a revised command: every vehicle's
-    state and command goes through here 20-50 times a second) writes NaN and infinity as ``null``, so any
-    ``null`` in its output (a None field, or a NaN) sends the message through ``json.dumps`` with
-    ``allow_nan=False``, which raises for the NaN; so does anything msgspec cannot encode.
+    state and command goes through here 20-50 times a second) writes NaN and infinity as ``null``, so when
+    its output has a ``null`` (a None field, or a NaN) the message's numbers are checked, and one that is
+    not finite sends it through ``json.dumps(allow_nan=False)``, which raises; so does anything msgspec
+    cannot encode.
     """
     try:
         out = _FAST_JSON.encode(msg)
     except (TypeError, OverflowError, msgspec.EncodeError):
         out = None
-    if out is None or b"null" in out:
+    if out is None or (b"null" in out and not _all_finite(msg)):
         return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
     return out
+
+
+def _all_finite(obj: Any) -> bool:
+    """No NaN or infinity anywhere in a JSON-shaped object (floats in dicts, lists, tuples)."""
+    stack = [obj]
+    while stack:
+        o = stack.pop()
+        t = type(o)
+        if t is float:
+            if o - o != 0.0:  # NaN and +-inf (inf - inf is NaN); cheaper than a math.isfinite call
+                return False
+        elif t is dict:
+            stack.extend(o.values())
+        elif t is list or t is tuple:
+            stack.extend(o)
+        elif isinstance(o, float) and not math.isfinite(o):  # float subclasses (numpy scalars)
+            return False
+        elif isinstance(o, dict):
+            stack.extend(o.values())
+        elif isinstance(o, list | tuple):
+            stack.extend(o)
+    return True
 
 
 def decode_json(payload: bytes | bytearray | memoryview) -> dict[str, Any]:

@@ -72,8 +72,13 @@ class FleetProcess:
 
     def __init__(self, session: zenoh.Session, scenario: FleetScenario, ids: list[str], name: str,
                  physics_hz: float = 50.0, state_hz: float = 50.0, nominal_hz: float = 20.0,
-                 watchdog_s: float = WATCHDOG_S, stats_warmup_s: float = 0.0) -> None:
+                 watchdog_s: float = WATCHDOG_S, stats_warmup_s: float = 0.0,
+                 record_samples: bool = True) -> None:
+        """``record_samples``: keep every revised command's arrival time and latencies (``--stats-out``,
+        for the benchmark); off, only the counters are kept, so a long run does not grow (3 floats per
+        command: ~6 MB a minute for 50 vehicles)."""
         self.session = session
+        self.record_samples = record_samples
         self.scenario = scenario
         self.physics_dt_s = 1.0 / physics_hz
         self.state_period_s = 1.0 / state_hz
@@ -127,6 +132,8 @@ class FleetProcess:
             stats.received += 1
             stats.first_rx_s = stats.first_rx_s or rx_s
             stats.last_rx_s = rx_s
+            if not self.record_samples:
+                return
             stats.rx_s.append(rx_s)
             frame_ns = msg.perception_stamp_ns  # the camera frame the worker used
             if frame_ns is not None:
@@ -341,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     if session is None:
         return 1
     fleet = FleetProcess(session, scenario, ids, args.name or f"grp-{ids[0]}", args.physics_hz, args.state_hz,
-                         args.nominal_hz, args.watchdog_ms * 1e-3, args.stats_warmup)
+                         args.nominal_hz, args.watchdog_ms * 1e-3, args.stats_warmup,
+                         record_samples=bool(args.stats_out))
     print(f"vehicles: running {','.join(ids)} ({scenario.name}) via {' '.join(endpoints)}", flush=True)
     try:
         fleet.run(stop, args.duration)
