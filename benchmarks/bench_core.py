@@ -10,8 +10,9 @@
 - ``perception_bridge.supplement`` on the 500 x 500 working-size grid against a direct scipy-linkage
   clustering baseline (``benchmarks/bench_supplement.py``).
 
-Methods are interleaved round-robin so that load from other processes hits them alike; the machines this
-runs on are noisy, so read the ratios, not the absolute microseconds.
+Methods are interleaved round-robin so that load from other processes hits them alike, and timed by this
+thread's CPU time (``--clock wall`` for perf_counter): on the shared, loaded machines this runs on, wall
+time mostly measures the other processes. Still, read the ratios, not the absolute microseconds.
 
 Run: ``make bench`` or ``.venv/bin/python benchmarks/bench_core.py [--repeats N]``.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -45,14 +47,16 @@ def curved_road() -> dict:
     return {"centerline": centerline, "left_m": 5.25, "right_m": -1.75}
 
 
-def scene(n_obstacles: int, unsafe: bool, seed: int = 3) -> dict:
-    """Ego at 12 m/s on a left curve; obstacles around it. ``unsafe``: a slow car right ahead and a
-    full-throttle nominal, so the QP must revise; else the nominal is gentle and the cars are far."""
+def scene(n_obstacles: int, unsafe: bool, seed: int = 3, lead_m: float = 16.0) -> dict:
+    """Ego at 12 m/s on a left curve; obstacles around it. ``unsafe``: a slow car ``lead_m`` ahead and a
+    full-throttle nominal, so the QP must revise (at 16 m the gatekeeper rejects the QP's answer and the
+    fallback stages run; at 19.5 m it verifies it: status ``revised``); else the nominal is gentle and the
+    cars are far."""
     rng = np.random.default_rng(seed)
     obstacles = []
     for k in range(n_obstacles):
         if unsafe:
-            lon, lat = (16.0, 0.0) if k == 0 else (rng.uniform(-25, 40), rng.choice([-3.5, 3.5, 7.0]))
+            lon, lat = (lead_m, 0.0) if k == 0 else (rng.uniform(-25, 40), rng.choice([-3.5, 3.5, 7.0]))
         else:
             lon, lat = rng.uniform(60, 150), rng.choice([3.5, 7.0])
         obstacles.append({"x_m": float(lon), "y_m": float(lat + lon**2 / (2 * RADIUS_M)), "yaw_rad": 0.0,
@@ -128,16 +132,20 @@ def cvxpy_qp(qp) -> Callable[[], None] | None:
     return run
 
 
+CLOCK = time.thread_time  # --clock cpu (default): this thread's CPU time; --clock wall: perf_counter
+
+
 def interleaved(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, np.ndarray]:
     for fn in fns.values():  # warm-up: solver setup, caches
         for _ in range(20):
             fn()
     times = {k: np.empty(repeats) for k in fns}
+    clock = CLOCK
     for i in range(repeats):
         for k, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
-            times[k][i] = time.perf_counter() - t0
+            times[k][i] = clock() - t0
     return {k: v * 1e6 for k, v in times.items()}
 
 
@@ -150,34 +158,41 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3000)
     ap.add_argument("--baseline", default="e01d204",
                     help="git revision whose revision_worker/batch.py is the baseline batch ('' for none)")
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                    help="cpu: this thread's CPU time (default; on a loaded machine wall time mostly "
+                         "measures the other processes); wall: perf_counter")
     args = ap.parse_args(argv)
+    global CLOCK
+    CLOCK = time.thread_time if args.clock == "cpu" else time.perf_counter
+    print(f"# clock: {args.clock}; load average {os.getloadavg()[0]:.1f}")
     rows = []
     print(f"# revise vs the same QP (µs, median p99; {args.repeats} interleaved calls each)")
     print(f"{'case':<22} {'revise':>17} {'no check':>17} {'bare PIQP':>17} {'cvxpy':>17}  revise/PIQP "
           " revise/no-check  rows status")
-    for n in (0, 8, 32):
-        for unsafe in (True, False):
-            req = scene(n, unsafe)
-            out = revise(req)
-            qp = same_qp(req)
-            plain = {**req, "params": {"gatekeeper": False}}  # the paper's CBF-QP without the backup check
-            fns: dict[str, Callable[[], object]] = {"revise": lambda req=req: revise(req),
-                                                    "plain": lambda plain=plain: revise(plain)}
-            piqp_fn = bare_piqp(qp) if qp.G.shape[0] else None
-            if piqp_fn is not None:
-                fns["piqp"] = piqp_fn
-            cvx = cvxpy_qp(qp) if qp.G.shape[0] else None
-            if cvx is not None:
-                fns["cvxpy"] = cvx
-            t = interleaved(fns, args.repeats if cvx is None else min(args.repeats, 400))
-            ratio = np.median(t["revise"]) / np.median(t["piqp"]) if "piqp" in t else math.nan
-            name = f"{n:2d} obstacles {'revising' if unsafe else 'safe'}"
-            check = np.median(t["revise"]) / np.median(t["plain"])
-            piqp_cell = fmt(t["piqp"]) if "piqp" in t else " " * 17
-            print(f"{name:<22} {fmt(t['revise'])} {fmt(t['plain'])} {piqp_cell} "
-                  f"{fmt(t['cvxpy']) if 'cvxpy' in t else ' ' * 17}  {ratio:11.2f}  {check:15.2f}  "
-                  f"{qp.G.shape[0]:4d} {out['status']}")
-            rows.append((name, t, ratio, out["status"], qp.G.shape[0], check))
+    cases = [(n, unsafe, 16.0) for n in (0, 8, 32) for unsafe in (True, False)]
+    cases.insert(2, (8, True, 19.5))  # revised: the QP's answer verified (one solve, no fallback)
+    for n, unsafe, lead_m in cases:
+        req = scene(n, unsafe, lead_m=lead_m)
+        out = revise(req)
+        qp = same_qp(req)
+        plain = {**req, "params": {"gatekeeper": False}}  # the paper's CBF-QP without the backup check
+        fns: dict[str, Callable[[], object]] = {"revise": lambda req=req: revise(req),
+                                                "plain": lambda plain=plain: revise(plain)}
+        piqp_fn = bare_piqp(qp) if qp.G.shape[0] else None
+        if piqp_fn is not None:
+            fns["piqp"] = piqp_fn
+        cvx = cvxpy_qp(qp) if qp.G.shape[0] else None
+        if cvx is not None:
+            fns["cvxpy"] = cvx
+        t = interleaved(fns, args.repeats if cvx is None else min(args.repeats, 400))
+        ratio = np.median(t["revise"]) / np.median(t["piqp"]) if "piqp" in t else math.nan
+        name = f"{n:2d} obstacles {('revising' if lead_m == 16.0 else 'revised') if unsafe else 'safe'}"
+        check = np.median(t["revise"]) / np.median(t["plain"])
+        piqp_cell = fmt(t["piqp"]) if "piqp" in t else " " * 17
+        print(f"{name:<22} {fmt(t['revise'])} {fmt(t['plain'])} {piqp_cell} "
+              f"{fmt(t['cvxpy']) if 'cvxpy' in t else ' ' * 17}  {ratio:11.2f}  {check:15.2f}  "
+              f"{qp.G.shape[0]:4d} {out['status']}")
+        rows.append((name, t, ratio, out["status"], qp.G.shape[0], check))
 
     # The fleet path: one revise_many per frame, against the batch of git revision --baseline (its
     # batch.py loaded beside today's core: the same decisions, the old plumbing) and the bare PIQP solves
