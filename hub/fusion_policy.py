@@ -24,8 +24,9 @@ The rules:
   published, so the scene goes stale downstream instead of looking empty).
 * **The scene header**: ``stamp_ns`` = the oldest frame used (a consumer judging staleness by it is never
   optimistic), ``camera_stamps`` {camera: stamp_ns} of the frames used, ``dropped``, ``resolution_m`` =
-  the coarsest camera grid seen (None before any); the fusion's absorption margin is widened to two cells
-  of that grid. ``seq``, ``labels`` and ``fused_ns`` are the publisher's (see :meth:`SceneHeader.meta`).
+  the coarsest grid of the cameras' latest frames (None before any; one lying frame is replaced by the
+  camera's next); the fusion's absorption margin is widened to two cells of that grid. ``seq``,
+  ``labels`` and ``fused_ns`` are the publisher's (see :meth:`SceneHeader.meta`).
 """
 
 from __future__ import annotations
@@ -118,8 +119,11 @@ class FusionPolicy:
         self.max_age_ns = int(self.params.max_age_ms * 1e6)
         self.cameras = None if cameras is None else frozenset(cameras)  # None: whoever publishes
         self.frames: dict[str, CameraObservation] = {}  # the latest accepted frame per camera
-        self.resolution_m = 0.0  # the coarsest grid cell seen (m)
-        self.pos_sigma_m: float | None = None  # the noisiest detector seen (m; the ``pos_sigma_m`` meta)
+        # Per camera, its latest accepted frame's grid cell and detector noise: the scene takes the coarsest
+        # and noisiest of the cameras' *current* values, so one lying frame (resolution_m = 1e4) is
+        # replaced by the camera's next one instead of widening the fusion's margins for good.
+        self._resolution_m: dict[str, float] = {}
+        self._pos_sigma_m: dict[str, float] = {}
         self._seq: dict[str, int] = {}  # the latest accepted seq per camera
         self._last_seen_ns: dict[str, int] = {}  # when each camera's latest frame was accepted
         self._pending: set[str] = set()  # cameras with a new frame since the last fusion
@@ -170,9 +174,9 @@ class FusionPolicy:
         sup = np.asarray(s, dtype=np.float64).reshape(-1, 5) if s.size else np.empty((0, 5))
         obs = CameraObservation(camera, stamp, np.asarray(b, dtype=np.float64), labels, sup)
         if isinstance(res, int | float) and not isinstance(res, bool):
-            self.resolution_m = max(self.resolution_m, float(res))
+            self._resolution_m[camera] = float(res)
         if sigma is not None:
-            self.pos_sigma_m = max(self.pos_sigma_m or 0.0, float(sigma))
+            self._pos_sigma_m[camera] = float(sigma)
         self._seq[camera] = seq
         self.frames[camera] = obs
         self._last_seen_ns[camera] = now_ns
@@ -180,6 +184,16 @@ class FusionPolicy:
             self._first_new_ns = now_ns
         self._pending.add(camera)
         return Verdict(camera, ACCEPTED)
+
+    @property
+    def resolution_m(self) -> float:
+        """The coarsest grid cell (m) among the cameras' latest frames; 0 before any."""
+        return max(self._resolution_m.values(), default=0.0)
+
+    @property
+    def pos_sigma_m(self) -> float | None:
+        """The noisiest detector (m, the ``pos_sigma_m`` meta) among the cameras' latest frames."""
+        return max(self._pos_sigma_m.values(), default=None)
 
     # ------------------------------------------------------------------ timing
     def active(self, now_ns: int) -> set[str]:

@@ -41,6 +41,7 @@ from hub.fusion import FusionParams, fuse
 from hub.fusion_policy import FuseNow, FusionPolicy
 from hub.tracking import Tracker
 from revisor import contract
+from revisor.reject_log import RejectLog
 
 log = logging.getLogger("revisor.fusion")
 
@@ -52,10 +53,14 @@ class FusionService:
 
     def __init__(self, session: zenoh.Session, cameras: Sequence[str] | None = None, rate_hz: float = 20.0,
                  params: FusionParams | None = None) -> None:
-        self.policy = FusionPolicy(params, rate_hz)  # raises on a bad rate_hz before anything is declared
+        self.cameras = list(cameras or ())
+        # The map's cameras only (when known): a frame on an invented camera name is rejected, and is not
+        # kept (a fuzzer inventing names would otherwise grow the tables without bound).
+        self.policy = FusionPolicy(params, rate_hz, cameras=self.cameras or None)  # raises on a bad rate
         self.params = self.policy.params
         self.period_s = self.policy.period_s
-        self.cameras = list(cameras or ())
+        self._known = frozenset(self.cameras)
+        self.rejects = RejectLog(log)
         self.tracker = Tracker()  # the tracks live across scenes (parameters from the policy, per scene)
         self._lock = threading.Lock()
         self._fuse_lock = threading.Lock()
@@ -63,7 +68,6 @@ class FusionService:
         self._stop = threading.Event()
         self._raw_boxes: dict[str, bytes] = {}
         self._raw_sup: dict[str, bytes] = {}
-        self._warned: set[tuple[str, str]] = set()
         self.seq = 0
         self.fused_count = 0
         self._pub = session.declare_publisher(contract.key_scene(),
@@ -79,6 +83,9 @@ class FusionService:
         try:
             cam = contract.camera_of(str(sample.key_expr))
         except ValueError:
+            return
+        if self._known and cam not in self._known:
+            self.rejects.reject(f"frame of camera {cam!r}", "unknown camera")
             return
         payload = sample.payload.to_bytes()
         with self._lock:
@@ -102,9 +109,7 @@ class FusionService:
                 continue
             verdict = self.policy.offer_payloads(cam, raw, raw_sup, time.time_ns())
             if verdict.rejected:
-                if (cam, verdict.reason) not in self._warned:
-                    self._warned.add((cam, verdict.reason))
-                    log.warning("camera %s: rejected frame: %s", cam, verdict.reason)
+                self.rejects.reject(f"frame of camera {cam}", verdict.reason)
                 with self._lock:  # do not decode the same bad payload again
                     if self._raw_boxes.get(cam) is raw:
                         del self._raw_boxes[cam]

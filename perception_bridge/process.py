@@ -31,6 +31,7 @@ logged (once per vehicle and reason) and skipped.
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import logging
 import math
@@ -57,6 +58,7 @@ from revisor.errors import InputError
 from revisor.map_client import fetch_map
 from revisor.maps import RoadMap
 from revisor.messages import State, decode
+from revisor.reject_log import RejectLog
 from revisor.transport import (
     add_connect_flag,
     connect_endpoints,
@@ -95,19 +97,53 @@ def select_cameras(cameras: list[CameraSpec], choice: str | None) -> list[Camera
 
 
 class StateTable:
-    """Newest state per vehicle, parsed lazily; malformed states are logged once and skipped."""
+    """Newest state per vehicle, parsed lazily; malformed states are logged (rate-limited) and dropped.
+
+    Also watches where states come from, and reports (``reports``, the log) what is suspicious:
+
+    * a state whose ``seq`` goes back: a second publisher of that vehicle's state (a vehicle process
+      counts its messages up), or its process restarted;
+    * a state for a vehicle that no vehicle process declares (its ``revisor/alive/vehicle/{id}`` token),
+      once some vehicle process declares any (``known`` is fed from the liveliness tokens).
+
+    Bounded: at most :data:`MAX_VEHICLES` vehicles; a rejected payload is forgotten (not parsed again every
+    frame until it times out).
+    """
+
+    MAX_VEHICLES = 4096
 
     def __init__(self, timeout_s: float) -> None:
         self.timeout_ns = int(timeout_s * 1e9)
         self._raw: dict[str, tuple[bytes, int]] = {}
         self._lock = threading.Lock()  # store() runs on zenoh's callback thread, truths() on the frame thread
         self._parsed: dict[str, tuple[bytes, ObjectTruth]] = {}
-        self._warned: set[tuple[str, str]] = set()
+        self._last_seq: dict[str, int] = {}
+        self.known: set[str] | None = None  # vehicle ids with a liveliness token (None: nobody declares)
+        self.rejects = RejectLog(log)
+        self.timeouts = RejectLog(log, level=logging.INFO, verb="timed out:")  # made-up ids come and go
         self.rejected = 0
+        self.reports: collections.Counter[str] = collections.Counter()  # "seq_back", "unknown_vehicle"
 
     def store(self, key: str, payload: bytes, now_ns: int) -> None:
         with self._lock:
+            if key not in self._raw and len(self._raw) >= self.MAX_VEHICLES:
+                self.rejected += 1
+                self.rejects.reject(f"state on {key}", f"more than {self.MAX_VEHICLES} vehicles")
+                return
             self._raw[key] = (payload, now_ns)
+
+    def _check_origin(self, key: str, vid: str, state: State) -> None:
+        if state.seq is not None:
+            last = self._last_seq.get(key)
+            self._last_seq[key] = state.seq
+            if last is not None and state.seq < last:
+                self.reports["seq_back"] += 1
+                self.rejects.reject(f"state of {vid}", "seq went back: a second publisher of this vehicle's "
+                                    "state (or its process restarted)")
+        known = self.known
+        if known is not None and vid not in known:
+            self.reports["unknown_vehicle"] += 1
+            self.rejects.reject(f"state of {vid}", "no vehicle process declares this vehicle")
 
     def truths(self, now_ns: int) -> list[ObjectTruth]:
         out = []
@@ -119,7 +155,8 @@ class StateTable:
                     if self._raw.get(key, (None, 0))[1] == seen_ns:
                         del self._raw[key]
                 self._parsed.pop(key, None)
-                log.info("vehicle state %s timed out: dropped from the cameras", key)
+                self._last_seq.pop(key, None)
+                self.timeouts.reject(key, "no state for a while: dropped from the cameras")
                 continue
             hit = self._parsed.get(key)
             if hit is not None and hit[0] is payload:
@@ -127,17 +164,24 @@ class StateTable:
                 continue
             try:
                 vid = contract.vehicle_id_of(key)
-                truth = vehicle_truth_from_state(decode(payload, State), vid)
+                state = decode(payload, State)
+                truth = vehicle_truth_from_state(state, vid)
             except (InputError, ValueError) as exc:
                 self.rejected += 1
-                reason = str(exc)
-                if (key, reason) not in self._warned:
-                    self._warned.add((key, reason))
-                    log.warning("rejected state on %s: %s", key, reason)
+                self.rejects.reject(f"state on {key}", str(exc))
                 self._parsed.pop(key, None)
+                with self._lock:  # do not parse the same bad payload again next frame
+                    if self._raw.get(key, (None, 0))[0] is payload:
+                        del self._raw[key]
                 continue
+            self._check_origin(key, vid, state)
             self._parsed[key] = (payload, truth)
             out.append(truth)
+        with self._lock:  # forget the vehicles whose raw state went away
+            gone = [k for k in self._parsed if k not in self._raw]
+        for k in gone:
+            self._parsed.pop(k, None)
+            self._last_seq.pop(k, None)
         return out
 
 
@@ -168,6 +212,18 @@ class PerceptionBridge:
                       for c in cameras}
         self._sub = session.declare_subscriber(contract.ALL_STATES, self._on_state)
         self._token = session.liveliness().declare_token(contract.key_alive("perception", name))
+        self._vehicles: set[str] = set()
+        self._alive_sub = session.liveliness().declare_subscriber(contract.ALL_VEHICLES_ALIVE, self._on_alive,
+                                                                  history=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        # A vehicle process declares one token per vehicle: who exists, for spotting invented ids.
+        vid = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._vehicles.add(vid)
+        else:
+            self._vehicles.discard(vid)
+        self.states.known = set(self._vehicles)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         # Short: store the bytes; parsing happens on the frame thread, only for the newest state.
@@ -214,7 +270,8 @@ class PerceptionBridge:
                 log.exception("frame failed")
 
     def close(self) -> None:
-        for entity in (self._sub, self._token, *(p for pubs in self._pubs.values() for p in pubs)):
+        pubs = [p for trio in self._pubs.values() for p in trio]
+        for entity in (self._sub, self._alive_sub, self._token, *pubs):
             with contextlib.suppress(Exception):
                 entity.undeclare()
 

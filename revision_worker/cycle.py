@@ -57,6 +57,10 @@ __all__ = ["STALE_MS", "Roads", "WorkerCycle"]
 log = logging.getLogger("revisor.worker")
 
 STALE_MS = 200.0
+# A vehicle heard of neither a state nor a nominal for this long is forgotten (its slot freed): a fuzzer
+# inventing vehicle ids must not grow the worker without bound. At most MAX_SLOTS vehicles are kept.
+FORGET_NS = 30_000_000_000
+MAX_SLOTS = 8192
 _NO_OBSTACLES = np.empty((0, 11))  # TRACKED_OBSTACLE_COLUMNS
 
 
@@ -112,6 +116,7 @@ class WorkerCycle:
         self._warn = warn if warn is not None else _log_warning
         self._timer = timer
         self._slots: dict[str, _Slot] = {}
+        self._forgot_ns = 0
         self._warned: set[str] = set()
         self._requests: dict[str, dict[str, Any]] = {}
 
@@ -185,8 +190,19 @@ class WorkerCycle:
     def _slot(self, vid: str) -> _Slot:
         slot = self._slots.get(vid)
         if slot is None:
+            if len(self._slots) >= MAX_SLOTS:  # full: forget the vehicle heard of least recently
+                oldest = min(self._slots.values(), key=lambda s: max(s.state_rx_ns, s.nominal_rx_ns))
+                del self._slots[oldest.vehicle_id]
             slot = self._slots[vid] = _Slot(vid)
         return slot
+
+    def forget_silent(self, now_ns: int, after_ns: int = FORGET_NS) -> list[str]:
+        """Forget the vehicles heard of neither a state nor a nominal for ``after_ns``; their ids."""
+        gone = [vid for vid, s in self._slots.items()
+                if now_ns - max(s.state_rx_ns, s.nominal_rx_ns) > after_ns]
+        for vid in gone:
+            del self._slots[vid]
+        return gone
 
     @staticmethod
     def _age_ns(stamp_ns: int | None, rx_ns: int, now_ns: int) -> int:
@@ -263,6 +279,9 @@ class WorkerCycle:
         the batch; fallbacks are timed one by one. ``stats["commands"]`` counts the bodies returned.
         """
         t0 = self._timer()
+        if now_ns - self._forgot_ns > 1_000_000_000:
+            self._forgot_ns = now_ns
+            self.forget_silent(now_ns)
         requests: dict[str, dict[str, Any]] = {}
         todo: list[tuple[_Slot, Nominal, str | None]] = []
         for slot in list(self._slots.values()):

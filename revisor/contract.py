@@ -58,6 +58,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from revisor import messages
 from revisor.errors import InputError
 
 SCHEMA_VERSION = 1
@@ -136,6 +137,8 @@ ALL_BOXES = f"{PREFIX}/perception/*/boxes"
 ALL_GRIDS = f"{PREFIX}/perception/*/grid"
 ALL_SUPPLEMENTARY = f"{PREFIX}/perception/*/supplementary"
 ALL_ALIVE = f"{PREFIX}/alive/**"
+# One token per simulated vehicle, declared by the process that runs it: who exists (an invented id has none).
+ALL_VEHICLES_ALIVE = f"{PREFIX}/alive/vehicle/*"
 
 
 def vehicle_id_of(key: str) -> str:
@@ -155,6 +158,11 @@ def camera_of(key: str) -> str:
 
 # ---------------------------------------------------------------- JSON messages
 MAX_JSON_BYTES = 1 << 20
+# An array message's cap: a sandbox camera grid is ~105 kB, a full-size one ~1 MB, a 200-vehicle scene 20 kB.
+MAX_ARRAY_BYTES = 8 << 20
+# The dtypes an array message may carry (what the cameras and the hub send, and plain numeric kin); numpy
+# would also build object, datetime or zero-size void arrays from a header, which no consumer expects.
+ARRAY_DTYPES = frozenset({"<f8", "<f4", "|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<u8", "<i8", "|b1"})
 
 
 def stamp(msg: dict[str, Any], seq: int, vehicle_id: str | None = None) -> dict[str, Any]:
@@ -262,23 +270,36 @@ def encode_array(array: np.ndarray, **meta: Any) -> bytes:
 
 
 def decode_array(payload: bytes | bytearray | memoryview) -> tuple[np.ndarray, dict[str, Any]]:
-    """Inverse of :func:`encode_array`; ``InputError`` on a malformed payload. The array is read-only."""
+    """Inverse of :func:`encode_array`; ``InputError`` on a malformed payload. The array is read-only.
+
+    Hostile input is cut off early: the size first (:data:`MAX_ARRAY_BYTES`), then the header through the
+    typed :class:`revisor.messages.ArrayHeader` (bounded shape, labels matching the rows, finite numbers,
+    recursion-safe), then the dtype against :data:`ARRAY_DTYPES` (no object, datetime or void arrays).
+    """
+    if len(payload) > MAX_ARRAY_BYTES:
+        raise InputError(f"array message of {len(payload)} bytes > {MAX_ARRAY_BYTES}")
     buf = bytes(payload)
     if len(buf) < _HDR.size:
         raise InputError("array message shorter than its prefix")
     magic, n = _HDR.unpack_from(buf)
     if magic != _MAGIC:
         raise InputError(f"bad array magic {magic!r}")
+    head = buf[_HDR.size:_HDR.size + n]
+    if len(head) != n:
+        raise InputError(f"array header cut short: {len(head)} of {n} bytes")
+    typed = messages.decode(head, messages.ArrayHeader)  # InputError naming the field
     try:
-        header = json.loads(buf[_HDR.size:_HDR.size + n])
-        dtype = np.dtype(header["dtype"])
-        shape = tuple(int(d) for d in header["shape"])
-    except (ValueError, KeyError, TypeError) as exc:
+        header = msgspec.json.decode(head)
+    except (msgspec.MsgspecError, RecursionError) as exc:  # (the typed decode already passed)
         raise InputError(f"bad array header: {exc}") from None
-    if header.get("schema") != SCHEMA_VERSION:
-        raise InputError(f"unsupported schema {header.get('schema')!r}, expected {SCHEMA_VERSION}")
+    if not isinstance(header, dict):
+        raise InputError("array header must be a JSON object")
+    if typed.dtype not in ARRAY_DTYPES:
+        raise InputError(f"array dtype {typed.dtype!r} not one of {sorted(ARRAY_DTYPES)}")
+    dtype = np.dtype(typed.dtype)
+    shape = tuple(typed.shape)
     body = buf[_HDR.size + n:]
     expected = dtype.itemsize * math.prod(shape)
-    if len(body) != expected or any(d < 0 for d in shape):
+    if len(body) != expected:
         raise InputError(f"array body has {len(body)} bytes, shape {shape} of {dtype} needs {expected}")
     return np.frombuffer(body, dtype=dtype).reshape(shape), header

@@ -223,6 +223,8 @@ def decode(payload: bytes | bytearray | memoryview, kind: type[M]) -> M:
         return dec.decode(payload)
     except msgspec.MsgspecError as exc:
         raise InputError(f"{kind.__name__}: {exc}") from None
+    except RecursionError:  # msgspec's own depth guard on deeply nested junk (it raises, it never recurses)
+        raise InputError(f"{kind.__name__}: nested too deeply") from None
 
 
 def as_message(obj: Any, kind: type[M]) -> M:

@@ -113,6 +113,35 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+def add_config_flag(parser: argparse.ArgumentParser) -> None:
+    """``--config FILE``: a Zenoh client config (JSON5) such as ``revisor up --secure`` writes per role."""
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="Zenoh client config file (JSON5: credentials, TLS, endpoints), e.g. one "
+                             "written by `revisor up --secure`; --connect overrides its endpoints")
+
+
+def config_from_file(path: str, connect: Iterable[str] | None = None) -> zenoh.Config:
+    """A client config read with ``zenoh.Config.from_file`` (``connect`` replaces its endpoints if given)."""
+    cfg = zenoh.Config.from_file(str(path))
+    endpoints = _as_list(connect)
+    if endpoints:
+        cfg.insert_json5("connect/endpoints", json.dumps(endpoints))
+    return cfg
+
+
+def open_role_session(role: str, args: argparse.Namespace) -> zenoh.Session | None:
+    """The session of a role's ``main()``: from ``--config FILE`` if given (``--connect`` overriding its
+    endpoints), else a plain client of ``--connect``; prints why and returns None if it cannot open."""
+    config = getattr(args, "config", None)
+    if not config:
+        return open_client_or_report(role, connect_endpoints(args))
+    try:
+        return zenoh.open(config_from_file(config, getattr(args, "connect", None)))
+    except (zenoh.ZError, OSError, ValueError) as exc:
+        print(f"revisor {role}: cannot open a session with {config}: {exc}", file=sys.stderr)
+        return None
+
+
 def open_client_or_report(role: str, endpoints: list[str]) -> zenoh.Session | None:
     """Open a client session; on failure print ``revisor ROLE: cannot connect to ...`` and return None."""
     try:

@@ -178,7 +178,10 @@ class Recorder:
         t = time.time()
         try:
             msg = json.loads(sample.payload.to_bytes())
-        except ValueError:
+        except (ValueError, RecursionError):  # (a fuzzed key: junk is expected there)
+            self.malformed += 1
+            return
+        if not isinstance(msg, dict):
             self.malformed += 1
             return
         with self._lock:

@@ -373,7 +373,7 @@ def test_the_service_fuses_on_new_frames_only_and_skips_garbage(caplog):
         assert [x["seq"] for _, x in scenes] == list(range(1, len(scenes) + 1))
         assert h["resolution_m"] == 0.02 and h["dropped"] == {}
         assert h["fused_ns"] >= h["stamp_ns"]
-        assert "camera camX: rejected frame" in caplog.text
+        assert "rejected frame of camera camX" in caplog.text
     finally:
         svc.close()
     assert svc.fused_count == len(bus.published(contract.key_scene()))

@@ -32,6 +32,7 @@ from revisor import contract
 from revisor.errors import InputError
 from revisor.fleet_scenarios import DEFAULT_SCENARIO, FleetScenario, list_scenarios, load_scenario
 from revisor.messages import Revised, SimControl, decode
+from revisor.reject_log import RejectLog
 from revisor.transport import (
     add_connect_flag,
     connect_endpoints,
@@ -59,12 +60,13 @@ class VehicleStats:
         self.first_rx_s: float | None = None
         self.last_rx_s: float | None = None
         self.rx_s: list[float] = []  # arrival times (monotonic), for missed-cycle counts
+        self.applied_from: collections.Counter[str] = collections.Counter()  # accepted commands per "worker"
 
     def as_dict(self) -> dict[str, Any]:
         return {"received": self.received, "rejected": self.rejected, "e2e_ms": self.e2e_ms,
                 "nominal_to_revised_ms": self.nominal_ms, "watchdog_ticks": self.watchdog_ticks,
                 "first_rx_s": self.first_rx_s, "last_rx_s": self.last_rx_s,
-                "rx_s": [round(t, 4) for t in self.rx_s]}
+                "rx_s": [round(t, 4) for t in self.rx_s], "applied_from": dict(self.applied_from)}
 
 
 class FleetProcess:
@@ -93,7 +95,7 @@ class FleetProcess:
         self._inbox: dict[str, tuple[dict[str, Any], float]] = {}
         self._scene: tuple[bytes, float] | None = None
         self._control: collections.deque[dict[str, Any]] = collections.deque()
-        self._log_budget: dict[str, float] = {}
+        self.rejects = RejectLog(log)
         def publisher(key: str, priority: zenoh.Priority) -> zenoh.Publisher:
             # DROP: newest wins, a dropped sample is superseded within 20-50 ms, and a slow subscriber
             # (dashboard, logger) can never throttle the vehicles (BLOCK would). Not express: a process
@@ -110,6 +112,9 @@ class FleetProcess:
         self._subs.append(session.declare_subscriber(contract.key_scene(), self._on_scene))
         self._subs.append(session.declare_subscriber(contract.key_sim_control(), self._on_control))
         self._token = session.liveliness().declare_token(contract.key_alive("vehicles", name))
+        # One token per vehicle (revisor/alive/vehicle/{id}): a state of any other id is reported as invented.
+        self._vehicle_tokens = [session.liveliness().declare_token(contract.key_alive("vehicle", vid))
+                                for vid in ids]
 
     # ------------------------------------------------------------------ callbacks (zenoh threads: short)
     def _revised_cb(self, vid: str):
@@ -149,16 +154,16 @@ class FleetProcess:
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:
-            self._control.append(decode(sample.payload.to_bytes(), SimControl))
+            msg = decode(sample.payload.to_bytes(), SimControl)
         except InputError as exc:
-            log.warning("rejected sim control message: %s", exc)
+            self._warn("sim control", f"rejected sim control message: {exc}")
+            return
+        if len(self._control) < 64:  # applied every physics tick; a flood beyond that is dropped
+            self._control.append(msg)
 
     def _warn(self, key: str, text: str) -> None:
-        """Log at most once a second per key: a flood of bad messages must not flood the log."""
-        now = time.monotonic()
-        if now - self._log_budget.get(key, -math.inf) >= 1.0:
-            self._log_budget[key] = now
-            log.warning(text)
+        """Once per cause, rate-limited (:class:`RejectLog`): a flood of bad input must not flood the log."""
+        self.rejects.reject(key, text)
 
     # ------------------------------------------------------------------ main loop pieces
     def _apply_control(self, now_s: float) -> None:
@@ -182,6 +187,8 @@ class FleetProcess:
         for vid in list(self._inbox):
             msg, _rx_s = self._inbox.pop(vid)
             reason = self.agents[vid].on_revised(msg, now_s, now_ns)
+            if not reason:
+                self.stats[vid].applied_from[str(msg.worker)] += 1
             if reason:
                 self.stats[vid].rejected += 1
                 self._warn(vid, f"{vid}: rejected revised command: {reason}")
@@ -299,7 +306,8 @@ class FleetProcess:
                 next_tick = time.monotonic()
 
     def close(self) -> None:
-        for entity in [*self._subs, self._token, *self._state_pub.values(), *self._nominal_pub.values()]:
+        for entity in [*self._subs, self._token, *self._vehicle_tokens, *self._state_pub.values(),
+                       *self._nominal_pub.values()]:
             try:
                 entity.undeclare()
             except Exception as exc:  # closing must go on whatever one entity says
