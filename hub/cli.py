@@ -18,6 +18,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "vehicles": ("vehicle_agents.process", "run simulated mini-vehicles"),
     "dashboard": ("dashboard.app", "run the viser web dashboard"),
     "scenario": ("hub.scenario_cli", "list / run the paper's scenarios in-process"),
+    "record": ("hub.record", "record every message of a running fleet into an MCAP file"),
+    "play": ("hub.play", "republish an MCAP recording (real time, faster, or as fast as possible)"),
+    "fuzz": ("hub.fuzz", "send random and malformed junk to every key the fleet listens on"),
     "experiment": ("hub.experiments.cli", "experiments: SUMO traffic flow (Table I), randomised encounters"),
 }
 

@@ -62,6 +62,7 @@ from revisor.errors import InputError
 from revisor.map_client import fetch_map
 from revisor.maps import RoadMap
 from revisor.messages import ModeCommand, decode
+from revisor.reject_log import RejectLog
 from revisor.transport import (
     add_connect_flag,
     connect_endpoints,
@@ -103,9 +104,9 @@ class Worker:
             raise ValueError(f"command_cc must be 'drop' or 'block', got {command_cc!r}")
         self.shard = shard
         self.shard_name = f"{shard[0]}of{shard[1]}"
+        self.rejects = RejectLog(log)  # once per cause, rate-limited: a fuzzer cannot flood the log
         self.core = WorkerCycle(RoadWindows(road_map), mode=mode, stale_ms=stale_ms, shard=shard,
-                                name=self.shard_name,
-                                warn=lambda message: log.warning("%s", message))
+                                name=self.shard_name, warn=self.rejects.warn)
         self.session = session
         self.command_cc = (zenoh.CongestionControl.BLOCK if command_cc == "block"
                            else zenoh.CongestionControl.DROP)
@@ -214,7 +215,7 @@ class Worker:
             mode = decode(payload, ModeCommand).mode
         except InputError as exc:
             self.core.stats["rejected"] += 1
-            log.warning("rejected mode switch: %s", exc)
+            self.rejects.reject("mode switch", str(exc))
             return
         if mode != self.core.mode:
             log.info("mode %s -> %s", self.core.mode, mode)
@@ -235,6 +236,10 @@ class Worker:
         self._intake()
         t0 = time.perf_counter_ns()
         out = self.core.step(time.time_ns())
+        if len(self._publishers) > len(self.core.vehicle_ids()):  # vehicles forgotten by the core
+            for vid in set(self._publishers) - set(self.core.vehicle_ids()):
+                with contextlib.suppress(Exception):
+                    self._publishers.pop(vid).undeclare()
         sent = 0
         for vid, body in out:
             seq = self._seq[vid] = self._seq.get(vid, 0) + 1
@@ -304,6 +309,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--command-cc", choices=("drop", "block"), default="drop",
                    help="congestion control of the revised commands (default drop; see the module docstring)")
     p.add_argument("--map", default=None, help="use this local map instead of asking the hub")
+    p.add_argument("--replay", default=None, metavar="FILE.mcap",
+                   help="offline: run the cycle on a recording (`revisor record`) instead of the network")
+    p.add_argument("--out", default=None, metavar="FILE.mcap", help="with --replay: write the commands here")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -318,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"revisor worker: {exc}", file=sys.stderr)
         return 2
+    if args.replay:
+        return _replay(args, shard)
     stop = stop_on_signals()
     endpoints = connect_endpoints(args)
     session = open_client_or_report("worker", endpoints)
@@ -335,6 +345,22 @@ def main(argv: list[str] | None = None) -> int:
         if worker is not None:
             worker.close()
         session.close()
+    return 0
+
+
+def _replay(args: argparse.Namespace, shard: tuple[int, int]) -> int:
+    """``--replay FILE``: the cycle on a recording, offline (:mod:`revision_worker.replay`)."""
+    from revision_worker.replay import replay_file
+    from revisor.maps import load_map
+
+    try:
+        road_map = load_map(args.map) if args.map else None
+        summary = replay_file(args.replay, args.out, road_map, mode=args.mode, stale_ms=args.stale_ms,
+                              shard=shard)
+    except (InputError, OSError) as exc:
+        print(f"revisor worker: {exc}", file=sys.stderr)
+        return 2
+    print(f"worker: replayed {args.replay}: {summary}" + (f" -> {args.out}" if args.out else ""), flush=True)
     return 0
 
 
