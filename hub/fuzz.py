@@ -24,7 +24,7 @@ import time
 
 import zenoh
 
-from hub.fuzz_payloads import families
+from hub.fuzz_payloads import BIG_P, families
 from revisor import contract
 from revisor.transport import add_config_flag, add_connect_flag, open_role_session
 
@@ -52,10 +52,10 @@ def discover(session: zenoh.Session, seconds: float) -> tuple[list[str], list[st
 
 def run_fuzz(session: zenoh.Session, ids: list[str], cameras: list[str], seconds: float, rate_hz: float,
              seed: int = 0, stop: threading.Event | None = None, per_key: int | None = None,
-             only: list[str] | None = None) -> dict:
+             only: list[str] | None = None, big_p: float = BIG_P) -> dict:
     """Send junk for ``seconds`` (or until every family sent ``per_key``) at ``rate_hz`` messages a second
     in total; the per-family counts."""
-    fams = [f for f in families(ids, cameras, seed) if not only or f.name in only]
+    fams = [f for f in families(ids, cameras, seed, big_p) if not only or f.name in only]
     stop = stop or threading.Event()
     period_s = 1.0 / rate_hz
     map_queries = 0
@@ -101,6 +101,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--discover-s", type=float, default=1.0, help="listen this long for vehicles (default 1)")
     p.add_argument("--only", action="append", default=None, metavar="FAMILY",
                    help="fuzz only this key family (repeatable; e.g. revised, state, scene/obstacles)")
+    p.add_argument("--big-p", type=float, default=BIG_P,
+                   help=f"share of megabyte payloads (default {BIG_P:g})")
     p.add_argument("--out", default="", help="also write the JSON report to this file")
     return p
 
@@ -119,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
             ids = [i for i in args.ids.split(",") if i]
         print(f"fuzz: {len(ids)} vehicles ({','.join(ids)}), cameras {','.join(cameras) or '?'}, "
               f"{args.rate:g} msg/s for {args.seconds:g} s", flush=True)
-        report = run_fuzz(session, ids, cameras, args.seconds, args.rate, args.seed, only=args.only)
+        report = run_fuzz(session, ids, cameras, args.seconds, args.rate, args.seed, only=args.only,
+                          big_p=args.big_p)
     finally:
         session.close()
     line = json.dumps(report, separators=(",", ":"))

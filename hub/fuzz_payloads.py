@@ -274,7 +274,7 @@ class Family:
 
 
 def _json_maker(kind: str, keys: list[tuple[str, str]], hostile: Callable[[random.Random], tuple[str, bytes]]
-                | None = None):
+                | None = None, big_p: float = BIG_P):
     names = list(MUTATIONS)
 
     def make(rng: random.Random) -> tuple[str, bytes, str]:
@@ -283,7 +283,7 @@ def _json_maker(kind: str, keys: list[tuple[str, str]], hostile: Callable[[rando
             return key, payload, "hostile_valid"
         key, vid = rng.choice(keys)
         msg = _template(kind, vid)
-        if rng.random() < BIG_P:
+        if rng.random() < big_p:
             return key, _m_big(rng, msg, kind), "megabyte"
         name = rng.choice(names)
         return key, MUTATIONS[name](rng, msg, kind), name
@@ -292,7 +292,7 @@ def _json_maker(kind: str, keys: list[tuple[str, str]], hostile: Callable[[rando
 
 
 def _array_maker(kind: str, keys: list[tuple[str, str]],
-                 hostile: Callable[[random.Random], tuple[str, bytes]] | None = None):
+                 hostile: Callable[[random.Random], tuple[str, bytes]] | None = None, big_p: float = BIG_P):
     names = list(ARRAY_MUTATIONS)
 
     def make(rng: random.Random) -> tuple[str, bytes, str]:
@@ -300,7 +300,7 @@ def _array_maker(kind: str, keys: list[tuple[str, str]],
             key, payload = hostile(rng)
             return key, payload, "hostile_valid"
         key, camera = rng.choice(keys)
-        if rng.random() < BIG_P:
+        if rng.random() < big_p:
             return key, _a_big(rng, kind, camera), "megabyte"
         name = rng.choice(names)
         return key, ARRAY_MUTATIONS[name](rng, kind, camera), name
@@ -331,7 +331,7 @@ def _hostile_frame(kind: str, cameras: list[str]):
     return make
 
 
-def families(vehicle_ids: list[str], cameras: list[str], seed: int = 0) -> list[Family]:
+def families(vehicle_ids: list[str], cameras: list[str], seed: int = 0, big_p: float = BIG_P) -> list[Family]:
     """One :class:`Family` per input key family; real ids and cameras plus invented ones."""
     real = list(vehicle_ids) or ["v0"]
     invented = [f"fz{i}" for i in range(8)]
@@ -346,17 +346,19 @@ def families(vehicle_ids: list[str], cameras: list[str], seed: int = 0) -> list[
         return [(fn(c), c) for c in cams + fake_cams if "/" not in c] + [(fn("camX") + "/extra", "camX")]
 
     specs: list[tuple[str, Callable[[random.Random], tuple[str, bytes, str]]]] = [
-        ("state", _json_maker("state", vkeys(contract.key_state), _hostile_state)),
-        ("nominal", _json_maker("nominal", vkeys(contract.key_nominal))),
-        ("revised", _json_maker("revised", vkeys(contract.key_revised))),
-        ("control/worker/mode", _json_maker("mode", [(contract.key_worker_mode(), "")])),
-        ("control/sim", _json_maker("sim", [(contract.key_sim_control(), "")])),
-        ("status/worker/mode", _json_maker("status", [(contract.key_worker_status(), "")])),
-        ("perception/boxes", _array_maker("boxes", ckeys(contract.key_boxes), _hostile_frame("boxes", cams))),
+        ("state", _json_maker("state", vkeys(contract.key_state), _hostile_state, big_p)),
+        ("nominal", _json_maker("nominal", vkeys(contract.key_nominal), None, big_p)),
+        ("revised", _json_maker("revised", vkeys(contract.key_revised), None, big_p)),
+        ("control/worker/mode", _json_maker("mode", [(contract.key_worker_mode(), "")], None, big_p)),
+        ("control/sim", _json_maker("sim", [(contract.key_sim_control(), "")], None, big_p)),
+        ("status/worker/mode", _json_maker("status", [(contract.key_worker_status(), "")], None, big_p)),
+        ("perception/boxes", _array_maker("boxes", ckeys(contract.key_boxes), _hostile_frame("boxes", cams),
+                                          big_p)),
         ("perception/supplementary", _array_maker("supplementary", ckeys(contract.key_supplementary),
-                                                  _hostile_frame("supplementary", cams))),
-        ("perception/grid", _array_maker("grid", ckeys(contract.key_grid), _hostile_frame("grid", cams))),
-        ("scene/obstacles", _array_maker("scene", [(contract.key_scene(), "")])),
+                                                  _hostile_frame("supplementary", cams), big_p)),
+        ("perception/grid", _array_maker("grid", ckeys(contract.key_grid), _hostile_frame("grid", cams),
+                                         big_p)),
+        ("scene/obstacles", _array_maker("scene", [(contract.key_scene(), "")], None, big_p)),
     ]
     out = [Family(name, make, random.Random()) for name, make in specs]
     for i, fam in enumerate(out):
