@@ -31,7 +31,15 @@ from dashboard.barrier_outline import barrier_ellipses, polylines_to_segments
 from dashboard.model import FleetModel, Frame, Grid, MapGeometry
 from dashboard.render import Controls, Panels, SceneLayer, top_down_camera
 from revisor import contract
-from revisor.transport import add_connect_flag, connect_endpoints, open_client, setup_logging, stop_on_signals
+from revisor.transport import (
+    add_config_flag,
+    add_connect_flag,
+    config_from_file,
+    connect_endpoints,
+    open_client,
+    setup_logging,
+    stop_on_signals,
+)
 
 log = logging.getLogger("revisor.dashboard")
 
@@ -78,9 +86,11 @@ class Inbox:
 class FleetLink:
     """The dashboard's zenoh session: subscriptions into an :class:`Inbox`, control publishers."""
 
-    def __init__(self, connect: list[str], inbox: Inbox, name: str = "dashboard") -> None:
+    def __init__(self, connect: list[str], inbox: Inbox, name: str = "dashboard",
+                 config: str | None = None) -> None:
         self.inbox = inbox
-        self.session = open_client(connect)
+        # --config: the operator's credential (`revisor up --secure` writes dashboard.json5).
+        self.session = zenoh.open(config_from_file(config, connect)) if config else open_client(connect)
         self._subs: list[Any] = []
         for key, kind, parse in (
             (contract.ALL_STATES, "state", contract.vehicle_id_of),
@@ -446,6 +456,7 @@ def build_replay_html(items: list[_ReplayItem], geometry: MapGeometry, vehicle_w
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="revisor dashboard", description=__doc__.split("\n\n")[0])
     add_connect_flag(p)
+    add_config_flag(p)
     p.add_argument("--host", default="127.0.0.1", help="address to serve the page on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080; 0 = any free port)")
     p.add_argument("--rate-hz", type=float, default=20.0, help="scene updates per second (default 20)")
@@ -466,7 +477,8 @@ def main(argv: list[str] | None = None) -> int:
     stop = stop_on_signals()
     inbox = Inbox()
     try:
-        link = FleetLink(connect_endpoints(args), inbox)
+        link = FleetLink(connect_endpoints(args) if args.connect or not args.config else [], inbox,
+                         config=args.config)
     except zenoh.ZError as exc:
         print(f"revisor dashboard: cannot connect to {connect_endpoints(args)}: {exc}", flush=True)
         return 1

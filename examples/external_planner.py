@@ -36,10 +36,15 @@ import zenoh
 SCHEMA_VERSION = 1
 
 
-def connect(endpoint: str) -> zenoh.Session:
+def connect(endpoint: str | None, config: str | None = None) -> zenoh.Session:
+    if config:  # `revisor up --secure` writes DIR/planner-<ID>.json5: endpoint and this planner's credential
+        cfg = zenoh.Config.from_file(config)
+        if endpoint:
+            cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        return zenoh.open(cfg)
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint or "tcp/127.0.0.1:7447"]))
     cfg.insert_json5("connect/timeout_ms", "10000")
     cfg.insert_json5("scouting/multicast/enabled", "false")
     return zenoh.open(cfg)
@@ -77,7 +82,11 @@ def pure_pursuit(state: dict, lane: list[list[float]], lookahead_m: float) -> fl
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="external planner for one Revisor vehicle")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    p.add_argument("--connect", default=None,
+                   help="hub endpoint (default: the config's, else tcp/127.0.0.1:7447)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="Zenoh client config with this planner's credential (`revisor up --secure` "
+                        "writes planner-ID.json5)")
     p.add_argument("--id", default="ext0", help="the vehicle (started with `revisor up --external ID`)")
     p.add_argument("--accel", type=float, default=None, help="nominal acceleration (default: full throttle)")
     p.add_argument("--rate-hz", type=float, default=20.0)
@@ -85,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true", help="only the final summary line")
     args = p.parse_args(argv)
 
-    session = connect(args.connect)
+    session = connect(args.connect, args.config)
     lanes: list[list[list[float]]] = []
     for reply in session.get("revisor/map", timeout=3.0):
         if reply.ok is not None:

@@ -31,9 +31,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from hub.security import DEFAULT_SECRETS_DIR, fleet_subjects, write_client_configs, write_secrets
 from revisor.errors import InputError
 from revisor.fleet_scenarios import DEFAULT_SCENARIO, list_scenarios, load_scenario
-from revisor.transport import DEFAULT_ENDPOINT, stop_on_signals
+from revisor.transport import DEFAULT_ENDPOINT, is_loopback_endpoint, stop_on_signals
 
 HUB_READY_TIMEOUT_S = 15.0
 TERM_GRACE_S = 4.0
@@ -173,11 +174,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-worker", action="store_true", help="do not start the revision worker")
     p.add_argument("--workers", type=int, default=1, help="revision worker processes (vehicles sharded)")
     p.add_argument("--vehicle-stats-dir", default="", help="vehicle processes write stats JSON here at exit")
+    p.add_argument("--secure", action="store_true",
+                   help="credentials and access control per role (hub.security): the router refuses "
+                        "anonymous clients and each role may put only its own keys")
+    p.add_argument("--secrets", default=DEFAULT_SECRETS_DIR, metavar="DIR",
+                   help=f"with --secure: credentials and client configs (default {DEFAULT_SECRETS_DIR})")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow --listen beyond loopback without --secure (anyone reaching it can drive)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if not (args.secure or args.insecure or is_loopback_endpoint(args.listen)):
+        print(f"revisor up: {args.listen} is reachable beyond this host: add --secure (credentials and "
+              "access control per role) or, knowingly, --insecure", file=sys.stderr)
+        return 2
     try:
         scenario = load_scenario(args.scenario, args.vehicles, args.external)
     except InputError as exc:
@@ -194,12 +206,38 @@ def main(argv: list[str] | None = None) -> int:
              else f"stopped, but {len(alive)} process(es) would not die: {[c.proc.pid for c in alive]}")
 
 
+def _vehicle_groups(args: argparse.Namespace, scenario) -> list[list[str]]:
+    ids = [v.id for v in scenario.vehicles]
+    k = args.vehicles_per_process or scenario.vehicles_per_process
+    # Each Python process costs a share of the CPU even when idle: beyond --max-vehicle-processes groups,
+    # the groups grow instead of multiplying.
+    k = max(k, math.ceil(len(ids) / max(1, args.max_vehicle_processes)))
+    return [ids[start:start + k] for start in range(0, len(ids), k)]
+
+
 def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading.Event) -> int:
-    hub = launcher.spawn("hub", ["hub", "--listen", args.listen, "--map", scenario.map_name], capture=True)
+    groups = _vehicle_groups(args, scenario)
+    hub_args = ["hub", "--listen", args.listen, "--map", scenario.map_name]
+    secrets = None
+    if args.secure:
+        subjects = fleet_subjects({f"g{g}": group for g, group in enumerate(groups)}, args.external)
+        secrets = write_secrets(args.secrets, [args.listen], subjects)
+        hub_args += ["--config", str(secrets["router_config"])]
+    hub = launcher.spawn("hub", hub_args, capture=True)
     endpoint = launcher.wait_hub(hub, HUB_READY_TIMEOUT_S)
     if endpoint is None:
         _say(f"the hub did not come up within {HUB_READY_TIMEOUT_S:.0f} s (is {args.listen} in use?)")
         return 1
+    configs: dict[str, object] = {}
+    if secrets is not None:
+        configs = write_client_configs(secrets["dir"], [endpoint], secrets["users"])
+        _say(f"secure: credentials and one client config per role in {secrets['dir']} (files 0600); "
+             f"operator: {configs['dashboard']}"
+             + "".join(f"; planner {e}: {configs[f'planner-{e}']}" for e in args.external))
+
+    def cfg(subject: str) -> list[str]:
+        return ["--config", str(configs[subject])] if subject in configs else []
+
     connect = ["--connect", endpoint]
     _say(f"hub at {endpoint} (scenario {scenario.name}, map {scenario.map_name})")
     layout: list[str] = []
@@ -211,8 +249,8 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
         for i in range(n):
             part = cameras[i::n]
             extra = ["--cameras", ",".join(part)] if part else []
-            launcher.spawn("perception", ["perception", *connect, *extra, "--seed", str(args.seed + i),
-                                          "--name", f"bridge{i}"])
+            launcher.spawn("perception", ["perception", *connect, *cfg("perception"), *extra, "--seed",
+                                          str(args.seed + i), "--name", f"bridge{i}"])
             layout.append(f"perception bridge{i}: cameras {','.join(part) or 'all'}")
     if args.no_worker:
         layout.append("worker: off (--no-worker)")
@@ -220,17 +258,11 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
         n_workers = max(1, args.workers)
         for i in range(n_workers):
             shard = ["--shard", f"{i}/{n_workers}"] if n_workers > 1 else []
-            launcher.spawn("worker", ["worker", *connect, *shard])
+            launcher.spawn("worker", ["worker", *connect, *cfg("worker"), *shard])
         layout.append(f"worker: {n_workers} process(es)" + (" sharded by crc32(id)" if n_workers > 1 else ""))
-    ids = [v.id for v in scenario.vehicles]
-    k = args.vehicles_per_process or scenario.vehicles_per_process
-    # Each Python process costs a share of the CPU even when idle: beyond --max-vehicle-processes groups,
-    # the groups grow instead of multiplying.
-    k = max(k, math.ceil(len(ids) / max(1, args.max_vehicle_processes)))
-    for g, start in enumerate(range(0, len(ids), k)):
-        group = ids[start:start + k]
-        vargs = ["vehicles", *connect, "--scenario", args.scenario, "--ids", ",".join(group),
-                 "--name", f"g{g}", "--state-hz", str(args.state_hz)]
+    for g, group in enumerate(groups):
+        vargs = ["vehicles", *connect, *cfg(f"vehicles-g{g}"), "--scenario", args.scenario, "--ids",
+                 ",".join(group), "--name", f"g{g}", "--state-hz", str(args.state_hz)]
         if args.vehicles is not None:
             vargs += ["--vehicles", str(args.vehicles)]
         for ext in args.external:
@@ -246,8 +278,8 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
     if args.no_dashboard:
         layout.append("dashboard: off (--no-dashboard)")
     else:
-        dash = launcher.spawn("dashboard", ["dashboard", *connect, "--port", str(args.dashboard_port)],
-                              capture=True)
+        dash = launcher.spawn("dashboard", ["dashboard", *connect, *cfg("dashboard"), "--port",
+                                            str(args.dashboard_port)], capture=True)
     for line in layout:
         _say(line)
     if dash is not None:

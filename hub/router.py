@@ -27,7 +27,13 @@ import zenoh
 from revisor import contract
 from revisor.errors import InputError
 from revisor.maps import DEFAULT_MAP, RoadMap, list_maps, load_map
-from revisor.transport import DEFAULT_ENDPOINT, router_config, setup_logging, stop_on_signals
+from revisor.transport import (
+    DEFAULT_ENDPOINT,
+    router_config,
+    router_config_from_file,
+    setup_logging,
+    stop_on_signals,
+)
 
 log = logging.getLogger("revisor.hub")
 
@@ -55,9 +61,9 @@ class Hub:
     """The running hub: router session, map queryable, fusion, liveliness. ``close()`` stops it all."""
 
     def __init__(self, listen: str, road_map: RoadMap, cameras: list[str] | None = None,
-                 fusion_hz: float = 20.0, fusion: bool = True) -> None:
+                 fusion_hz: float = 20.0, fusion: bool = True, config: zenoh.Config | None = None) -> None:
         self.road_map = road_map
-        self.session = zenoh.open(router_config(listen))
+        self.session = zenoh.open(config if config is not None else router_config(listen))
         self._payload = map_message(road_map)
         self._queryable = self.session.declare_queryable(contract.key_map(), self._on_map_query,
                                                          complete=True)
@@ -110,6 +116,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default="", help="comma-separated camera ids to fuse (default: the map's)")
     p.add_argument("--fusion-hz", type=float, default=20.0, help="scene fusion rate (Hz, default 20)")
     p.add_argument("--no-fusion", action="store_true", help="do not run the scene fusion in the hub")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="router config file (JSON5), e.g. the hub.json5 of `revisor up --secure`: users, "
+                        "access control, TLS; --listen replaces its endpoints")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -125,8 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = stop_on_signals()
     cameras = [c for c in args.cameras.split(",") if c]
     try:
-        hub = Hub(args.listen, road_map, cameras, args.fusion_hz, fusion=not args.no_fusion)
-    except zenoh.ZError as exc:
+        config = router_config_from_file(args.config, [args.listen]) if args.config else None
+        hub = Hub(args.listen, road_map, cameras, args.fusion_hz, fusion=not args.no_fusion, config=config)
+    except (zenoh.ZError, OSError, ValueError) as exc:
         print(f"revisor hub: cannot listen on {args.listen}: {exc}", file=sys.stderr)
         return 1
     print(f"hub: listening on {' '.join(hub.endpoints)} map={road_map.name}", flush=True)

@@ -60,9 +60,10 @@ from revisor.maps import RoadMap
 from revisor.messages import State, decode
 from revisor.reject_log import RejectLog
 from revisor.transport import (
+    add_config_flag,
     add_connect_flag,
     connect_endpoints,
-    open_client_or_report,
+    open_role_session,
     setup_logging,
     stop_on_signals,
 )
@@ -279,6 +280,7 @@ class PerceptionBridge:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="revisor perception", description=__doc__.split("\n\n")[0])
     add_connect_flag(p)
+    add_config_flag(p)
     p.add_argument("--cameras", default="",
                    help="a count (the first N) or comma-separated camera ids (default: all)")
     p.add_argument("--rate-hz", type=float, default=20.0, help="frame rate per camera (default 20)")
@@ -305,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = stop_on_signals()
     endpoints = connect_endpoints(args)
-    session = open_client_or_report("perception", endpoints)
+    session = open_role_session("perception", args)
     if session is None:
         return 1
     bridge = None

@@ -64,9 +64,10 @@ from revisor.maps import RoadMap
 from revisor.messages import ModeCommand, decode
 from revisor.reject_log import RejectLog
 from revisor.transport import (
+    add_config_flag,
     add_connect_flag,
     connect_endpoints,
-    open_client_or_report,
+    open_role_session,
     setup_logging,
     stop_on_signals,
 )
@@ -299,6 +300,7 @@ class Worker:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="revisor worker", description=__doc__.split("\n\n")[0])
     add_connect_flag(p)
+    add_config_flag(p)
     p.add_argument("--mode", choices=MODES, default="full", help="initial revision mode (default full)")
     p.add_argument("--stale-ms", type=float, default=STALE_MS,
                    help=f"perception / ego state older than this gives a stale fallback (ms, default "
@@ -330,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
         return _replay(args, shard)
     stop = stop_on_signals()
     endpoints = connect_endpoints(args)
-    session = open_client_or_report("worker", endpoints)
+    session = open_role_session("worker", args)
     if session is None:
         return 1
     worker = None

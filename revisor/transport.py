@@ -129,6 +129,25 @@ def config_from_file(path: str, connect: Iterable[str] | None = None) -> zenoh.C
     return cfg
 
 
+def router_config_from_file(path: str, listen: Iterable[str] | None = None) -> zenoh.Config:
+    """The hub's router config from a file (``revisor up --secure`` writes ``hub.json5``: credentials,
+    access control); ``listen`` replaces its listen endpoints if given."""
+    cfg = zenoh.Config.from_file(str(path))
+    endpoints = _as_list(listen)
+    if endpoints:
+        cfg.insert_json5("listen/endpoints", json.dumps(endpoints))
+    return cfg
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether ``tcp/127.0.0.1:7447``-like ``endpoint`` only listens on this host (127.x, ::1, localhost)."""
+    try:
+        address = endpoint.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+    except IndexError:
+        return False
+    return address.startswith("127.") or address in ("::1", "localhost")
+
+
 def open_role_session(role: str, args: argparse.Namespace) -> zenoh.Session | None:
     """The session of a role's ``main()``: from ``--config FILE`` if given (``--connect`` overriding its
     endpoints), else a plain client of ``--connect``; prints why and returns None if it cannot open."""

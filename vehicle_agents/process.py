@@ -34,9 +34,10 @@ from revisor.fleet_scenarios import DEFAULT_SCENARIO, FleetScenario, list_scenar
 from revisor.messages import Revised, SimControl, decode
 from revisor.reject_log import RejectLog
 from revisor.transport import (
+    add_config_flag,
     add_connect_flag,
     connect_endpoints,
-    open_client_or_report,
+    open_role_session,
     setup_logging,
     stop_on_signals,
 )
@@ -317,6 +318,7 @@ class FleetProcess:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="revisor vehicles", description=__doc__.split("\n\n")[0])
     add_connect_flag(p)
+    add_config_flag(p)
     p.add_argument("--scenario", default=DEFAULT_SCENARIO,
                    help=f"fleet scenario ({', '.join(list_scenarios())})")
     p.add_argument("--vehicles", type=int, default=None, help="fleet size N (as given to `revisor up`)")
@@ -352,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = stop_on_signals()
     endpoints = connect_endpoints(args)
-    session = open_client_or_report("vehicles", endpoints)
+    session = open_role_session("vehicles", args)
     if session is None:
         return 1
     fleet = FleetProcess(session, scenario, ids, args.name or f"grp-{ids[0]}", args.physics_hz, args.state_hz,

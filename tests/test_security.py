@@ -1,0 +1,152 @@
+"""`revisor up --secure` over real processes and a real router: anonymous and wrong-password clients are
+refused; every wrong-role put (a revised command, the control keys, another vehicle's state, another
+vehicle's nominal, a map queryable) delivers 0 messages; the secure fleet still drives (revised commands
+arrive); and `--listen` beyond loopback without --secure refuses to start."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from revisor import contract
+from tests.conftest import REPO, Procs, wait_until
+
+ATTEMPTS = 40  # puts per forbidden key and credential
+
+
+def _open(path: Path | None, endpoint: str, user: str | None = None, password: str | None = None,
+          timeout_ms: int = 1500) -> zenoh.Session:
+    if path is not None:
+        cfg = zenoh.Config.from_file(str(path))
+    else:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"client"')
+        cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        if user is not None:
+            cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+            cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    cfg.insert_json5("connect/timeout_ms", str(timeout_ms))
+    cfg.insert_json5("connect/exit_on_failure", "true")
+    return zenoh.open(cfg)
+
+
+class Seen:
+    """Every sample under revisor/** that an observer with the operator's credential receives."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.samples: list[tuple[str, bytes]] = []
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(f"{contract.PREFIX}/**", self._on)
+
+    def _on(self, sample) -> None:
+        with self._lock:
+            self.samples.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def marked(self, mark: bytes) -> list[str]:
+        with self._lock:
+            return [k for k, p in self.samples if mark in p]
+
+    def keys(self) -> set[str]:
+        with self._lock:
+            return {k for k, _ in self.samples}
+
+
+def test_the_secure_fleet_drives_and_refuses_every_wrong_role(procs: Procs, tmp_path: Path):
+    secrets = tmp_path / "secrets"
+    up = procs.revisor("up", "up", "--secure", "--secrets", str(secrets), "--listen", "tcp/127.0.0.1:0",
+                       "--no-dashboard", "--vehicles", "4", "--bridges", "1")
+    endpoint = procs.wait_line(up, "revisor up: endpoint ", 60.0).split()[3]
+    files = sorted(p.name for p in secrets.iterdir())
+    for name in ("router.json5", "users.txt", "dashboard.json5", "worker.json5", "perception.json5",
+                 "vehicles-g0.json5", "hub.json5"):
+        assert name in files, files
+        assert stat.S_IMODE((secrets / name).stat().st_mode) == 0o600
+    users = dict(line.split(":", 1) for line in (secrets / "users.txt").read_text().split())
+
+    # Anonymous and wrong-password clients never get a session.
+    with pytest.raises(zenoh.ZError):
+        _open(None, endpoint).close()
+    with pytest.raises(zenoh.ZError):
+        _open(None, endpoint, "worker", users["worker"] + "x").close()
+
+    observer = _open(secrets / "dashboard.json5", endpoint, timeout_ms=10_000)
+    seen = Seen(observer)
+    sessions = [observer]
+    try:
+        # The secure fleet drives: every vehicle gets revised commands from the worker.
+        def served() -> bool:
+            procs.check_alive()
+            return {f"revisor/vehicle/{v}/cmd/revised" for v in ("v0", "v1", "v2", "b0")} <= seen.keys()
+        wait_until(served, 90.0, "revised commands for every vehicle of the secure fleet")
+
+        # Every forbidden put, from each credential that must not make it (valid envelopes, marked).
+        mark = b"ATTACK"
+        now = time.time_ns()
+        revised = json.dumps({"id": "v0", "stamp_ns": now, "seq": 1, "schema": 1, "accel_mps2": 1.5,
+                              "steer_rad": 0.5, "status": "revised", "worker": "ATTACK"}).encode()
+        state = json.dumps({"id": "v1", "stamp_ns": now, "seq": 1, "schema": 1, "x_m": 1.0, "y_m": 1.0,
+                            "yaw_rad": 0.0, "speed_mps": 0.0, "length_m": 0.45, "width_m": 0.18,
+                            "wheelbase_m": 0.27, "role": "ATTACK"}).encode()
+        nominal = json.dumps({"id": "v1", "stamp_ns": now, "seq": 1, "schema": 1, "accel_mps2": 1.5,
+                              "steer_rad": 0.5, "planner": "ATTACK"}).encode()
+        attempts = {
+            "vehicles-g0": [(contract.key_revised("v0"), revised), (contract.key_sim_control(),
+                            b'{"command": "pause", "id": "ATTACK"}'), (contract.key_worker_mode(),
+                            b'{"mode": "off", "id": "ATTACK"}'), (contract.key_state("fz1"), state),
+                            (contract.key_scene(), b"ATTACK")],
+            "perception": [(contract.key_revised("v0"), revised), (contract.key_state("v1"), state),
+                           (contract.key_nominal("v1"), nominal)],
+            "worker": [(contract.key_state("v1"), state), (contract.key_nominal("v1"), nominal),
+                       (contract.key_sim_control(), b'{"command": "pause", "id": "ATTACK"}'),
+                       (contract.key_worker_mode(), b'{"mode": "off", "id": "ATTACK"}')],
+            "dashboard": [(contract.key_revised("v0"), revised), (contract.key_state("v1"), state),
+                          (contract.key_nominal("v1"), nominal)],
+        }
+        counts: dict[str, int] = {}
+        for user, puts in attempts.items():
+            s = _open(secrets / f"{user}.json5", endpoint, timeout_ms=10_000)
+            sessions.append(s)
+            if user != "dashboard":  # (the observer itself is the dashboard credential)
+                queryable = s.declare_queryable(contract.key_map(), lambda q: q.reply(contract.key_map(),
+                                                                                       b"ATTACK"))
+            for _ in range(ATTEMPTS):
+                for key, payload in puts:
+                    s.put(key, payload)
+                    counts[key] = counts.get(key, 0) + 1
+                time.sleep(0.01)
+        # A positive control on the same path: the operator may put on control/sim (a harmless resume).
+        observer.put(contract.key_sim_control(), b'{"command": "resume", "id": "OPERATOR"}')
+        wait_until(lambda: seen.marked(b"OPERATOR"), 5.0, "the operator's own control message")
+        time.sleep(0.5)
+        leaked = seen.marked(mark)
+        print("forbidden puts per key:", counts, "delivered:", len(leaked))
+        assert leaked == [], leaked
+        # Nobody but the hub answers on revisor/map.
+        replies = [r.ok.payload.to_bytes() for r in observer.get(contract.key_map(), timeout=3.0) if r.ok]
+        assert len(replies) == 1 and b"ATTACK" not in replies[0]
+        del queryable
+        # ... and the fleet is still served.
+        t = time.time()
+        before = len(seen.samples)
+        wait_until(lambda: len(seen.samples) > before + 50, 10.0, "traffic after the attempts")
+        assert time.time() - t < 10.0
+    finally:
+        for s in sessions:
+            with contextlib.suppress(Exception):
+                s.close()
+
+
+def test_listening_beyond_loopback_without_secure_refuses_to_start():
+    out = subprocess.run([sys.executable, "-m", "hub.cli", "up", "--listen", "tcp/0.0.0.0:0", "--duration",
+                          "1"], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2 and "--secure" in out.stderr
