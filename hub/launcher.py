@@ -179,6 +179,11 @@ def _parser() -> argparse.ArgumentParser:
                         "anonymous clients and each role may put only its own keys")
     p.add_argument("--secrets", default=DEFAULT_SECRETS_DIR, metavar="DIR",
                    help=f"with --secure: credentials and client configs (default {DEFAULT_SECRETS_DIR})")
+    p.add_argument("--tls", action="store_true",
+                   help="with --secure: mutual TLS (a CA and a certificate per role, made with openssl); "
+                        "--listen tcp/... becomes tls/...")
+    p.add_argument("--tls-host", action="append", default=[], metavar="NAME",
+                   help="with --tls: a host name or IP the clients use for the hub (besides localhost)")
     p.add_argument("--insecure", action="store_true",
                    help="allow --listen beyond loopback without --secure (anyone reaching it can drive)")
     return p
@@ -186,6 +191,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.tls and not args.secure:
+        print("revisor up: --tls needs --secure", file=sys.stderr)
+        return 2
+    if args.tls and args.listen.startswith("tcp/"):
+        args.listen = "tls/" + args.listen[len("tcp/"):]
     if not (args.secure or args.insecure or is_loopback_endpoint(args.listen)):
         print(f"revisor up: {args.listen} is reachable beyond this host: add --secure (credentials and "
               "access control per role) or, knowingly, --insecure", file=sys.stderr)
@@ -221,7 +231,8 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
     secrets = None
     if args.secure:
         subjects = fleet_subjects({f"g{g}": group for g, group in enumerate(groups)}, args.external)
-        secrets = write_secrets(args.secrets, [args.listen], subjects)
+        secrets = write_secrets(args.secrets, [args.listen], subjects,
+                                tls_hosts=args.tls_host if args.tls else None)
         hub_args += ["--config", str(secrets["router_config"])]
     hub = launcher.spawn("hub", hub_args, capture=True)
     endpoint = launcher.wait_hub(hub, HUB_READY_TIMEOUT_S)
@@ -230,7 +241,7 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
         return 1
     configs: dict[str, object] = {}
     if secrets is not None:
-        configs = write_client_configs(secrets["dir"], [endpoint], secrets["users"])
+        configs = write_client_configs(secrets["dir"], [endpoint], secrets["users"], secrets["tls"])
         _say(f"secure: credentials and one client config per role in {secrets['dir']} (files 0600); "
              f"operator: {configs['dashboard']}"
              + "".join(f"; planner {e}: {configs[f'planner-{e}']}" for e in args.external))

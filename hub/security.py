@@ -32,7 +32,12 @@ at ``open()`` by the router's authentication; a wrong password too. Rules name t
 the roles declare (a rule on ``revisor/vehicle/v0/state`` does not cover a subscriber on
 ``revisor/vehicle/*/state``: zenoh matches a declaration only by a rule that includes it).
 
-Pure: files only, no zenoh session (the launcher starts the router with ``router.json5``).
+``--tls`` (with ``--secure``) adds mutual TLS: a CA and one certificate per subject (common name = the
+subject) made with ``openssl`` in ``DIR/tls/``, the router listening on ``tls/...``, and the ACL subjects
+matching the username *and* the certificate's common name.
+
+Pure: files only (and ``openssl`` for the certificates), no zenoh session (the launcher starts the
+router with ``router.json5``).
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import subprocess
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,8 +54,8 @@ from typing import Any
 from revisor import contract
 from revisor.transport import DEFAULT_CONNECT_TIMEOUT_MS, DEFAULT_LEASE_MS
 
-__all__ = ["DEFAULT_SECRETS_DIR", "Subject", "acl_policy", "fleet_subjects", "write_client_config",
-           "write_client_configs", "write_secrets"]
+__all__ = ["DEFAULT_SECRETS_DIR", "Subject", "acl_policy", "fleet_subjects", "make_certificates",
+           "write_client_config", "write_client_configs", "write_secrets"]
 
 DEFAULT_SECRETS_DIR = ".revisor/secrets"
 P = contract.PREFIX
@@ -101,10 +107,11 @@ def fleet_subjects(vehicle_groups: Mapping[str, Iterable[str]], external: Iterab
     return out
 
 
-def acl_policy(subjects: Iterable[Subject], *, by: str = "usernames") -> dict[str, Any]:
+def acl_policy(subjects: Iterable[Subject], *, by: Iterable[str] = ("usernames",)) -> dict[str, Any]:
     """The router's ``access_control`` section: deny by default, the subjects' allowances explicitly.
 
-    ``by``: ``"usernames"`` (user/password authentication) or ``"cert_common_names"`` (mutual TLS)."""
+    ``by``: what identifies a subject: ``"usernames"`` (user/password), ``"cert_common_names"`` (mutual
+    TLS), or both (a client must then present both: zenoh ANDs the lists of one subject)."""
     rules: list[dict[str, Any]] = [
         # Everyone: ask for the map, hear its reply; liveliness subscriptions and queries.
         {"id": "map-query", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
@@ -147,7 +154,7 @@ def acl_policy(subjects: Iterable[Subject], *, by: str = "usernames") -> dict[st
             rules.append({"id": f"{s.name}-answer", "permission": "allow", "flows": ["ingress"],
                           "messages": ["reply"], "key_exprs": list(s.queryables)})
             own += [f"{s.name}-queryable", f"{s.name}-answer"]
-        subject_list.append({"id": s.name, by: [s.name]})
+        subject_list.append({"id": s.name, **{kind: [s.name] for kind in by}})
         policies.append({"id": f"{s.name}-policy", "rules": own, "subjects": [s.name]})
     everyone = [s.name for s in subjects]
     policies.append({"id": "everyone", "subjects": everyone,
@@ -204,11 +211,48 @@ def router_config_dict(listen: list[str], users_file: Path | None, acl: Mapping[
     return cfg
 
 
-def write_secrets(directory: str | Path, listen: list[str], subjects: Iterable[Subject]) -> dict[str, Any]:
-    """Fresh passwords, the users file, the ACL and the router's config in ``directory``.
+def _openssl(*args: str) -> None:
+    subprocess.run(["openssl", *args], check=True, capture_output=True, timeout=60)
 
-    Returns ``{"dir", "router_config", "users": {subject: password}}``; the client configs are written
-    by :func:`write_client_configs` once the router's real endpoint is known (port 0)."""
+
+def make_certificates(directory: Path, names: Iterable[str], hosts: Iterable[str] = ()) -> dict[str, Any]:
+    """A fresh CA and one key + certificate per name (common name = the name), with ``openssl``.
+
+    The router's certificate (``router``) carries ``localhost``, ``127.0.0.1`` and ``hosts`` as subject
+    alternative names (the clients check the name they connect to). P-256 keys, valid 365 days."""
+    tls = directory / "tls"
+    tls.mkdir(exist_ok=True)
+    os.chmod(tls, 0o700)
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    _openssl("req", "-x509", *ec, "-keyout", str(tls / "ca.key"), "-out", str(tls / "ca.pem"), "-days", "365",
+             "-subj", "/CN=revisor-ca")
+    sans = ["DNS:localhost", "IP:127.0.0.1", *(f"IP:{h}" if h.replace(".", "").isdigit() else f"DNS:{h}"
+                                                for h in hosts)]
+    out: dict[str, Any] = {"ca": tls / "ca.pem"}
+    for name in ["router", *names]:
+        ext = tls / f"{name}.ext"
+        ext.write_text(f"subjectAltName={','.join(sans if name == 'router' else ['DNS:' + name])}\n"
+                       "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\n"
+                       "extendedKeyUsage=serverAuth,clientAuth\n")
+        _openssl("req", *ec, "-keyout", str(tls / f"{name}.key"), "-out", str(tls / f"{name}.csr"),
+                 "-subj", f"/CN={name}")
+        _openssl("x509", "-req", "-in", str(tls / f"{name}.csr"), "-CA", str(tls / "ca.pem"), "-CAkey",
+                 str(tls / "ca.key"), "-CAcreateserial", "-out", str(tls / f"{name}.pem"), "-days", "365",
+                 "-extfile", str(ext))
+        out[name] = (tls / f"{name}.key", tls / f"{name}.pem")
+    for f in tls.iterdir():
+        os.chmod(f, 0o600)
+    return out
+
+
+def write_secrets(directory: str | Path, listen: list[str], subjects: Iterable[Subject], *,
+                  tls_hosts: Iterable[str] | None = None) -> dict[str, Any]:
+    """Fresh passwords, the users file, the ACL and the router's config in ``directory``; with
+    ``tls_hosts`` (a list, maybe empty) also a CA and a certificate per subject for mutual TLS, the ACL
+    then matching both the username and the certificate's common name.
+
+    Returns ``{"dir", "router_config", "users": {subject: password}, "tls": ... or None}``; the client
+    configs are written by :func:`write_client_configs` once the router's real endpoint is known."""
     d = Path(directory).resolve()
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
@@ -217,20 +261,34 @@ def write_secrets(directory: str | Path, listen: list[str], subjects: Iterable[S
     users_file = d / "users.txt"
     _write_private(users_file, "".join(f"{u}:{p}\n" for u, p in users.items()))
     router = d / "router.json5"
-    text = json.dumps(router_config_dict(listen, users_file, acl_policy(subjects)), indent=1)
+    certs = None if tls_hosts is None else make_certificates(d, users, tls_hosts)
+    tls = None if certs is None else {"root_ca_certificate": str(certs["ca"]),
+                                      "listen_private_key": str(certs["router"][0]),
+                                      "listen_certificate": str(certs["router"][1]), "enable_mtls": True}
+    by = ("usernames",) if certs is None else ("usernames", "cert_common_names")
+    text = json.dumps(router_config_dict(listen, users_file, acl_policy(subjects, by=by), tls), indent=1)
     _write_private(router, text + "\n")
     gitignore = d / ".gitignore"
     if not gitignore.exists():
         _write_private(gitignore, "*\n")
-    return {"dir": d, "router_config": router, "users": users}
+    return {"dir": d, "router_config": router, "users": users, "tls": certs}
 
 
-def write_client_configs(directory: str | Path, endpoints: list[str],
-                         users: Mapping[str, str]) -> dict[str, Path]:
+def write_client_configs(directory: str | Path, endpoints: list[str], users: Mapping[str, str],
+                         certs: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """``<subject>.json5`` for every subject (and ``vehicles.json5`` = the first vehicle group's)."""
     d = Path(directory).resolve()
-    out = {u: write_client_config(d / f"{u}.json5", endpoints, u, p) for u, p in users.items()}
+
+    def tls(u: str) -> dict[str, Any] | None:
+        if certs is None:
+            return None
+        key, cert = certs[u]
+        return {"root_ca_certificate": str(certs["ca"]), "connect_private_key": str(key),
+                "connect_certificate": str(cert), "enable_mtls": True}
+
+    out = {u: write_client_config(d / f"{u}.json5", endpoints, u, p, tls(u)) for u, p in users.items()}
     groups = sorted(u for u in users if u.startswith("vehicles-"))
     if groups:
-        out["vehicles"] = write_client_config(d / "vehicles.json5", endpoints, groups[0], users[groups[0]])
+        out["vehicles"] = write_client_config(d / "vehicles.json5", endpoints, groups[0], users[groups[0]],
+                                              tls(groups[0]))
     return out

@@ -24,7 +24,7 @@ ATTEMPTS = 40  # puts per forbidden key and credential
 
 
 def _open(path: Path | None, endpoint: str, user: str | None = None, password: str | None = None,
-          timeout_ms: int = 1500) -> zenoh.Session:
+          timeout_ms: int = 1500, tls: dict | None = None) -> zenoh.Session:
     if path is not None:
         cfg = zenoh.Config.from_file(str(path))
     else:
@@ -32,6 +32,8 @@ def _open(path: Path | None, endpoint: str, user: str | None = None, password: s
         cfg.insert_json5("mode", '"client"')
         cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
         cfg.insert_json5("scouting/multicast/enabled", "false")
+        if tls is not None:
+            cfg.insert_json5("transport/link/tls", json.dumps(tls))
         if user is not None:
             cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
             cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
@@ -61,11 +63,13 @@ class Seen:
             return {k for k, _ in self.samples}
 
 
-def test_the_secure_fleet_drives_and_refuses_every_wrong_role(procs: Procs, tmp_path: Path):
+@pytest.mark.parametrize("tls", [False, True], ids=["usrpwd", "mtls"])
+def test_the_secure_fleet_drives_and_refuses_every_wrong_role(procs: Procs, tmp_path: Path, tls: bool):
     secrets = tmp_path / "secrets"
     up = procs.revisor("up", "up", "--secure", "--secrets", str(secrets), "--listen", "tcp/127.0.0.1:0",
-                       "--no-dashboard", "--vehicles", "4", "--bridges", "1")
+                       "--no-dashboard", "--vehicles", "4", "--bridges", "1", *(["--tls"] if tls else []))
     endpoint = procs.wait_line(up, "revisor up: endpoint ", 60.0).split()[3]
+    assert endpoint.startswith("tls/" if tls else "tcp/")
     files = sorted(p.name for p in secrets.iterdir())
     for name in ("router.json5", "users.txt", "dashboard.json5", "worker.json5", "perception.json5",
                  "vehicles-g0.json5", "hub.json5"):
@@ -73,11 +77,15 @@ def test_the_secure_fleet_drives_and_refuses_every_wrong_role(procs: Procs, tmp_
         assert stat.S_IMODE((secrets / name).stat().st_mode) == 0o600
     users = dict(line.split(":", 1) for line in (secrets / "users.txt").read_text().split())
 
-    # Anonymous and wrong-password clients never get a session.
+    # Anonymous and wrong-password clients never get a session (with TLS: not even with the CA).
+    tls_ca = {"root_ca_certificate": str(secrets / "tls" / "ca.pem")} if tls else None
     with pytest.raises(zenoh.ZError):
-        _open(None, endpoint).close()
+        _open(None, endpoint, tls=tls_ca).close()
     with pytest.raises(zenoh.ZError):
-        _open(None, endpoint, "worker", users["worker"] + "x").close()
+        _open(None, endpoint, "worker", users["worker"] + "x", tls=tls_ca).close()
+    if tls:  # the right password but no client certificate
+        with pytest.raises(zenoh.ZError):
+            _open(None, endpoint, "worker", users["worker"], tls=tls_ca).close()
 
     observer = _open(secrets / "dashboard.json5", endpoint, timeout_ms=10_000)
     seen = Seen(observer)
