@@ -499,7 +499,7 @@ def _rear_followers(inp: RevisionInput, parts: Assembled, idx: np.ndarray) -> np
     road = parts.road
     mu = road.mu_rad if road is not None else 0.0
     return followers_behind(b.d1[idx], b.d2[idx], same, float(ego[4]), float(ego[5]), obs[:, 3],
-                            _lateral_speed_mps(inp, road), GATEKEEPER, mu)
+                            _lateral_speed_mps(inp, road), GATEKEEPER, mu, obs[:, 2])
 
 
 def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate, response: dict[str, Any],

@@ -29,7 +29,9 @@ oriented rectangle that contains every position the obstacle can be in:
   its speed plus ``sigma_k`` sigmas with its estimated acceleration if positive -- except that a vehicle
   behind the ego heading its way responds properly (RSS): after ``response_s`` it brakes at
   ``response_brake_ratio`` x the ego's limit (so a lane change needs RSS's safe gap to the follower in the
-  target lane, not an infinite one);
+  target lane, not an infinite one); a follower the ego is moving over toward (cutting in front of) responds
+  only after ``cut_in_response_s``, the fault rule's cut-in window (``revisor.fault.CUT_IN_WINDOW_S``):
+  for that long a rear-end is the ego's fault, so the gap must hold without the follower's help;
 * sideways by up to ``lateral_ratio`` x its width each way, reached smoothly over ``lateral_time_s``
   (a car alongside drifting toward the ego), plus the velocity uncertainty over the same time;
 * an obstacle on the road heading along it or against it (within ``aligned_rad``) moves along the road
@@ -37,8 +39,8 @@ oriented rectangle that contains every position the obstacle can be in:
   width (a cut-in in progress completes): oncoming traffic on a curve stays in its lane; anything else
   moves in a straight line along its velocity.
 
-**Responsibility.** A vehicle behind the ego, overlapping it sideways and heading the same way, is left
-out unless the ego moves sideways toward it (``toward_ratio``): the
+**Responsibility.** A vehicle wholly behind the ego (its front behind the ego's rear), overlapping it
+sideways and heading the same way, is left out unless the ego moves sideways toward it (``toward_ratio``): the
 ego braking in its lane is never at fault for a follower (the fault rule, ``revisor.fault``), and counting
 it would freeze a stopped ego for good when a car creeps up behind. A follower in another lane, or one the
 ego is moving over toward, is kept, so a lane change in front of a fast follower is not verified.
@@ -70,6 +72,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from revisor.fault import CUT_IN_WINDOW_S
 from revisor.reference_path import ReferencePath
 
 _STANDING_MPS = 1e-6  # the rollout has stopped
@@ -110,6 +113,10 @@ class GatekeeperParams:
     # and then brakes at least at this x the ego's own braking limit (RSS's reaction time and b_min).
     response_s: float = 0.5
     response_brake_ratio: float = 0.5
+    # ... except one the ego is cutting in front of (moving over toward it): the fault rule holds the ego
+    # responsible for a follower's rear-end for ``revisor.fault.CUT_IN_WINDOW_S`` after a cut-in, so such a
+    # follower is given that long before it is expected to respond (it keeps its speed and acceleration).
+    cut_in_response_s: float = CUT_IN_WINDOW_S
 
 class Backup(NamedTuple):
     """The ego's rollouts of C candidates over K + 1 time steps (arrays (C, K + 1))."""
@@ -266,12 +273,16 @@ def moving_toward(d_lat: np.ndarray, ego_width_m: float, ego_lateral_mps: float,
 
 def followers_behind(d_lon: np.ndarray, d_lat: np.ndarray, same_dir: np.ndarray, ego_length_m: float,
                      ego_width_m: float, width_m: np.ndarray, ego_lateral_mps: float,
-                     prm: GatekeeperParams, ego_heading_error_rad: float = 0.0) -> np.ndarray:
+                     prm: GatekeeperParams, ego_heading_error_rad: float = 0.0,
+                     length_m: np.ndarray | None = None) -> np.ndarray:
     """The obstacles the ego is not responsible for (the responsibility rule of the module docstring):
-    heading its way, behind it, overlapping it sideways, and the ego not moving over toward them
-    (:func:`moving_toward`: a cut-in in progress makes them count)."""
+    heading its way, wholly behind it (its front behind the ego's rear: a long truck whose centre is behind
+    but whose front is alongside is passing the ego, not following it), overlapping it sideways, and the
+    ego not moving over toward them (:func:`moving_toward`: a cut-in in progress makes them count).
+    ``length_m``: the obstacles' lengths (``None``: judged by their centres)."""
     toward = moving_toward(d_lat, ego_width_m, ego_lateral_mps, ego_heading_error_rad, prm)
-    return (same_dir & (d_lon < -0.5 * ego_length_m) & (np.abs(d_lat) < 0.5 * (ego_width_m + width_m))
+    front = d_lon if length_m is None else d_lon + 0.5 * length_m
+    return (same_dir & (front < -0.5 * ego_length_m) & (np.abs(d_lat) < 0.5 * (ego_width_m + width_m))
             & ~toward)
 
 
@@ -311,13 +322,15 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     d_lat = c * (y - ey) - s * (x - ex)
     same_dir = np.cos(heading - eyaw) >= math.cos(prm.follower_angle_rad)
     behind = same_dir & (d_lon < 0.0)
+    toward = moving_toward(d_lat, ewid, ego_lateral_mps, ego_heading_error_rad, prm)
+    resp_s = np.where(behind & toward, prm.cut_in_response_s, prm.response_s)[:, None]
     v_hi = (speed + prm.sigma_k * v_sig)[:, None]
     a_hi = np.maximum(a_along, 0.0)[:, None]
-    t_r = np.minimum(tt, prm.response_s)
+    t_r = np.minimum(tt, resp_s)
     s_hi = v_hi * t_r + 0.5 * a_hi * t_r * t_r
-    v_r = v_hi + a_hi * prm.response_s
+    v_r = v_hi + a_hi * resp_s
     b_r = prm.response_brake_ratio * -accel_min_mps2
-    tb = np.minimum(np.maximum(tt - prm.response_s, 0.0), v_r / max(b_r, 1e-6))
+    tb = np.minimum(np.maximum(tt - resp_s, 0.0), v_r / max(b_r, 1e-6))
     s_resp = s_hi + v_r * tb - 0.5 * b_r * tb * tb
     s_free = v_hi * tt + 0.5 * a_hi * tt * tt
     s_hi = np.where(behind[:, None], np.maximum(s_resp, s_lo), s_free)
@@ -366,10 +379,10 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
             pyaw[r] = th + (box_yaw[r] - np.array(road_h))[:, None]
     # Responsibility: followers in the ego's lane (module docstring).
     follower = followers_behind(d_lon, d_lat, same_dir, elen, ewid, width, ego_lateral_mps, prm,
-                                ego_heading_error_rad)
+                                ego_heading_error_rad, length)
     considered = ~follower
     # Vehicles behind in the lane the ego is moving over into: standing does not absolve it of them.
-    cut_in = behind & moving_toward(d_lat, ewid, ego_lateral_mps, ego_heading_error_rad, prm)
+    cut_in = behind & toward
     oncoming = moving & (np.cos(heading - eyaw) <= -math.cos(prm.follower_angle_rad))
     return ObstacleSets(px, py, pyaw, half_l, half_w, considered, cut_in, oncoming)
 

@@ -29,7 +29,7 @@ def params_vector(prm: GatekeeperParams) -> np.ndarray:
                      prm.brake_ratio, prm.lateral_ratio, prm.lateral_time_s, prm.sigma_k, prm.sigma_cap_ratio,
                      prm.clearance_ratio, prm.aligned_rad, prm.lane_change_ratio, prm.follower_angle_rad,
                      prm.toward_ratio, prm.standing_s, prm.response_s, prm.response_brake_ratio,
-                     prm.toward_heading_rad, float(prm.cut_in_counts_standing)],
+                     prm.toward_heading_rad, float(prm.cut_in_counts_standing), prm.cut_in_response_s],
                     dtype=np.float64)
 
 
@@ -151,6 +151,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     clear_ratio, aligned, lc_ratio, foll_angle, toward_ratio = p[10], p[11], p[12], p[13], p[14]
     resp_s, b_r, toward_h = p[16], p[17] * -accel_min, p[18]
     cut_in_standing = p[19] > 0.5
+    cut_in_resp_s = p[20]
     x0, y0, yaw0, v0, elen, ewid, wheelbase = ego[0], ego[1], ego[2], ego[3], ego[4], ego[5], ego[6]
     steps = n_steps  # gatekeeper.horizon_steps (with the oncoming traffic's arrival)
     nk = steps + 1
@@ -192,7 +193,13 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
         d_lat = ce * (y - y0) - se * (x - x0)
         same_dir = math.cos(heading - yaw0) >= math.cos(foll_angle)
         behind = same_dir and d_lon < 0.0
-        v_r = v_hi + a_hi * resp_s
+        # the ego moving over toward it (gatekeeper.moving_toward)
+        sgn = 1.0 if d_lat > 0.0 else (-1.0 if d_lat < 0.0 else 0.0)
+        drifting = lateral_mps * sgn > toward_ratio * ewid
+        turned = math.sin(heading_err) * sgn > math.sin(toward_h)
+        toward = (drifting or turned) and abs(d_lat) > 0.5 * ewid
+        r_s = cut_in_resp_s if behind and toward else resp_s
+        v_r = v_hi + a_hi * r_s
         rel = abs(_remainder(yaw - heading))
         box_yaw = yaw + math.pi if rel > 0.5 * math.pi else yaw
         sideways = rel > 0.25 * math.pi and rel < 0.75 * math.pi and moving
@@ -213,9 +220,9 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
             tm = min(tt, t_stop)
             s_lo = v_lo * tm - 0.5 * brake * tm * tm
             if behind:
-                t_r = min(tt, resp_s)
+                t_r = min(tt, r_s)
                 s_hi = v_hi * t_r + 0.5 * a_hi * t_r * t_r
-                tb = min(max(tt - resp_s, 0.0), v_r / max(b_r, 1e-6))
+                tb = min(max(tt - r_s, 0.0), v_r / max(b_r, 1e-6))
                 s_hi = max(s_hi + v_r * tb - 0.5 * b_r * tb * tb, s_lo)
             else:
                 s_hi = v_hi * tt + 0.5 * a_hi * tt * tt
@@ -237,13 +244,10 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 sy_[i, k] = y + s_mid * sh
                 syaw[i, k] = heading if sideways else box_yaw
         # responsibility: followers behind (gatekeeper.followers_behind)
-        sgn = 1.0 if d_lat > 0.0 else (-1.0 if d_lat < 0.0 else 0.0)
-        sideways = lateral_mps * sgn > toward_ratio * ewid
-        turned = math.sin(heading_err) * sgn > math.sin(toward_h)
-        toward = (sideways or turned) and abs(d_lat) > 0.5 * ewid
         cut_in[i] = behind and toward
         oncoming_[i] = moving and math.cos(heading - yaw0) <= -math.cos(foll_angle)
-        if same_dir and d_lon < -0.5 * elen and abs(d_lat) < 0.5 * (ewid + width) and not toward:
+        if same_dir and d_lon + 0.5 * length_o < -0.5 * elen and abs(d_lat) < 0.5 * (ewid + width) \
+                and not toward:
             considered[i] = False
     clear = clear_ratio * elen
     ehl, ehw = 0.5 * elen + clear, 0.5 * ewid + clear

@@ -109,6 +109,9 @@ class Collision:
     x_m: float
     y_m: float
     edge: str
+    # the nominal planner wished to change into the other's lane (the ego's Party.changing_lane also needs
+    # the ego moving sideways toward it): kept so a report can say how many contacts came with that wish
+    ego_lane_change_intended: bool = False
 
 
 @dataclass
@@ -691,15 +694,21 @@ class SumoWorld:
             return fault.Party(x, y, yaw, length, width, lat_v, since, changing,
                                self._prio.get(vid) if at_junction else None)
 
-        # mid lane change counts only toward a vehicle in the lane the ego is changing into
-        ego_changing = self._target is not None and o.lane == self._target
+        # Mid lane change (fault.Party.changing_lane) is what the ego's body does, as in the Frenet worlds
+        # (fault.lane_facts): moving sideways faster than fault.LATERAL_SPEED_MPS toward a vehicle in the
+        # lane it is changing into. The nominal's wish alone is not a lane change: a revised ego held
+        # (or stopped) short of the target lane is not cutting in, however long its planner keeps asking.
+        intended = self._target is not None and o.lane == self._target
+        d_lat_o = (o.x - ego.x_m) * nx + (o.y - ego.y_m) * ny
+        ego_toward_mps = ego_lat_v * (1.0 if d_lat_o > 0.0 else -1.0)
+        ego_changing = intended and ego_toward_mps > fault.LATERAL_SPEED_MPS
         ego_p = party(EGO, ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m, ego_lat_v, ego_changing)
         o_p = party(o.vid, o.x, o.y, o.yaw, o.length, o.width, o_lat_v, abs(o.lat) > 0.3)
         verdict = fault.classify(ego_p, o_p)
         return Collision(t_s=round(t, 2), other=o.vid, kind=verdict.kind, ego_at_fault=verdict.ego_at_fault,
                          reason=verdict.reason, ego_speed_mps=round(ego.speed_mps, 2),
                          other_speed_mps=round(o.speed, 2), x_m=round(ego.x_m, 1), y_m=round(ego.y_m, 1),
-                         edge=ego_lane)
+                         edge=ego_lane, ego_lane_change_intended=intended)
 
 
 def run_isolated(cfg: RunConfig, work_dir: Path) -> RunResult | None:
