@@ -323,7 +323,7 @@ class _Gate:
         if prepared is not None:
             self.steps, self.obs = prepared
             return
-        self.steps = horizon_steps(float(ego[3]), self.accel_min, self.prm, ego, inp.obstacles)
+        self.steps = horizon_steps(float(ego[3]), self.accel_min, self.prm, ego, inp.obstacles, self.road)
         obs = inp.obstacles
         if obs.shape[1] < len(TRACKED_OBSTACLE_COLUMNS):  # motion unknown: zero acceleration and sigma
             pad = np.zeros((obs.shape[0], len(TRACKED_OBSTACLE_COLUMNS) - obs.shape[1]))

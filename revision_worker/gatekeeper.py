@@ -78,7 +78,7 @@ from revisor.reference_path import ReferencePath
 _STANDING_MPS = 1e-6  # the rollout has stopped
 
 __all__ = ["Backup", "GatekeeperParams", "ObstacleSets", "Verdict", "ego_rollout", "obstacle_sets",
-           "verify"]
+           "oncoming_mask", "verify"]
 
 
 @dataclass(frozen=True)
@@ -138,7 +138,7 @@ class ObstacleSets(NamedTuple):
     half_width_m: np.ndarray
     considered: np.ndarray  # (N,) bool: not a follower in the ego's lane, not overlapping at t = 0
     cut_in: np.ndarray  # (N,) bool: behind, in the lane the ego moves over into (counted even standing)
-    oncoming: np.ndarray  # (N,) bool: moving against the ego's heading (never absolved while standing)
+    oncoming: np.ndarray  # (N,) bool: oncoming traffic (:func:`oncoming_mask`; never absolved while standing)
 
 
 class Verdict(NamedTuple):
@@ -147,17 +147,36 @@ class Verdict(NamedTuple):
     obstacle: np.ndarray  # (C,) index of the obstacle of the first overlap (-1 if none)
 
 
+def oncoming_mask(ego_yaw_rad: float, x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray,
+                  moving: np.ndarray, prm: GatekeeperParams, road: ReferencePath | None = None) -> np.ndarray:
+    """Which obstacles are oncoming traffic: moving against the ego's heading (beyond
+    ``follower_angle_rad`` of head-on) or, on a road, along the road against its direction where they
+    are (within ``aligned_rad``). The road's test matters on curves: 100 m ahead on a 200 m radius the
+    oncoming lane's traffic heads 150 deg away from the ego, no longer "against" it by the first test."""
+    onc = moving & (np.cos(heading_rad - ego_yaw_rad) <= -math.cos(prm.follower_angle_rad))
+    if road is not None:
+        for i in np.flatnonzero(moving & ~onc).tolist():
+            pr = road.project(float(x_m[i]), float(y_m[i]))
+            if not road.closed and not 0.0 <= pr.s_m <= road.length_m:
+                continue
+            onc[i] = abs(math.remainder(float(heading_rad[i]) - pr.heading_rad, math.tau)) >= \
+                math.pi - prm.aligned_rad
+    return onc
+
+
 def horizon_steps(speed_mps: float, accel_min_mps2: float, prm: GatekeeperParams,
-                  ego: np.ndarray | None = None, obs: np.ndarray | None = None) -> int:
+                  ego: np.ndarray | None = None, obs: np.ndarray | None = None,
+                  road: ReferencePath | None = None) -> int:
     """Steps until the backup has certainly stopped, plus ``standing_s``, and, with oncoming traffic
-    (``ego``, ``obs`` given), until the nearest oncoming obstacle could have reached the ego: a stop in
-    its lane must be seen as the conflict it is, however far off the car still is (capped)."""
+    (``ego``, ``obs`` given; :func:`oncoming_mask`), until the nearest oncoming obstacle could have
+    reached the ego: a stop in its lane must be seen as the conflict it is, however far off the car still
+    is (capped)."""
     stop_s = prm.hold_s + 2.0 * prm.lag_s + max(speed_mps, 0.0) / max(-accel_min_mps2, 1e-3)
     stand_s = prm.standing_s
     if ego is not None and obs is not None and obs.shape[0]:
         speed = np.hypot(obs[:, 5], obs[:, 6])
         heading = np.arctan2(obs[:, 6], obs[:, 5])
-        onc = (speed > 1e-3) & (np.cos(heading - float(ego[2])) <= -math.cos(prm.follower_angle_rad))
+        onc = oncoming_mask(float(ego[2]), obs[:, 0], obs[:, 1], heading, speed > 1e-3, prm, road)
         if onc.any():
             dist = np.hypot(obs[onc, 0] - float(ego[0]), obs[onc, 1] - float(ego[1]))
             v_hi = speed[onc] + (prm.sigma_k * obs[onc, 9] if obs.shape[1] >= 11 else 0.0)
@@ -361,6 +380,8 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
             dpsi = math.remainder(float(heading[i]) - pr.heading_rad, math.tau)
             if prm.aligned_rad < abs(dpsi) < math.pi - prm.aligned_rad:
                 continue  # crossing the road: a straight line
+            if not road.closed and not 0.0 <= pr.s_m <= road.length_m:
+                continue  # beyond the window's ends its Frenet frame is extrapolated, not the road
             rows.append(i)
             s0.append(pr.s_m)
             d0.append(pr.d_m)
@@ -384,6 +405,8 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     # Vehicles behind in the lane the ego is moving over into: standing does not absolve it of them.
     cut_in = behind & toward
     oncoming = moving & (np.cos(heading - eyaw) <= -math.cos(prm.follower_angle_rad))
+    if road is not None and n and rows:  # along the road against its direction (oncoming_mask)
+        oncoming[np.array(rows)] |= np.array(cos_psi) < 0.0
     return ObstacleSets(px, py, pyaw, half_l, half_w, considered, cut_in, oncoming)
 
 

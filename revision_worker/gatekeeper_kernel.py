@@ -210,7 +210,8 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
         if has_road and moving:
             s0, d0, road_h = _project(x, y, start, seg_dir, seg_len, heading_v, cum, closed)
             dpsi = _remainder(heading - road_h)
-            if not (aligned < abs(dpsi) < math.pi - aligned):
+            inside = closed or 0.0 <= s0 <= length  # beyond the window: its Frenet frame is made up
+            if inside and not (aligned < abs(dpsi) < math.pi - aligned):
                 aligned_road = True
                 cos_psi = math.cos(dpsi)
                 v_d = speed * math.sin(dpsi)
@@ -245,7 +246,8 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 syaw[i, k] = heading if sideways else box_yaw
         # responsibility: followers behind (gatekeeper.followers_behind)
         cut_in[i] = behind and toward
-        oncoming_[i] = moving and math.cos(heading - yaw0) <= -math.cos(foll_angle)
+        oncoming_[i] = moving and (math.cos(heading - yaw0) <= -math.cos(foll_angle)
+                                   or (aligned_road and cos_psi < 0.0))  # gatekeeper.oncoming_mask
         if same_dir and d_lon + 0.5 * length_o < -0.5 * elen and abs(d_lat) < 0.5 * (ewid + width) \
                 and not toward:
             considered[i] = False

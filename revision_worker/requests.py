@@ -303,15 +303,21 @@ class RoadWindows:
 
     A window starts every ``stride_m`` and spans ``[start, start + stride_m + back_m + ahead_m]``; the
     ego at arc length ``s`` gets the window with ``s - back_m`` in its first stride, so it always has at
-    least ``back_m`` of road behind and ``ahead_m`` ahead. Defaults scale with the map's vehicle: 5 and 12
-    vehicle lengths (2.25 m / 5.4 m in the sandbox), stride 2 lengths.
+    least ``back_m`` of road behind and ``ahead_m`` ahead. Defaults scale with the map's vehicle: 5 and 40
+    vehicle lengths (2.25 m / 18 m in the sandbox, 22.5 m / 180 m for cars), stride 2 lengths.
+
+    Why 40 lengths ahead: the gatekeeper predicts oncoming traffic along the road until it could reach
+    the ego (seconds at twice the traffic's speed); an oncoming car beyond the window's end would be
+    predicted off the extrapolated (straight) frame, i.e. off the road on a curve. With 12 lengths
+    (54 m for cars) every head-on of the encounter testbed's oncoming-escape family was that: the car
+    100-180 m off on a curve, predicted to drift out of its lane, the ego let into it.
     """
 
     def __init__(self, road_map: RoadMap, *, back_m: float | None = None, ahead_m: float | None = None,
                  stride_m: float | None = None) -> None:
         length = road_map.vehicle.length_m
         self.back_m = 5.0 * length if back_m is None else back_m
-        self.ahead_m = 12.0 * length if ahead_m is None else ahead_m
+        self.ahead_m = 40.0 * length if ahead_m is None else ahead_m
         self.stride_m = 2.0 * length if stride_m is None else stride_m
         self.road_map = road_map
         self._windows: dict[str, list[ReferencePath]] = {rid: self._cut(road) for rid,

@@ -62,7 +62,7 @@ def test_kernel_matches_the_numpy_reference(road_kind):
     n_conflicts = 0
     for _ in range(300):
         ego, obs, cand_a, cand_t, lateral = _scene(rng, road)
-        steps = horizon_steps(float(ego[3]), -6.0, PRM, ego, obs)
+        steps = horizon_steps(float(ego[3]), -6.0, PRM, ego, obs, road)
         heading_err = float(rng.normal(0.0, 0.1))
         sets = obstacle_sets(ego, obs, -6.0, road, PRM, steps, lateral, heading_err)
         ref = verify(ego, ego_rollout(ego, cand_a, cand_t, -6.0, road, PRM, steps, 0.5), sets, PRM)
