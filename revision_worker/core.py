@@ -10,7 +10,13 @@
    closing speed and the ego's authority toward it (:func:`class_k_gains`); eq. (road cons) for both road
    edges (mode "full" with a road).
 5. If the nominal command already satisfies every row and the actuator bounds it is returned unchanged
-   (``passthrough``, no solve). Otherwise PIQP solves the QP (``revised``).
+   (``passthrough``, no solve). Otherwise PIQP solves the QP (``revised``). **Brake before steering**
+   (``params.brake_before_steer``): if the QP's answer steers away from the nominal but braking alone
+   with the nominal's wheel satisfies every row (:func:`braking_only`, exact, one variable), that is the
+   revision. The QP's cheapest change is often a sideways one, and the ego-frame ellipse turns an
+   obstacle ahead *on a curve* (off to the inside) into a push toward the outside: into the oncoming lane
+   or in front of a follower in the next lane, a lane change the nominal never asked for and the fault
+   rule blames on the ego. Steering is kept for what braking cannot do (a car alongside swerving in).
 6. Fail safe, never silent. If the QP is infeasible or the solver fails, the rows are relaxed in order of
    what they protect, each stage a new solve, and the answer comes back as ``fallback`` with a ``reason``
    (the raw nominal never does). Every stage's command is first made *no more aggressive* than the
@@ -28,7 +34,9 @@
    d. collision rows hard, road rows *soft* (one slack, a linear exact penalty): a sideways escape off
       the road, taken only if step 7 verifies it;
    e. the backup: maximum braking with the wheel following the road at the current offset (straight
-      without a road).
+      without a road) -- unless no braking verifies and the nominal's acceleration along the road, held
+      through the whole horizon, does (:func:`_drive_through`: passing before a crossing pedestrian
+      arrives, where braking would arrive just in time to meet them).
 
 7. **The gatekeeper** (:mod:`revision_worker.gatekeeper`, compiled in
    :mod:`revision_worker.gatekeeper_kernel`): in modes "obstacles" and "full" every command that goes
@@ -43,6 +51,7 @@ Mode "off" returns the nominal command untouched (status ``passthrough``) with t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, NamedTuple
 
@@ -89,6 +98,7 @@ USE_KERNEL = True  # False: the numpy reference (the kernel's equivalence tests 
 _NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
 _BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
 _LATER_S = 0.3  # an unverified command beats full braking only if it keeps clear this much longer
+_STEER_SAME = 1e-6  # [tan rad] a QP answer steering within this of the nominal does not steer
 
 
 def _satisfied(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
@@ -173,7 +183,7 @@ def road_terms_of(inp: RevisionInput) -> RoadTerms | None:
     """Eq. (road cons) terms of a request's ego on its road (None without a road)."""
     if inp.road is None:
         return None
-    x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m = inp.ego.tolist()
+    x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m = inp.ego[:7].tolist()
     return road_terms(inp.road.path, inp.road.left_m, inp.road.right_m, x_m, y_m, yaw_rad, speed_mps,
                       length_m, width_m, wheelbase_m, inp.params.gamma)
 
@@ -290,6 +300,15 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
     u, status = _SOLVER.solve(u0, qp.q_diag, qp.G, qp.b, qp.u_min, qp.u_max)
     if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
         a_u, t_u = float(u[0]), float(u[1])
+        if inp.params.brake_before_steer and abs(t_u - t0) > _STEER_SAME and in_bounds:
+            a_b = braking_only(qp, a0, t0)
+            if a_b is not None and gate.ok(a_b, t0):
+                response.update(accel_mps2=a_b, steer_rad=inp.nominal_steer_rad, status="revised",
+                                active=_active(qp.G, qp.b, np.array([a_b, t0]), qp.names),
+                                reason="braking alone with the nominal's steering satisfies every row "
+                                       f"(the QP's answer steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f}"
+                                       " rad)")
+                return response
         if gate.ok(a_u, t_u):
             response.update(accel_mps2=a_u, steer_rad=math.atan(t_u), status="revised",
                             active=_active(qp.G, qp.b, u, qp.names))
@@ -298,6 +317,24 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
         return _brake_in_lane(inp, parts, gate, response, min(a_u, a0),
                               f"revised command not verified by the backup check ({why})", (a_u, t_u))
     return _fallback(inp, qp, parts, gate, response, f"QP infeasible or unsolved (PIQP status {status})")
+
+
+def braking_only(qp: RevisionQp, a0: float, t0: float, tol: float = 1e-7) -> float | None:
+    """The acceleration closest to ``a0`` that satisfies every row of ``qp`` with ``tan delta = t0`` held
+    (the nominal's wheel) and the acceleration bounds, or ``None`` if there is none. Exact: each row
+    ``G[i,0] a + G[i,1] t0 <= b[i]`` bounds ``a`` from one side, so the set is an interval."""
+    g_a, rhs = qp.G[:, 0], qp.b - qp.G[:, 1] * t0
+    lo, hi = float(qp.u_min[0]), float(qp.u_max[0])
+    up, down, flat = g_a > 1e-12, g_a < -1e-12, np.abs(g_a) <= 1e-12
+    if bool((rhs[flat] < -tol).any()):
+        return None
+    if up.any():
+        hi = min(hi, float(np.min(rhs[up] / g_a[up])))
+    if down.any():
+        lo = max(lo, float(np.max(rhs[down] / g_a[down])))
+    if lo > hi + 1e-12:
+        return None
+    return min(max(a0, lo), hi)
 
 
 class _Gate:
@@ -365,6 +402,28 @@ class _Gate:
     def ok(self, accel_mps2: float, tan_steer: float) -> bool:
         return bool(self.check(np.array([accel_mps2]), np.array([tan_steer])).verified[0])
 
+    def ok_through(self, accel_mps2: float, tan_steer: float) -> bool:
+        """The candidate held for the whole horizon, no braking backup after it: clear of every motion
+        set? (:func:`_drive_through`)."""
+        if self.obs.shape[0] == 0:
+            return True
+        hold_s = self.steps * self.prm.dt_s
+        a, t = np.array([accel_mps2]), np.array([tan_steer])
+        if _kernel is not None and USE_KERNEL:
+            road = self.road.arrays() if self.road is not None else _NO_ROAD
+            p = _KERNEL_PARAMS.copy()
+            p[0] = hold_s
+            v, _, _ = _kernel.check(self.inp.ego, self.accel_min, a, t, self.obs, self.road is not None, *road,
+                                    p, self.lateral_mps, self.inp.limits.steer_max_rad, self.heading_error_rad,
+                                    self.steps)
+            return bool(v[0])
+        prm = dataclasses.replace(self.prm, hold_s=hold_s)
+        sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, prm, self.steps,
+                             self.lateral_mps, self.heading_error_rad)
+        roll = ego_rollout(self.inp.ego, a, t, self.accel_min, self.road, prm, self.steps,
+                           self.inp.limits.steer_max_rad)
+        return bool(verify(self.inp.ego, roll, sets, prm).verified[0])
+
     def first_conflict_s(self) -> float:
         """Of the last single-candidate check."""
         return float(self.last.first_conflict_s[0]) if self.last is not None else math.inf
@@ -387,6 +446,9 @@ class _NoGate:
         return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
 
     def ok(self, accel_mps2: float, tan_steer: float) -> bool:
+        return True
+
+    def ok_through(self, accel_mps2: float, tan_steer: float) -> bool:
         return True
 
     def first_conflict_s(self) -> float:
@@ -457,9 +519,29 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
                         reason=f"{reason}; no braking verified (first conflict {latest:.1f} s), the command "
                                f"made no more aggressive than the nominal ({what})")
         return response
+    if _drive_through(inp, gate, steer, response, reason):
+        return response
     response.update(accel_mps2=inp.limits.accel_min_mps2, steer_rad=steer, status="fallback", active=[],
                     reason=f"{reason}; maximum braking{where} (no command verified)")
     return response
+
+
+def _drive_through(inp: RevisionInput, gate: _Gate, steer_rad: float, response: dict[str, Any],
+                   reason: str) -> bool:
+    """The last resort before unverified full braking: the nominal's acceleration (never more), with the
+    wheel following the road, held for the whole horizon with no braking after it. Sent only if that
+    stays clear of every motion set while no braking does: a pedestrian stepping out too close to stop
+    for, whom the ego passes before they reach its lane (braking would arrive just in time to meet them).
+    The open-loop oracle of the encounter testbed keeps such encounters for the same reason."""
+    if not inp.params.gatekeeper:
+        return False
+    a = max(min(float(inp.nominal[0]), inp.limits.accel_max_mps2), inp.limits.accel_min_mps2)
+    if a <= inp.limits.accel_min_mps2 or not gate.ok_through(a, math.tan(steer_rad)):
+        return False
+    response.update(accel_mps2=a, steer_rad=steer_rad, status="fallback", active=[],
+                    reason=f"{reason}; no braking verified: the nominal's {a:+.2f} m/s^2 along the road held "
+                           "through the horizon stays clear (verified)")
+    return True
 
 
 def _no_more_aggressive(inp: RevisionInput, parts: Assembled, road: RoadTerms | None, a: float, t: float
@@ -570,6 +652,8 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
     # violation" stage here (collision rows softened too) was tried and measured: it pulled a stopped ego
     # away from a car creeping up behind, but it raised the SUMO experiment's at-fault runs from 3 to 6-8
     # of 50 (it drove into leaders), so braking it is.
+    if _drive_through(inp, gate, steer_brake, response, reason):
+        return response
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",
                     reason=f"{reason}; maximum braking{where} (no command verified)", active=[])
     return response

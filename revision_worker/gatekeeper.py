@@ -12,8 +12,9 @@ overlapping the predicted motion *set* of any obstacle it would be responsible f
 every cycle from the new state, this keeps a verified backup at hand at all times (the gatekeeper's
 recursion): a sideways move is allowed only while braking where it has led would still be safe.
 
-**Ego rollout** (pure kinematics, eq. (veh system)): constant ``(a, tan delta)`` on an exact circular arc
-for ``hold_s``; then the backup, whose deceleration builds up with the actuator lag ``lag_s``
+**Ego rollout** (pure kinematics, eq. (veh system)): the candidate's ``a`` for ``hold_s`` on one exact
+circular arc, with the wheel turning from its actual angle (the request's ``ego.steer_rad``, if given)
+toward the candidate's at ``steer_rate_radps`` (:func:`hold_wheel`); then the backup, whose deceleration builds up with the actuator lag ``lag_s``
 (``a(t) = a_min + (a_hold - a_min) exp(-t / lag_s)``) and, on a road, runs in the Frenet frame
 (eq. (frenet system)) with the fallback's lane-keeping steer (feed-forward of the curvature over the next
 car length, :func:`lookahead_curvature`, minus the heading error, at the offset it has), reached from the
@@ -77,8 +78,8 @@ from revisor.reference_path import ReferencePath
 
 _STANDING_MPS = 1e-6  # the rollout has stopped
 
-__all__ = ["Backup", "GatekeeperParams", "ObstacleSets", "Verdict", "ego_rollout", "obstacle_sets",
-           "oncoming_mask", "verify"]
+__all__ = ["Backup", "GatekeeperParams", "ObstacleSets", "Verdict", "ego_rollout", "hold_wheel",
+           "obstacle_sets", "oncoming_mask", "verify"]
 
 
 @dataclass(frozen=True)
@@ -208,7 +209,10 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     """
     x0, y0, yaw0, v0, _, _, wheelbase = (float(v) for v in ego[:7])
     a = np.asarray(accel_mps2, dtype=np.float64)[:, None]
-    kappa = np.asarray(tan_steer, dtype=np.float64)[:, None] / wheelbase
+    steer_now = float(ego[7]) if len(ego) > 7 else math.nan
+    tan_hold, delta_end = hold_wheel(steer_now, np.arctan(np.asarray(tan_steer, dtype=np.float64)),
+                                     prm.steer_rate_radps, prm.hold_s)
+    kappa = tan_hold[:, None] / wheelbase
     t = np.arange(steps + 1) * prm.dt_s
     hold = prm.hold_s
     th = np.minimum(t, hold)[None, :]
@@ -225,7 +229,7 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     after = (t > hold)[None, :]
     # The wheel turns from the candidate's angle toward the backup's at the steering rate: the heading
     # keeps turning meanwhile (at low speed a heading error takes long to remove).
-    delta = np.arctan(np.asarray(tan_steer, dtype=np.float64))
+    delta = delta_end
     rate = prm.steer_rate_radps * prm.dt_s
     xb, yb, yawb = np.array(x), np.array(y), np.array(yaw)
     if road is not None:
@@ -255,6 +259,27 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
             xb[:, k], yb[:, k], yawb[:, k] = px, py, pyaw
     speed = np.where(after, v, np.maximum(v0 + a * th, 0.0))
     return Backup(t, xb, yb, yawb, speed)
+
+
+def hold_wheel(steer_now_rad: float, steer_cand_rad: np.ndarray, rate_radps: float, hold_s: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The wheel during the hold: from the actual angle ``steer_now_rad`` toward each candidate's at the
+    steering rate (the vehicle's actuator cannot jump). Returns ``(tan of the mean angle over the hold,
+    the angle at its end)``; the hold is then driven as one arc of that mean curvature. ``steer_now_rad``
+    NaN (not in the request): the wheel is taken to be at the candidate's angle already.
+
+    Why: a candidate's 0.4 rad at 22 m/s taken as reached at once is a 3 rad/s yaw rate and a 10 m
+    sideways dodge within a second, which the gatekeeper then "verified" against a crossing cyclist; the
+    real wheel had turned 0.2 rad by the end of the hold and the next cycle braked straight again.
+    """
+    cand = np.asarray(steer_cand_rad, dtype=np.float64)
+    if math.isnan(steer_now_rad):
+        return np.tan(cand), cand
+    gap = cand - steer_now_rad
+    t_r = np.minimum(np.abs(gap) / max(rate_radps, 1e-9), hold_s)
+    end = steer_now_rad + np.copysign(rate_radps * t_r, gap)
+    mean = (0.5 * (steer_now_rad + end) * t_r + end * (hold_s - t_r)) / max(hold_s, 1e-9)
+    return np.tan(mean), end
 
 
 def lookahead_curvature(road: ReferencePath, s: np.ndarray | float, ell_m: float) -> np.ndarray:

@@ -50,6 +50,18 @@ def _arc(x0, y0, yaw0, v0, a, kappa, t):
 
 
 @njit(cache=True)
+def _hold_wheel(delta_now, delta_cand, rate_radps, hold_s):
+    """``gatekeeper.hold_wheel`` for one candidate."""
+    if math.isnan(delta_now):
+        return math.tan(delta_cand), delta_cand
+    gap = delta_cand - delta_now
+    t_r = min(abs(gap) / max(rate_radps, 1e-9), hold_s)
+    delta_end = delta_now + math.copysign(rate_radps * t_r, gap)
+    mean = (0.5 * (delta_now + delta_end) * t_r + delta_end * (hold_s - t_r)) / max(hold_s, 1e-9)
+    return math.tan(mean), delta_end
+
+
+@njit(cache=True)
 def _project(px, py, start, seg_dir, seg_len, heading_v, cum, closed):
     """``ReferencePath.project``: (s, d, heading) of the nearest segment (exhaustive search)."""
     nseg = seg_len.shape[0]
@@ -266,11 +278,12 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     # ---- the ego's rollouts, candidate by candidate, stopping at the first conflict
     lag_ = max(lag, 1e-6)
     rate = steer_rate * dt
+    steer_now = ego[7] if ego.shape[0] > 7 else np.nan
     for c in range(c_n):
         a = cand_a[c]
-        kappa = cand_t[c] / wheelbase
+        tan_hold, delta = _hold_wheel(steer_now, math.atan(cand_t[c]), steer_rate, hold)
+        kappa = tan_hold / wheelbase
         x1, y1, yaw1, v1 = _arc(x0, y0, yaw0, v0, a, kappa, hold)
-        delta = math.atan(cand_t[c])
         s_f = d_f = mu = 0.0
         px, py, pyaw = x1, y1, yaw1
         if has_road:

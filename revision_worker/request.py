@@ -53,6 +53,10 @@ class RevisionParams:
     # Certify every command by the braking backup (``revision_worker.gatekeeper``); False: the plain
     # CBF-QP of the paper (for comparison; the fallbacks are still never more aggressive than the nominal).
     gatekeeper: bool = True
+    # Brake before steering: when the QP's answer steers away from the nominal but braking alone, with
+    # the nominal's wheel, satisfies every row (and the gatekeeper), that is sent instead (``core.decide``
+    # step 5). False: the QP's minimal change, sideways moves included (for comparison).
+    brake_before_steer: bool = True
     road_slack_weight: float = 10.0  # linear penalty per unit of road-row slack when rows are softened
     tolerance: float = 1e-7  # row slack accepted as satisfied (passthrough and solution checks)
 
@@ -64,7 +68,7 @@ class Road(NamedTuple):
 
 
 class RevisionInput(NamedTuple):
-    ego: np.ndarray  # EGO_FIELDS
+    ego: np.ndarray  # EGO_FIELDS, then the actual wheel angle ``steer_rad`` (NaN: unknown)
     nominal: np.ndarray  # [accel_mps2, tan(steer)]
     nominal_steer_rad: float
     obstacles: np.ndarray  # (N, 11) TRACKED_OBSTACLE_COLUMNS (motion columns 0 when unknown)
@@ -263,13 +267,20 @@ def parse_request(request: Any) -> RevisionInput:
         nom_v = _record(nominal, NOMINAL_FIELDS, "nominal")
     if ego_v[4] <= 0.0 or ego_v[5] <= 0.0 or ego_v[6] <= 0.0:
         raise InputError("ego.length_m, ego.width_m and ego.wheelbase_m must be positive")
+    # Optional: the actual front-wheel angle (the gatekeeper turns the wheel from it at the steering
+    # rate); NaN when not given.
+    steer_now = math.nan
+    if ego.get("steer_rad") is not None:
+        steer_now = _number(ego["steer_rad"], "ego.steer_rad")
+        if abs(steer_now) >= 0.5 * math.pi:
+            raise InputError(f"ego.steer_rad must be within (-pi/2, pi/2), got {steer_now}")
     if abs(nom_v[1]) >= 0.5 * math.pi:
         raise InputError(f"nominal.steer_rad must be within (-pi/2, pi/2), got {nom_v[1]}")
     mode = request.get("mode", "full")
     if mode not in MODES:
         raise InputError(f"mode must be one of {MODES}, got {mode!r}")
     return RevisionInput(
-        ego=np.array(ego_v),
+        ego=np.array([*ego_v, steer_now]),
         nominal=np.array([nom_v[0], math.tan(nom_v[1])]),
         nominal_steer_rad=nom_v[1],
         obstacles=_obstacles(request.get("obstacles")),

@@ -29,6 +29,8 @@ def _scene(rng: np.random.Generator, road: ReferencePath | None):
         x, y, h = 0.0, 0.0, 0.0
     yaw = h + rng.uniform(-0.2, 0.2)
     ego = np.array([x, y, yaw, rng.uniform(0.0, 25.0), 4.5, 1.8, 2.7])
+    if rng.random() < 0.5:  # the actual wheel angle reported (the hold then turns the wheel from it)
+        ego = np.append(ego, rng.uniform(-0.4, 0.4))
     n = int(rng.integers(1, 7))
     obs = np.zeros((n, 11))
     for i in range(n):
