@@ -305,9 +305,8 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
             if a_b is not None and gate.ok(a_b, t0):
                 response.update(accel_mps2=a_b, steer_rad=inp.nominal_steer_rad, status="revised",
                                 active=_active(qp.G, qp.b, np.array([a_b, t0]), qp.names),
-                                reason="braking alone with the nominal's steering satisfies every row "
-                                       f"(the QP's answer steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f}"
-                                       " rad)")
+                                reason="braking alone with the nominal's steering satisfies every row (the "
+                                       f"QP's answer steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f} rad)")
                 return response
         if gate.ok(a_u, t_u):
             response.update(accel_mps2=a_u, steer_rad=math.atan(t_u), status="revised",
@@ -413,9 +412,9 @@ class _Gate:
             road = self.road.arrays() if self.road is not None else _NO_ROAD
             p = _KERNEL_PARAMS.copy()
             p[0] = hold_s
-            v, _, _ = _kernel.check(self.inp.ego, self.accel_min, a, t, self.obs, self.road is not None, *road,
-                                    p, self.lateral_mps, self.inp.limits.steer_max_rad, self.heading_error_rad,
-                                    self.steps)
+            v, _, _ = _kernel.check(self.inp.ego, self.accel_min, a, t, self.obs, self.road is not None,
+                                    *road, p, self.lateral_mps, self.inp.limits.steer_max_rad,
+                                    self.heading_error_rad, self.steps)
             return bool(v[0])
         prm = dataclasses.replace(self.prm, hold_s=hold_s)
         sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, prm, self.steps,
