@@ -306,7 +306,8 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
                 response.update(accel_mps2=a_b, steer_rad=inp.nominal_steer_rad, status="revised",
                                 active=_active(qp.G, qp.b, np.array([a_b, t0]), qp.names),
                                 reason="braking alone with the nominal's steering satisfies every row (the "
-                                       f"QP's answer steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f} rad)")
+                                       f"QP's answer steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f}"
+                                       " rad)")
                 return response
         if gate.ok(a_u, t_u):
             response.update(accel_mps2=a_u, steer_rad=math.atan(t_u), status="revised",
