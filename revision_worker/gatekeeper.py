@@ -19,7 +19,8 @@ builds up with the actuator lag ``lag_s`` (``a(t) = a_min + (a_hold - a_min) exp
 road, runs in the Frenet frame (eq. (frenet system)) with the fallback's lane-keeping steer (feed-forward
 of the curvature over the next car length, :func:`lookahead_curvature`, minus the heading error, at the
 offset it has), reached from the wheel's angle at the end of the hold at ``steer_rate_radps``: the heading
-keeps turning while the wheel comes round, which at low speed is most of the story. Without a road the wheel returns to straight at the same rate.
+keeps turning while the wheel comes round, which at low speed is most of the story. Without a road the
+wheel returns to straight at the same rate.
 
 **Obstacle motion sets** (RSS-style bounds, Shalev-Shwartz et al. 2017), per obstacle and time step, one
 oriented rectangle that contains every position the obstacle can be in:
