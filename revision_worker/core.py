@@ -300,7 +300,8 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
     u, status = _SOLVER.solve(u0, qp.q_diag, qp.G, qp.b, qp.u_min, qp.u_max)
     if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
         a_u, t_u = float(u[0]), float(u[1])
-        if inp.params.brake_before_steer and abs(t_u - t0) > _STEER_SAME and in_bounds:
+        prm_ = inp.params
+        if prm_.brake_before_steer and prm_.gatekeeper and abs(t_u - t0) > _STEER_SAME and in_bounds:
             a_b = braking_only(qp, a0, t0)
             if a_b is not None and gate.ok(a_b, t0):
                 response.update(accel_mps2=a_b, steer_rad=inp.nominal_steer_rad, status="revised",

@@ -55,7 +55,8 @@ class RevisionParams:
     gatekeeper: bool = True
     # Brake before steering: when the QP's answer steers away from the nominal but braking alone, with
     # the nominal's wheel, satisfies every row (and the gatekeeper), that is sent instead (``core.decide``
-    # step 5). False: the QP's minimal change, sideways moves included (for comparison).
+    # step 5; with the gatekeeper only: ``gatekeeper = False`` stays the paper's plain CBF-QP). False: the
+    # QP's minimal change, sideways moves included (for comparison).
     brake_before_steer: bool = True
     road_slack_weight: float = 10.0  # linear penalty per unit of road-row slack when rows are softened
     tolerance: float = 1e-7  # row slack accepted as satisfied (passthrough and solution checks)
