@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import sys
 import tempfile
 import time
 from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -199,12 +201,21 @@ def provenance() -> dict[str, Any]:
     return {"commit": head, "uncommitted": sorted(line[3:] for line in dirty if line.strip())}
 
 
+def _run_isolated_task(task: tuple[Any, Path]) -> Any:
+    from hub.experiments.sumo_run import run_isolated
+
+    return run_isolated(*task)
+
+
 def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work: Path,
-                   show_progress: bool = True, failure_dir: Path | None = None) -> dict[str, Any]:
+                   show_progress: bool = True, failure_dir: Path | None = None, jobs: int = 1
+                   ) -> dict[str, Any]:
     """Both arms over ``runs`` seeds. A failed revision is listed in its run's ``failures`` with the
-    request saved as JSON under ``failure_dir``."""
+    request saved as JSON under ``failure_dir``. ``jobs`` runs at once (each in its own forked child,
+    :func:`hub.experiments.sumo_run.run_isolated`; the results do not depend on it)."""
+
     from hub.experiments.network import build_network
-    from hub.experiments.sumo_run import RunConfig, run_isolated
+    from hub.experiments.sumo_run import RunConfig
 
     prov = provenance()  # before the runs: the code that is imported is the code of now
     net = build_network(work)
@@ -212,11 +223,22 @@ def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work:
     crashed: dict[str, list[int]] = {k: [] for k, _ in ARMS}
     bar = _progress(2 * runs, "sumo") if show_progress else None
     t0 = time.perf_counter()
-    for i in range(runs):
-        for key, revision in ARMS:
-            cfg = RunConfig(seed=seed + i, revision=revision, duration_s=duration_s, step_s=step_s,
-                            failure_dir=None if failure_dir is None else str(failure_dir))
-            result = run_isolated(cfg, work)
+    cfgs = [(key, RunConfig(seed=seed + i, revision=revision, duration_s=duration_s, step_s=step_s,
+                            failure_dir=None if failure_dir is None else str(failure_dir)))
+            for i in range(runs) for key, revision in ARMS]
+    def run_dir(k: int) -> Path:  # each run its own routes file (written per run); the network is shared
+        d = work / f"run{k:04d}"
+        d.mkdir(exist_ok=True)
+        if not (d / net.name).exists():
+            (d / net.name).symlink_to(net)
+        return d
+
+    # A pool of forked workers, each forking its runs' SUMO children from its main thread (a fork from a
+    # thread loses the child to libsumo); results come back in submission order.
+    tasks = [(cfg, run_dir(k)) for k, (_, cfg) in enumerate(cfgs)]
+    ctx = multiprocessing.get_context("fork")
+    with ProcessPoolExecutor(max(1, jobs), mp_context=ctx) as pool:  # workers may fork (not daemonic)
+        for (key, cfg), result in zip(cfgs, pool.map(_run_isolated_task, tasks), strict=True):
             if result is None:
                 crashed[key].append(cfg.seed)
                 print(f"revisor experiment sumo: SUMO crashed in seed {cfg.seed} ({key}); run not counted",
@@ -256,7 +278,8 @@ def _cmd_sumo(args: argparse.Namespace) -> int:
         failure_dir = (Path(args.out) / "failures" if args.out is not None
                        else Path(tempfile.gettempdir()) / f"revisor-sumo-failures-{os.getpid()}")
         doc = run_experiment(args.runs, args.seed, args.duration_s, args.step_s, work,
-                             show_progress=not args.no_progress, failure_dir=failure_dir)
+                             show_progress=not args.no_progress, failure_dir=failure_dir,
+                             jobs=args.jobs or os.cpu_count() or 1)
         traj = doc.pop("_trajectories")
         if args.out is not None:
             out = Path(args.out)
@@ -283,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
     p.add_argument("--out", default=None, help="write results.json, results.md and network.png here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="runs at once, each a SUMO child (default: os.cpu_count()); the results do not "
+                        "depend on it")
     e = sub.add_parser("encounters",
                        help="randomised short encounters (falsification), with and without revision")
     e.add_argument("--n", type=int, default=200,
