@@ -40,6 +40,7 @@ from revision_worker.core import (
     risky_obstacles,
     road_terms_of,
 )
+from revision_worker.gatekeeper import oncoming_mask
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
 from revisor.geometry import TRACKED_OBSTACLE_COLUMNS
 
@@ -166,7 +167,17 @@ def _gate_prepared(inputs: list[RevisionInput], obs: np.ndarray, ego_rows: np.nd
     owner = np.repeat(np.arange(n), counts)
     speed = np.hypot(obs[:, 5], obs[:, 6])
     heading = np.arctan2(obs[:, 6], obs[:, 5])
-    onc = (speed > 1e-3) & (np.cos(heading - ego_rows[:, 2]) <= -math.cos(prm.follower_angle_rad))
+    moving = speed > 1e-3
+    cos_rel = np.cos(heading - ego_rows[:, 2])
+    onc = moving & (cos_rel <= -math.cos(prm.follower_angle_rad))
+    # gatekeeper.oncoming_mask's road test, for the few rows it projects (heading > 90 deg away)
+    maybe = moving & ~onc & (cos_rel <= 0.0)
+    if maybe.any():
+        for i, inp in enumerate(inputs):
+            lo, hi = offsets[i], offsets[i + 1]
+            if inp.road is not None and hi > lo and maybe[lo:hi].any():
+                onc[lo:hi] = oncoming_mask(float(inp.ego[2]), obs[lo:hi, 0], obs[lo:hi, 1], heading[lo:hi],
+                                           moving[lo:hi], prm, inp.road.path)
     dist = np.hypot(obs[:, 0] - ego_rows[:, 0], obs[:, 1] - ego_rows[:, 1])
     arrive = np.where(onc, dist / np.maximum(speed + prm.sigma_k * obs[:, 9], 1e-3), -np.inf)
     steps = []

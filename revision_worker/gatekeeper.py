@@ -152,12 +152,15 @@ class Verdict(NamedTuple):
 def oncoming_mask(ego_yaw_rad: float, x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray,
                   moving: np.ndarray, prm: GatekeeperParams, road: ReferencePath | None = None) -> np.ndarray:
     """Which obstacles are oncoming traffic: moving against the ego's heading (beyond
-    ``follower_angle_rad`` of head-on) or, on a road, along the road against its direction where they
-    are (within ``aligned_rad``). The road's test matters on curves: 100 m ahead on a 200 m radius the
-    oncoming lane's traffic heads 150 deg away from the ego, no longer "against" it by the first test."""
-    onc = moving & (np.cos(heading_rad - ego_yaw_rad) <= -math.cos(prm.follower_angle_rad))
+    ``follower_angle_rad`` of head-on) or, on a road, heading more than 90 deg away from the ego and along
+    the road against its direction where they are (within ``aligned_rad``). The road's test matters on
+    curves: 100 m ahead on a 200 m radius the oncoming lane's traffic heads 150 deg away from the ego, no
+    longer "against" it by the first test. (The 90 deg pre-test keeps the projections to the few
+    candidates: same-direction traffic never needs one.)"""
+    cos_rel = np.cos(heading_rad - ego_yaw_rad)
+    onc = moving & (cos_rel <= -math.cos(prm.follower_angle_rad))
     if road is not None:
-        for i in np.flatnonzero(moving & ~onc).tolist():
+        for i in np.flatnonzero(moving & ~onc & (cos_rel <= 0.0)).tolist():
             pr = road.project(float(x_m[i]), float(y_m[i]))
             if not road.closed and not 0.0 <= pr.s_m <= road.length_m:
                 continue

@@ -229,7 +229,7 @@ def _validated_limits(raw: dict) -> Limits:
 _DEFAULT_LIMITS = Limits()
 _DEFAULT_PARAMS = RevisionParams()
 _PARAM_NAMES = {f.name for f in fields(RevisionParams)}
-_BOOL_PARAMS = {"feasibility", "situation_gains", "gatekeeper"}
+_BOOL_PARAMS = {"feasibility", "situation_gains", "gatekeeper", "brake_before_steer"}
 
 
 def parse_params(raw: Any) -> RevisionParams:

@@ -153,7 +153,8 @@ def test_road_windows_are_local_prebuilt_and_carry_the_zone_offsets():
         win = r["centerline"]
         seen.add(id(win))
         assert win in windows.windows("loop")  # prebuilt, never built per call
-        assert win.length_m < 0.5 * road.path.length_m
+        # local: less than the loop (40 mini-vehicle lengths ahead are ~57 % of the 31.7 m sandbox lap)
+        assert win.length_m < 0.75 * road.path.length_m
         pr = win.project(x, y)
         assert pr.s_m >= windows.back_m - 1e-6 and win.length_m - pr.s_m >= windows.ahead_m - 0.05
         assert (r["left_m"], r["right_m"]) == road.offsets_at(road.path.project(x, y).s_m)
