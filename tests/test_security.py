@@ -58,7 +58,7 @@ class Seen:
         with self._lock:
             return [k for k, p in self.samples if mark in p]
 
-    def keys(self) -> set[str]:
+    def arrived_keys(self) -> set[str]:
         with self._lock:
             return {k for k, _ in self.samples}
 
@@ -94,7 +94,8 @@ def test_the_secure_fleet_drives_and_refuses_every_wrong_role(procs: Procs, tmp_
         # The secure fleet drives: every vehicle gets revised commands from the worker.
         def served() -> bool:
             procs.check_alive()
-            return {f"revisor/vehicle/{v}/cmd/revised" for v in ("v0", "v1", "v2", "b0")} <= seen.keys()
+            want = {contract.key_revised(v) for v in ("v0", "v1", "v2", "b0")}
+            return want <= seen.arrived_keys()
         wait_until(served, 90.0, "revised commands for every vehicle of the secure fleet")
 
         # Every forbidden put, from each credential that must not make it (valid envelopes, marked).
@@ -158,3 +159,40 @@ def test_listening_beyond_loopback_without_secure_refuses_to_start():
     out = subprocess.run([sys.executable, "-m", "hub.cli", "up", "--listen", "tcp/0.0.0.0:0", "--duration",
                           "1"], cwd=REPO, capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and "--secure" in out.stderr
+
+
+def test_an_outside_planner_drives_its_own_vehicle_with_its_credential_and_nothing_else(procs: Procs,
+                                                                                       tmp_path: Path):
+    """The example planner with `--config DIR/planner-ext0.json5` drives ext0 (its nominals revised and
+    applied); the same credential's nominals for another vehicle and its revised commands deliver 0."""
+    secrets = tmp_path / "secrets"
+    up = procs.revisor("up", "up", "--secure", "--secrets", str(secrets), "--listen", "tcp/127.0.0.1:0",
+                       "--no-dashboard", "--scenario", "external_demo", "--external", "ext0", "--bridges",
+                       "1")
+    endpoint = procs.wait_line(up, "revisor up: endpoint ", 60.0).split()[3]
+    cfg = secrets / "planner-ext0.json5"
+    assert stat.S_IMODE(cfg.stat().st_mode) == 0o600
+    observer = _open(secrets / "dashboard.json5", endpoint, timeout_ms=10_000)
+    seen = Seen(observer)
+    attacker = _open(cfg, endpoint, timeout_ms=10_000)
+    try:
+        planner = procs.start("planner", [sys.executable, "examples/external_planner.py", "--id", "ext0",
+                                          "--config", str(cfg), "--duration", "6", "--quiet"])
+        now = time.time_ns()
+        for i in range(ATTEMPTS):
+            attacker.put(contract.key_nominal("v0"), json.dumps(
+                {"id": "v0", "stamp_ns": now, "seq": i, "schema": 1, "accel_mps2": 1.0, "steer_rad": 0.3,
+                 "planner": "ATTACK"}).encode())
+            attacker.put(contract.key_revised("ext0"), json.dumps(
+                {"id": "ext0", "stamp_ns": now, "seq": i, "schema": 1, "accel_mps2": 1.0, "steer_rad": 0.3,
+                 "status": "revised", "worker": "ATTACK"}).encode())
+            time.sleep(0.01)
+        planner.wait(timeout=60)
+        summary = json.loads(procs.wait_line(planner, "summary ", 5.0).split(" ", 1)[1])
+        print("planner summary", summary)
+        assert summary["nominal_sent"] > 0 and summary["revised_received"] > 0
+        assert seen.marked(b"ATTACK") == []
+        assert contract.key_nominal("ext0") in seen.arrived_keys()  # its own nominals did go through
+    finally:
+        attacker.close()
+        observer.close()
