@@ -58,7 +58,10 @@ def test_fuzzing_every_key_kills_nothing_applies_nothing_and_stays_bounded(procs
         time.sleep(1.0)
         rss0 = {r: _rss_mb(p.pid) for r, p in roles.items()}
         lines0 = {r: len(procs.log_of(p).splitlines()) for r, p in roles.items()}
-        report = run_fuzz(zsession, IDS, cams, FUZZ_S, RATE_HZ, seed=3)
+        # The main run without megabyte payloads: their one-off plateau (zenoh's buffers, ~20 MB, reached
+        # or not within a short warm-up depending on the load) would otherwise decide the figure; the
+        # warm-up had them, the long run of benchmarks/bench_fuzz.py has them throughout.
+        report = run_fuzz(zsession, IDS, cams, FUZZ_S, RATE_HZ, seed=3, big_p=0.0)
         t_end = time.time()
         procs.check_alive()  # 0 process deaths
         # Still served after the flood: fresh revised commands for every vehicle.
