@@ -176,8 +176,11 @@ def test_an_outside_planner_drives_its_own_vehicle_with_its_credential_and_nothi
     seen = Seen(observer)
     attacker = _open(cfg, endpoint, timeout_ms=10_000)
     try:
+        # The worker first (its start-up takes seconds on a loaded box): then the planner's window counts.
+        wait_until(lambda: (procs.check_alive(), contract.key_revised("v0") in seen.arrived_keys())[1], 90.0,
+                   "the worker serving the built-in vehicles")
         planner = procs.start("planner", [sys.executable, "examples/external_planner.py", "--id", "ext0",
-                                          "--config", str(cfg), "--duration", "6", "--quiet"])
+                                          "--config", str(cfg), "--duration", "8", "--quiet"])
         now = time.time_ns()
         for i in range(ATTEMPTS):
             attacker.put(contract.key_nominal("v0"), json.dumps(
