@@ -16,12 +16,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "perception": ("perception_bridge.process", "run the simulated BEV cameras"),
     "worker": ("revision_worker.process", "run the revision worker (the CBF-QP per vehicle)"),
     "vehicles": ("vehicle_agents.process", "run simulated mini-vehicles"),
+    "replay": ("vehicle_agents.replay_process", "play a CommonRoad recording in real time, an ego in it"),
     "dashboard": ("dashboard.app", "run the viser web dashboard"),
     "scenario": ("hub.scenario_cli", "list / run the paper's scenarios in-process"),
     "record": ("hub.record", "record every message of a running fleet into an MCAP file"),
     "play": ("hub.play", "republish an MCAP recording (real time, faster, or as fast as possible)"),
     "fuzz": ("hub.fuzz", "send random and malformed junk to every key the fleet listens on"),
-    "experiment": ("hub.experiments.cli", "experiments: SUMO traffic flow (Table I), randomised encounters"),
+    "experiment": ("hub.experiments.cli", "experiments: SUMO flow (Table I), encounters, replay"),
 }
 
 

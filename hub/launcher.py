@@ -186,6 +186,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --tls: a host name or IP the clients use for the hub (besides localhost)")
     p.add_argument("--insecure", action="store_true",
                    help="allow --listen beyond loopback without --secure (anyone reaching it can drive)")
+    p.add_argument("--replay", default=None, metavar="FILE.xml",
+                   help="play a CommonRoad recording (lanes, traffic) around an ego (hub.replay_launch)")
+    p.add_argument("--ego", default=None, help="with --replay: the recorded vehicle the ego takes over")
+    p.add_argument("--loop", action="store_true", help="with --replay: start over at the recording's end")
     return p
 
 
@@ -200,6 +204,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"revisor up: {args.listen} is reachable beyond this host: add --secure (credentials and "
               "access control per role) or, knowingly, --insecure", file=sys.stderr)
         return 2
+    if args.replay is not None:
+        if args.secure:
+            print("revisor up: --replay does not support --secure yet", file=sys.stderr)
+            return 2
+        from hub import replay_launch
+
+        stop, launcher = stop_on_signals(), Launcher()
+        try:
+            return replay_launch.run(args, launcher, stop, _say)
+        finally:
+            launcher.stop_all()
+            alive = [c for c in launcher.children if c.proc.poll() is None]
+            _say("stopped; no process left" if not alive else f"stopped, but {len(alive)} process(es) left")
     try:
         scenario = load_scenario(args.scenario, args.vehicles, args.external)
     except InputError as exc:

@@ -25,8 +25,9 @@ from typing import Any
 import zenoh
 
 from revisor import contract
+from revisor.commonroad import load_map_any
 from revisor.errors import InputError
-from revisor.maps import DEFAULT_MAP, RoadMap, list_maps, load_map
+from revisor.maps import DEFAULT_MAP, RoadMap, list_maps
 from revisor.transport import (
     DEFAULT_ENDPOINT,
     router_config,
@@ -112,7 +113,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", default=DEFAULT_ENDPOINT, metavar="ENDPOINT",
                    help=f"endpoint to listen on (default {DEFAULT_ENDPOINT}; port 0 = any free port)")
     p.add_argument("--map", default=DEFAULT_MAP,
-                   help=f"road map name or file (known: {', '.join(list_maps())})")
+                   help=f"road map name, file, or a CommonRoad .xml (known: {', '.join(list_maps())})")
     p.add_argument("--cameras", default="", help="comma-separated camera ids to fuse (default: the map's)")
     p.add_argument("--fusion-hz", type=float, default=20.0, help="scene fusion rate (Hz, default 20)")
     p.add_argument("--no-fusion", action="store_true", help="do not run the scene fusion in the hub")
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     setup_logging(args.log_level)
     try:
-        road_map = load_map(args.map)
+        road_map = load_map_any(args.map)  # a CommonRoad .xml: its lanelets (`revisor up --replay`)
     except InputError as exc:
         print(f"revisor hub: {exc}", file=sys.stderr)
         return 2

@@ -1,5 +1,6 @@
 """``revisor experiment sumo``: the paper's Table I (continuous traffic flow), with and without revision;
-``revisor experiment encounters``: the falsification testbed of :mod:`hub.experiments.encounters`.
+``revisor experiment encounters``: the falsification testbed of :mod:`hub.experiments.encounters`;
+``revisor experiment replay``: recorded traffic (CommonRoad), :mod:`hub.experiments.replay`.
 
 Each run ``i`` uses seed ``S + i`` for both arms (SUMO's demand, the scripted disturbances and the
 perception misses draw from it), so the two arms face the same traffic until the ego's behaviour makes
@@ -10,6 +11,7 @@ the seed.
     revisor experiment sumo --runs 10 --seed 1 --out docs/sumo/runs10
     revisor experiment sumo --runs 1 --duration-s 30 --json
     revisor experiment encounters --n 200 --seed 1 --out docs/encounters/n200
+    revisor experiment replay --data ../shared/data/ngsim-commonroad --out docs/replay
 """
 
 from __future__ import annotations
@@ -324,7 +326,28 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--off-loop", choices=("direct", "world"), default="direct",
                    help="the run without revision: the world driven directly (default; the same run, "
                         "checked by the tests) or through hub.closed_loop.run's idle perception and worker")
+    r = sub.add_parser("replay", help="our ego in recorded traffic (CommonRoad scenarios, e.g. NGSIM), "
+                       "with and without revision")
+    r.add_argument("--data", required=True, help="a directory of CommonRoad XML files")
+    r.add_argument("--scenarios", default="*.xml", help="file name glob within --data (default *.xml)")
+    r.add_argument("--egos-per-scenario", type=int, default=3, help="egos per scenario (default 3)")
+    r.add_argument("--seed", type=int, default=1, help="seed of the ego draw and the perception (default 1)")
+    r.add_argument("--jobs", type=int, default=None, help="worker processes (default: min(cpu count, 2))")
+    r.add_argument("--reactive", action=argparse.BooleanOptionalAction, default=True,
+                   help="followers whose recording would drive into the ego switch to IDM (default on)")
+    r.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
+    r.add_argument("--out", default=None, help="write results.json, results.md and plots here")
+    r.add_argument("--plots", type=int, default=8, help="at most this many scenario plots (default 8)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     args = parser.parse_args(argv)
+    if args.experiment == "replay":
+        from hub.experiments.replay import command as replay_command
+
+        if args.egos_per_scenario < 1 or args.seed < 0:
+            parser.error("--egos-per-scenario must be >= 1 and --seed >= 0")
+        if args.jobs is not None and args.jobs < 1:
+            parser.error("--jobs must be >= 1")
+        return replay_command(args)
     if args.experiment == "encounters":
         from hub.experiments.encounters import command
 
