@@ -120,11 +120,10 @@ def test_reactive_followers_do_not_drive_through_a_standing_ego(scenario):
 
 
 def test_one_replay_with_and_without_revision():
-    from hub.experiments.replay import run_scenario
+    from hub.experiments.replay import run_arm
 
-    r = run_scenario(str(DATA / "USA_US101-13_1_T-1.xml"), 1, 1)
-    (e,) = r["egos"]
-    w, wo = e["with_revision"], e["without_revision"]
+    path = DATA / "USA_US101-14_1_T-1.xml"  # ego 54: one of the egos the experiment draws (seed 1)
+    w, wo = (run_arm(path, "54", arm) for arm in ("with_revision", "without_revision"))
     assert wo["sum_abs_delta_accel"] == 0.0 and wo["revised_steps"] == 0  # the nominal passes unchanged
     assert w["revision_errors"] == 0 and w["revised_steps"] + w["fallbacks"] > 0
     assert w["path_xy"][0] == wo["path_xy"][0]  # both arms take over at the same recorded state

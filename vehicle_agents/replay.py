@@ -63,15 +63,18 @@ def ego_params(rec: RecordedVehicle) -> VehicleParams:
     return VehicleParams(length_m=rec.length_m, width_m=rec.width_m, wheelbase_m=0.6 * rec.length_m)
 
 
-def route_follower(rec: RecordedVehicle, *, speed_factor: float = 1.3, speed_bonus_mps: float = 3.0,
-                   time_headway_s: float = 0.8, brake_limit_mps2: float = 3.5,
-                   leader_window_m: float = 0.8, horizon_m: float = 100.0) -> LaneFollower:
+def route_follower(rec: RecordedVehicle, *, speed_factor: float = 1.5, speed_bonus_mps: float = 5.0,
+                   time_headway_s: float = 0.5, brake_limit_mps2: float = 3.0,
+                   leader_window_m: float = 0.5, horizon_m: float = 15.0) -> LaneFollower:
     """The ego's nominal planner, made to be a test: :class:`vehicle_agents.planners.LaneFollower` (pure
     pursuit + IDM on the in-lane leader, blind to cut-ins until their centre is within
     ``leader_window_m`` of the path) on the recorded vehicle's own route (its lane changes included: done
-    blindly where the recording did them, but at our ego's time), at a desired speed above the recorded
-    vehicle's (``speed_factor`` x its highest recorded speed, at least ``speed_bonus_mps`` more), braking
-    no harder than an ACC (``brake_limit_mps2``), seeing leaders up to ``horizon_m`` ahead."""
+    blindly where the recording did them, but at our ego's time), at a desired speed well above the
+    recorded vehicle's (``speed_factor`` x its highest recorded speed, at least ``speed_bonus_mps`` more),
+    a short time headway, braking no harder than a comfort ACC (``brake_limit_mps2``) and seeing a leader
+    only within ``horizon_m`` (a short-range sensor): in the recorded NGSIM traffic, with the defaults, it
+    closes in on slower traffic faster than it can brake for it. With a 100 m horizon, 0.8 s headway and
+    3.5 m/s^2 it rear-ended its leader in 1 of 72 US-101 runs: too tame a test (docs/replay)."""
     vmax = float(np.max(rec.speed_mps)) if len(rec.speed_mps) else 0.0
     idm = IdmParams(desired_speed_mps=max(speed_factor * vmax, vmax + speed_bonus_mps),
                     time_headway_s=time_headway_s, min_gap_m=2.0, accel_mps2=2.0, comfort_decel_mps2=2.5,

@@ -99,16 +99,31 @@ def _loaded(path: str) -> tuple[ReplayScenario, RoadMap, RoadWindows]:
     return sc, road_map, RoadWindows(road_map)
 
 
+def recorded_departure_m(sc: ReplayScenario, vid: str) -> float:
+    """How far the recorded vehicle's corners ever reach beyond the lanelets (some Peachtree vehicles turn
+    into streets the lanelets do not cover: up to 2.9 m)."""
+    v, area = sc.vehicles[vid], sc.drivable()
+    depth = 0.0
+    for (x, y), yaw in zip(v.xy_m, v.yaw_rad, strict=True):
+        c = box_corners(float(x), float(y), v.length_m, v.width_m, float(yaw))
+        inside = shapely.contains_xy(area, c[:, 0], c[:, 1])
+        if not bool(np.all(inside)):
+            depth = max(depth, float(np.max(shapely.distance(area, shapely.points(c[~inside])))))
+    return depth
+
+
 def select_egos(sc: ReplayScenario, k: int, seed: int) -> list[str]:
     """Up to ``k`` ego ids: recorded vehicles present for :data:`MIN_PRESENCE` of the window, driving at
-    least :data:`MIN_PATH_M`, starting on a lanelet; drawn by ``seed`` (and the scenario's name) in a
-    fixed order, so the same seed gives the same egos."""
+    least :data:`MIN_PATH_M`, starting on a lanelet and never more than :data:`DEPARTURE_TOL_M` off the
+    lanelets themselves (so a road departure of our ego is ours, not the data's); drawn by ``seed`` (and
+    the scenario's name) in a fixed order, so the same seed gives the same egos."""
     T = sc.duration_s
     if T <= 0.0:
         return []
     cands = sorted((vid for vid, v in sc.vehicles.items()
                     if v.t1_s - v.t0_s >= MIN_PRESENCE * T and v.path_length_m() >= MIN_PATH_M
-                    and sc.lanelet_at(float(v.xy_m[0, 0]), float(v.xy_m[0, 1])) is not None),
+                    and sc.lanelet_at(float(v.xy_m[0, 0]), float(v.xy_m[0, 1])) is not None
+                    and recorded_departure_m(sc, vid) <= DEPARTURE_TOL_M),
                    key=lambda s: (len(s), s))
     rng = np.random.default_rng([seed, zlib.crc32(sc.name.encode())])
     return [cands[i] for i in rng.permutation(len(cands))[:k]]
