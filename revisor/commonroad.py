@@ -64,7 +64,7 @@ class Lanelet:
         return shapely.Polygon(np.vstack([self.left_m, self.right_m[::-1]])).buffer(0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # hashed by identity: per-vehicle caches (vehicle_agents.replay)
 class RecordedVehicle:
     """One recorded road user: its rectangle and its states at the recorded steps ``steps``."""
 
@@ -132,6 +132,7 @@ class ReplayScenario:
     vehicles: dict[str, RecordedVehicle]
     _drivable: shapely.Geometry | None = field(default=None, repr=False)
     _map: dict[str, Any] | None = field(default=None, repr=False)
+    _polygons: dict[int, shapely.Geometry] | None = field(default=None, repr=False)
 
     @property
     def n_steps(self) -> int:
@@ -244,8 +245,12 @@ class ReplayScenario:
         """The lanelet containing the point (the one whose heading is closest to ``yaw_rad`` if several
         overlap, e.g. in an intersection), else None."""
         best: tuple[float, int] | None = None
+        if self._polygons is None:
+            self._polygons = {lid: ln.polygon() for lid, ln in self.lanelets.items()}
+            for poly in self._polygons.values():
+                shapely.prepare(poly)
         for lid, ln in self.lanelets.items():
-            if not shapely.contains_xy(ln.polygon(), x_m, y_m):
+            if not shapely.contains_xy(self._polygons[lid], x_m, y_m):
                 continue
             if yaw_rad is None:
                 return lid

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -47,6 +48,7 @@ IDM_MAX_DECEL_MPS2 = 8.0
 EXTENSION_M = 150.0
 
 
+@lru_cache(maxsize=512)  # every ego's world of a scenario replays the same vehicles: build each path once
 def route_path(rec: RecordedVehicle, extension_m: float = EXTENSION_M) -> ReferencePath:
     """The recorded vehicle's path (thinned recorded centres), extended straight along its last heading."""
     pts = rec.path_points_m()
@@ -114,14 +116,23 @@ class Replayed:
     mode: str
 
 
+@lru_cache(maxsize=512)
+def _recorded_s(rec: RecordedVehicle) -> np.ndarray:
+    """Arc length on :func:`route_path` of each recorded state (a standing car's jitter never runs back)."""
+    path = route_path(rec)
+    s = np.array([path.project(float(x), float(y)).s_m for x, y in rec.xy_m])
+    s = np.maximum.accumulate(s)
+    s.setflags(write=False)
+    return s
+
+
 class _Track:
     __slots__ = ("idm", "mode", "path", "rec", "s_m", "s_rec", "speed_mps", "switched_t_s")
 
     def __init__(self, rec: RecordedVehicle) -> None:
         self.rec = rec
         self.path = route_path(rec)
-        self.s_rec = np.array([self.path.project(float(x), float(y)).s_m for x, y in rec.xy_m])
-        self.s_rec = np.maximum.accumulate(self.s_rec)  # jitter of a standing car never runs backwards
+        self.s_rec = _recorded_s(rec)
         self.mode = "replay"
         self.s_m = 0.0
         self.speed_mps = 0.0
