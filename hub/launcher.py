@@ -6,13 +6,17 @@ Starts, each as its own subprocess in its own process group (``revisor ROLE ...`
    ``hub: listening on ...`` line (so ``tcp/127.0.0.1:0`` works: the real port is read from it);
 2. the perception bridges (``revisor perception``): the map's four cameras with overlapping fields of view,
    split over ``--bridges`` processes (default 2);
-3. the revision worker (``revisor worker``; ``--workers N`` shards the vehicles over N processes);
+3. the revision workers (``revisor worker --name wI``; ``--workers N``: N processes in one pool, each vehicle
+   served by one live worker, a dead or frozen one's vehicles taken over by the others);
 4. the vehicles (``revisor vehicles``): one process per group of up to ``vehicles_per_process`` vehicles
    of the scenario (default scenario: 5 per process, so the default 10 vehicles run in 2 processes), at
    most ``--max-vehicle-processes`` (4) processes: 50 vehicles run as 4 groups of 13;
 5. the dashboard (``revisor dashboard --port``) unless ``--no-dashboard``.
 
-Prints the endpoint, the process layout and the dashboard URL. A child that dies unexpectedly is logged.
+Prints the endpoint, the process layout and the dashboard URL. **Supervision**: a child that dies
+unexpectedly is logged and started again with the same arguments after a back-off (0.25 s, doubling up to
+8 s, reset after 10 s of running; :mod:`hub.supervisor`), the hub included (on the endpoint it really
+listened on, so every client reconnects to it by itself); ``--no-restart`` only logs.
 Stopping: SIGTERM to every process group (clients first, the hub last), wait, then SIGKILL what is left,
 so no process stays behind. Children get SIGKILL if the launcher itself is killed (Linux PDEATHSIG).
 """
@@ -32,6 +36,7 @@ import time
 from dataclasses import dataclass, field
 
 from hub.security import DEFAULT_SECRETS_DIR, fleet_subjects, write_client_configs, write_secrets
+from hub.supervisor import Backoff
 from revisor.errors import InputError
 from revisor.fleet_scenarios import DEFAULT_SCENARIO, list_scenarios, load_scenario
 from revisor.transport import DEFAULT_ENDPOINT, is_loopback_endpoint, stop_on_signals
@@ -67,6 +72,11 @@ class Child:
     proc: subprocess.Popen
     reported: bool = False
     lines: list[str] = field(default_factory=list)
+    capture: bool = False
+    started_s: float = field(default_factory=time.monotonic)
+    restart_at_s: float | None = None  # when a dead child is due to be started again
+    restarts: int = 0
+    backoff: Backoff = field(default_factory=Backoff)
 
     @property
     def pgid(self) -> int:
@@ -74,18 +84,34 @@ class Child:
 
 
 class Launcher:
-    def __init__(self) -> None:
+    def __init__(self, restart: bool = True) -> None:
         self.children: list[Child] = []
         self.stopping = False
+        self.restart = restart
+
+    @staticmethod
+    def _popen(argv: list[str], capture: bool) -> subprocess.Popen:
+        return subprocess.Popen(argv, start_new_session=True, preexec_fn=_die_with_parent,
+                                stdout=subprocess.PIPE if capture else None, text=capture or None,
+                                bufsize=1 if capture else -1)
 
     def spawn(self, role: str, args: list[str], capture: bool = False) -> Child:
         argv = [sys.executable, "-m", "hub.cli", *args]
-        proc = subprocess.Popen(argv, start_new_session=True, preexec_fn=_die_with_parent,
-                                stdout=subprocess.PIPE if capture else None, text=capture or None,
-                                bufsize=1 if capture else -1)
-        child = Child(role, argv, proc)
+        child = Child(role, argv, self._popen(argv, capture), capture=capture)
         self.children.append(child)
         return child
+
+    def _forward(self, child: Child) -> None:
+        """Forward a (re)started captured child's stdout, without waiting for any line."""
+        proc = child.proc
+
+        def pump() -> None:
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                sys.stdout.write(line)
+                sys.stdout.flush()
+
+        threading.Thread(target=pump, name=f"{child.role}-stdout", daemon=True).start()
 
     def wait_line(self, child: Child, prefix: str, timeout_s: float,
                   abort: threading.Event | None = None) -> str | None:
@@ -116,11 +142,30 @@ class Launcher:
         return line.split()[3] if line else None
 
     def check_children(self) -> None:
+        """Log a child that died; with ``restart``, start it again once its back-off has passed."""
+        now = time.monotonic()
         for c in self.children:
             rc = c.proc.poll()
-            if rc is not None and not c.reported:
+            if rc is None or self.stopping:
+                continue
+            if not c.reported:
                 c.reported = True
-                _say(f"{c.role} (pid {c.proc.pid}) exited unexpectedly with code {rc}")
+                ran_s = now - c.started_s
+                if not self.restart:
+                    _say(f"{c.role} (pid {c.proc.pid}) exited unexpectedly with code {rc}")
+                    continue
+                delay = c.backoff.delay_after(ran_s)
+                c.restart_at_s = now + delay
+                _say(f"{c.role} (pid {c.proc.pid}) exited unexpectedly with code {rc} after {ran_s:.1f} s; "
+                     f"restarting in {delay:g} s")
+            elif c.restart_at_s is not None and now >= c.restart_at_s:
+                _signal_group(c.pgid, signal.SIGKILL)  # anything the dead leader left in its group
+                c.proc = self._popen(c.argv, c.capture)
+                c.started_s, c.restart_at_s, c.reported = now, None, False
+                c.restarts += 1
+                if c.capture:
+                    self._forward(c)
+                _say(f"{c.role} restarted (pid {c.proc.pid}, restart {c.restarts})")
 
     def stop_all(self) -> None:
         """SIGTERM clients first, the hub last; SIGKILL any process group still alive after the grace."""
@@ -172,7 +217,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--state-hz", type=float, default=50.0, help="vehicle state publication rate (default 50)")
     p.add_argument("--no-perception", action="store_true", help="do not start the perception bridges")
     p.add_argument("--no-worker", action="store_true", help="do not start the revision worker")
-    p.add_argument("--workers", type=int, default=1, help="revision worker processes (vehicles sharded)")
+    p.add_argument("--workers", type=int, default=1, help="revision worker processes, one pool with failover")
     p.add_argument("--vehicle-stats-dir", default="", help="vehicle processes write stats JSON here at exit")
     p.add_argument("--secure", action="store_true",
                    help="credentials and access control per role (hub.security): the router refuses "
@@ -190,6 +235,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="play a CommonRoad recording (lanes, traffic) around an ego (hub.replay_launch)")
     p.add_argument("--ego", default=None, help="with --replay: the recorded vehicle the ego takes over")
     p.add_argument("--loop", action="store_true", help="with --replay: start over at the recording's end")
+    p.add_argument("--no-restart", action="store_true",
+                   help="do not restart a role that dies (only log it)")
     return p
 
 
@@ -223,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"revisor up: {exc}", file=sys.stderr)
         return 2
     stop = stop_on_signals()
-    launcher = Launcher()
+    launcher = Launcher(restart=not args.no_restart)
     try:
         return _run(args, scenario, launcher, stop)
     finally:
@@ -267,6 +314,8 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
         return ["--config", str(configs[subject])] if subject in configs else []
 
     connect = ["--connect", endpoint]
+    # A restarted hub must come back where the clients look for it (``--listen ...:0`` picked a port).
+    hub.argv[hub.argv.index("--listen") + 1] = endpoint
     _say(f"hub at {endpoint} (scenario {scenario.name}, map {scenario.map_name})")
     layout: list[str] = []
     cameras = [str(c["id"]) for c in scenario.road_map.cameras]
@@ -285,9 +334,9 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
     else:
         n_workers = max(1, args.workers)
         for i in range(n_workers):
-            shard = ["--shard", f"{i}/{n_workers}"] if n_workers > 1 else []
-            launcher.spawn("worker", ["worker", *connect, *cfg("worker"), *shard])
-        layout.append(f"worker: {n_workers} process(es)" + (" sharded by crc32(id)" if n_workers > 1 else ""))
+            launcher.spawn("worker", ["worker", *connect, *cfg("worker"), "--name", f"w{i}"])
+        layout.append(f"worker: {n_workers} process(es)" + (" in one pool (failover)" if n_workers > 1
+                                                              else ""))
     for g, group in enumerate(groups):
         vargs = ["vehicles", *connect, *cfg(f"vehicles-g{g}"), "--scenario", args.scenario, "--ids",
                  ",".join(group), "--name", f"g{g}", "--state-hz", str(args.state_hz)]

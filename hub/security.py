@@ -86,7 +86,7 @@ def fleet_subjects(vehicle_groups: Mapping[str, Iterable[str]], external: Iterab
                 reads=(contract.ALL_STATES,), tokens=(f"{P}/alive/perception/**",)),
         Subject("worker", puts=(contract.ALL_REVISED, f"{P}/status/worker/**"),
                 reads=(contract.ALL_STATES, contract.ALL_NOMINAL, contract.key_scene(),
-                       contract.key_worker_mode()),
+                       contract.key_worker_mode(), contract.ALL_WORKER_HEARTBEATS),  # the pool's peers
                 tokens=(f"{P}/alive/worker/**",)),
         Subject("dashboard", puts=(f"{P}/control/*",), reads=(f"{P}/**",),
                 tokens=(f"{P}/alive/dashboard/**",)),

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ import numpy as np
 
 from revision_worker import fallback_command, revise_many
 from revision_worker.core import revise_parsed
+from revision_worker.coverage import CameraFields
 from revision_worker.request import RevisionParams, parse_params
 from revision_worker.requests import (
     EgoState,
@@ -61,6 +63,11 @@ STALE_MS = 200.0
 # inventing vehicle ids must not grow the worker without bound. At most MAX_SLOTS vehicles are kept.
 FORGET_NS = 30_000_000_000
 MAX_SLOTS = 8192
+# Stamps are judged on the judge's clock: age = now - stamp. Older than the stale bound is stale; stamped
+# more than this far in the future is not believed either (a source whose clock runs ahead would hide that
+# its data is old), and gives the same fallback with a "clock skew" reason. Clocks are assumed synchronised
+# (NTP/PTP) to better than this; a process out of sync makes its data fall back, visibly and safely.
+MAX_AHEAD_MS = 50.0
 _NO_OBSTACLES = np.empty((0, 11))  # TRACKED_OBSTACLE_COLUMNS
 
 
@@ -100,11 +107,25 @@ class WorkerCycle:
     def __init__(self, roads: Roads | None, *, mode: str = "full", stale_ms: float = STALE_MS,
                  shard: tuple[int, int] = (0, 1), params: RevisionParams | Mapping[str, Any] | None = None,
                  name: str = "0of1", warn: Callable[[str], None] | None = None,
-                 timer: Callable[[], int] = time.perf_counter_ns) -> None:
+                 timer: Callable[[], int] = time.perf_counter_ns,
+                 cameras: CameraFields | None = None,
+                 default_limits: Mapping[str, float] | None = None) -> None:
         self.roads = roads
         self.mode = "full"
         self.set_mode(mode)
         self.stale_ns = int(stale_ms * 1e6)
+        self.max_ahead_ns = int(MAX_AHEAD_MS * 1e6)
+        # The vehicles this worker answers now (the pool's assignment, revision_worker.pool); None = all.
+        self.serving: set[str] | None = None
+        # The map's camera fields: a vehicle needing a dropped camera's field that no live camera covers
+        # gets the stale-perception fallback (revision_worker.coverage). A camera once fused and now absent
+        # from a scene counts as dropped too (a restarted hub has never heard of a dead bridge's cameras).
+        self.cameras = cameras
+        self._cameras_seen: set[str] = set()
+        # The fleet's vehicle limits (the map's vehicle): what a state without its own limits gets, so its
+        # fallback brakes at what the vehicle can do (-3 m/s^2 for a mini-vehicle), never at the core's
+        # full-size default (-6 m/s^2).
+        self.default_limits = dict(default_limits) if default_limits else None
         self.shard = shard
         self.params = parse_params(params)
         # The request dicts (fallbacks, saved failures) carry the tuning only when it is not the default.
@@ -144,6 +165,8 @@ class WorkerCycle:
             return
         slot = self._slot(vehicle_id)
         if state is not None:
+            if state.limits is None and self.default_limits is not None:
+                state = dataclasses.replace(state, limits=self.default_limits)
             slot.state = state
             slot.state_rx_ns = rx_ns
             return
@@ -174,6 +197,10 @@ class WorkerCycle:
         """The newest fused scene (its age counts from its ``stamp_ns``; ``rx_ns`` is not used);
         ``scene=None`` + ``error``: it was rejected and the previous scene is kept (it ages into stale)."""
         if scene is not None:
+            self._cameras_seen |= scene.cameras
+            missing = self._cameras_seen - scene.cameras
+            if missing - scene.dropped:
+                scene = dataclasses.replace(scene, dropped=scene.dropped | missing)
             self.scene = scene
             return
         error = error or "no scene"
@@ -228,12 +255,23 @@ class WorkerCycle:
         state_age = self._age_ns(ego.stamp_ns, slot.state_rx_ns, now_ns)
         if state_age > self.stale_ns:
             return slot.nominal, f"stale ego state ({state_age / 1e6:.0f} ms > {self.stale_ns / 1e6:.0f} ms)"
+        if state_age < -self.max_ahead_ns:
+            return slot.nominal, f"stale ego state (clock skew: stamped {-state_age / 1e6:.0f} ms ahead)"
         scene = self.scene
         if scene is None:
             return slot.nominal, "stale perception (no scene received)"
         if now_ns - scene.stamp_ns > self.stale_ns:
             return slot.nominal, (f"stale perception ({(now_ns - scene.stamp_ns) / 1e6:.0f} ms > "
                                   f"{self.stale_ns / 1e6:.0f} ms)")
+        if scene.stamp_ns - now_ns > self.max_ahead_ns:
+            ahead_ms = (scene.stamp_ns - now_ns) / 1e6
+            return slot.nominal, f"stale perception (clock skew: stamped {ahead_ms:.0f} ms ahead)"
+        if scene.dropped and self.cameras is not None:
+            reach_m = 0.5 * math.hypot(ego.length_m, ego.width_m)
+            blind = self.cameras.blind(ego.x_m, ego.y_m, reach_m, ego.speed_mps, scene.dropped, scene.cameras)
+            if blind:
+                return slot.nominal, (f"stale perception (camera {','.join(blind)} dropped and no other "
+                                      "camera covers the vehicle)")
         return slot.nominal, None
 
     def _request(self, slot: _Slot, nominal: Nominal, obstacles: np.ndarray) -> dict[str, Any]:
@@ -253,8 +291,13 @@ class WorkerCycle:
         except ValueError as exc:
             # The request built from validated messages was refused: say so, and brake.
             self._warn_once(f"revise:{exc}", f"revise refused the request of {slot.vehicle_id}: {exc}", slot)
-            request.pop("limits", None)
-            return fallback_command(request, f"invalid request: {exc}")
+            # Brake at the fleet's known limits (the map's vehicle), not the core's full-size default.
+            request["limits"] = dict(self.default_limits) if self.default_limits else request.get("limits")
+            try:
+                return fallback_command(request, f"invalid request: {exc}")
+            except ValueError:
+                request.pop("limits", None)
+                return fallback_command(request, f"invalid request: {exc}")
 
     def _body(self, slot: _Slot, nominal: Nominal, resp: dict[str, Any], solve_us: float) -> dict[str, Any]:
         """The revised command body: the core's response + telemetry (no envelope)."""
@@ -284,7 +327,10 @@ class WorkerCycle:
             self.forget_silent(now_ns)
         requests: dict[str, dict[str, Any]] = {}
         todo: list[tuple[_Slot, Nominal, str | None]] = []
+        serving = self.serving
         for slot in list(self._slots.values()):
+            if serving is not None and slot.vehicle_id not in serving:
+                continue  # another worker of the pool answers it
             try:
                 planned = self._plan(slot, now_ns)
             except Exception as exc:
@@ -297,7 +343,7 @@ class WorkerCycle:
         revising = [i for i, (_, _, reason) in enumerate(todo) if reason is None]
         obstacles: list[np.ndarray] = [_NO_OBSTACLES] * len(todo)
         scene = self.scene
-        if revising and scene is not None and now_ns - scene.stamp_ns <= self.stale_ns:
+        if revising and scene is not None and -self.max_ahead_ns <= now_ns - scene.stamp_ns <= self.stale_ns:
             egos = [todo[i][0].state for i in revising]
             for i, obs in zip(revising, obstacles_for_all(egos, scene, now_ns=now_ns), strict=True):
                 obstacles[i] = obs

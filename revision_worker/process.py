@@ -37,8 +37,25 @@ is the pure :class:`revision_worker.cycle.WorkerCycle` (no Zenoh, ``now_ns`` pas
 subscribes, decodes the bytes into ``EgoState``/``Nominal``/``SceneArrays`` (``revision_worker.requests``),
 calls the cycle, adds the envelope (``revisor.contract.stamp``), publishes and reports its status.
 
-Sharding: ``--shard i/n`` serves the vehicles whose crc32(id) % n == i, so n workers on n cores split the
-fleet; they all read the same fused scene and the same mode switch.
+The pool (:mod:`revision_worker.pool`): any number of workers started alike form one pool; each vehicle
+is answered by exactly one live worker (rendezvous hashing over the live workers' names, ``--name``,
+default ``w<pid>``). Each worker declares the liveliness token ``revisor/alive/worker/{name}`` and puts a
+heartbeat on ``revisor/status/worker/heartbeat/{name}`` every 40 ms from its cycle loop; it watches the
+others' tokens (a killed worker's vanishes within milliseconds) and heartbeats (a frozen one misses them:
+out after ``--pool-timeout-ms``, 120 ms), so a dead or frozen worker's vehicles are answered by the others
+from their next cycle on. A worker joins (token, heartbeats, commands) only once it holds a fresh scene (or
+after ``--warmup-ms`` without any), so its first commands are real revisions; the worker it takes vehicles
+from keeps answering them for 500 ms (make-before-break; the vehicle keeps the first answer to each
+nominal). A worker whose own loop stood still longer than the pool timeout (it was frozen) leaves the
+pool, drops the batch it was computing, and rejoins on the next fresh scene: what it held is stale (a
+worker alone in its pool carries on: nobody took its vehicles over, and stale inputs give fallbacks).
+Before its first join a worker rehearses one cycle over the whole fleet (answers discarded), so its first
+real answers are not slowed by cold code paths.
+States and nominals of the vehicles another worker serves are kept as raw bytes (parsed only if they
+become this worker's), so a pool of n workers does not parse the whole fleet n times.
+
+Static sharding remains: ``--shard i/n`` restricts this worker to the vehicles whose crc32(id) % n == i
+(the pool then runs among the workers of that shard).
 """
 
 from __future__ import annotations
@@ -47,6 +64,7 @@ import argparse
 import contextlib
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -54,7 +72,9 @@ from typing import Any
 
 import zenoh
 
+from revision_worker.coverage import CameraFields
 from revision_worker.cycle import STALE_MS, WorkerCycle
+from revision_worker.pool import HANDOFF_S, HEARTBEAT_S, TIMEOUT_S, WorkerPool
 from revision_worker.requests import RoadWindows, parse_nominal, parse_scene, parse_state
 from revisor import contract
 from revisor.contract import MODES
@@ -77,6 +97,7 @@ __all__ = ["STALE_MS", "Worker", "main", "parse_shard"]
 log = logging.getLogger("revisor.worker")
 
 _INTAKE_S = 0.005  # between scenes, parse incoming states and nominals this often
+WARMUP_S = 1.0  # join the pool without a fresh scene after this long (a fleet without perception)
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -91,6 +112,12 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
+def _limits_of(road_map: RoadMap) -> dict[str, float]:
+    v = road_map.vehicle
+    return {"accel_min_mps2": v.accel_min_mps2, "accel_max_mps2": v.accel_max_mps2,
+            "steer_max_rad": v.steer_max_rad}
+
+
 class Worker:
     """The revision worker on a Zenoh session; ``run(stop)`` is the cycle loop, ``close()`` undeclares.
 
@@ -100,14 +127,22 @@ class Worker:
 
     def __init__(self, session: zenoh.Session, road_map: RoadMap, *, mode: str = "full",
                  stale_ms: float = STALE_MS, shard: tuple[int, int] = (0, 1), rate_hz: float = 20.0,
-                 command_cc: str = "drop") -> None:
+                 command_cc: str = "drop", name: str | None = None, pool_timeout_s: float = TIMEOUT_S,
+                 handoff_s: float = HANDOFF_S, warmup_s: float = WARMUP_S) -> None:
         if command_cc not in ("drop", "block"):
             raise ValueError(f"command_cc must be 'drop' or 'block', got {command_cc!r}")
         self.shard = shard
-        self.shard_name = f"{shard[0]}of{shard[1]}"
         self.rejects = RejectLog(log)  # once per cause, rate-limited: a fuzzer cannot flood the log
+        self._shard_text = f"{shard[0]}/{shard[1]}"
+        self.name = name or f"w{os.getpid()}"
+        if any(c in self.name for c in "/*$#?") or not self.name.isprintable():
+            raise ValueError(f"worker name {self.name!r} must be one key chunk")
+        self.pool = WorkerPool(self.name, timeout_s=pool_timeout_s, handoff_s=handoff_s)
         self.core = WorkerCycle(RoadWindows(road_map), mode=mode, stale_ms=stale_ms, shard=shard,
-                                name=self.shard_name, warn=self.rejects.warn)
+                                name=self.name, warn=self.rejects.warn,
+                                cameras=CameraFields(road_map.cameras),
+                                default_limits=_limits_of(road_map))
+        self.core.serving = set()  # nothing until this worker has joined the pool
         self.session = session
         self.command_cc = (zenoh.CongestionControl.BLOCK if command_cc == "block"
                            else zenoh.CongestionControl.DROP)
@@ -121,6 +156,19 @@ class Worker:
         self._new_nominals: dict[str, tuple[bytes, int]] = {}
         self._new_scene: tuple[bytes, int] | None = None
         self._new_mode: bytes | None = None
+        self._known: set[str] = set()  # every vehicle of this shard heard of
+        self._parked_states: dict[str, tuple[bytes, int]] = {}  # raw, of vehicles another worker serves
+        self._parked_nominals: dict[str, tuple[bytes, int]] = {}
+        self._serving: set[str] = set()
+        self.joined = False
+        self._warmup_s = warmup_s
+        self._gate_s = time.monotonic()  # (re)start: a scene received after this lets the worker join
+        self._fresh_scene_s = -math.inf  # when the last scene with a fresh stamp arrived
+        self._last_hb_s = -math.inf
+        self._hb_seq = 0
+        self._ignore_hb_until: dict[str, float] = {}  # a heartbeat overtaking its worker's token loss
+        self.rejoins = 0
+        self._cycles_joined = 0  # cycles run since joining (in the heartbeat: peers count it once >= 1)
         self._status_pub = session.declare_publisher(contract.key_worker_status(),
                                                      congestion_control=zenoh.CongestionControl.DROP,
                                                      priority=zenoh.Priority.DATA_LOW)
@@ -130,7 +178,13 @@ class Worker:
             session.declare_subscriber(contract.key_scene(), self._on_scene),
             session.declare_subscriber(contract.key_worker_mode(), self._on_mode),
         ]
-        self._token = session.liveliness().declare_token(contract.key_alive("worker", self.shard_name))
+        self._hb_pub = session.declare_publisher(contract.key_worker_heartbeat(self.name),
+                                                 congestion_control=zenoh.CongestionControl.DROP,
+                                                 priority=zenoh.Priority.REAL_TIME, express=True)
+        self._subs.append(session.declare_subscriber(contract.ALL_WORKER_HEARTBEATS, self._on_heartbeat))
+        self._subs.append(session.liveliness().declare_subscriber(contract.ALL_WORKERS_ALIVE, self._on_alive,
+                                                                   history=True))
+        self._token: Any = None  # declared on joining the pool
         self._last_status = 0.0
 
     @property
@@ -155,6 +209,7 @@ class Worker:
             payload = sample.payload.to_bytes()
             with self._lock:
                 self._new_states[vid] = (payload, time.time_ns())
+                self._known.add(vid)
 
     def _on_nominal(self, sample: zenoh.Sample) -> None:
         vid = self._mine(str(sample.key_expr))
@@ -162,6 +217,36 @@ class Worker:
             payload = sample.payload.to_bytes()
             with self._lock:
                 self._new_nominals[vid] = (payload, time.time_ns())
+                self._known.add(vid)
+
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        # Judged by arrival on this clock, not by the stamp inside: another host's clock cannot fake it.
+        peer = str(sample.key_expr).rsplit("/", 1)[-1]
+        now_s = time.monotonic()
+        try:
+            beat = contract.decode_json(sample.payload.to_bytes())
+        except InputError:
+            return
+        if beat.get("shard") != self._shard_text:
+            return  # a worker of another static shard: not in this pool
+        cycles = beat.get("cycles")
+        if not isinstance(cycles, int) or cycles < 1:
+            # Joined but not one cycle done yet: its vehicles stay with their old owners until it has
+            # answered (a joiner slow to its first cycle left 480 ms without a command on a loaded box).
+            return
+        with self._lock:
+            if now_s >= self._ignore_hb_until.get(peer, -math.inf):
+                self.pool.heard(peer, now_s)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        peer = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.DELETE and peer != self.name:
+            with self._lock:
+                self.pool.lost(peer)
+                # Heartbeats travel on another priority than the token's withdrawal: one sent just before
+                # the death may arrive just after it. A worker that is really back beats again anyway.
+                self._ignore_hb_until[peer] = time.monotonic() + 2 * HEARTBEAT_S
+            log.info("pool: worker %s left (token withdrawn)", peer)
 
     def _on_scene(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
@@ -191,10 +276,23 @@ class Worker:
             payload, rx_ns = scene
             try:
                 arr, header = contract.decode_array(payload)
-                core.set_scene(parse_scene(arr, header), rx_ns)
+                parsed = parse_scene(arr, header)
+                core.set_scene(parsed, rx_ns)
                 new_scene = True
+                if abs(time.time_ns() - parsed.stamp_ns) <= core.stale_ns:
+                    self._fresh_scene_s = time.monotonic()
             except (InputError, ValueError) as exc:
                 core.set_scene(None, rx_ns, str(exc))
+        serving = self._serving
+        for vid in [v for v in states if v not in serving]:
+            self._parked_states[vid] = states.pop(vid)
+        for vid in [v for v in nominals if v not in serving]:
+            self._parked_nominals[vid] = nominals.pop(vid)
+        self._parse(states, nominals)
+        return new_scene
+
+    def _parse(self, states: dict[str, tuple[bytes, int]], nominals: dict[str, tuple[bytes, int]]) -> None:
+        core = self.core
         for vid, (payload, rx_ns) in states.items():
             try:
                 state = parse_state(payload, vid)  # the one typed decoder (revisor.messages.State)
@@ -209,7 +307,77 @@ class Worker:
                 core.set_nominal(vid, None, rx_ns, str(exc))
             else:
                 core.set_nominal(vid, nominal, rx_ns)
-        return new_scene
+
+    # ------------------------------------------------------------------ the pool
+    def _update_serving(self, now_s: float) -> None:
+        """Which vehicles this worker answers now; newly taken ones get their parked messages parsed."""
+        if not self.joined:
+            serving: set[str] = set()
+        else:
+            with self._lock:
+                known = sorted(self._known)
+                serving = self.pool.serves(known, now_s)
+        taken = serving - self._serving
+        if taken:
+            states = {v: self._parked_states.pop(v) for v in taken if v in self._parked_states}
+            nominals = {v: self._parked_nominals.pop(v) for v in taken if v in self._parked_nominals}
+            self._parse(states, nominals)
+        self._serving = serving
+        self.core.serving = serving
+
+    def _maybe_join(self, now_s: float) -> None:
+        if self.joined:
+            return
+        if self._fresh_scene_s < self._gate_s and now_s - self._gate_s < self._warmup_s:
+            return
+        if self._token is None:  # the first join: rehearse, then announce
+            self._rehearse()
+            self._token = self.session.liveliness().declare_token(contract.key_alive("worker", self.name))
+        self.joined = True
+        self._cycles_joined = 0
+        self._heartbeat(now_s)
+        with self._lock:
+            live = self.pool.live(now_s)
+        log.info("pool: %s joined (live workers: %s)", self.name, ", ".join(live))
+
+    def _rehearse(self) -> None:
+        """One cycle over every vehicle heard of, its answers thrown away: the first real cycle after
+        joining must not be the first cycle this process runs (cold code paths made a joiner's first
+        answers late on a loaded box: 250 ms without a command around a join)."""
+        self._parse(dict(self._parked_states), dict(self._parked_nominals))  # the parked copies stay
+        core, saved = self.core, dict(self.core.stats)
+        core.serving = None
+        try:
+            core.step(time.time_ns())
+        except Exception:
+            log.exception("rehearsal cycle failed")
+        finally:
+            core.serving = set()
+            core.stats.update(saved)
+
+    def _has_peers(self) -> bool:
+        return len(self.pool.last_live) > 1
+
+    def _leave_after_freeze(self, now_s: float, stood_s: float) -> None:
+        """This worker stood still (SIGSTOP, a stall) past the pool timeout: the others have taken its
+        vehicles and everything it holds is old. Stop answering and rejoin on the next fresh scene."""
+        self.rejoins += 1
+        self.joined = False
+        self._gate_s = now_s
+        with self._lock:
+            self.pool.resumed(now_s)
+        self._update_serving(now_s)
+        log.warning("pool: %s stood still for %.0f ms (> %.0f ms): left the pool, rejoining on a fresh scene",
+                    self.name, stood_s * 1e3, self.pool.timeout_s * 1e3)
+
+    def _heartbeat(self, now_s: float) -> None:
+        self._last_hb_s = now_s
+        self._hb_seq += 1
+        with contextlib.suppress(Exception):
+            self._hb_pub.put(contract.encode_json(contract.stamp(
+                {"worker": self.name, "shard": self._shard_text, "serving": len(self._serving),
+                 "cycles": self._cycles_joined},
+                self._hb_seq)))
 
     def _apply_mode(self, payload: bytes) -> None:
         try:
@@ -234,6 +402,8 @@ class Worker:
 
     def cycle(self) -> int:
         """Decode what arrived, run one core cycle, stamp and publish; returns how many commands went out."""
+        start_s = time.monotonic()
+        self._update_serving(start_s)
         self._intake()
         t0 = time.perf_counter_ns()
         out = self.core.step(time.time_ns())
@@ -241,6 +411,13 @@ class Worker:
             for vid in set(self._publishers) - set(self.core.vehicle_ids()):
                 with contextlib.suppress(Exception):
                     self._publishers.pop(vid).undeclare()
+        stood_s = time.monotonic() - start_s
+        # Frozen mid-cycle while others could take over: they have, and these answers are on old inputs.
+        # (A lone worker sends them: nobody else would, and the vehicles refuse whatever is too old.)
+        if stood_s > self.pool.timeout_s and self._has_peers():
+            self._leave_after_freeze(time.monotonic(), stood_s)
+            self.core.stats["commands"] -= len(out)
+            return 0
         sent = 0
         for vid, body in out:
             seq = self._seq[vid] = self._seq.get(vid, 0) + 1
@@ -254,6 +431,8 @@ class Worker:
                 continue
             self._publisher(vid).put(payload)
             sent += 1
+        if self.joined:
+            self._cycles_joined += 1
         stats = self.core.stats
         stats["commands"] -= len(out) - sent  # the status counts the commands that went out
         stats["last_cycle_us"] = (time.perf_counter_ns() - t0) // 1000  # including the puts
@@ -263,8 +442,9 @@ class Worker:
         self._last_status = time.monotonic()
         cc = "block" if self.command_cc == zenoh.CongestionControl.BLOCK else "drop"
         core = self.core
-        msg = contract.stamp({"mode": core.mode, "shard": f"{self.shard[0]}/{self.shard[1]}",
-                              "stale_ms": core.stale_ns / 1e6, "vehicles": len(core.vehicle_ids()),
+        shard = f"{self.shard[0]}/{self.shard[1]}" if self.shard[1] > 1 else self.name
+        msg = contract.stamp({"mode": core.mode, "shard": shard,
+                              "stale_ms": core.stale_ns / 1e6, "vehicles": len(self._serving),
                               "command_cc": cc, **core.stats}, 0)
         with contextlib.suppress(Exception):
             self._status_pub.put(contract.encode_json(msg))
@@ -273,13 +453,19 @@ class Worker:
         """Cycle on every new scene (or after a period without one). Between scenes the thread wakes every
         few ms to parse states and nominals as they come, so a cycle starts with little left to parse."""
         self._publish_status()
-        last_cycle = time.monotonic()
+        last_cycle = mark = time.monotonic()
         while not stop.is_set():
             self._wake.wait(_INTAKE_S)
             self._wake.clear()
             if stop.is_set():
                 break
             try:
+                now_s = time.monotonic()
+                if now_s - mark > self.pool.timeout_s and self.joined and self._has_peers():
+                    self._leave_after_freeze(now_s, now_s - mark)
+                self._maybe_join(now_s)
+                if self.joined and now_s - self._last_hb_s >= HEARTBEAT_S:
+                    self._heartbeat(now_s)
                 # Without scenes a cycle still runs every 1.5 periods (so staleness is noticed); not every
                 # period, which would add cycles between slightly late scenes.
                 if self._intake() or time.monotonic() - last_cycle >= 1.5 * self.period_s:
@@ -287,11 +473,12 @@ class Worker:
                     self.cycle()
             except Exception:
                 log.exception("revision cycle failed")
+            mark = time.monotonic()
             if time.monotonic() - self._last_status >= 1.0:
                 self._publish_status()
 
     def close(self) -> None:
-        entities = [*self._subs, self._token, self._status_pub, *self._publishers.values()]
+        entities = [*self._subs, self._token, self._status_pub, self._hb_pub, *self._publishers.values()]
         for entity in entities:
             with contextlib.suppress(Exception):
                 entity.undeclare()
@@ -305,7 +492,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--stale-ms", type=float, default=STALE_MS,
                    help=f"perception / ego state older than this gives a stale fallback (ms, default "
                         f"{STALE_MS:g})")
-    p.add_argument("--shard", default="0/1", help="i/n: serve the vehicles with crc32(id) %% n == i")
+    p.add_argument("--shard", default="0/1",
+                   help="i/n: only the vehicles with crc32(id) %% n == i (static; default: the whole pool)")
+    p.add_argument("--name", default="", help="this worker's name in the pool (default w<pid>; unique)")
+    p.add_argument("--pool-timeout-ms", type=float, default=TIMEOUT_S * 1e3,
+                   help="a peer not heard for this long is out of the pool (default %(default)g)")
+    p.add_argument("--warmup-ms", type=float, default=WARMUP_S * 1e3,
+                   help="join the pool without a fresh scene after this long (default %(default)g)")
     p.add_argument("--rate-hz", type=float, default=20.0,
                    help="cycle rate when no scene arrives (default 20; scenes trigger cycles themselves)")
     p.add_argument("--command-cc", choices=("drop", "block"), default="drop",
@@ -339,8 +532,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         road_map = fetch_map(session, args.map)
         worker = Worker(session, road_map, mode=args.mode, stale_ms=args.stale_ms, shard=shard,
-                        rate_hz=args.rate_hz, command_cc=args.command_cc)
-        print(f"worker: shard {shard[0]}/{shard[1]} mode={args.mode} stale={args.stale_ms:g} ms "
+                        rate_hz=args.rate_hz, command_cc=args.command_cc, name=args.name or None,
+                        pool_timeout_s=args.pool_timeout_ms * 1e-3, warmup_s=args.warmup_ms * 1e-3)
+        print(f"worker: {worker.name} shard {shard[0]}/{shard[1]} mode={args.mode} "
+              f"stale={args.stale_ms:g} ms "
               f"map={road_map.name}, connected to {' '.join(endpoints)}", flush=True)
         worker.run(stop)
     finally:

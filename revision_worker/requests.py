@@ -142,6 +142,8 @@ class SceneArrays:
     stamp_ns: int
     seq: int | None
     resolution_m: float | None = None
+    cameras: frozenset[str] = frozenset()  # the cameras whose frames were fused (header camera_stamps)
+    dropped: frozenset[str] = frozenset()  # the cameras the fusion left out as stale (header dropped)
 
     @staticmethod
     def empty(stamp_ns: int) -> SceneArrays:
@@ -182,7 +184,15 @@ def parse_scene(arr: NDArray[Any], header: Mapping[str, Any]) -> SceneArrays:
     return SceneArrays(obstacles=obs, labels=lab, unlabelled=lab == "",
                        reach_m=0.5 * np.hypot(obs[:, 2], obs[:, 3]), speed_mps=speed,
                        stamp_ns=stamp, seq=header.get("seq") if isinstance(header.get("seq"), int) else None,
-                       resolution_m=_positive(header.get("resolution_m")))
+                       resolution_m=_positive(header.get("resolution_m")),
+                       cameras=_names(header.get("camera_stamps")), dropped=_names(header.get("dropped")))
+
+
+def _names(value: Any) -> frozenset[str]:
+    """Camera names from a header's ``{camera: stamp}`` (or a list); anything else is no camera."""
+    if isinstance(value, Mapping | list):
+        return frozenset(str(c) for c in list(value)[:256] if isinstance(c, str))
+    return frozenset()
 
 
 def _positive(value: Any) -> float | None:

@@ -20,6 +20,7 @@ key expression                             codec      what
 ``revisor/status/worker/mode``             JSON       each worker's current mode ``{"mode", "shard", ...}``
 ``revisor/control/sim``                    JSON       ``{"command": "pause"|"resume"}`` or ``{"command":
                                                       "disturb", "vehicle": id, "kind": "brake"|"cut_in"}``
+``revisor/status/worker/heartbeat/{name}``  JSON      a pool worker's heartbeat, every 40 ms
 ``revisor/alive/{role}/{name}``            —          liveliness tokens of every process
 =========================================  =========  =====================================================
 
@@ -121,6 +122,11 @@ def key_worker_status() -> str:
     return f"{PREFIX}/status/worker/mode"
 
 
+def key_worker_heartbeat(name: str) -> str:
+    """Where a worker of the pool beats every 40 ms (``revision_worker.pool``: a frozen one stops)."""
+    return f"{PREFIX}/status/worker/heartbeat/{name}"
+
+
 def key_sim_control() -> str:
     return f"{PREFIX}/control/sim"
 
@@ -139,6 +145,8 @@ ALL_SUPPLEMENTARY = f"{PREFIX}/perception/*/supplementary"
 ALL_ALIVE = f"{PREFIX}/alive/**"
 # One token per simulated vehicle, declared by the process that runs it: who exists (an invented id has none).
 ALL_VEHICLES_ALIVE = f"{PREFIX}/alive/vehicle/*"
+ALL_WORKERS_ALIVE = f"{PREFIX}/alive/worker/*"
+ALL_WORKER_HEARTBEATS = f"{PREFIX}/status/worker/heartbeat/*"
 
 
 def vehicle_id_of(key: str) -> str:

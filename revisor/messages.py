@@ -71,8 +71,10 @@ class _Message(msgspec.Struct, kw_only=True, omit_defaults=False):
 class LimitsMsg(msgspec.Struct, kw_only=True):
     """A vehicle's actuator bounds, as its state declares them (the revision respects these)."""
 
-    accel_min_mps2: Finite
-    accel_max_mps2: Finite
+    # Bounded beyond anything a road vehicle can do (a car brakes at ~ -10 m/s^2; 2 g = 20): a state
+    # claiming -100 would otherwise make every fallback a -100 m/s^2 command.
+    accel_min_mps2: Annotated[float, msgspec.Meta(ge=-20.0, lt=0.0)]
+    accel_max_mps2: Annotated[float, msgspec.Meta(gt=0.0, le=20.0)]
     steer_max_rad: Annotated[float, msgspec.Meta(gt=0.0, lt=1.5)]  # as the revision core requires
 
     def __post_init__(self) -> None:
@@ -102,6 +104,10 @@ class State(_Message, kw_only=True):
     role: Name | None = None
     disturbance: Name | None = None
     cmd_status: Name | None = None
+    cmd_worker: Name | None = None  # the applied revised command: who sent it, on which inputs, arrival
+    cmd_nominal_stamp_ns: Stamp | None = None
+    cmd_frame_stamp_ns: Stamp | None = None
+    cmd_rx_ns: Stamp | None = None
     limits: LimitsMsg | None = None
     extras: Annotated[list[Polygon], msgspec.Meta(max_length=64)] | None = None  # vehicle frame
 

@@ -28,6 +28,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_CONNECT_TIMEOUT_MS = 10_000
 # Liveliness lease: a frozen process's token disappears after about this long (default zenoh: 10 s).
 DEFAULT_LEASE_MS = 2_000
+RECONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 
 
 def _as_list(endpoints: str | Iterable[str] | None) -> list[str]:
@@ -59,6 +60,10 @@ def client_config(connect: str | Iterable[str] = DEFAULT_ENDPOINT, *,
     # Wait for the router at open() (retrying) rather than raising at once.
     cfg.insert_json5("connect/timeout_ms", str(int(timeout_ms)))
     cfg.insert_json5("connect/exit_on_failure", "true")
+    # After the router went away (a hub restart), retry every 100 ms rising to 500 ms, not zenoh's 1 s
+    # rising to 4 s: a client then rejoins a new hub within ~0.5 s instead of ~3.3 s (the vehicles stand on
+    # their watchdogs meanwhile). One TCP SYN per retry on loopback/LAN costs nothing.
+    cfg.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
     _common(cfg, lease_ms)
     return cfg
 

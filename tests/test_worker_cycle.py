@@ -36,11 +36,15 @@ TELEMETRY = ("mode", "solve_us", "perception_stamp_ns", "scene_seq", "nominal_se
 SHARD_IDS = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-", min_size=1, max_size=12)
 
 
-def _state(vid: str, s_m: float, stamp_ns: int | None = NOW, speed: float = 1.0):
+def _pose_state_msg(s_m: float, speed: float = 1.0) -> dict:
     x, y, yaw = ROAD.pose_at(s_m, LANE_D_M)
-    msg = {"x_m": x, "y_m": y, "yaw_rad": yaw, "speed_mps": speed, "length_m": 0.45, "width_m": 0.18,
-           "wheelbase_m": 0.27, "limits": {"accel_min_mps2": ACCEL_MIN, "accel_max_mps2": 1.5,
-                                           "steer_max_rad": 0.5}}
+    return {"x_m": x, "y_m": y, "yaw_rad": yaw, "speed_mps": speed, "length_m": 0.45, "width_m": 0.18,
+            "wheelbase_m": 0.27, "limits": {"accel_min_mps2": ACCEL_MIN, "accel_max_mps2": 1.5,
+                                            "steer_max_rad": 0.5}}
+
+
+def _state(vid: str, s_m: float, stamp_ns: int | None = NOW, speed: float = 1.0):
+    msg = _pose_state_msg(s_m, speed)
     if stamp_ns is not None:
         msg["stamp_ns"] = stamp_ns
     return parse_state(msg, vid)

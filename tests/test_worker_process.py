@@ -71,6 +71,8 @@ class FleetDouble:
         self.vehicles = {"v1": 2.0, "v2": 23.0, "v3": 12.0}  # arc lengths; v3 sends bad nominals
         self.nominal = {"v1": (1.5, 0.0), "v2": (0.5, 0.0)}
         self.obstacle_s = 2.8  # a stopped car 0.35 m ahead of v1 (bumper to bumper)
+        self.state_skew_ns: dict[str, int] = {}  # a vehicle whose clock runs ahead (+) or behind (-)
+        self.scene_skew_ns = 0  # the hub's clock
         self.revised: dict[str, list[tuple[int, dict]]] = defaultdict(list)
         self.status: list[dict] = []
         self._stop = threading.Event()
@@ -96,8 +98,9 @@ class FleetDouble:
                          "width_m": 0.18, "wheelbase_m": 0.27,
                          "limits": {"accel_min_mps2": ACCEL_MIN, "accel_max_mps2": 1.5,
                                     "steer_max_rad": 0.5}}
-                payload = contract.encode_json(contract.stamp(state, self._seq, vid))
-                self.session.put(contract.key_state(vid), payload)
+                msg = contract.stamp(state, self._seq, vid)
+                msg["stamp_ns"] += self.state_skew_ns.get(vid, 0)
+                self.session.put(contract.key_state(vid), contract.encode_json(msg))
             for vid, (a, d) in self.nominal.items():
                 msg = contract.stamp({"accel_mps2": a, "steer_rad": d}, self._seq, vid)
                 self.session.put(contract.key_nominal(vid), contract.encode_json(msg))
@@ -111,7 +114,8 @@ class FleetDouble:
                 rows.append([x, y, 0.45, 0.18, yaw, 0.0, 0.0, geometry.KIND_DETECTED])
                 labels.append("car9")
                 self.session.put(contract.key_scene(), contract.encode_array(
-                    np.array(rows), stamp_ns=time.time_ns(), seq=self._seq, labels=labels))
+                    np.array(rows), stamp_ns=time.time_ns() + self.scene_skew_ns, seq=self._seq,
+                    labels=labels))
             time.sleep(0.05)
 
     def since(self, vid: str, t0_ns: int) -> list[dict]:
@@ -240,4 +244,35 @@ def test_stale_perception_gives_the_fallback(fleet):
         assert 0.15 <= elapsed <= 0.6, elapsed  # 200 ms threshold + at most a cycle or two
     finally:
         fleet.publish_scene = True
+    fleet.wait_for("v2", lambda m: m["status"] == "passthrough")
+
+
+@pytest.mark.parametrize(("skew_ms", "reason"), [(500, "clock skew"), (-300, "stale ego state"), (30, None)])
+def test_a_vehicle_clock_ahead_or_behind_gives_the_fallback_within_tolerance_it_does_not(fleet, skew_ms,
+                                                                                         reason):
+    """Stamps are judged on the worker's clock: older than 200 ms is stale, more than 50 ms ahead is not
+    believed (clock skew); a skew within the tolerance changes nothing."""
+    fleet.wait_for("v2", lambda m: m["status"] == "passthrough")
+    fleet.state_skew_ns["v2"] = int(skew_ms * 1e6)
+    try:
+        time.sleep(0.3)
+        if reason is None:
+            m = fleet.wait_for("v2", lambda m: True)
+            assert m["status"] == "passthrough", m["reason"]
+        else:
+            m = fleet.wait_for("v2", lambda m: m["status"] == "fallback")
+            assert reason in m["reason"] and m["accel_mps2"] == ACCEL_MIN
+    finally:
+        fleet.state_skew_ns.clear()
+    fleet.wait_for("v2", lambda m: m["status"] == "passthrough")
+
+
+def test_a_scene_stamped_ahead_is_not_believed(fleet):
+    fleet.wait_for("v2", lambda m: m["status"] == "passthrough")
+    fleet.scene_skew_ns = int(1e9)
+    try:
+        m = fleet.wait_for("v2", lambda m: m["status"] == "fallback")
+        assert "stale perception (clock skew" in m["reason"]
+    finally:
+        fleet.scene_skew_ns = 0
     fleet.wait_for("v2", lambda m: m["status"] == "passthrough")

@@ -14,7 +14,14 @@ monotonic time ``now_s`` and the messages it received. Per vehicle:
   picks the cut-in's target lane and switches to it; the library says what to steer at and whether to
   force an acceleration, and when the disturbance is over.
 * **revised commands** (:meth:`VehicleAgent.on_revised`): validated (finite numbers, right id, not older
-  than the watchdog time); the latest one is applied.
+  than the watchdog time, not stamped more than ``MAX_AHEAD_S`` in the future by the worker's clock, and
+  a revision whose nominal or camera frame is older than ``INPUT_STALE_S`` is refused as stale); the
+  latest one is applied. **Two answers to one nominal** (a pool hand-over, a worker that wakes up from a
+  freeze): while the applied command is live (younger than the watchdog time), a command is applied only
+  if it answers a nominal at least as new *and* a perception frame at least as new, one of them newer:
+  the first valid answer to given inputs wins, a second one (or one on older inputs) is dropped as
+  ``superseded`` (not a fault: counted, not logged). After the watchdog fired, any valid command is taken
+  (a planner restarted with another clock is not locked out).
 * **watchdog**: when no valid revised command arrived for ``watchdog_s`` (default 0.2 s), the vehicle
   brakes at full braking (``accel_min_mps2``), holding the wheel, until it stops; ``watchdog`` is true in
   its state meanwhile. A vehicle with ``revised=False`` applies its own nominal and has no watchdog.
@@ -29,6 +36,8 @@ import time
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+import numpy as np
+
 from revisor.errors import InputError
 from revisor.fleet_scenarios import DisturbanceSpec, VehicleSpec
 from revisor.maps import RoadMap
@@ -39,6 +48,15 @@ from vehicle_agents.dynamics import VehicleParams, VehicleState, step
 from vehicle_agents.planners import IdmParams, LaneFollower, Neighbour, pure_pursuit_steer
 
 WATCHDOG_S = 0.2  # no revised command for this long -> brake to a stop
+# A stamp this far ahead of the vehicle's clock is not believed: clocks are assumed synchronised (NTP) to
+# better than this, and a worker whose clock runs ahead would otherwise hide that its commands are old.
+MAX_AHEAD_S = 0.05
+OWN_MARGIN_M = 0.04  # two cells of the sandbox grid: a grid box of a load is that much larger than the load
+# A revision (not a fallback) on a nominal or a camera frame older than this on arrival is not applied: the
+# worker answers inputs up to 200 ms old, + 100 ms for its cycle and the link. A worker that computed it
+# before a freeze and sent it after is caught here. (Fallbacks brake along the road: always applied.)
+INPUT_STALE_S = 0.3
+SUPERSEDED = "superseded"  # prefix of the reason of a command dropped by the two-answers rule
 
 
 class VehicleAgent:
@@ -62,12 +80,17 @@ class VehicleAgent:
         self._followers: dict[str, LaneFollower] = {}
         self.revised: Revised | None = None  # latest valid revised command
         self.revised_rx_s = -math.inf  # when it arrived (monotonic)
+        self.revised_rx_ns = 0  # ... and on the shared UNIX clock (published in the state)
         self.nominal_cmd: tuple[float, float] | None = None  # own latest nominal (built-in planners)
         self.applied: tuple[float, float] = (0.0, 0.0)
         self.watchdog = spec.revised  # no revised command yet: hold still
         self.disturbance: Disturbance | None = None
         self._next_scripted = [d.at_s for d in spec.disturbances]
         self.rejected = 0
+        self.superseded = 0
+        # The extras' extents in the vehicle frame (x0, y0, x1, y1), for recognising them in the scene.
+        self._extras_boxes = [(min(p[0] for p in poly), min(p[1] for p in poly), max(p[0] for p in poly),
+                               max(p[1] for p in poly)) for poly in spec.extras]
 
     # ------------------------------------------------------------------ planning
     @property
@@ -192,11 +215,39 @@ class VehicleAgent:
             age = ((time.time_ns() if now_ns is None else now_ns) - cmd.stamp_ns) * 1e-9
             if age > self.watchdog_s:
                 raise InputError(f"stale revised command ({age * 1e3:.0f} ms old)")
+            if age < -MAX_AHEAD_S:
+                raise InputError(f"revised command stamped {-age * 1e3:.0f} ms in the future (clock skew)")
+            if cmd.status != "fallback":
+                now = time.time_ns() if now_ns is None else now_ns
+                for what, stamp_ns in (("nominal", cmd.nominal_stamp_ns), ("frame", cmd.perception_stamp_ns)):
+                    if stamp_ns is not None and (now - stamp_ns) * 1e-9 > INPUT_STALE_S:
+                        raise InputError(f"revision on a {what} {(now - stamp_ns) * 1e-6:.0f} ms old (stale)")
         except InputError as exc:
             self.rejected += 1
             return str(exc)
+        why = self._superseded_by_applied(cmd, now_s)
+        if why is not None:
+            self.superseded += 1
+            return f"{SUPERSEDED}: {why}"
         self.revised = cmd
         self.revised_rx_s = now_s
+        self.revised_rx_ns = time.time_ns() if now_ns is None else now_ns
+        return None
+
+    def _superseded_by_applied(self, cmd: Revised, now_s: float) -> str | None:
+        """Why ``cmd`` must not replace the live applied command (the two-answers rule), or None."""
+        last = self.revised
+        if last is None or now_s - self.revised_rx_s > self.watchdog_s:
+            return None
+        if cmd.nominal_stamp_ns is None or last.nominal_stamp_ns is None:
+            return None  # a fallback for a rejected nominal (braking) answers no nominal: always taken
+        if cmd.nominal_stamp_ns < last.nominal_stamp_ns:
+            return "answers an older nominal than the applied command"
+        new_p, old_p = cmd.perception_stamp_ns or 0, last.perception_stamp_ns or 0
+        if new_p < old_p:
+            return "uses older perception than the applied command"
+        if cmd.nominal_stamp_ns == last.nominal_stamp_ns and new_p == old_p:
+            return f"second answer to the same nominal and frame (from {cmd.worker})"
         return None
 
     def command(self, now_s: float) -> tuple[float, float]:
@@ -221,6 +272,7 @@ class VehicleAgent:
     def state_message(self, paused: bool = False) -> dict[str, Any]:
         """The state as published on ``revisor/vehicle/{id}/state`` (before the envelope)."""
         s, p = self.state, self.params
+        r = None if self.watchdog else self.revised
         msg: dict[str, Any] = {
             "x_m": s.x_m, "y_m": s.y_m, "yaw_rad": s.yaw_rad, "speed_mps": s.speed_mps,
             "length_m": p.length_m, "width_m": p.width_m, "wheelbase_m": p.wheelbase_m,
@@ -229,12 +281,33 @@ class VehicleAgent:
             "lane": self.lane_id, "role": self.spec.role, "revised": self.spec.revised,
             "disturbance": self.disturbance.kind if self.disturbance else None,
             "cmd_status": "watchdog" if self.watchdog else (self.revised.status if self.revised else None),
+            # Which command the wheels follow (who sent it, on which inputs, when it arrived): lets anyone
+            # check from the states alone that no command was applied stale (docs/reliability.md).
+            "cmd_worker": r.worker if r is not None else None,
+            "cmd_nominal_stamp_ns": r.nominal_stamp_ns if r is not None else None,
+            "cmd_frame_stamp_ns": r.perception_stamp_ns if r is not None else None,
+            "cmd_rx_ns": self.revised_rx_ns if r is not None else None,
             "limits": {"accel_min_mps2": p.accel_min_mps2, "accel_max_mps2": p.accel_max_mps2,
                        "steer_max_rad": p.steer_max_rad},
         }
         if self.spec.extras:
             msg["extras"] = [[list(pt) for pt in poly] for poly in self.spec.extras]
         return msg
+
+    def own_rows(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """Which scene rows (centres ``xs``, ``ys``) are this vehicle itself: centred on its body or on one
+        of its ``extras`` (a load, an open door: the cameras' grid sees those as boxes of their own),
+        each grown by two grid cells. Without the extras a vehicle with a load saw that load as a leader
+        0.26 m ahead and its planner braked it to a standstill (``sandbox_fleet``'s b2)."""
+        c, s = math.cos(self.state.yaw_rad), math.sin(self.state.yaw_rad)
+        dx, dy = xs - self.state.x_m, ys - self.state.y_m
+        lon, lat = dx * c + dy * s, dy * c - dx * s
+        m = OWN_MARGIN_M
+        half_l, half_w = 0.5 * self.params.length_m, 0.5 * self.params.width_m
+        own = (np.abs(lon) < half_l) & (np.abs(lat) < half_w)
+        for x0, y0, x1, y1 in self._extras_boxes:
+            own |= (lon > x0 - m) & (lon < x1 + m) & (lat > y0 - m) & (lat < y1 + m)
+        return own
 
     def as_neighbour(self) -> Neighbour:
         s, p = self.state, self.params

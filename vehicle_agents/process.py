@@ -41,33 +41,41 @@ from revisor.transport import (
     setup_logging,
     stop_on_signals,
 )
-from vehicle_agents.agent import WATCHDOG_S, VehicleAgent
+from vehicle_agents.agent import SUPERSEDED, WATCHDOG_S, VehicleAgent
 from vehicle_agents.planners import Neighbour
 
 log = logging.getLogger("revisor.vehicles")
 
 SCENE_STALE_S = 0.5  # an older scene is not used by the planners
+MAX_SAMPLES = 100_000  # per vehicle and series: 80 min of commands at 20 Hz, ~2.4 MB per vehicle at most
 
 
 class VehicleStats:
-    """Counters and latency samples of one vehicle's revised commands (for the benchmark)."""
+    """Counters and latency samples of one vehicle's revised commands (for the benchmark).
 
-    def __init__(self) -> None:
+    The samples are kept only when someone will read them (``--stats-out``: ``keep_samples``), and even
+    then at most ``MAX_SAMPLES`` of each (the newest): a benchmark run may last hours.
+    """
+
+    def __init__(self, keep_samples: bool = True) -> None:
         self.received = 0
         self.rejected = 0
-        self.e2e_ms: list[float] = []
-        self.nominal_ms: list[float] = []
+        self.superseded = 0  # second answers to one nominal (pool hand-over), dropped by the vehicle's rule
+        n = MAX_SAMPLES if keep_samples else 0
+        self.e2e_ms: collections.deque[float] = collections.deque(maxlen=n)
+        self.nominal_ms: collections.deque[float] = collections.deque(maxlen=n)
         self.watchdog_ticks = 0
         self.first_rx_s: float | None = None
         self.last_rx_s: float | None = None
-        self.rx_s: list[float] = []  # arrival times (monotonic), for missed-cycle counts
+        self.rx_s: collections.deque[float] = collections.deque(maxlen=n)  # arrival times (monotonic)
         self.applied_from: collections.Counter[str] = collections.Counter()  # accepted commands per "worker"
 
     def as_dict(self) -> dict[str, Any]:
-        return {"received": self.received, "rejected": self.rejected, "e2e_ms": self.e2e_ms,
-                "nominal_to_revised_ms": self.nominal_ms, "watchdog_ticks": self.watchdog_ticks,
-                "first_rx_s": self.first_rx_s, "last_rx_s": self.last_rx_s,
-                "rx_s": [round(t, 4) for t in self.rx_s], "applied_from": dict(self.applied_from)}
+        return {"received": self.received, "rejected": self.rejected, "superseded": self.superseded,
+                "e2e_ms": list(self.e2e_ms), "nominal_to_revised_ms": list(self.nominal_ms),
+                "watchdog_ticks": self.watchdog_ticks, "first_rx_s": self.first_rx_s,
+                "last_rx_s": self.last_rx_s, "rx_s": [round(t, 4) for t in self.rx_s],
+                "applied_from": dict(self.applied_from)}
 
 
 class FleetProcess:
@@ -90,7 +98,7 @@ class FleetProcess:
         self.stats_from_s = now + stats_warmup_s  # samples before this are not counted (start-up)
         self.agents = {vid: VehicleAgent(scenario.vehicle(vid), scenario.road_map, now, watchdog_s=watchdog_s)
                        for vid in ids}
-        self.stats = {vid: VehicleStats() for vid in ids}
+        self.stats = {vid: VehicleStats(record_samples) for vid in ids}
         self.paused = False
         self._seq = 0
         self._inbox: dict[str, tuple[dict[str, Any], float]] = {}
@@ -190,7 +198,9 @@ class FleetProcess:
             reason = self.agents[vid].on_revised(msg, now_s, now_ns)
             if not reason:
                 self.stats[vid].applied_from[str(msg.worker)] += 1
-            if reason:
+            elif reason.startswith(SUPERSEDED):
+                self.stats[vid].superseded += 1  # expected during a worker hand-over: no warning
+            else:
                 self.stats[vid].rejected += 1
                 self._warn(vid, f"{vid}: rejected revised command: {reason}")
 
@@ -211,14 +221,11 @@ class FleetProcess:
             self._scene = None
             return np.zeros((0, 8)), []
         keep = np.array([not (isinstance(lb, str) and lb in self.agents) for lb in labels], dtype=bool)
-        # The hub's rows are track ids: an own vehicle is the row centred on its body.
+        # The hub's rows are track ids: an own vehicle is the row centred on its body or on its load/door.
         for a in self.agents.values():
             if not keep.any():
                 break
-            c, s = math.cos(a.state.yaw_rad), math.sin(a.state.yaw_rad)
-            dx, dy = arr[:, 0] - a.state.x_m, arr[:, 1] - a.state.y_m
-            keep &= ~((np.abs(dx * c + dy * s) < 0.5 * a.params.length_m)
-                      & (np.abs(dy * c - dx * s) < 0.5 * a.params.width_m))
+            keep &= ~a.own_rows(arr[:, 0], arr[:, 1])
         idx = np.flatnonzero(keep)
         return arr[idx], [labels[i] for i in idx.tolist()]
 
