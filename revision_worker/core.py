@@ -300,8 +300,8 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
     u, status = _SOLVER.solve(u0, qp.q_diag, qp.G, qp.b, qp.u_min, qp.u_max)
     if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
         a_u, t_u = float(u[0]), float(u[1])
-        prm_ = inp.params
-        if prm_.brake_before_steer and prm_.gatekeeper and abs(t_u - t0) > _STEER_SAME and in_bounds:
+        prm = inp.params
+        if prm.brake_before_steer and prm.gatekeeper and abs(t_u - t0) > _STEER_SAME and in_bounds:
             a_b = braking_only(qp, a0, t0)
             if a_b is not None and gate.ok(a_b, t0):
                 response.update(accel_mps2=a_b, steer_rad=inp.nominal_steer_rad, status="revised",
@@ -378,52 +378,40 @@ class _Gate:
             self.obs = obs[near]
 
     def check(self, accel_mps2: np.ndarray, tan_steer: np.ndarray) -> Verdict:
+        self.last = self._verdict(accel_mps2, tan_steer, self.prm)
+        return self.last
+
+    def _verdict(self, accel_mps2: np.ndarray, tan_steer: np.ndarray, prm: GatekeeperParams) -> Verdict:
+        """The candidates' verdict with ``prm`` (the gate's own, or :meth:`ok_through`'s longer hold; the
+        obstacle sets do not depend on the hold, so they are built once for both)."""
         if self.obs.shape[0] == 0:
             c = len(accel_mps2)
-            self.last = Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
-            return self.last
+            return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
         if _kernel is not None and USE_KERNEL:
             road = self.road.arrays() if self.road is not None else _NO_ROAD
+            params = _KERNEL_PARAMS if prm is self.prm else _kernel.params_vector(prm)
             v, first, which = _kernel.check(self.inp.ego, self.accel_min,
                                             np.asarray(accel_mps2, dtype=np.float64),
                                             np.asarray(tan_steer, dtype=np.float64), self.obs,
-                                            self.road is not None, *road, _KERNEL_PARAMS, self.lateral_mps,
+                                            self.road is not None, *road, params, self.lateral_mps,
                                             self.inp.limits.steer_max_rad, self.heading_error_rad,
                                             self.steps)
-            self.last = Verdict(v, first, which)
-            return self.last
+            return Verdict(v, first, which)
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,
                                        self.steps, self.lateral_mps, self.heading_error_rad)
-        roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, self.accel_min, self.road, self.prm,
+        roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, self.accel_min, self.road, prm,
                            self.steps, self.inp.limits.steer_max_rad)
-        self.last = verify(self.inp.ego, roll, self._sets, self.prm)
-        return self.last
+        return verify(self.inp.ego, roll, self._sets, prm)
 
     def ok(self, accel_mps2: float, tan_steer: float) -> bool:
         return bool(self.check(np.array([accel_mps2]), np.array([tan_steer])).verified[0])
 
     def ok_through(self, accel_mps2: float, tan_steer: float) -> bool:
         """The candidate held for the whole horizon, no braking backup after it: clear of every motion
-        set? (:func:`_drive_through`)."""
-        if self.obs.shape[0] == 0:
-            return True
-        hold_s = self.steps * self.prm.dt_s
-        a, t = np.array([accel_mps2]), np.array([tan_steer])
-        if _kernel is not None and USE_KERNEL:
-            road = self.road.arrays() if self.road is not None else _NO_ROAD
-            p = _KERNEL_PARAMS.copy()
-            p[0] = hold_s
-            v, _, _ = _kernel.check(self.inp.ego, self.accel_min, a, t, self.obs, self.road is not None,
-                                    *road, p, self.lateral_mps, self.inp.limits.steer_max_rad,
-                                    self.heading_error_rad, self.steps)
-            return bool(v[0])
-        prm = dataclasses.replace(self.prm, hold_s=hold_s)
-        sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, prm, self.steps,
-                             self.lateral_mps, self.heading_error_rad)
-        roll = ego_rollout(self.inp.ego, a, t, self.accel_min, self.road, prm, self.steps,
-                           self.inp.limits.steer_max_rad)
-        return bool(verify(self.inp.ego, roll, sets, prm).verified[0])
+        set? (:func:`_drive_through`; leaves :attr:`last` as it was)."""
+        prm = dataclasses.replace(self.prm, hold_s=self.steps * self.prm.dt_s)
+        return bool(self._verdict(np.array([accel_mps2]), np.array([tan_steer]), prm).verified[0])
 
     def first_conflict_s(self) -> float:
         """Of the last single-candidate check."""
