@@ -32,6 +32,7 @@ from dashboard.model import FleetModel, Frame, Grid, MapGeometry
 from dashboard.render import Controls, Panels, SceneLayer, top_down_camera
 from revisor import contract
 from revisor.transport import (
+    RX_MAX_FRAME_MESSAGE_BYTES,
     add_config_flag,
     add_connect_flag,
     config_from_file,
@@ -90,7 +91,8 @@ class FleetLink:
                  config: str | None = None) -> None:
         self.inbox = inbox
         # --config: the operator's credential (`revisor up --secure` writes dashboard.json5).
-        self.session = zenoh.open(config_from_file(config, connect)) if config else open_client(connect)
+        self.session = zenoh.open(config_from_file(config, connect)) if config else \
+            open_client(connect, max_message_bytes=RX_MAX_FRAME_MESSAGE_BYTES)  # it shows the camera grids
         self._subs: list[Any] = []
         for key, kind, parse in (
             (contract.ALL_STATES, "state", contract.vehicle_id_of),

@@ -52,7 +52,13 @@ from pathlib import Path
 from typing import Any
 
 from revisor import contract
-from revisor.transport import DEFAULT_CONNECT_TIMEOUT_MS, DEFAULT_LEASE_MS
+from revisor.transport import (
+    DEFAULT_CONNECT_TIMEOUT_MS,
+    DEFAULT_LEASE_MS,
+    RX_MAX_FRAME_MESSAGE_BYTES,
+    RX_MAX_MESSAGE_BYTES,
+    transport_limits,
+)
 
 __all__ = ["DEFAULT_SECRETS_DIR", "Subject", "acl_policy", "fleet_subjects", "make_certificates",
            "write_client_config", "write_client_configs", "write_secrets"]
@@ -171,15 +177,23 @@ def _write_private(path: Path, text: str) -> None:
     os.chmod(path, 0o600)  # an existing file keeps its old mode through O_CREAT
 
 
+def _transport(max_message_bytes: int) -> dict[str, Any]:
+    """The lease, and zenoh's receive cap and shared memory off (see revisor.transport's RX_MAX_*)."""
+    out = transport_limits(max_message_bytes)
+    out["link"]["tx"] = {"lease": DEFAULT_LEASE_MS}
+    return out
+
+
 def _client_config(endpoints: list[str], user: str | None, password: str | None,
-                   tls: Mapping[str, str] | None = None) -> dict[str, Any]:
+                   tls: Mapping[str, str] | None = None,
+                   max_message_bytes: int = RX_MAX_MESSAGE_BYTES) -> dict[str, Any]:
     cfg: dict[str, Any] = {
         "mode": "client",
         "connect": {"endpoints": endpoints, "timeout_ms": DEFAULT_CONNECT_TIMEOUT_MS,
                     "exit_on_failure": True},
         "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"tx": {"lease": DEFAULT_LEASE_MS}}},
+        "transport": _transport(max_message_bytes),
     }
     if user is not None:
         cfg["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}
@@ -189,9 +203,11 @@ def _client_config(endpoints: list[str], user: str | None, password: str | None,
 
 
 def write_client_config(path: Path, endpoints: list[str], user: str | None, password: str | None,
-                        tls: Mapping[str, str] | None = None) -> Path:
+                        tls: Mapping[str, str] | None = None,
+                        max_message_bytes: int = RX_MAX_MESSAGE_BYTES) -> Path:
     """One client config file (JSON, which is JSON5) for ``zenoh.Config.from_file``; mode 0600."""
-    _write_private(path, json.dumps(_client_config(endpoints, user, password, tls), indent=1) + "\n")
+    _write_private(path, json.dumps(_client_config(endpoints, user, password, tls, max_message_bytes),
+                                    indent=1) + "\n")
     return path
 
 
@@ -201,7 +217,7 @@ def router_config_dict(listen: list[str], users_file: Path | None, acl: Mapping[
         "mode": "router", "listen": {"endpoints": listen}, "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "adminspace": {"enabled": True}, "timestamping": {"enabled": True},
-        "transport": {"link": {"tx": {"lease": DEFAULT_LEASE_MS}}},
+        "transport": _transport(RX_MAX_FRAME_MESSAGE_BYTES),  # it reassembles all it forwards, grids too
         "access_control": dict(acl),
     }
     if users_file is not None:
@@ -286,7 +302,11 @@ def write_client_configs(directory: str | Path, endpoints: list[str], users: Map
         return {"root_ca_certificate": str(certs["ca"]), "connect_private_key": str(key),
                 "connect_certificate": str(cert), "enable_mtls": True}
 
-    out = {u: write_client_config(d / f"{u}.json5", endpoints, u, p, tls(u)) for u, p in users.items()}
+    # The operator's dashboard (and a recorder using its file) shows the camera grids: the frame-sized cap.
+    out = {u: write_client_config(d / f"{u}.json5", endpoints, u, p, tls(u),
+                                  RX_MAX_FRAME_MESSAGE_BYTES if u in ("dashboard", "hub") else
+                                  RX_MAX_MESSAGE_BYTES)
+           for u, p in users.items()}
     groups = sorted(u for u in users if u.startswith("vehicles-"))
     if groups:
         out["vehicles"] = write_client_config(d / "vehicles.json5", endpoints, groups[0], users[groups[0]],
