@@ -16,7 +16,10 @@ revised commands (the same recordings the tests in ``tests/test_faults.py`` asse
 * ``bridge-kill``: the bridge of cam0+cam2 killed: share of commands to vehicles only those cameras saw
   that are stale-perception fallbacks;
 * ``memory``: no fault: the vehicle processes' resident memory over 90 s of driving (MB/min, a
-  least-squares slope over samples every 5 s).
+  least-squares slope over samples every 5 s);
+* ``watchdog``: per vehicle timeout of ``--watchdog-ms`` (a list: one fleet each, in one run), 1 worker:
+  false watchdog events (a state turning ``watchdog`` while the worker is alive) per minute over
+  ``--drive-s`` of normal driving, then the worker killed: kill -> watchdog.
 
 Every scenario also reports overlaps (any two vehicle rectangles) and applied revisions that were stale on
 arrival (from the ``cmd_*`` fields of the states). Prints one line per scenario and the load average.
@@ -50,12 +53,13 @@ from tests.conftest import Procs, Recorder, first_overlap, start_hub, wait_until
 from vehicle_agents.agent import INPUT_STALE_S  # noqa: E402
 
 IDS = [v.id for v in load_scenario("sandbox_fleet").vehicles]
-SCENARIOS = ("pool-kill", "shard-kill", "pool-freeze", "single-kill", "hub-restart", "bridge-kill", "memory")
+SCENARIOS = ("pool-kill", "shard-kill", "pool-freeze", "single-kill", "hub-restart", "bridge-kill", "memory",
+             "watchdog")
 MEMORY_S = 90.0  # the memory row: RSS of the vehicle processes sampled over this long after the warm-up
 
 
 class Fleet:
-    def __init__(self, workers: int, shards: bool = False) -> None:
+    def __init__(self, workers: int, shards: bool = False, vehicle_args: tuple[str, ...] = ()) -> None:
         self.procs = Procs(Path(tempfile.mkdtemp(prefix="bench-faults-")))
         self.hub, self.endpoint = start_hub(self.procs)
         self.session = zenoh.open(client_config(self.endpoint))
@@ -70,7 +74,7 @@ class Fleet:
         for i, w in enumerate(self.names):
             shard = ["--shard", f"{i}/{workers}"] if shards else []
             self.workers[w] = self.procs.revisor(w, "worker", *c, "--name", w, *shard)
-        common = ["vehicles", *c, "--scenario", "sandbox_fleet"]
+        common = ["vehicles", *c, "--scenario", "sandbox_fleet", *vehicle_args]
         self.vehicles = [self.procs.revisor("g0", *common, "--ids", ",".join(IDS[:5]), "--name", "g0"),
                          self.procs.revisor("g1", *common, "--ids", ",".join(IDS[5:]), "--name", "g1")]
 
@@ -177,9 +181,48 @@ def _memory(fleet: Fleet) -> str:
             + ", ".join(f"{s:+.2f} MB/min" for s in slopes))
 
 
-def run(name: str) -> str:
-    workers = {"single-kill": 1, "hub-restart": 2, "bridge-kill": 2}.get(name, 2)
-    fleet = Fleet(workers, shards=name == "shard-kill")
+def _kill_to_watchdog(fleet: Fleet) -> tuple[list[float], list[float], int]:
+    """SIGKILL the only worker: per vehicle kill -> first state saying watchdog, kill -> standstill, and how
+    many stood later than 200 ms + v / 3 m/s^2 + 0.35 s."""
+    before = {v: rows[-1][1] for v, rows in fleet.states.by_vehicle().items()}
+    t = time.time()
+    Procs.kill_group(fleet.workers["w0"], signal.SIGKILL)
+    time.sleep(2.5)
+    wd, stop, late = [], [], 0
+    for vid, rows in fleet.states.by_vehicle().items():
+        after = [(m["stamp_ns"] * 1e-9 - t, m) for _, m in rows if m["stamp_ns"] * 1e-9 >= t]
+        t_wd = next((dt for dt, m in after if m["watchdog"]), None)
+        t_st = next((dt for dt, m in after if m["speed_mps"] == 0.0), None)
+        if t_wd is not None:
+            wd.append(t_wd)
+        if t_st is not None:
+            stop.append(t_st)
+            late += t_st > 0.2 + before[vid]["speed_mps"] / 3.0 + 0.35
+    return wd, stop, late
+
+
+def _false_watchdogs(fleet: Fleet, drive_s: float) -> str:
+    """Watchdog onsets (a state turning watchdog after one that did not) in ``drive_s`` of normal driving."""
+    t0 = time.time()
+    time.sleep(drive_s)
+    onsets, hit = 0, set()
+    for vid, rows in fleet.states.by_vehicle().items():
+        prev = None
+        for _, m in rows:
+            if m["stamp_ns"] * 1e-9 < t0:
+                continue
+            if prev is not None and m["watchdog"] and not prev:
+                onsets += 1
+                hit.add(vid)
+            prev = m["watchdog"]
+    return (f"false watchdog events {onsets} in {drive_s:.0f} s ({onsets * 60 / drive_s:.1f}/min, "
+            f"{len(hit)}/{len(IDS)} vehicles)")
+
+
+def run(name: str, watchdog_ms: float | None = None, drive_s: float = 60.0) -> str:
+    workers = {"single-kill": 1, "hub-restart": 2, "bridge-kill": 2, "watchdog": 1}.get(name, 2)
+    vehicle_args = ("--watchdog-ms", f"{watchdog_ms:g}") if watchdog_ms is not None else ()
+    fleet = Fleet(workers, shards=name == "shard-kill", vehicle_args=vehicle_args)
     try:
         fleet.warm()
         if name in ("pool-kill", "shard-kill"):
@@ -187,22 +230,15 @@ def run(name: str) -> str:
         elif name == "pool-freeze":
             out = _kill_one(fleet, freeze=True)
         elif name == "single-kill":
-            before = {v: rows[-1][1] for v, rows in fleet.states.by_vehicle().items()}
-            t = time.time()
-            Procs.kill_group(fleet.workers["w0"], signal.SIGKILL)
-            time.sleep(2.5)
-            wd, stop, late = [], [], 0
-            for vid, rows in fleet.states.by_vehicle().items():
-                after = [(m["stamp_ns"] * 1e-9 - t, m) for _, m in rows if m["stamp_ns"] * 1e-9 >= t]
-                t_wd = next((dt for dt, m in after if m["watchdog"]), None)
-                t_st = next((dt for dt, m in after if m["speed_mps"] == 0.0), None)
-                if t_wd is not None:
-                    wd.append(t_wd)
-                if t_st is not None:
-                    stop.append(t_st)
-                    late += t_st > 0.2 + before[vid]["speed_mps"] / 3.0 + 0.35
+            wd, stop, late = _kill_to_watchdog(fleet)
             out = (f"kill -> watchdog {_ms(wd)}; kill -> standstill {_ms(stop)}; "
                    f"{len(stop)}/{len(IDS)} stopped, {late} later than 200 ms + v/3 + 0.35 s")
+        elif name == "watchdog":
+            false = _false_watchdogs(fleet, drive_s)
+            wd, _, _ = _kill_to_watchdog(fleet)
+            over = sum(x > (watchdog_ms or 200.0) * 1e-3 for x in wd)
+            out = (f"timeout {watchdog_ms or 200.0:g} ms: {false}; kill -> watchdog {_ms(wd)}, "
+                   f"{len(wd)}/{len(IDS)} fired, {over} later than the timeout")
         elif name == "hub-restart":
             t = time.time()
             Procs.kill_group(fleet.hub, signal.SIGKILL)
@@ -233,16 +269,20 @@ def run(name: str) -> str:
                     blind += 1
                     fell += m["status"] == "fallback" and "dropped" in (m.get("reason") or "")
             out = f"commands to vehicles only cam0/cam2 saw: {fell}/{blind} stale-perception fallbacks"
-        return f"{name:12s} {out}; {fleet.checks()}"
+        return f"{name:12s} {out}; {fleet.checks()}; load {os.getloadavg()[0]:.1f}"
     finally:
         fleet.close()
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--only", default=",".join(SCENARIOS[:-1]),
-                   help=f"comma-separated, of {', '.join(SCENARIOS)} (default all but memory)")
+    p.add_argument("--only", default=",".join(SCENARIOS[:-2]),
+                   help=f"comma-separated, of {', '.join(SCENARIOS)} (default all but memory, watchdog)")
     p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--watchdog-ms", default="200",
+                   help="watchdog scenario: vehicle timeouts, comma-separated (a fleet each; default 200)")
+    p.add_argument("--drive-s", type=float, default=60.0,
+                   help="the watchdog scenario's normal driving before the kill (default 60)")
     args = p.parse_args(argv)
     names = [n for n in args.only.split(",") if n]
     bad = [n for n in names if n not in SCENARIOS]
@@ -252,7 +292,11 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     for _ in range(args.repeat):
         for name in names:
-            print(run(name), flush=True)
+            if name == "watchdog":
+                for ms in (float(x) for x in args.watchdog_ms.split(",") if x):
+                    print(run(name, ms, args.drive_s), flush=True)
+            else:
+                print(run(name), flush=True)
     print(f"load average at the end {os.getloadavg()[0]:.1f}")
     return 0
 

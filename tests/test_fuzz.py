@@ -48,20 +48,17 @@ def test_fuzzing_every_key_kills_nothing_applies_nothing_and_stays_bounded(procs
                    "every vehicle served before fuzzing")
         cams = ["cam0", "cam1", "cam2", "cam3"]
         rss_start = {r: _rss_mb(p.pid) for r, p in roles.items()}
-        # A warm-up: the first megabyte payloads leave zenoh's and the allocator's buffers ~20 MB larger
-        # once (measured: +22 MB after the first 8 s, then +0-2 MB over three more runs). Growth is
-        # measured after it: a leak grows with every message, a plateau does not. (Known, not ours: the
-        # zenoh client keeps ~19 KB of native memory per fragmented message > 64 KB received, e.g. the
-        # 200 KB deep-nesting payloads: +19 MB per 1000, with a bare subscriber too; the bound leaves
-        # room for the ~30 such messages a run sends each process.)
+        # A warm-up: the first payloads grow the allocator's and zenoh's buffers once (a few MB). Growth is
+        # measured after it: a leak grows with every message, a plateau does not. (Before zenoh's shared
+        # memory was turned off, each process also mapped the fuzzer's 16 MiB segments, +17 MB per segment
+        # seen, reached or not within a short run: revisor/transport.py, benchmarks/bench_fuzz.py.)
         run_fuzz(zsession, IDS, cams, 3.0, RATE_HZ, seed=2)
         time.sleep(1.0)
         rss0 = {r: _rss_mb(p.pid) for r, p in roles.items()}
         lines0 = {r: len(procs.log_of(p).splitlines()) for r, p in roles.items()}
-        # The main run without megabyte payloads: their one-off plateau (zenoh's buffers, ~20 MB, reached
-        # or not within a short warm-up depending on the load) would otherwise decide the figure; the
-        # warm-up had them, the long run of benchmarks/bench_fuzz.py has them throughout.
-        report = run_fuzz(zsession, IDS, cams, FUZZ_S, RATE_HZ, seed=3, big_p=0.0)
+        # The main run with megabyte payloads too: the clients' zenoh drops them while reassembling (above
+        # RX_MAX_MESSAGE_BYTES), the hub's router carries them to nobody who keeps them.
+        report = run_fuzz(zsession, IDS, cams, FUZZ_S, RATE_HZ, seed=3)
         t_end = time.time()
         procs.check_alive()  # 0 process deaths
         # Still served after the flood: fresh revised commands for every vehicle.
@@ -75,7 +72,7 @@ def test_fuzzing_every_key_kills_nothing_applies_nothing_and_stays_bounded(procs
         assert report["messages"] >= 0.8 * FUZZ_S * RATE_HZ
         assert min(report["per_key"].values()) >= 0.08 * FUZZ_S * RATE_HZ
         for role in roles:
-            assert rss1[role] - rss0[role] < 15.0, f"{role} grew {rss1[role] - rss0[role]:.1f} MB"
+            assert rss1[role] - rss0[role] < 10.0, f"{role} grew {rss1[role] - rss0[role]:.1f} MB"
             assert lines[role] <= 80, f"{role} logged {lines[role]} lines during the fuzz"
             assert "Traceback" not in procs.log_of(roles[role])
     finally:

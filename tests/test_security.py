@@ -6,6 +6,7 @@ arrive); and `--listen` beyond loopback without --secure refuses to start."""
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import stat
 import subprocess
@@ -198,4 +199,68 @@ def test_an_outside_planner_drives_its_own_vehicle_with_its_credential_and_nothi
         assert contract.key_nominal("ext0") in seen.arrived_keys()  # its own nominals did go through
     finally:
         attacker.close()
+        observer.close()
+
+
+def _child_pid(parent: int, *argv_has: str) -> int:
+    """The PID of ``parent``'s child process whose command line holds every one of ``argv_has``."""
+    for task in Path(f"/proc/{parent}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            argv = Path(f"/proc/{child}/cmdline").read_bytes().decode(errors="replace").split("\0")
+            if all(a in argv for a in argv_has):
+                return int(child)
+    raise AssertionError(f"no child of {parent} with {argv_has}")
+
+
+def test_a_secure_pool_forms_and_the_other_worker_takes_over_a_killed_one(procs: Procs, tmp_path: Path):
+    """`--secure --workers 2`: the workers' heartbeats and liveliness tokens pass the ACL (each vehicle is
+    served by its rendezvous owner only, so each worker saw the other), and after a SIGKILL of the one
+    serving more vehicles the other serves them within 300 ms (+ this machine's own stalls, measured in
+    the same run as in tests/test_faults.py)."""
+    import os
+    import signal
+
+    from revision_worker.pool import rendezvous_owner
+    from tests.conftest import Recorder
+
+    ids, workers = ["v0", "v1", "v2", "b0"], ["w0", "w1"]
+    owner = {v: rendezvous_owner(v, workers) for v in ids}
+    victim = max(workers, key=lambda w: sum(o == w for o in owner.values()))
+    other = next(w for w in workers if w != victim)
+    secrets = tmp_path / "secrets"
+    up = procs.revisor("up", "up", "--secure", "--secrets", str(secrets), "--listen", "tcp/127.0.0.1:0",
+                       "--no-dashboard", "--vehicles", str(len(ids)), "--bridges", "1", "--workers", "2",
+                       "--no-restart")
+    endpoint = procs.wait_line(up, "revisor up: endpoint ", 60.0).split()[3]
+    observer = _open(secrets / "dashboard.json5", endpoint, timeout_ms=10_000)
+    try:
+        revised = Recorder(observer, contract.ALL_REVISED)
+
+        def senders(t_a: float, t_b: float) -> dict[str, set[str]]:
+            out: dict[str, set[str]] = {v: set() for v in ids}
+            for t, key, m in revised.snapshot():
+                if t_a < t <= t_b and m.get("status") != "fallback":
+                    out.setdefault(key.split("/")[2], set()).add(m.get("worker"))
+            return out
+
+        def pool_formed() -> bool:
+            procs.check_alive()
+            now = time.time()
+            return all(s == {owner[v]} for v, s in senders(now - 0.5, now).items())
+        wait_until(pool_formed, 90.0, "each vehicle served by its rendezvous owner only")
+        t_quiet = time.time()
+        time.sleep(1.5)
+        by = revised.by_vehicle()
+        ambient = max(b - a for v in ids for a, b in itertools.pairwise(
+            [t_quiet, *[t for t, _ in by.get(v, []) if t_quiet <= t], time.time()]))
+        t_kill = time.time()
+        os.kill(_child_pid(up.pid, "worker", "--name", victim), signal.SIGKILL)
+        time.sleep(1.5)
+        slack = max(0.0, ambient - 0.1)
+        for vid in (v for v in ids if owner[v] == victim):
+            took = next((t - t_kill for t, key, m in revised.snapshot() if t > t_kill
+                         and key.split("/")[2] == vid and m.get("worker") == other), None)
+            assert took is not None and took <= 0.3 + slack, \
+                f"{vid}: served by {other} after {took} s (ambient stalls {ambient:.3f} s)"
+    finally:
         observer.close()

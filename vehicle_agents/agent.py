@@ -250,6 +250,13 @@ class VehicleAgent:
             return f"second answer to the same nominal and frame (from {cmd.worker})"
         return None
 
+    def watchdog_deadline_s(self) -> float:
+        """When the watchdog fires if no valid command arrives before (monotonic s); inf if it cannot
+        (already fired, or a vehicle without revision)."""
+        if not self.spec.revised or self.watchdog or self.revised is None:
+            return math.inf
+        return self.revised_rx_s + self.watchdog_s
+
     def command(self, now_s: float) -> tuple[float, float]:
         """What reaches the actuators now (updates ``watchdog``)."""
         if not self.spec.revised:

@@ -48,6 +48,10 @@ log = logging.getLogger("revisor.vehicles")
 
 SCENE_STALE_S = 0.5  # an older scene is not used by the planners
 MAX_SAMPLES = 100_000  # per vehicle and series: 80 min of commands at 20 Hz, ~2.4 MB per vehicle at most
+# The loop wakes at a watchdog deadline + this (the agent fires on "older than", strictly), and counts a
+# wake-up within WAKE_EARLY_S of the next physics tick as that tick (Event.wait may return a little early).
+WATCHDOG_LATE_S = 0.0005
+WAKE_EARLY_S = 0.001
 
 
 class VehicleStats:
@@ -297,20 +301,28 @@ class FleetProcess:
                     next_nominal = now + self.nominal_period_s
             dt = min(now - last, 3.0 * self.physics_dt_s)  # a stall must not teleport the vehicles
             last = now
+            fired = False
             for vid, agent in self.agents.items():
+                was = agent.watchdog
                 agent.step(now, dt, self.paused)
                 if agent.watchdog:
                     self.stats[vid].watchdog_ticks += 1
-            if now >= next_state:
+                    fired |= not was
+            if now >= next_state or fired:  # a watchdog that fired is said at once, not a period later
                 self._publish_states()
+            if now >= next_state:
                 next_state += self.state_period_s
                 if next_state < now:
                     next_state = now + self.state_period_s
-            next_tick += self.physics_dt_s
-            delay = next_tick - time.monotonic()
+            if now >= next_tick - WAKE_EARLY_S:  # (not when woken early for a watchdog's deadline)
+                next_tick += self.physics_dt_s
+            # Sleep to the next physics tick, or to the earliest watchdog deadline if that comes first: a
+            # watchdog fires at its deadline (+ WATCHDOG_LATE_S), not on the next 20 ms tick after it.
+            deadline = min((a.watchdog_deadline_s() for a in self.agents.values()), default=math.inf)
+            delay = min(next_tick, deadline + WATCHDOG_LATE_S) - time.monotonic()
             if delay > 0:
                 stop.wait(delay)
-            else:
+            elif time.monotonic() > next_tick:
                 next_tick = time.monotonic()
 
     def close(self) -> None:
