@@ -257,10 +257,12 @@ def test_a_secure_pool_forms_and_the_other_worker_takes_over_a_killed_one(procs:
         os.kill(_child_pid(up.pid, "worker", "--name", victim), signal.SIGKILL)
         time.sleep(1.5)
         slack = max(0.0, ambient - 0.1)
-        for vid in (v for v in ids if owner[v] == victim):
-            took = next((t - t_kill for t, key, m in revised.snapshot() if t > t_kill
-                         and key.split("/")[2] == vid and m.get("worker") == other), None)
-            assert took is not None and took <= 0.3 + slack, \
-                f"{vid}: served by {other} after {took} s (ambient stalls {ambient:.3f} s)"
+        took = {vid: next((t - t_kill for t, key, m in revised.snapshot() if t > t_kill
+                           and key.split("/")[2] == vid and m.get("worker") == other), None)
+                for vid in ids if owner[vid] == victim}
+        print(f"secure pool: {victim} killed, {other} served its vehicles after {took} s "
+              f"(ambient stalls {ambient:.3f} s)")
+        for vid, t in took.items():
+            assert t is not None and t <= 0.3 + slack, f"{vid}: served by {other} after {t} s"
     finally:
         observer.close()

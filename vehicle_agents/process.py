@@ -105,7 +105,7 @@ class FleetProcess:
         self.stats = {vid: VehicleStats(record_samples) for vid in ids}
         self.paused = False
         self._seq = 0
-        self._inbox: dict[str, tuple[dict[str, Any], float]] = {}
+        self._inbox: dict[str, tuple[Revised, float, int]] = {}  # latest per vehicle, arrival s and ns
         self._scene: tuple[bytes, float] | None = None
         self._control: collections.deque[dict[str, Any]] = collections.deque()
         self.rejects = RejectLog(log)
@@ -144,7 +144,7 @@ class FleetProcess:
                 stats.rejected += 1
                 self._warn(vid, f"{vid}: rejected revised command: {exc}")
                 return
-            self._inbox[vid] = (msg, rx_s)
+            self._inbox[vid] = (msg, rx_s, rx_ns)
             if rx_s < self.stats_from_s:
                 return
             stats.received += 1
@@ -195,11 +195,12 @@ class FleetProcess:
                 else:
                     log.info("disturbance %s on %s", msg.kind, msg.vehicle)
 
-    def _take_revised(self, now_s: float) -> None:
-        now_ns = time.time_ns()
+    def _take_revised(self) -> None:
         for vid in list(self._inbox):
-            msg, _rx_s = self._inbox.pop(vid)
-            reason = self.agents[vid].on_revised(msg, now_s, now_ns)
+            msg, rx_s, rx_ns = self._inbox.pop(vid)
+            # Judged as of its arrival (in the callback), not of this tick up to 20 ms later: its age "on
+            # arrival", and the watchdog counting from the arrival (else it fired up to a tick late).
+            reason = self.agents[vid].on_revised(msg, rx_s, rx_ns)
             if not reason:
                 self.stats[vid].applied_from[str(msg.worker)] += 1
             elif reason.startswith(SUPERSEDED):
@@ -293,7 +294,7 @@ class FleetProcess:
             if duration_s is not None and now - t0 >= duration_s:
                 break
             self._apply_control(now)
-            self._take_revised(now)
+            self._take_revised()
             if now >= next_nominal:
                 self._publish_nominal(now)
                 next_nominal += self.nominal_period_s
