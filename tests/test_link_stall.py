@@ -63,7 +63,10 @@ def stalls(tmp_path_factory: pytest.TempPathFactory):
             """Every proxied vehicle got a revision and published a state without the watchdog, after t."""
             served = {k.split("/")[2] for t, k, m in revised.snapshot()
                       if t > after_t and m["status"] != "fallback"}
-            free = {k.split("/")[2] for t, k, m in states.snapshot() if t > after_t and not m["watchdog"]}
+            # By the vehicle's own stamp, not the arrival here: on a loaded box states sent before a cut
+            # can reach this observer after it, and once made a cut look "back" within 50 ms.
+            free = {k.split("/")[2] for _, k, m in states.snapshot()
+                    if m["stamp_ns"] * 1e-9 > after_t and not m["watchdog"]}
             return set(PROXIED) <= served & free
 
         wait_until(lambda: alive_and(lambda: g1_drives(time.time() - 0.5)), 60.0, "the fleet driving")
