@@ -47,6 +47,10 @@ def connect(endpoint: str | None, config: str | None = None) -> zenoh.Session:
     cfg.insert_json5("connect/endpoints", json.dumps([endpoint or "tcp/127.0.0.1:7447"]))
     cfg.insert_json5("connect/timeout_ms", "10000")
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    # As every Revisor process (revisor/transport.py): no sender's shared-memory segments mapped, and a
+    # message above 1 MiB + 64 KiB (far above any state, scene or command) dropped by zenoh unread.
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
+    cfg.insert_json5("transport/link/rx/max_message_size", str((1 << 20) + (64 << 10)))
     return zenoh.open(cfg)
 
 
