@@ -68,6 +68,19 @@ class QpSolver:
             solver.update(c=c, G=G_f, h_u=b, x_l=u_min, x_u=u_max)
         SOLVE_COUNT[0] += 1
         status = solver.solve()
+        if status != piqp.PIQP_SOLVED and not fresh:
+            # An updated solver carries state from its earlier problems: on a borderline problem it was
+            # seen to stop at its iteration limit (-1) where a fresh one reports it infeasible (-2), so the
+            # answer depended on what the process had solved before (revise vs revise_many, a replay vs
+            # the live run). An unsolved problem is re-solved by a fresh solver: history-free, and only
+            # on the fallback path, which costs several solves anyway.
+            self._local.solvers.pop((rows, q_diag), None)
+            try:
+                solver, _ = self._solver(rows, q_diag, G_f, b, c, u_min, u_max)
+            except Exception:
+                return None, piqp.PIQP_INVALID_SETTINGS
+            SOLVE_COUNT[0] += 1
+            status = solver.solve()
         if status != piqp.PIQP_SOLVED:
             return None, int(status)
         return np.array(solver.result.x, dtype=np.float64), int(status)
