@@ -50,9 +50,15 @@ Once the rollout stands, an overlap counts only if standing still *where the ego
 overlap the same set at the same time: a standing ego is responsible only for the conflicts its own motion
 created (it stopped in the oncoming lane, or in front of a follower in a lane it moved into), never for
 traffic that would run into it where it already is (a car changing lanes into a waiting ego, a truck
-passing it closely). Without this a waiting ego could never verify driving off again. Oncoming traffic is
-never absolved, and the horizon runs until it could have arrived (:func:`horizon_steps`): an ego that has
-crept into the oncoming lane and stands there is the one outside its lanes (the fault rule's head-on
+passing it closely). Without this a waiting ego could never verify driving off again.
+**Driving off**: an ego that stands now (it could stop within one step, so standing where it is *is* one
+of its options) is absolved in the same way while its rollout drives away from an obstacle now behind its
+centre (forward of where it stands, not displaced sideways toward it, its wheel not turned toward it):
+pulling away from a car waiting close behind-beside it is no worse than staying, and without this such a
+car froze the stopped ego for good (SUMO seed 22: 19 s held with the way ahead clear). Oncoming traffic
+is never absolved, and the horizon runs until it could have arrived (:func:`horizon_steps`): an ego that
+has crept into the oncoming lane and
+stands there is the one outside its lanes (the fault rule's head-on
 case), wherever it stopped and however far off the oncoming car still is.
 (``cut_in_counts_standing`` makes a vehicle behind in the lane the ego is moving over into count even
 then; with it, 11 of 20 SUMO runs reached the goal against 20 of 20 without, at no fewer at-fault
@@ -119,6 +125,17 @@ class GatekeeperParams:
     # responsible for a follower's rear-end for ``revisor.fault.CUT_IN_WINDOW_S`` after a cut-in, so such a
     # follower is given that long before it is expected to respond (it keeps its speed and acceleration).
     cut_in_response_s: float = CUT_IN_WINDOW_S
+    # Driving off (module docstring): an ego that stands now may drive away from what would reach it where
+    # it stands (False: only a standing rollout is absolved, and a car waiting close behind-beside freezes
+    # a stopped ego for good).
+    drive_off: bool = True
+    # ... "away": its rollout not displaced sideways toward the obstacle by more than this x its width, ...
+    drive_off_lateral_ratio: float = 0.05
+    # ... and its wheel not turned toward the obstacle's side by more than this: at a crawl a lane change
+    # barely moves the ego sideways within the conflict's time, but it is still a cut-in in front of the
+    # car behind in that lane (SUMO seeds 37, 76: absolved, then rear-ended at fault). Lane keeping on a
+    # road's curve needs ~L/R (0.02 rad for a car on R = 150 m), well inside it.
+    drive_off_steer_rad: float = math.radians(3.0)
 
 class Backup(NamedTuple):
     """The ego's rollouts of C candidates over K + 1 time steps (arrays (C, K + 1))."""
@@ -439,6 +456,25 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     return ObstacleSets(px, py, pyaw, half_l, half_w, considered, cut_in, oncoming)
 
 
+def _driving_away(ego: np.ndarray, rollout: Backup, tan_steer: np.ndarray, ox0: np.ndarray, oy0: np.ndarray,
+                  prm: GatekeeperParams) -> np.ndarray:
+    """(C, N', K + 1): the rollout drives away from obstacles now behind the ego's centre (forward of where
+    it stands, neither displaced sideways nor its wheel turned toward them): the drive-off rule of the
+    module docstring. ``tan_steer``: (C,) the candidates' wheels."""
+    x0, y0, yaw0 = float(ego[0]), float(ego[1]), float(ego[2])
+    ce, se = math.cos(yaw0), math.sin(yaw0)
+    lon_o = (ox0 - x0) * ce + (oy0 - y0) * se  # (N',)
+    lat_o = -(ox0 - x0) * se + (oy0 - y0) * ce
+    lon_e = (rollout.x_m - x0) * ce + (rollout.y_m - y0) * se  # (C, K + 1)
+    lat_e = -(rollout.x_m - x0) * se + (rollout.y_m - y0) * ce
+    tol = prm.drive_off_lateral_ratio * float(ego[5])
+    side = np.sign(lat_o)[None, :, None]
+    wheel = np.arctan(np.asarray(tan_steer, dtype=np.float64))[:, None, None]
+    away = ((lon_e >= 0.0)[:, None, :] & (lat_e[:, None, :] * side <= tol)
+            & (wheel * side <= prm.drive_off_steer_rad))
+    return away & (lon_o < 0.0)[None, :, None]
+
+
 def _overlap(ax_, ay_, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> np.ndarray:
     """Separating-axis test of oriented rectangles (broadcasting); True where they overlap."""
     tx, ty = bx - ax_, by - ay_
@@ -452,8 +488,11 @@ def _overlap(ax_, ay_, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> np.ndarray:
     return ~sep
 
 
-def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: GatekeeperParams) -> Verdict:
-    """Which candidates' rollouts stay clear of every considered obstacle's motion set."""
+def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: GatekeeperParams,
+           accel_min_mps2: float | None = None, tan_steer: np.ndarray | None = None) -> Verdict:
+    """Which candidates' rollouts stay clear of every considered obstacle's motion set.
+    For the drive-off rule: ``accel_min_mps2``, the ego's braking limit (does it stand now, can it stop
+    within one step?), and ``tan_steer``, the candidates' wheels; either ``None``: that rule is off."""
     c = rollout.x_m.shape[0]
     if sets.x_m.shape[0] == 0:
         return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
@@ -490,13 +529,19 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
     # Standing, the ego is responsible only for conflicts its motion created: a standing rollout counts
     # an overlap only where the ego standing still where it is now would not overlap (module docstring).
     standing = rollout.speed_mps <= _STANDING_MPS  # (C, K + 1)
-    if standing.any():
+    drive_off = accel_min_mps2 is not None and tan_steer is not None and prm.drive_off and \
+        float(ego[3]) <= -accel_min_mps2 * prm.dt_s
+    if standing.any() or drive_off:
         stay = _overlap(float(ego[0]), float(ego[1]), float(ego[2]), ehl, ehw, ox[0], oy[0],
                         sets.yaw_rad[idx], ohl[0], ohw[0])  # (N', K + 1)
         absolved = stay[None, :, :] & ~sets.oncoming[idx][None, :, None]
         if prm.cut_in_counts_standing:
             absolved = absolved & ~sets.cut_in[idx][None, :, None]
-        hit &= ~(standing[:, None, :] & absolved)
+        moving_away = standing[:, None, :]
+        if drive_off:
+            moving_away = moving_away | _driving_away(ego, rollout, tan_steer, sets.x_m[idx, 0],
+                                                      sets.y_m[idx, 0], prm)
+        hit &= ~(moving_away & absolved)
     any_k = hit.any(axis=1)  # (C, K + 1)
     verified = ~any_k.any(axis=1)
     first_k = np.where(verified, -1, np.argmax(any_k, axis=1))

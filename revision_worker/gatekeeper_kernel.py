@@ -29,7 +29,8 @@ def params_vector(prm: GatekeeperParams) -> np.ndarray:
                      prm.brake_ratio, prm.lateral_ratio, prm.lateral_time_s, prm.sigma_k, prm.sigma_cap_ratio,
                      prm.clearance_ratio, prm.aligned_rad, prm.lane_change_ratio, prm.follower_angle_rad,
                      prm.toward_ratio, prm.standing_s, prm.response_s, prm.response_brake_ratio,
-                     prm.toward_heading_rad, float(prm.cut_in_counts_standing), prm.cut_in_response_s],
+                     prm.toward_heading_rad, float(prm.cut_in_counts_standing), prm.cut_in_response_s,
+                     float(prm.drive_off), prm.drive_off_lateral_ratio, prm.drive_off_steer_rad],
                     dtype=np.float64)
 
 
@@ -164,6 +165,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     resp_s, b_r, toward_h = p[16], p[17] * -accel_min, p[18]
     cut_in_standing = p[19] > 0.5
     cut_in_resp_s = p[20]
+    drive_off_tol = p[22] * ego[5]
     x0, y0, yaw0, v0, elen, ewid, wheelbase = ego[0], ego[1], ego[2], ego[3], ego[4], ego[5], ego[6]
     steps = n_steps  # gatekeeper.horizon_steps (with the oncoming traffic's arrival)
     nk = steps + 1
@@ -275,6 +277,14 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                                       shw[i, 0]):
             clear_n[i] = 0.0
     r_e = math.hypot(ehl, ehw)
+    # drive-off rule (gatekeeper.verify): the ego stands now; which obstacles are behind its centre
+    drive_off = p[21] > 0.5 and v0 <= -accel_min * dt
+    behind_ = np.zeros(n, dtype=np.bool_)
+    side_ = np.zeros(n)
+    for i in range(n):
+        behind_[i] = (sx_[i, 0] - x0) * ce + (sy_[i, 0] - y0) * se < 0.0
+        lat = -(sx_[i, 0] - x0) * se + (sy_[i, 0] - y0) * ce
+        side_[i] = 1.0 if lat > 0.0 else (-1.0 if lat < 0.0 else 0.0)
     # ---- the ego's rollouts, candidate by candidate, stopping at the first conflict
     lag_ = max(lag, 1e-6)
     rate = steer_rate * dt
@@ -332,8 +342,14 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                                 sy_[i, k], syaw[i, k], shl[i, k], shw[i, k]):
                     continue
                 absolvable = not (cut_in_standing and cut_in[i]) and not oncoming_[i]
-                if standing and absolvable and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k],
-                                                        syaw[i, k], shl[i, k], shw[i, k]):
+                away = standing
+                if drive_off and not away and behind_[i]:
+                    lon_e = (ex - x0) * ce + (ey - y0) * se
+                    lat_e = -(ex - x0) * se + (ey - y0) * ce
+                    away = (lon_e >= 0.0 and lat_e * side_[i] <= drive_off_tol
+                            and math.atan(cand_t[c]) * side_[i] <= p[23])
+                if away and absolvable and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k],
+                                                    syaw[i, k], shl[i, k], shw[i, k]):
                     continue  # standing where it is now would overlap too: not the ego's doing
                 hit = i
                 break

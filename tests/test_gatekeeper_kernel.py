@@ -28,7 +28,8 @@ def _scene(rng: np.random.Generator, road: ReferencePath | None):
     else:
         x, y, h = 0.0, 0.0, 0.0
     yaw = h + rng.uniform(-0.2, 0.2)
-    ego = np.array([x, y, yaw, rng.uniform(0.0, 25.0), 4.5, 1.8, 2.7])
+    # a standing ego in some scenes (the drive-off rule)
+    ego = np.array([x, y, yaw, rng.uniform(0.0, 25.0) * (rng.random() > 0.15), 4.5, 1.8, 2.7])
     if rng.random() < 0.5:  # the actual wheel angle reported (the hold then turns the wheel from it)
         ego = np.append(ego, rng.uniform(-0.4, 0.4))
     n = int(rng.integers(1, 7))
@@ -67,7 +68,8 @@ def test_kernel_matches_the_numpy_reference(road_kind):
         steps = horizon_steps(float(ego[3]), -6.0, PRM, ego, obs, road)
         heading_err = float(rng.normal(0.0, 0.1))
         sets = obstacle_sets(ego, obs, -6.0, road, PRM, steps, lateral, heading_err)
-        ref = verify(ego, ego_rollout(ego, cand_a, cand_t, -6.0, road, PRM, steps, 0.5), sets, PRM)
+        roll = ego_rollout(ego, cand_a, cand_t, -6.0, road, PRM, steps, 0.5)
+        ref = verify(ego, roll, sets, PRM, -6.0, cand_t)
         got = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays, params,
                                       lateral, 0.5, heading_err, steps)
         assert np.array_equal(ref.verified, got[0]), (ego, obs, cand_a, cand_t)
