@@ -78,6 +78,7 @@ from revision_worker.gatekeeper import (
 from revision_worker.qp import QpSolver
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
 from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms
+from revisor.fault import LATERAL_SPEED_MPS
 from revisor.geometry import TRACKED_OBSTACLE_COLUMNS
 
 _SOLVER = QpSolver()
@@ -98,7 +99,6 @@ USE_KERNEL = True  # False: the numpy reference (the kernel's equivalence tests 
 _NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
 _BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
 _LATER_S = 0.3  # an unverified command beats full braking only if it keeps clear this much longer
-_STEER_SAME = 1e-6  # [tan rad] a QP answer steering within this of the nominal does not steer
 
 
 def _satisfied(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
@@ -301,14 +301,15 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
     if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
         a_u, t_u = float(u[0]), float(u[1])
         prm = inp.params
-        if prm.brake_before_steer and prm.gatekeeper and abs(t_u - t0) > _STEER_SAME and in_bounds:
-            a_b = braking_only(qp, a0, t0)
-            if a_b is not None and gate.ok(a_b, t0):
-                response.update(accel_mps2=a_b, steer_rad=inp.nominal_steer_rad, status="revised",
-                                active=_active(qp.G, qp.b, np.array([a_b, t0]), qp.names),
-                                reason="braking alone with the nominal's steering satisfies every row (the "
-                                       f"QP's answer steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f}"
-                                       " rad)")
+        if prm.brake_before_steer and prm.gatekeeper and _sideways_mps(inp, t_u - t0) > LATERAL_SPEED_MPS \
+                and in_bounds:
+            t_b, whose = _braking_wheel(inp, road, t0)
+            a_b = braking_only(qp, a0, t_b)
+            if a_b is not None and gate.ok(a_b, t_b):
+                response.update(accel_mps2=a_b, steer_rad=math.atan(t_b), status="revised",
+                                active=_active(qp.G, qp.b, np.array([a_b, t_b]), qp.names),
+                                reason=f"braking alone with {whose} satisfies every row (the QP's answer "
+                                       f"steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f} rad)")
                 return response
         if gate.ok(a_u, t_u):
             response.update(accel_mps2=a_u, steer_rad=math.atan(t_u), status="revised",
@@ -318,6 +319,29 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
         return _brake_in_lane(inp, parts, gate, response, min(a_u, a0),
                               f"revised command not verified by the backup check ({why})", (a_u, t_u))
     return _fallback(inp, qp, parts, gate, response, f"QP infeasible or unsolved (PIQP status {status})")
+
+
+def _braking_wheel(inp: RevisionInput, road: RoadTerms | None, t0: float) -> tuple[float, str]:
+    """The wheel (tan) for brake-before-steering, and whose it is: the nominal's, unless it steers out of
+    the lane -- it would move the ego sideways relative to the road faster than the fault rule's
+    ``LATERAL_SPEED_MPS`` within a second (:func:`_sideways_mps`) -- then the wheel following the road.
+    Braking while the wheel still turns into the next lane stops the ego across the lane boundary, in the
+    path of the traffic there (SUMO: most accident runs with the nominal's wheel kept were a standing ego
+    side-swiped by traffic passing in the lane it had half entered)."""
+    if road is None:
+        return t0, "the nominal's steering"
+    t_lane = math.tan(braking_steer_rad(inp, road))
+    if _sideways_mps(inp, t0 - t_lane) <= LATERAL_SPEED_MPS:
+        return t0, "the nominal's steering"
+    return t_lane, "the wheel following the road (the nominal's steers out of the lane)"
+
+
+def _sideways_mps(inp: RevisionInput, d_tan: float) -> float:
+    """The sideways speed [m/s] a wheel difference ``d_tan`` (in tan) builds up within a second at the
+    ego's speed (``v^2 |d_tan| / L``): what brake-before-steering calls a swerve, on the fault rule's
+    scale (``LATERAL_SPEED_MPS``); a QP answer that steers less than that is a nudge, not a swerve."""
+    speed = max(float(inp.ego[3]), 0.0)
+    return speed * speed * abs(d_tan) / float(inp.ego[6])
 
 
 def braking_only(qp: RevisionQp, a0: float, t0: float, tol: float = 1e-7) -> float | None:
@@ -402,15 +426,21 @@ class _Gate:
                                        self.steps, self.lateral_mps, self.heading_error_rad)
         roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, self.accel_min, self.road, prm,
                            self.steps, self.inp.limits.steer_max_rad)
-        return verify(self.inp.ego, roll, self._sets, prm)
+        return verify(self.inp.ego, roll, self._sets, prm, self.accel_min, tan_steer)
 
-    def ok(self, accel_mps2: float, tan_steer: float) -> bool:
+    def ok(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
+        """Verified? ``contact_only``: judged without the clearance (leaves :attr:`last` as it was)."""
+        if contact_only:
+            prm = dataclasses.replace(self.prm, clearance_ratio=0.0)
+            return bool(self._verdict(np.array([accel_mps2]), np.array([tan_steer]), prm).verified[0])
         return bool(self.check(np.array([accel_mps2]), np.array([tan_steer])).verified[0])
 
-    def ok_through(self, accel_mps2: float, tan_steer: float) -> bool:
+    def ok_through(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
         """The candidate held for the whole horizon, no braking backup after it: clear of every motion
-        set? (:func:`_drive_through`; leaves :attr:`last` as it was)."""
-        prm = dataclasses.replace(self.prm, hold_s=self.steps * self.prm.dt_s)
+        set? (:func:`_drive_through`; ``contact_only``: without the clearance; leaves :attr:`last` as it
+        was)."""
+        prm = dataclasses.replace(self.prm, hold_s=self.steps * self.prm.dt_s,
+                                  clearance_ratio=0.0 if contact_only else self.prm.clearance_ratio)
         return bool(self._verdict(np.array([accel_mps2]), np.array([tan_steer]), prm).verified[0])
 
     def first_conflict_s(self) -> float:
@@ -434,10 +464,10 @@ class _NoGate:
         c = len(accel_mps2)
         return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
 
-    def ok(self, accel_mps2: float, tan_steer: float) -> bool:
+    def ok(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
         return True
 
-    def ok_through(self, accel_mps2: float, tan_steer: float) -> bool:
+    def ok_through(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
         return True
 
     def first_conflict_s(self) -> float:
@@ -521,15 +551,27 @@ def _drive_through(inp: RevisionInput, gate: _Gate, steer_rad: float, response: 
     wheel following the road, held for the whole horizon with no braking after it. Sent only if that
     stays clear of every motion set while no braking does: a pedestrian stepping out too close to stop
     for, whom the ego passes before they reach its lane (braking would arrive just in time to meet them).
-    The open-loop oracle of the encounter testbed keeps such encounters for the same reason."""
+    The open-loop oracle of the encounter testbed keeps such encounters for the same reason.
+
+    Judged with the clearance first; if it only fails for want of the clearance (the margin for model
+    mismatch), it is still sent when full braking cannot even avoid *contact* with the predicted sets: of
+    two options without the margin, the one predicted to touch nobody beats the one predicted to touch
+    (encounters: a cyclist 0.6 m short of the passing ego's flank, braking stopped in its path)."""
     if not inp.params.gatekeeper:
         return False
     a = max(min(float(inp.nominal[0]), inp.limits.accel_max_mps2), inp.limits.accel_min_mps2)
-    if a <= inp.limits.accel_min_mps2 or not gate.ok_through(a, math.tan(steer_rad)):
+    if a <= inp.limits.accel_min_mps2:
         return False
+    t_s = math.tan(steer_rad)
+    how = "stays clear"
+    if not gate.ok_through(a, t_s):
+        if not gate.ok_through(a, t_s, contact_only=True) or gate.ok(inp.limits.accel_min_mps2, t_s,
+                                                                     contact_only=True):
+            return False
+        how = "touches no predicted motion (without the clearance), full braking does"
     response.update(accel_mps2=a, steer_rad=steer_rad, status="fallback", active=[],
                     reason=f"{reason}; no braking verified: the nominal's {a:+.2f} m/s^2 along the road held "
-                           "through the horizon stays clear (verified)")
+                           f"through the horizon {how} (verified)")
     return True
 
 

@@ -159,3 +159,71 @@ def test_no_fallback_is_more_aggressive_than_the_nominal_or_braking(speed, a0, s
         assert steer <= hi + 1e-6
     if ahead_right and not ahead_left:
         assert steer >= lo - 1e-6
+
+
+def _waiting_beside(dx_m: float, steer_rad: float = 0.0) -> dict:
+    """A stopped ego, a car creeping at 0.08 m/s in the next lane 0.49 m beside it (its lateral drift eats
+    the clearance within a second), ``dx_m`` ahead (negative: behind); the nominal drives off."""
+    return {"ego": ego(0.0, length_m=4.6, width_m=1.9, wheelbase_m=2.8),
+            "nominal": {"accel_mps2": 2.0, "steer_rad": steer_rad},
+            "obstacles": [car(dx_m, 2.34, vx=0.08, v_sigma_mps=0.034, a_sigma_mps2=0.84)],
+            "road": {**ROAD, "right_m": -1.75}, "limits": {"accel_min_mps2": -8.0}, "mode": "full"}
+
+
+def _verified(req: dict, drive_off: bool) -> bool:
+    inp = parse_request(req)
+    path, a_min = inp.road.path, inp.limits.accel_min_mps2
+    steps = horizon_steps(float(inp.ego[3]), a_min, PRM, inp.ego, inp.obstacles, path)
+    sets = obstacle_sets(inp.ego, inp.obstacles, a_min, path, PRM, steps)
+    nominal = inp.nominal
+    roll = ego_rollout(inp.ego, nominal[:1], nominal[1:], a_min, path, PRM, steps)
+    return bool(verify(inp.ego, roll, sets, PRM, a_min if drive_off else None, nominal[1:]).verified[0])
+
+
+def test_a_standing_ego_may_drive_off_from_a_car_waiting_behind_beside_it():
+    """SUMO seed 22: a car waiting close behind-beside a stopped ego froze it for 19 s with the way ahead
+    clear (only a *standing* rollout was absolved of what would reach it where it stands). Driving straight
+    away from it is no worse than standing: verified, and the nominal passes."""
+    req = _waiting_beside(-4.75)
+    assert not _verified(req, drive_off=False)  # the freeze, without the rule
+    assert _verified(req, drive_off=True)
+    out = revise(req)
+    assert out["status"] == "passthrough" and out["accel_mps2"] == 2.0
+
+
+def test_driving_off_does_not_absolve_what_is_ahead_or_a_swing_toward_it():
+    # the same car ahead-beside: driving alongside it is the ego's own doing
+    assert not _verified(_waiting_beside(4.75), drive_off=True)
+    # steering right swings the ego's rear left, into the car behind-beside it; steering left, toward it,
+    # is a lane change in front of it, however slowly the ego moves sideways (SUMO seeds 37, 76)
+    assert not _verified(_waiting_beside(-4.75, steer_rad=-0.3), drive_off=True)
+    assert not _verified(_waiting_beside(-4.75, steer_rad=0.3), drive_off=True)
+    # an ego still moving cannot stand where it is: the rule is off
+    moving = _waiting_beside(-4.75)
+    moving["ego"]["speed_mps"] = 2.0
+    assert _verified(moving, drive_off=True) == _verified(moving, drive_off=False)
+
+
+def test_passing_a_pedestrian_beats_braking_into_their_path():
+    """Encounters crossing #59 (seed 1) at 0.35 s: a pedestrian 35 m ahead walks toward the ego's lane;
+    full braking would arrive at their crossing point just as they do, holding speed passes before they
+    reach the lane. Nothing verifies with the clearance; of the two without it, only passing touches no
+    predicted motion, so that is sent (it was full braking into the pedestrian: at fault)."""
+    ped = {"x_m": 82.94, "y_m": -4.34, "yaw_rad": 1.426, "length_m": 0.6, "width_m": 0.6, "vx_mps": 0.23,
+           "vy_mps": 1.576, "v_sigma_mps": 0.034, "a_sigma_mps2": 0.82}
+    req = {"ego": ego(22.43, x_m=47.87, steer_rad=0.0), "nominal": {"accel_mps2": 0.07, "steer_rad": 0.0},
+           "obstacles": [ped], "road": {"centerline": [[0.0, 0.0], [250.0, 0.0]], "left_m": 9.19,
+                                        "right_m": -2.72}, "mode": "full"}
+    out = revise(req)
+    assert out["accel_mps2"] == 0.07 and "touches no predicted motion" in out["reason"], out
+
+    def contact(accel: float) -> bool:  # the true straight-line walk against the ego's open-loop motion
+        for t in np.arange(0.0, 4.0, 0.01):
+            speed_t = min(t, 22.43 / -accel) if accel < 0 else t
+            x = 47.87 + 22.43 * speed_t + 0.5 * accel * speed_t ** 2
+            px, py = 82.94 + 0.23 * t, -4.34 + 1.576 * t
+            if abs(px - x) < 0.5 * (4.5 + 0.6) and abs(py) < 0.5 * (1.8 + 0.6):
+                return True
+        return False
+
+    assert contact(-6.0) and not contact(0.07)
