@@ -302,7 +302,7 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
         a_u, t_u = float(u[0]), float(u[1])
         prm = inp.params
         if prm.brake_before_steer and prm.gatekeeper and _sideways_mps(inp, t_u - t0) > LATERAL_SPEED_MPS \
-                and in_bounds:
+                and in_bounds and _threats_ahead(inp, parts, qp, u):
             t_b, whose = _braking_wheel(inp, road, t0)
             a_b = braking_only(qp, a0, t_b)
             if a_b is not None and gate.ok(a_b, t_b):
@@ -334,6 +334,24 @@ def _braking_wheel(inp: RevisionInput, road: RoadTerms | None, t0: float) -> tup
     if _sideways_mps(inp, t0 - t_lane) <= LATERAL_SPEED_MPS:
         return t0, "the nominal's steering"
     return t_lane, "the wheel following the road (the nominal's steers out of the lane)"
+
+
+def _threats_ahead(inp: RevisionInput, parts: Assembled, qp: RevisionQp, u: np.ndarray) -> bool:
+    """Every obstacle whose rows bind at the QP's answer ``u`` is wholly ahead of the ego (its rear ahead
+    of the ego's front), and there is one: the swerve is around something braking can fall back from. A
+    car alongside swerving in is met by stepping away, not by braking: braking barely moves the ego along
+    it within the seconds the car takes to arrive (SUMO: forced cut-ins and side-swipes from abreast, met
+    by brake-before-steering, became side contacts)."""
+    b = parts.barrier
+    if b is None:
+        return False
+    binding = {int(n.split(":")[1]) for n in _active(qp.G[:qp.n_obstacle], qp.b[:qp.n_obstacle], u,
+                                                      qp.names[:qp.n_obstacle])}
+    if not binding:
+        return False
+    idx = np.array(sorted(binding))
+    rear = b.d1[idx] - 0.5 * inp.obstacles[idx, 2]
+    return bool((rear > 0.5 * float(inp.ego[4])).all())
 
 
 def _sideways_mps(inp: RevisionInput, d_tan: float) -> float:
