@@ -303,13 +303,17 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
         prm = inp.params
         if prm.brake_before_steer and prm.gatekeeper and _sideways_mps(inp, t_u - t0) > LATERAL_SPEED_MPS \
                 and in_bounds and _threats_ahead(inp, parts, qp, u):
-            t_b, whose = _braking_wheel(inp, road, t0)
-            a_b = braking_only(qp, a0, t_b)
-            if a_b is not None and gate.ok(a_b, t_b):
-                response.update(accel_mps2=a_b, steer_rad=math.atan(t_b), status="revised",
-                                active=_active(qp.G, qp.b, np.array([a_b, t_b]), qp.names),
-                                reason=f"braking alone with {whose} satisfies every row (the QP's answer "
-                                       f"steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f} rad)")
+            # With the nominal's wheel: a revision that steers less than the QP's, never more than the
+            # nominal. (The wheel following the road was tried for a nominal steering out of its lane; on
+            # recorded Peachtree traffic the road frame at an intersection put that wheel at full lock and
+            # swung the ego 4-5 m off the road: 2 departures of 273 egos, against 0.)
+            a_b = braking_only(qp, a0, t0)
+            if a_b is not None and gate.ok(a_b, t0):
+                response.update(accel_mps2=a_b, steer_rad=inp.nominal_steer_rad, status="revised",
+                                active=_active(qp.G, qp.b, np.array([a_b, t0]), qp.names),
+                                reason="braking alone with the nominal's steering satisfies every row (the "
+                                       f"QP's answer steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f}"
+                                       " rad)")
                 return response
         if gate.ok(a_u, t_u):
             response.update(accel_mps2=a_u, steer_rad=math.atan(t_u), status="revised",
@@ -319,21 +323,6 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
         return _brake_in_lane(inp, parts, gate, response, min(a_u, a0),
                               f"revised command not verified by the backup check ({why})", (a_u, t_u))
     return _fallback(inp, qp, parts, gate, response, f"QP infeasible or unsolved (PIQP status {status})")
-
-
-def _braking_wheel(inp: RevisionInput, road: RoadTerms | None, t0: float) -> tuple[float, str]:
-    """The wheel (tan) for brake-before-steering, and whose it is: the nominal's, unless it steers out of
-    the lane -- it would move the ego sideways relative to the road faster than the fault rule's
-    ``LATERAL_SPEED_MPS`` within a second (:func:`_sideways_mps`) -- then the wheel following the road.
-    Braking while the wheel still turns into the next lane stops the ego across the lane boundary, in the
-    path of the traffic there (SUMO: most accident runs with the nominal's wheel kept were a standing ego
-    side-swiped by traffic passing in the lane it had half entered)."""
-    if road is None:
-        return t0, "the nominal's steering"
-    t_lane = math.tan(braking_steer_rad(inp, road))
-    if _sideways_mps(inp, t0 - t_lane) <= LATERAL_SPEED_MPS:
-        return t0, "the nominal's steering"
-    return t_lane, "the wheel following the road (the nominal's steers out of the lane)"
 
 
 def _threats_ahead(inp: RevisionInput, parts: Assembled, qp: RevisionQp, u: np.ndarray) -> bool:
