@@ -438,16 +438,19 @@ class _Gate:
     def ok(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
         """Verified? ``contact_only``: judged without the clearance (leaves :attr:`last` as it was)."""
         if contact_only:
-            prm = dataclasses.replace(self.prm, clearance_ratio=0.0)
-            return bool(self._verdict(np.array([accel_mps2]), np.array([tan_steer]), prm).verified[0])
+            return self._ok_with(accel_mps2, tan_steer, clearance_ratio=0.0)
         return bool(self.check(np.array([accel_mps2]), np.array([tan_steer])).verified[0])
 
     def ok_through(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
         """The candidate held for the whole horizon, no braking backup after it: clear of every motion
         set? (:func:`_drive_through`; ``contact_only``: without the clearance; leaves :attr:`last` as it
         was)."""
-        prm = dataclasses.replace(self.prm, hold_s=self.steps * self.prm.dt_s,
-                                  clearance_ratio=0.0 if contact_only else self.prm.clearance_ratio)
+        return self._ok_with(accel_mps2, tan_steer, hold_s=self.steps * self.prm.dt_s,
+                             clearance_ratio=0.0 if contact_only else self.prm.clearance_ratio)
+
+    def _ok_with(self, accel_mps2: float, tan_steer: float, **changes: float) -> bool:
+        """One candidate's verdict with the gate's parameters changed by ``changes``."""
+        prm = dataclasses.replace(self.prm, **changes)
         return bool(self._verdict(np.array([accel_mps2]), np.array([tan_steer]), prm).verified[0])
 
     def first_conflict_s(self) -> float:

@@ -57,8 +57,7 @@ centre (forward of where it stands, not displaced sideways toward it, its wheel 
 pulling away from a car waiting close behind-beside it is no worse than staying, and without this such a
 car froze the stopped ego for good (SUMO seed 22: 19 s held with the way ahead clear). Oncoming traffic
 is never absolved, and the horizon runs until it could have arrived (:func:`horizon_steps`): an ego that
-has crept into the oncoming lane and
-stands there is the one outside its lanes (the fault rule's head-on
+has crept into the oncoming lane and stands there is the one outside its lanes (the fault rule's head-on
 case), wherever it stopped and however far off the oncoming car still is.
 (``cut_in_counts_standing`` makes a vehicle behind in the lane the ego is moving over into count even
 then; with it, 11 of 20 SUMO runs reached the goal against 20 of 20 without, at no fewer at-fault

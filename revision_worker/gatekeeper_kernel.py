@@ -165,7 +165,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     resp_s, b_r, toward_h = p[16], p[17] * -accel_min, p[18]
     cut_in_standing = p[19] > 0.5
     cut_in_resp_s = p[20]
-    drive_off_tol = p[22] * ego[5]
+    drive_off_tol, drive_off_steer = p[22] * ego[5], p[23]
     x0, y0, yaw0, v0, elen, ewid, wheelbase = ego[0], ego[1], ego[2], ego[3], ego[4], ego[5], ego[6]
     steps = n_steps  # gatekeeper.horizon_steps (with the oncoming traffic's arrival)
     nk = steps + 1
@@ -281,7 +281,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     drive_off = p[21] > 0.5 and v0 <= -accel_min * dt
     behind_ = np.zeros(n, dtype=np.bool_)
     side_ = np.zeros(n)
-    for i in range(n):
+    for i in range(n if drive_off else 0):
         behind_[i] = (sx_[i, 0] - x0) * ce + (sy_[i, 0] - y0) * se < 0.0
         lat = -(sx_[i, 0] - x0) * se + (sy_[i, 0] - y0) * ce
         side_[i] = 1.0 if lat > 0.0 else (-1.0 if lat < 0.0 else 0.0)
@@ -347,7 +347,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                     lon_e = (ex - x0) * ce + (ey - y0) * se
                     lat_e = -(ex - x0) * se + (ey - y0) * ce
                     away = (lon_e >= 0.0 and lat_e * side_[i] <= drive_off_tol
-                            and math.atan(cand_t[c]) * side_[i] <= p[23])
+                            and math.atan(cand_t[c]) * side_[i] <= drive_off_steer)
                 if away and absolvable and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k],
                                                     syaw[i, k], shl[i, k], shw[i, k]):
                     continue  # standing where it is now would overlap too: not the ego's doing

@@ -31,14 +31,16 @@ def car(x: float, y: float, vx: float = 0.0, vy: float = 0.0, yaw: float = 0.0, 
             **motion}
 
 
-def check(req: dict, accel: float, steer_rad: float) -> bool:
+def check(req: dict, accel: float, steer_rad: float, drive_off: bool = False) -> bool:
+    """The numpy reference's verdict on one candidate (``drive_off``: with the drive-off rule's inputs)."""
     inp = parse_request({"nominal": {"accel_mps2": 0.0, "steer_rad": 0.0}, **req})
     path = inp.road.path if inp.road is not None else None
-    steps = horizon_steps(float(inp.ego[3]), inp.limits.accel_min_mps2, PRM)
-    sets = obstacle_sets(inp.ego, inp.obstacles, inp.limits.accel_min_mps2, path, PRM, steps)
-    roll = ego_rollout(inp.ego, np.array([accel]), np.array([math.tan(steer_rad)]), inp.limits.accel_min_mps2,
-                       path, PRM, steps)
-    return bool(verify(inp.ego, roll, sets, PRM).verified[0])
+    a_min = inp.limits.accel_min_mps2
+    steps = horizon_steps(float(inp.ego[3]), a_min, PRM)
+    sets = obstacle_sets(inp.ego, inp.obstacles, a_min, path, PRM, steps)
+    tan = np.array([math.tan(steer_rad)])
+    roll = ego_rollout(inp.ego, np.array([accel]), tan, a_min, path, PRM, steps)
+    return bool(verify(inp.ego, roll, sets, PRM, *((a_min, tan) if drive_off else ())).verified[0])
 
 
 def test_braking_behind_a_stopped_car_is_verified_only_with_room():
@@ -171,13 +173,8 @@ def _waiting_beside(dx_m: float, steer_rad: float = 0.0) -> dict:
 
 
 def _verified(req: dict, drive_off: bool) -> bool:
-    inp = parse_request(req)
-    path, a_min = inp.road.path, inp.limits.accel_min_mps2
-    steps = horizon_steps(float(inp.ego[3]), a_min, PRM, inp.ego, inp.obstacles, path)
-    sets = obstacle_sets(inp.ego, inp.obstacles, a_min, path, PRM, steps)
-    nominal = inp.nominal
-    roll = ego_rollout(inp.ego, nominal[:1], nominal[1:], a_min, path, PRM, steps)
-    return bool(verify(inp.ego, roll, sets, PRM, a_min if drive_off else None, nominal[1:]).verified[0])
+    """:func:`check` of the request's own nominal."""
+    return check(req, req["nominal"]["accel_mps2"], req["nominal"]["steer_rad"], drive_off)
 
 
 def test_a_standing_ego_may_drive_off_from_a_car_waiting_behind_beside_it():
