@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from revision_worker.gatekeeper import GatekeeperParams
 from revision_worker.request import RevisionInput, RevisionParams, parse_limits
 from revision_worker.request import Road as CoreRoad
+from revision_worker.road import project as _project
 from revisor import messages
 from revisor.errors import InputError
 from revisor.geometry import (
@@ -363,7 +364,7 @@ class RoadWindows:
 
     def road_for(self, x_m: float, y_m: float) -> dict[str, Any]:
         """The request's ``road`` for a vehicle at (x, y): a local window + the offsets at its arc length."""
-        road, s_m, _ = self.road_map.road_at(x_m, y_m)
+        road, s_m, _ = self.road_map.road_at(x_m, y_m, project=_project)
         left, right = road.offsets_at(s_m)
         wins = self._windows[road.id]
         if len(wins) == 1:

@@ -27,7 +27,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from revisor.reference_path import ReferencePath, wrap_angle
+from revisor.reference_path import Projection, ReferencePath, wrap_angle
+
+try:  # the compiled projection and rows (the same arithmetic as road_terms_reference)
+    from revision_worker import road_kernel as _kernel
+except ImportError:  # pragma: no cover - numba missing: plain Python, slower
+    _kernel = None
 
 _MIN_METRIC = 0.1  # 1 - d kappa: the ego is never near the road's centre of curvature; keep finite
 
@@ -45,9 +50,30 @@ class RoadTerms(NamedTuple):
     b: np.ndarray  # (2,)
 
 
+def project(path: ReferencePath, x_m: float, y_m: float) -> Projection:
+    """:meth:`ReferencePath.project`, compiled (:func:`revision_worker.road_kernel.project`) when numba is
+    there: the same result, ~2x cheaper per call."""
+    return path.project(x_m, y_m) if _kernel is None else _kernel.project(path, x_m, y_m)
+
+
 def road_terms(path: ReferencePath, left_m: float, right_m: float, x_m: float, y_m: float, yaw_rad: float,
                speed_mps: float, length_m: float, width_m: float, wheelbase_m: float,
                gamma: float) -> RoadTerms:
+    """The ego's Frenet state on ``path`` and the rows of eq. (road cons) (compiled:
+    :mod:`revision_worker.road_kernel`; :func:`road_terms_reference` is the same in Python)."""
+    if _kernel is None:  # pragma: no cover - numba missing
+        return road_terms_reference(path, left_m, right_m, x_m, y_m, yaw_rad, speed_mps, length_m, width_m,
+                                    wheelbase_m, gamma)
+    s, d, mu, kappa, heading, h_r0, h_r1, c_a, c_t, b0, b1 = _kernel.road_terms_tuple(
+        path, left_m, right_m, x_m, y_m, yaw_rad, speed_mps, length_m, width_m, wheelbase_m, gamma)
+    return RoadTerms(s_m=s, d_m=d, mu_rad=mu, curvature_1pm=kappa, heading_rad=heading, h=(h_r0, h_r1),
+                     G=np.array([[-c_a, -c_t], [c_a, c_t]]), b=np.array([b0, b1]))
+
+
+def road_terms_reference(path: ReferencePath, left_m: float, right_m: float, x_m: float, y_m: float,
+                         yaw_rad: float, speed_mps: float, length_m: float, width_m: float,
+                         wheelbase_m: float, gamma: float) -> RoadTerms:
+    """:func:`road_terms` in plain Python on :meth:`ReferencePath.project` (the kernel's reference)."""
     proj = path.project(x_m, y_m)
     d, kappa = proj.d_m, proj.curvature_1pm
     mu = wrap_angle(yaw_rad - proj.heading_rad)

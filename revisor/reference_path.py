@@ -26,6 +26,11 @@ from typing import NamedTuple
 import numpy as np
 
 _CLOSE_TOL_M = 1e-6
+# The grid cell (ix, iy) as one sortable int64 key for compiled code (:meth:`ReferencePath.packed`): cell
+# indices stay below GRID_KEY_LIMIT in magnitude, so ix * GRID_KEY_BASE + iy is unique and ordered by
+# (ix, iy).
+GRID_KEY_LIMIT = 1 << 30
+GRID_KEY_BASE = 1 << 32
 
 
 def wrap_angle(angle_rad: float) -> float:
@@ -51,6 +56,7 @@ class ReferencePath:
         "_grid",
         "_heading_v",
         "_kappa_v",
+        "_packed",
         "_scalars",
         "_seg_dir",
         "_seg_len",
@@ -118,6 +124,7 @@ class ReferencePath:
                                  kappa_v[:-1].tolist(), kappa_v[1:].tolist(), self.cum_s_m[:-1].tolist(),
                                  strict=True))
         self._cell_m, self._grid = self._build_grid()
+        self._packed: tuple | None = None
 
     def _build_grid(self) -> tuple[float, dict[tuple[int, int], tuple[int, ...]]]:
         cell = max(2.0 * float(np.median(self._seg_len)), 1e-3)
@@ -222,6 +229,26 @@ class ReferencePath:
         path as plain arrays for compiled code (``revision_worker.gatekeeper_kernel``)."""
         return (self._seg_start, self._seg_dir, self._seg_len, self._heading_v, self.cum_s_m, self.closed,
                 self.length_m)
+
+    def packed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, bool]:
+        """``(table, grid keys, grid starts, grid items, cell, closed)``: :meth:`project`'s data as plain
+        arrays for compiled code (``revision_worker.road_kernel``), built on first use and kept.
+
+        ``table`` is (n_seg, 10): per segment start x, y, unit direction x, y, length, vertex headings at
+        its two ends, vertex curvatures at its two ends, arc length at its start (the ``_scalars`` rows).
+        The grid as sorted keys ``ix * GRID_KEY_BASE + iy`` (no grid: empty keys, every query exhaustive)
+        with the cell's segments ``items[starts[j]:starts[j + 1]]`` in ascending order, as in ``_grid``."""
+        if self._packed is None:
+            table = np.array(self._scalars, dtype=np.float64).reshape(-1, 10)
+            cells = sorted(self._grid.items())
+            if cells and max(max(abs(ix), abs(iy)) for (ix, iy), _ in cells) >= GRID_KEY_LIMIT:
+                cells = []  # coordinates too far out for the key encoding: exhaustive search
+            keys = np.array([ix * GRID_KEY_BASE + iy for (ix, iy), _ in cells], dtype=np.int64)
+            starts = np.zeros(len(cells) + 1, dtype=np.int64)
+            starts[1:] = np.cumsum([len(v) for _, v in cells])
+            items = np.array([k for _, v in cells for k in v], dtype=np.int64)
+            self._packed = (table, keys, starts, items, float(self._cell_m), self.closed)
+        return self._packed
 
     def offset_polyline(self, d_m: float) -> np.ndarray:
         """The polyline shifted laterally by ``d_m`` (left positive), e.g. a road edge for drawing."""

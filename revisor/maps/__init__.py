@@ -35,13 +35,14 @@ Maps are drawn by ``revisor/maps/generate.py``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 from revisor.datafile import array, boolean, join, number, obj, points, read_data_file, string
 from revisor.errors import InputError
-from revisor.reference_path import ReferencePath
+from revisor.reference_path import Projection, ReferencePath
 from revisor.vehicle import VehicleParams
 
 MAPS_DIR = Path(__file__).resolve().parent
@@ -104,12 +105,14 @@ class RoadMap:
     static_objects: tuple[dict[str, Any], ...]  # debris etc.: {"id", "kind", "polygon"} world frame
     raw: dict[str, Any]  # the validated JSON object, as served on ``revisor/map``
 
-    def road_at(self, x_m: float, y_m: float) -> tuple[Road, float, float]:
+    def road_at(self, x_m: float, y_m: float, project: Callable[[ReferencePath, float, float], Projection]
+                | None = None) -> tuple[Road, float, float]:
         """(road, s_m, d_m) of the road whose drivable area contains the point, in file order (the main
-        road first); a point on none of them gets the road whose area is nearest."""
+        road first); a point on none of them gets the road whose area is nearest. ``project``: the
+        projection to use (default :meth:`ReferencePath.project`; the worker passes its compiled one)."""
         best: tuple[float, Road, float, float] | None = None
         for road in self.roads.values():
-            pr = road.path.project(x_m, y_m)
+            pr = road.path.project(x_m, y_m) if project is None else project(road.path, x_m, y_m)
             if not road.path.closed and not 0.0 <= pr.s_m <= road.path.length_m:
                 outside = max(-pr.s_m, pr.s_m - road.path.length_m)
             else:

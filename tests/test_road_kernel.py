@@ -1,0 +1,114 @@
+"""The compiled road projection and road rows (revision_worker.road_kernel) against the pure-Python reference
+(ReferencePath.project, road.road_terms_reference): the same answer within float rounding on straight,
+curved and closed paths, at points on, near, far from and beyond the ends of the path."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from revision_worker import road, road_kernel
+from revisor.maps import load_map
+from revisor.reference_path import ReferencePath
+
+_TOL = 1e-9  # float rounding (in practice the results are bit-identical)
+
+
+def _straight() -> ReferencePath:
+    return ReferencePath([[-20.0, 3.0], [0.0, 3.0], [35.0, 3.0], [80.0, 3.0]])
+
+
+def _curve() -> ReferencePath:
+    ang = np.linspace(0.0, 0.5 * math.pi, 25)
+    arc = np.stack([40.0 * np.sin(ang), 40.0 * (1.0 - np.cos(ang))], axis=1)
+    return ReferencePath(np.vstack([[[-30.0, 0.0], [-10.0, 0.0]], arc, arc[-1] + [[0.0, 25.0]]]))
+
+
+def _closed() -> ReferencePath:
+    ang = np.linspace(0.0, 2.0 * math.pi, 61)[:-1]
+    pts = np.stack([30.0 * np.cos(ang), 18.0 * np.sin(ang)], axis=1)
+    return ReferencePath(np.vstack([pts, pts[:1]]))
+
+
+def _long_segment() -> ReferencePath:
+    """One 50 km segment: too long to index, every query is the exhaustive search."""
+    return ReferencePath([[0.0, 0.0], [50_000.0, 0.0], [50_010.0, 5.0]])
+
+
+PATHS = {"straight": _straight(), "curve": _curve(), "closed": _closed(), "long_segment": _long_segment(),
+         "long_loop": next(iter(load_map("long_loop").roads.values())).path}
+
+
+def _same_projection(path: ReferencePath, x: float, y: float) -> None:
+    ref = path.project(x, y)
+    got = road_kernel.project(path, x, y)
+    assert got.segment == ref.segment, (x, y)
+    for a, b in zip(got[:4], ref[:4], strict=True):
+        assert abs(a - b) <= _TOL * max(1.0, abs(b)), (x, y, got, ref)
+
+
+@settings(max_examples=400, deadline=None)
+@given(name=st.sampled_from(sorted(PATHS)), fx=st.floats(-0.3, 1.3), fy=st.floats(-0.3, 1.3),
+       far=st.sampled_from([1.0, 1.0, 1.0, 40.0]))
+def test_projection_matches_reference(name: str, fx: float, fy: float, far: float) -> None:
+    path = PATHS[name]
+    lo, hi = path.points_m.min(axis=0), path.points_m.max(axis=0)
+    span = np.maximum(hi - lo, 10.0) * far
+    centre = 0.5 * (lo + hi)
+    _same_projection(path, float(centre[0] + (fx - 0.5) * span[0]), float(centre[1] + (fy - 0.5) * span[1]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(name=st.sampled_from(sorted(PATHS)), k=st.integers(0, 10_000), t=st.floats(-0.5, 1.5),
+       off=st.floats(-8.0, 8.0))
+def test_projection_near_the_path_and_beyond_its_ends(name: str, k: int, t: float, off: float) -> None:
+    """Points along a segment (or its extension past a vertex, and past the ends), offset sideways."""
+    path = PATHS[name]
+    pts = path.points_m
+    i = k % (len(pts) - 1)
+    a, b = pts[i], pts[i + 1]
+    u = (b - a) / np.linalg.norm(b - a)
+    p = a + t * (b - a) + off * np.array([-u[1], u[0]])
+    _same_projection(path, float(p[0]), float(p[1]))
+    if i in (0, len(pts) - 2):  # beyond an end by a few metres
+        end = a if i == 0 else b
+        q = end + (-1.0 if i == 0 else 1.0) * abs(off) * 3.0 * u
+        _same_projection(path, float(q[0]), float(q[1]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(name=st.sampled_from(sorted(PATHS)), fx=st.floats(0.0, 1.0), fy=st.floats(0.0, 1.0),
+       yaw=st.floats(-math.pi, math.pi), speed=st.floats(0.0, 40.0), gamma=st.floats(0.1, 3.0))
+def test_road_terms_match_reference(name: str, fx: float, fy: float, yaw: float, speed: float,
+                                    gamma: float) -> None:
+    path = PATHS[name]
+    lo, hi = path.points_m.min(axis=0) - 10.0, path.points_m.max(axis=0) + 10.0
+    x, y = float(lo[0] + fx * (hi[0] - lo[0])), float(lo[1] + fy * (hi[1] - lo[1]))
+    args = (path, 3.5, -3.5, x, y, yaw, speed, 4.5, 1.8, 2.7, gamma)
+    ref = road.road_terms_reference(*args)
+    got = road.road_terms(*args)
+    for name_, a, b in (("s", got.s_m, ref.s_m), ("d", got.d_m, ref.d_m), ("mu", got.mu_rad, ref.mu_rad),
+                        ("kappa", got.curvature_1pm, ref.curvature_1pm),
+                        ("heading", got.heading_rad, ref.heading_rad)):
+        assert abs(a - b) <= _TOL * max(1.0, abs(b)), name_
+    assert np.allclose(got.h, ref.h, rtol=_TOL, atol=_TOL)
+    assert np.allclose(got.G, ref.G, rtol=_TOL, atol=_TOL)
+    assert np.allclose(got.b, ref.b, rtol=_TOL, atol=_TOL)
+    assert got.G.shape == (2, 2) and got.b.shape == (2,)
+
+
+def test_kernel_constants_and_bad_points() -> None:
+    assert road_kernel._MIN_METRIC == road._MIN_METRIC
+    path = PATHS["straight"]
+    for bad in (math.nan, math.inf):
+        try:
+            road_kernel.project(path, bad, 0.0)
+        except ValueError:
+            pass
+        else:  # pragma: no cover
+            raise AssertionError("a non-finite point must be refused, as ReferencePath.project does")
+    # A point far beyond any grid cell (the key encoding's range) still gets the exhaustive answer.
+    _same_projection(path, 1e15, -3e14)
