@@ -120,13 +120,20 @@ def stage_split(items: list) -> tuple[dict[str, float], Replay]:
     st = Stages()
     st.wrap(cycle_module, "obstacles_for_all", "request building: scene minus ego (obstacles_for_all)")
     st.wrap(WorkerCycle, "_request", "request building: road window + request (road_for)")
+    st.wrap(WorkerCycle, "_roads_for", "request building: road window + request (road_for)")
     st.wrap(cycle_module, "build_input", "request building: core input (build_input)")
     st.wrap(cycle_module, "revise_many", "core total")
     st.wrap(batch, "road_terms_of", "rows: road (road_terms)")
+    st.wrap(batch, "road_terms_many", "rows: road (road_terms)")
     st.wrap(batch, "barrier_state", "rows: barrier values (barrier_state)")
     st.wrap(batch, "constraint_rows", "rows: obstacle rows + gains")
     st.wrap(batch, "class_k_gains", "rows: obstacle rows + gains")
     st.wrap(kernel, "check", "gatekeeper check (numba kernel)")
+    try:  # the passthrough candidates' checks, all in one call (newer trees)
+        import revision_worker.gate_batch_kernel as gate_batch
+        st.wrap(gate_batch, "check_each", "gatekeeper check (numba kernel)")
+    except ImportError:
+        pass
     st.wrap(qp_module.QpSolver, "solve", "solve (PIQP update + solve)")
     st.wrap(cycle_module.WorkerCycle, "_fallback", "stale/rejected fallbacks (fallback_command)")
     rp = Replay(items)

@@ -16,6 +16,12 @@ Two short-cuts keep a healthy fleet cheap, both giving exactly what ``core.decid
   ``core.decide``), and only if one of them fails does the vehicle take the full path (``build_qp`` +
   ``decide``), which checks it all again and revises. ``tests/test_batch_equivalence.py`` compares
   every response with ``revise`` one by one.
+
+The per-vehicle steps of that short-cut run for the whole frame at once, each the same arithmetic as
+the one-vehicle code elementwise: the road rows of every vehicle in one compiled pass
+(:func:`road_terms_many`), the bounds and road-row tests as arrays (:func:`_passthrough_candidates`), the
+gatekeeper's set-up (:func:`_gate_prepared`) and its kernel over all candidates in one call
+(:func:`_gate_passes`).
 """
 
 from __future__ import annotations
@@ -26,23 +32,28 @@ from typing import Any
 
 import numpy as np
 
+from revision_worker import core
 from revision_worker.barrier import BarrierState, ObstacleTerms, barrier_state, constraint_rows
 from revision_worker.core import (
-    _NO_GATE,
     _SMALL_ROWS,
     GATEKEEPER,
     Assembled,
     _Gate,
-    _satisfied,
+    _lateral_speed_mps,
     build_qp,
     class_k_gains,
     decide,
     risky_obstacles,
-    road_terms_of,
 )
 from revision_worker.gatekeeper import oncoming_mask
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
+from revision_worker.road import RoadTerms, road_terms_rows
 from revisor.geometry import TRACKED_OBSTACLE_COLUMNS
+
+try:  # the gatekeeper's kernel over many vehicles (the same check as core._Gate's)
+    from revision_worker import gate_batch_kernel as _gate_kernel
+except ImportError:  # pragma: no cover - numba missing: core._Gate one vehicle at a time
+    _gate_kernel = None
 
 _SHORT_CUT_MIN = 4  # vehicles in a batch from which the passthrough short-cut pays
 
@@ -108,15 +119,18 @@ def revise_many(requests: Sequence[dict[str, Any] | RevisionInput]) -> list[dict
         rows_ok = _risky_rows_hold(inputs, terms, risky, offsets, counts) if terms is not None else [True] * n
         prepared = _gate_prepared(inputs, obs, ego_rows, offsets, counts) if offsets[-1] else [None] * n
     h_list = barrier.h.tolist() if barrier is not None else []
+    roads = road_terms_many(inputs)
+    passes = _gate_passes(inputs, roads, prepared, _passthrough_candidates(inputs, roads, rows_ok))
     out = []
     for i, inp in enumerate(inputs):
         lo, hi = offsets[i], offsets[i + 1]
-        road = road_terms_of(inp)
-        if inp.mode != "off" and rows_ok[i]:
-            resp = _passthrough(inp, road, h_list[lo:hi], prepared[i])
-            if resp is not None:
-                out.append(resp)
-                continue
+        road = roads[i]
+        if passes[i]:
+            h = h_list[lo:hi]
+            out.append({"barriers": h, "road_barriers": list(road.h) if road is not None else [],
+                        "min_h": min(h) if h else None, "accel_mps2": float(inp.nominal[0]),
+                        "steer_rad": inp.nominal_steer_rad, "status": "passthrough", "active": []})
+            continue
         b_i = _slice(barrier, lo, hi) if barrier is not None and hi > lo else None
         r_i = risky[lo:hi] if risky is not None and hi > lo else None
         t_i = _slice(terms, lo, hi) if terms is not None and hi > lo and any_risky[i] else None
@@ -180,16 +194,21 @@ def _gate_prepared(inputs: list[RevisionInput], obs: np.ndarray, ego_rows: np.nd
                                            moving[lo:hi], prm, inp.road.path)
     dist = np.hypot(obs[:, 0] - ego_rows[:, 0], obs[:, 1] - ego_rows[:, 1])
     arrive = np.where(onc, dist / np.maximum(speed + prm.sigma_k * obs[:, 9], 1e-3), -np.inf)
-    steps = []
-    for i, inp in enumerate(inputs):
-        lo, hi = offsets[i], offsets[i + 1]
-        accel_min = inp.limits.accel_min_mps2
-        stop_s = prm.hold_s + 2.0 * prm.lag_s + max(float(inp.ego[3]), 0.0) / max(-accel_min, 1e-3)
-        stand_s = prm.standing_s
-        if hi > lo and onc[lo:hi].any():
-            stand_s = max(stand_s, float(np.max(arrive[lo:hi])) - stop_s)
-        steps.append(max(1, math.ceil(min(stop_s + stand_s, prm.max_horizon_s) / prm.dt_s)))
-    horizon = (np.array(steps, dtype=np.float64) * prm.dt_s)[owner]
+    # gatekeeper.horizon_steps for every vehicle: the same operations elementwise, in the same order
+    ego_speed = np.array([float(inp.ego[3]) for inp in inputs])
+    brake = np.array([-inp.limits.accel_min_mps2 for inp in inputs])
+    stop_s = prm.hold_s + 2.0 * prm.lag_s + np.maximum(ego_speed, 0.0) / np.maximum(brake, 1e-3)
+    stand_s = np.full(n, prm.standing_s)
+    has = np.flatnonzero(np.diff(offsets) > 0)  # vehicles with obstacle rows: their rows, segment by segment
+    if has.size:
+        starts = np.asarray(offsets, dtype=np.int64)[has]
+        onc_any = np.logical_or.reduceat(onc, starts)
+        latest = np.maximum.reduceat(arrive, starts)
+        late = has[onc_any]
+        stand_s[late] = np.maximum(prm.standing_s, latest[onc_any] - stop_s[late])
+    steps_v = np.maximum(1, np.ceil(np.minimum(stop_s + stand_s, prm.max_horizon_s) / prm.dt_s))
+    steps = steps_v.astype(np.int64).tolist()
+    horizon = (steps_v * prm.dt_s)[owner]
     speed_o = np.hypot(obs[:, 5], obs[:, 6]) + prm.sigma_k * obs[:, 9]
     half_diag = np.array([0.5 * math.hypot(float(inp.ego[4]), float(inp.ego[5])) for inp in inputs])[owner]
     speed_e = np.array([max(float(inp.ego[3]), 0.0) + max(inp.limits.accel_max_mps2, 0.0) * prm.hold_s
@@ -198,11 +217,11 @@ def _gate_prepared(inputs: list[RevisionInput], obs: np.ndarray, ego_rows: np.nd
              + (speed_e + speed_o) * horizon + 0.5 * np.maximum(np.hypot(obs[:, 7], obs[:, 8]), 0.0)
              * horizon * horizon)
     near = dist <= reach
-    out: list[tuple[int, np.ndarray] | None] = []
-    for i in range(n):
-        lo, hi = offsets[i], offsets[i + 1]
-        out.append((steps[i], obs[lo:hi][near[lo:hi]]) if hi > lo else None)
-    return out
+    # Each vehicle's near rows as a slice of one gathered array (in row order, as obs[lo:hi][near[lo:hi]]).
+    near_obs = obs[near]
+    cut = np.concatenate([[0], np.cumsum(near)])[offsets].tolist()
+    return [(steps[i], near_obs[cut[i]:cut[i + 1]]) if offsets[i + 1] > offsets[i] else None
+            for i in range(n)]
 
 
 def _rows_of(offsets: list[int], members: list[int]) -> np.ndarray:
@@ -224,22 +243,94 @@ def _any_per_vehicle(risky: np.ndarray | None, offsets: list[int], n: int) -> li
     return (np.bincount(owner[risky], minlength=n) > 0).tolist()
 
 
-def _passthrough(inp: RevisionInput, road, h: list[float],
-                 prepared: tuple[int, np.ndarray] | None) -> dict[str, Any] | None:
-    """The first branch of ``core.decide`` for a vehicle whose obstacle rows the nominal already satisfies
-    (:func:`_risky_rows_hold`): the nominal unchanged if it is within the bounds, satisfies the road rows
-    and the gatekeeper verifies it; ``None`` otherwise (the caller takes the full path)."""
-    lim = inp.limits
-    a0, t0 = inp.nominal.tolist()
-    t_max = math.tan(lim.steer_max_rad)
-    if not (lim.accel_min_mps2 <= a0 <= lim.accel_max_mps2 and -t_max <= t0 <= t_max):
-        return None
-    if road is not None and inp.mode == "full" and not _satisfied(road.G, road.b, inp.nominal,
-                                                                   inp.params.tolerance):
-        return None
-    gate = _Gate(inp, road, prepared) if inp.params.gatekeeper else _NO_GATE
-    if not gate.ok(a0, t0):
-        return None
-    return {"barriers": h, "road_barriers": list(road.h) if road is not None else [],
-            "min_h": min(h) if h else None, "accel_mps2": a0, "steer_rad": inp.nominal_steer_rad,
-            "status": "passthrough", "active": []}
+def road_terms_many(inputs: list[RevisionInput]) -> list[RoadTerms | None]:
+    """``core.road_terms_of`` of every input, the vehicles with a road in one compiled pass
+    (:func:`revision_worker.road.road_terms_rows`: row by row the arithmetic of ``road_terms``)."""
+    with_road = [i for i, inp in enumerate(inputs) if inp.road is not None]
+    out: list[RoadTerms | None] = [None] * len(inputs)
+    if not with_road:
+        return out
+    sel = [inputs[i] for i in with_road]
+    rows = road_terms_rows([inp.road.path for inp in sel], np.stack([inp.ego for inp in sel]),
+                           [inp.road.left_m for inp in sel], [inp.road.right_m for inp in sel],
+                           [inp.params.gamma for inp in sel])
+    G = np.empty((len(sel), 2, 2))
+    G[:, 0, 0] = -rows[:, 7]
+    G[:, 0, 1] = -rows[:, 8]
+    G[:, 1, 0] = rows[:, 7]
+    G[:, 1, 1] = rows[:, 8]
+    b = np.ascontiguousarray(rows[:, 9:11])
+    make = RoadTerms._make  # positional: (s_m, d_m, mu_rad, curvature_1pm, heading_rad, h, G, b)
+    for k, (i, r) in enumerate(zip(with_road, rows.tolist(), strict=True)):
+        out[i] = make((r[0], r[1], r[2], r[3], r[4], (r[5], r[6]), G[k], b[k]))
+    return out
+
+
+def _passthrough_candidates(inputs: list[RevisionInput], roads: list[RoadTerms | None],
+                            rows_ok: list[bool]) -> list[bool]:
+    """Per vehicle, the first tests of ``core.decide``'s passthrough for the whole frame at once (mode not
+    "off",
+    obstacle rows hold, the nominal within the bounds and, in mode "full", satisfying the road rows to
+    ``core._satisfied``'s tolerance, the same arithmetic elementwise); only these vehicles are offered the
+    short-cut, which then asks the gatekeeper."""
+    idx = [i for i, inp in enumerate(inputs) if rows_ok[i] and inp.mode != "off"]
+    out = [False] * len(inputs)
+    if not idx:
+        return out
+    tan_of: dict[float, float] = {}
+    lims = [inputs[i].limits for i in idx]
+    t_max = np.array([tan_of.setdefault(lm.steer_max_rad, math.tan(lm.steer_max_rad)) for lm in lims])
+    u0 = np.stack([inputs[i].nominal for i in idx])
+    a0, t0 = u0[:, 0], u0[:, 1]
+    ok = ((np.array([lm.accel_min_mps2 for lm in lims]) <= a0) & (a0 <= np.array([lm.accel_max_mps2
+                                                                                   for lm in lims]))
+          & (-t_max <= t0) & (t0 <= t_max))
+    full_road = [k for k, i in enumerate(idx) if roads[i] is not None and inputs[i].mode == "full"]
+    if full_road:
+        G = np.stack([roads[idx[k]].G for k in full_road])
+        b = np.stack([roads[idx[k]].b for k in full_road])
+        tol = np.array([inputs[idx[k]].params.tolerance for k in full_road])[:, None]
+        a, t = a0[full_road][:, None], t0[full_road][:, None]
+        holds = (G[:, :, 0] * a + G[:, :, 1] * t <= b + tol * np.maximum(1.0, np.abs(b))).all(axis=1)
+        ok[full_road] &= holds
+    for k in np.flatnonzero(ok).tolist():
+        out[idx[k]] = True
+    return out
+
+
+def _gate_passes(inputs: list[RevisionInput], roads: list[RoadTerms | None],
+                 prepared: list[tuple[int, np.ndarray] | None], candidate: list[bool]) -> list[bool]:
+    """The last test of the first branch of ``core.decide`` for the candidates of
+    :func:`_passthrough_candidates`: the gatekeeper verifies the nominal (``_Gate(inp, road).ok(a0, t0)``).
+    Per vehicle ``True``: the nominal passes unchanged; ``False``: the full path (which checks it all again).
+
+    A vehicle with nothing near enough to check (no obstacles, or none left by the gate's distance bound)
+    passes without a kernel call, as in ``_Gate``; the vehicles on a road are checked in one call of the
+    kernel over all of them (:func:`revision_worker.gate_batch_kernel.check_each`: ``check`` itself, with
+    the arguments ``_Gate`` gives it); the rest (no road, no kernel) through ``_Gate``."""
+    out = list(candidate)
+    batch: list[int] = []
+    for i, ok in enumerate(candidate):
+        inp = inputs[i]
+        if not ok or not inp.params.gatekeeper:
+            continue
+        prep = prepared[i]
+        if inp.obstacles.shape[0] == 0 or (prep is not None and prep[1].shape[0] == 0):
+            continue  # ``_Gate`` verifies every candidate without a kernel call
+        if prep is not None and roads[i] is not None and _gate_kernel is not None and core.USE_KERNEL:
+            batch.append(i)
+        else:
+            a0, t0 = inp.nominal.tolist()
+            out[i] = _Gate(inp, roads[i], prep).ok(a0, t0)
+    if batch:
+        sel = [inputs[i] for i in batch]
+        verified = _gate_kernel.check_each(
+            np.stack([inp.ego for inp in sel]), [inp.limits.accel_min_mps2 for inp in sel],
+            [float(inp.nominal[0]) for inp in sel], [float(inp.nominal[1]) for inp in sel],
+            [prepared[i][1] for i in batch], [inp.road.path for inp in sel], core._KERNEL_PARAMS,
+            [_lateral_speed_mps(inp, roads[i]) for i, inp in zip(batch, sel, strict=True)],
+            [inp.limits.steer_max_rad for inp in sel], [roads[i].mu_rad for i in batch],
+            [prepared[i][0] for i in batch])
+        for i, ok in zip(batch, verified.tolist(), strict=True):
+            out[i] = ok
+    return out

@@ -274,11 +274,25 @@ class WorkerCycle:
                                       "camera covers the vehicle)")
         return slot.nominal, None
 
-    def _request(self, slot: _Slot, nominal: Nominal, obstacles: np.ndarray) -> dict[str, Any]:
+    def _roads_for(self, todo: list[tuple[_Slot, Nominal, str | None]]) -> list[dict[str, Any]] | None:
+        """Every planned vehicle's road in one pass, when the map offers it (``road_for_all``); ``None``:
+        :meth:`_request` asks per vehicle (also when the pass fails: then the failing vehicle is named)."""
+        road_for_all = getattr(self.roads, "road_for_all", None)
+        if road_for_all is None or not todo:
+            return None
+        try:
+            return road_for_all([(slot.state.x_m, slot.state.y_m) for slot, _, _ in todo])
+        except Exception:
+            return None
+
+    def _request(self, slot: _Slot, nominal: Nominal, obstacles: np.ndarray,
+                 roads: list[dict[str, Any]] | None = None, k: int = 0) -> dict[str, Any]:
         ego = slot.state
         assert ego is not None
         road = None
-        if self.roads is not None:
+        if roads is not None:
+            road = roads[k]
+        elif self.roads is not None:
             try:
                 road = self.roads.road_for(ego.x_m, ego.y_m)
             except Exception as exc:  # a map problem must not cost the vehicle its command
@@ -349,9 +363,10 @@ class WorkerCycle:
                 obstacles[i] = obs
         out: list[tuple[str, dict[str, Any]]] = []
         batch: list[tuple[_Slot, Nominal, Any]] = []
-        for (slot, nominal, reason), obs in zip(todo, obstacles, strict=True):
+        roads = self._roads_for(todo)
+        for k, ((slot, nominal, reason), obs) in enumerate(zip(todo, obstacles, strict=True)):
             try:
-                request = self._request(slot, nominal, obs)
+                request = self._request(slot, nominal, obs, roads, k)
                 requests[slot.vehicle_id] = request
                 if reason is None:
                     try:

@@ -52,6 +52,11 @@ from revisor.geometry import (
 from revisor.maps import Road, RoadMap
 from revisor.reference_path import ReferencePath
 
+try:  # the compiled road projection (RoadWindows.road_for_all)
+    from revision_worker import road_kernel as _road_kernel
+except ImportError:  # pragma: no cover - numba missing: road_for one point at a time
+    _road_kernel = None
+
 __all__ = [
     "EgoState",
     "Nominal",
@@ -337,6 +342,7 @@ class RoadWindows:
         self.road_map = road_map
         self._windows: dict[str, list[ReferencePath]] = {rid: self._cut(road) for rid,
                                                          road in road_map.roads.items()}
+        self._batch: _RoadBatch | None = None
 
     def _cut(self, road: Road) -> list[ReferencePath]:
         path = road.path
@@ -359,6 +365,16 @@ class RoadWindows:
             out.append(ReferencePath(pts[i0:i1 + 1], closed=False))
         return out
 
+    def road_for_all(self, points_m: Sequence[tuple[float, float]]) -> list[dict[str, Any]]:
+        """:meth:`road_for` of many points in one compiled pass (:mod:`revision_worker.road_kernel`): the
+        same road, window and offsets (the map's own values) for each. ``ValueError`` for a non-finite
+        point."""
+        if _road_kernel is None:  # pragma: no cover - numba missing
+            return [self.road_for(x, y) for x, y in points_m]
+        if self._batch is None:
+            self._batch = _RoadBatch(self)
+        return self._batch.road_for_all(points_m)
+
     def windows(self, road_id: str) -> list[ReferencePath]:
         return self._windows[road_id]
 
@@ -376,6 +392,53 @@ class RoadWindows:
             k = min(max(math.floor(s0 / self.stride_m), 0), len(wins) - 1)
             win = wins[k]
         return {"centerline": win, "left_m": left, "right_m": right, "road_id": road.id}
+
+
+class _RoadBatch:
+    """The map's roads, zones and window counts as arrays for ``road_kernel._road_at_many``."""
+
+    def __init__(self, windows: RoadWindows) -> None:
+        assert _road_kernel is not None
+        roads = list(windows.road_map.roads.values())  # file order: road_at's order
+        self.roads = roads
+        self.wins = [windows.windows(r.id) for r in roads]
+        self.zones = [z for r in roads for z in r.zones]
+        self.store = _road_kernel.PathStore()
+        slot = self.store.slots([r.path for r in roads])
+        zone_off = np.zeros(len(roads) + 1, dtype=np.int64)
+        zone_off[1:] = np.cumsum([len(r.zones) for r in roads])
+        nan = math.nan
+        self.static = (
+            slot, np.array([r.path.length_m for r in roads]), np.array([r.left_m for r in roads]),
+            np.array([r.right_m for r in roads]), zone_off,
+            np.array([z.s_from_m for z in self.zones], dtype=np.float64),
+            np.array([z.s_to_m for z in self.zones], dtype=np.float64),
+            np.array([nan if z.left_m is None else z.left_m for z in self.zones], dtype=np.float64),
+            np.array([nan if z.right_m is None else z.right_m for z in self.zones], dtype=np.float64),
+            np.array([z.left_m is not None for z in self.zones], dtype=np.bool_),
+            np.array([z.right_m is not None for z in self.zones], dtype=np.bool_),
+            np.array([len(w) for w in self.wins], dtype=np.int64), float(windows.back_m),
+            float(windows.stride_m), *self.store.arrays())
+
+    def road_for_all(self, points_m: Sequence[tuple[float, float]]) -> list[dict[str, Any]]:
+        pts = np.array(points_m, dtype=np.float64).reshape(-1, 2)
+        if not np.isfinite(pts).all():
+            raise ValueError("cannot find the road of a non-finite point")
+        n = pts.shape[0]
+        road_i = np.empty(n, dtype=np.int64)
+        left_i = np.empty(n, dtype=np.int64)
+        right_i = np.empty(n, dtype=np.int64)
+        win_i = np.empty(n, dtype=np.int64)
+        _road_kernel._road_at_many(np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
+                                   *self.static, road_i, left_i, right_i, win_i)
+        roads, wins, zones = self.roads, self.wins, self.zones
+        out = []
+        for r, zl, zr, k in zip(road_i.tolist(), left_i.tolist(), right_i.tolist(), win_i.tolist(),
+                                strict=True):
+            road = roads[r]
+            out.append({"centerline": wins[r][k], "left_m": zones[zl].left_m if zl >= 0 else road.left_m,
+                        "right_m": zones[zr].right_m if zr >= 0 else road.right_m, "road_id": road.id})
+        return out
 
 
 def build_request(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64],

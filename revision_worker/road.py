@@ -70,6 +70,23 @@ def road_terms(path: ReferencePath, left_m: float, right_m: float, x_m: float, y
                      G=np.array([[-c_a, -c_t], [c_a, c_t]]), b=np.array([b0, b1]))
 
 
+def road_terms_rows(paths: list[ReferencePath], ego: np.ndarray, left_m: list[float], right_m: list[float],
+                    gamma: list[float]) -> np.ndarray:
+    """:func:`road_terms` of many egos (rows of ``ego``: x, y, yaw, speed, length, width, wheelbase, ...;
+    each on its own path) in one compiled pass: an (n, 11) array, row ``i`` the values of
+    ``(s, d, mu, kappa, heading, h_r0, h_r1, c_a, c_t, b0, b1)`` with ``G = [[-c_a, -c_t], [c_a, c_t]]``,
+    ``b = [b0, b1]``, exactly as :func:`road_terms` gives them one at a time."""
+    if _kernel is None:  # pragma: no cover - numba missing
+        out = np.empty((len(paths), 11))
+        for i, (path, e) in enumerate(zip(paths, np.asarray(ego).tolist(), strict=True)):
+            t = road_terms_reference(path, left_m[i], right_m[i], *e[:7], gamma[i])
+            out[i] = (t.s_m, t.d_m, t.mu_rad, t.curvature_1pm, t.heading_rad, *t.h, -t.G[0, 0], -t.G[0, 1],
+                      *t.b)
+        return out
+    return _kernel.road_terms_many(paths, ego, np.array(left_m, dtype=np.float64),
+                                   np.array(right_m, dtype=np.float64), np.array(gamma, dtype=np.float64))
+
+
 def road_terms_reference(path: ReferencePath, left_m: float, right_m: float, x_m: float, y_m: float,
                          yaw_rad: float, speed_mps: float, length_m: float, width_m: float,
                          wheelbase_m: float, gamma: float) -> RoadTerms:

@@ -26,7 +26,7 @@ from numba import njit
 
 from revisor.reference_path import GRID_KEY_BASE, GRID_KEY_LIMIT, Projection, ReferencePath
 
-__all__ = ["project", "road_terms_tuple", "warm_up"]
+__all__ = ["PathStore", "project", "road_terms_many", "road_terms_tuple", "warm_up"]
 
 _MIN_METRIC = 0.1  # revision_worker.road._MIN_METRIC (1 - d kappa kept away from 0)
 _TWO_PI = 2.0 * math.pi
@@ -147,11 +147,176 @@ def road_terms_tuple(path: ReferencePath, left_m: float, right_m: float, x_m: fl
                        *path.packed())
 
 
+@njit(cache=True)
+def _road_terms_many(slot, ego, left, right, gamma, tabs, seg_off, keys, key_off, starts, start_off, items,
+                     item_off, cells, closed, out):
+    """:func:`_road_terms` for every row of ``ego`` (x, y, yaw, speed, length, width, wheelbase first) on
+    its path ``slot`` of the store's concatenated arrays; row ``v`` of ``out`` is its flat tuple."""
+    for v in range(slot.shape[0]):
+        p = slot[v]
+        r = _road_terms(ego[v, 0], ego[v, 1], ego[v, 2], ego[v, 3], ego[v, 4], ego[v, 5], ego[v, 6], left[v],
+                        right[v], gamma[v], tabs[seg_off[p]:seg_off[p + 1]], keys[key_off[p]:key_off[p + 1]],
+                        starts[start_off[p]:start_off[p + 1]], items[item_off[p]:item_off[p + 1]], cells[p],
+                        closed[p])
+        for j in range(11):
+            out[v, j] = r[j]
+
+
+@njit(cache=True)
+def _offsets_src(r, s, closed, length, zone_off, zone_from, zone_to, zone_has_left, zone_has_right):
+    """``revisor.maps.Road.offsets_at`` as the sources of (left, right): the index of the zone that set
+    each (the last one containing ``s``), -1 for the road's default."""
+    if closed:
+        s = s % length
+    src_l = -1
+    src_r = -1
+    for z in range(zone_off[r], zone_off[r + 1]):
+        if zone_from[z] <= s <= zone_to[z]:
+            if zone_has_left[z]:
+                src_l = z
+            if zone_has_right[z]:
+                src_r = z
+    return src_l, src_r
+
+
+@njit(cache=True)
+def _road_at_many(xs, ys, road_slot, road_len, road_left, road_right, zone_off, zone_from, zone_to,
+                  zone_left, zone_right, zone_has_left, zone_has_right, win_count, back, stride, tabs,
+                  seg_off, keys, key_off, starts, start_off, items, item_off, cells, closed, out_road,
+                  out_left, out_right, out_win):
+    """``revisor.maps.RoadMap.road_at`` + ``RoadWindows.road_for`` for every point: the road (first in
+    order whose drivable area contains the point, else the nearest), the sources of its offsets at the
+    point's arc length (:func:`_offsets_src`) and the window index."""
+    n_roads = road_slot.shape[0]
+    for v in range(xs.shape[0]):
+        best_r = -1
+        best_out = np.inf
+        best_s = 0.0
+        for r in range(n_roads):
+            p = road_slot[r]
+            s, d, _, _, _ = _project(xs[v], ys[v], tabs[seg_off[p]:seg_off[p + 1]],
+                                     keys[key_off[p]:key_off[p + 1]], starts[start_off[p]:start_off[p + 1]],
+                                     items[item_off[p]:item_off[p + 1]], cells[p], closed[p])
+            length = road_len[r]
+            if not closed[p] and not 0.0 <= s <= length:
+                outside = max(-s, s - length)
+            else:
+                src_l, src_r = _offsets_src(r, s, closed[p], length, zone_off, zone_from, zone_to,
+                                            zone_has_left, zone_has_right)
+                left = zone_left[src_l] if src_l >= 0 else road_left[r]
+                right = zone_right[src_r] if src_r >= 0 else road_right[r]
+                outside = max(max(d - left, right - d), 0.0)
+                if outside == 0.0:
+                    best_r = r
+                    best_s = s
+                    break
+            if best_r < 0 or outside < best_out:
+                best_r = r
+                best_out = outside
+                best_s = s
+        r = best_r
+        p = road_slot[r]
+        src_l, src_r = _offsets_src(r, best_s, closed[p], road_len[r], zone_off, zone_from, zone_to,
+                                    zone_has_left, zone_has_right)
+        out_road[v] = r
+        out_left[v] = src_l
+        out_right[v] = src_r
+        k = 0
+        if win_count[r] > 1:
+            s0 = best_s - back
+            if closed[p]:
+                s0 = s0 % road_len[r]
+            f = np.floor(s0 / stride)
+            k = win_count[r] - 1 if f >= win_count[r] - 1 else 0 if f <= 0.0 else int(f)
+        out_win[v] = k
+
+
+class PathStore:
+    """Many paths' packed arrays (:meth:`ReferencePath.packed`) concatenated, so that one kernel call serves
+    a frame's vehicles, each on its own road window.
+
+    A path is added on first use and kept (by identity: the store holds it, so its ``id`` is not reused);
+    the concatenation is rebuilt only after paths were added (a fleet's road windows are prebuilt, so the
+    store stops growing once every window has been visited). Past ``max_segments`` it starts over."""
+
+    def __init__(self, max_segments: int = 2_000_000) -> None:
+        self.max_segments = max_segments
+        self._clear()
+
+    def _clear(self) -> None:
+        self._slot: dict[int, int] = {}
+        self._paths: list[ReferencePath] = []
+        self._segments = 0
+        self._arrays: tuple | None = None
+
+    def slots(self, paths: list[ReferencePath]) -> np.ndarray:
+        """The store's slot of each path (added if new)."""
+        out = np.empty(len(paths), dtype=np.int64)
+        for attempt in range(2):  # a second pass (never clearing) only if the store started over
+            restarted = False
+            for i, path in enumerate(paths):
+                k = self._slot.get(id(path))
+                if k is None:
+                    n = path.packed()[0].shape[0]
+                    if attempt == 0 and self._segments + n > self.max_segments and self._paths:
+                        self._clear()
+                        restarted = True
+                    k = self._slot[id(path)] = len(self._paths)
+                    self._paths.append(path)
+                    self._segments += n
+                    self._arrays = None
+                out[i] = k
+            if not restarted:
+                break
+        return out
+
+    def arrays(self) -> tuple:
+        """The concatenation: ``(tabs, seg_off, keys, key_off, starts, start_off, items, item_off, cells,
+        closed)``, each path's own arrays at ``[off[p]:off[p + 1]]``."""
+        if self._arrays is None:
+            packed = [p.packed() for p in self._paths] or [ReferencePath([[0.0, 0.0], [1.0, 0.0]]).packed()]
+
+            def cat(j: int, dtype: type, width: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                parts = [pk[j] for pk in packed]
+                off = np.zeros(len(parts) + 1, dtype=np.int64)
+                off[1:] = np.cumsum([len(a) for a in parts])
+                empty = np.empty((0, width) if width else 0, dtype=dtype)
+                return np.concatenate(parts).astype(dtype, copy=False) if parts else empty, off
+
+            tabs, seg_off = cat(0, np.float64, 10)
+            keys, key_off = cat(1, np.int64)
+            starts, start_off = cat(2, np.int64)
+            items, item_off = cat(3, np.int64)
+            cells = np.array([pk[4] for pk in packed], dtype=np.float64)
+            closed = np.array([pk[5] for pk in packed], dtype=np.bool_)
+            self._arrays = (tabs, seg_off, keys, key_off, starts, start_off, items, item_off, cells, closed)
+        return self._arrays
+
+
+_STORE = PathStore()
+
+
+def road_terms_many(paths: list[ReferencePath], ego: np.ndarray, left_m: np.ndarray, right_m: np.ndarray,
+                    gamma: np.ndarray) -> np.ndarray:
+    """:func:`road_terms_tuple` for many egos at once (rows of ``ego``: x, y, yaw, speed, length, width,
+    wheelbase, ...; one path each): an (n, 11) array of the flat tuples, row by row the same values."""
+    slot = _STORE.slots(paths)
+    out = np.empty((len(paths), 11))
+    if len(paths):
+        _road_terms_many(slot, np.ascontiguousarray(ego, dtype=np.float64), np.asarray(left_m, np.float64),
+                         np.asarray(right_m, np.float64), np.asarray(gamma, np.float64), *_STORE.arrays(),
+                         out)
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) now, on a tiny path, not in the first control cycle."""
     path = ReferencePath([[0.0, 0.0], [10.0, 0.0], [20.0, 1.0]])
     project(path, 5.0, 1.0)
     road_terms_tuple(path, 2.0, -2.0, 5.0, 1.0, 0.0, 5.0, 4.5, 1.8, 2.7, 1.5)
+    store = PathStore()
+    _road_terms_many(store.slots([path]), np.array([[5.0, 1.0, 0.0, 5.0, 4.5, 1.8, 2.7]]), np.array([2.0]),
+                     np.array([-2.0]), np.array([1.5]), *store.arrays(), np.empty((1, 11)))
 
 
 warm_up()

@@ -126,6 +126,36 @@ def test_the_gatekeeper_set_up_for_the_batch_is_the_gates_own():
             assert np.array_equal(prep[1], gate.obs)
 
 
+def test_the_batch_road_rows_and_gate_verdicts_are_the_one_vehicle_ones():
+    """``batch.road_terms_many`` (one compiled pass) is ``core.road_terms_of`` bit for bit, and
+    ``batch._gate_passes`` (the kernel over all candidates in one call) gives each candidate the verdict of
+    ``core._Gate(...).ok`` on its nominal; both verdicts occur."""
+    from revision_worker import batch
+    from revision_worker.core import _Gate, road_terms_of
+    rng = np.random.default_rng(22)
+    verdicts: set[bool] = set()
+    for kind in ("none", "straight", "curved"):
+        road = _road(kind)
+        inputs = [parse_request(_request(rng, road)) for _ in range(80)]
+        roads = batch.road_terms_many(inputs)
+        for inp, r in zip(inputs, roads, strict=True):
+            one = road_terms_of(inp)
+            assert (r is None) == (one is None)
+            if r is not None:
+                assert r[:6] == one[:6] and np.array_equal(r.G, one.G) and np.array_equal(r.b, one.b)
+        counts = [x.obstacles.shape[0] for x in inputs]
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(int).tolist()
+        obs = np.concatenate([x.obstacles for x in inputs])
+        ego_rows = np.repeat(np.stack([x.ego for x in inputs]), counts, axis=0)
+        prepared = batch._gate_prepared(inputs, obs, ego_rows, offsets, counts)
+        passes = batch._gate_passes(inputs, roads, prepared, [True] * len(inputs))
+        for inp, r, prep, ok in zip(inputs, roads, prepared, passes, strict=True):
+            a0, t0 = inp.nominal.tolist()
+            assert ok == (not inp.params.gatekeeper or _Gate(inp, r, prep).ok(a0, t0))
+            verdicts.add(ok)
+    assert verdicts == {True, False}
+
+
 def _obstacles_for_all_reference(egos, scene, now_ns):
     """The one-ego-at-a-time own-body loop of ``obstacles_for_all`` before it was vectorised (oracle):
     the keep mask after the distance and label rules, then per ego the rectangle tests and polygons."""

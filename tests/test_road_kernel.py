@@ -7,10 +7,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from revision_worker import road, road_kernel
+from revision_worker.requests import RoadWindows
 from revisor.maps import load_map
 from revisor.reference_path import ReferencePath
 
@@ -112,3 +114,53 @@ def test_kernel_constants_and_bad_points() -> None:
             raise AssertionError("a non-finite point must be refused, as ReferencePath.project does")
     # A point far beyond any grid cell (the key encoding's range) still gets the exhaustive answer.
     _same_projection(path, 1e15, -3e14)
+
+
+# ----------------------------------------------------------------------------- many vehicles at once
+@pytest.mark.parametrize("map_name", ["long_loop", "mcct_sandbox", "full_size_loop"])
+def test_road_for_all_matches_road_for(map_name: str) -> None:
+    """The frame's road windows in one pass: the same road, window object and offsets (zones included:
+    the sandbox's merge and virtual boundary) as RoadWindows.road_for point by point, on and off roads."""
+    windows = RoadWindows(load_map(map_name))
+    rng = np.random.default_rng(7)
+    pts = []
+    for road_ in windows.road_map.roads.values():
+        p = road_.path.points_m
+        idx = rng.integers(0, len(p), 150)
+        pts += (p[idx] + rng.normal(0.0, 0.5 * windows.road_map.lane_width_m * 3, (150, 2))).tolist()
+    lo, hi = np.array(windows.road_map.bounds_m[:2]), np.array(windows.road_map.bounds_m[2:])
+    pts += rng.uniform(lo - 20.0, hi + 20.0, (100, 2)).tolist()
+    got = windows.road_for_all([tuple(q) for q in pts])
+    for q, g in zip(pts, got, strict=True):
+        ref = windows.road_for(*q)
+        assert g["road_id"] == ref["road_id"] and g["centerline"] is ref["centerline"], q
+        assert g["left_m"] == ref["left_m"] and g["right_m"] == ref["right_m"], q
+
+
+def test_road_terms_rows_are_road_terms_one_by_one() -> None:
+    """The batch's road rows (one kernel pass over many windows) are bit for bit road_terms one at a time."""
+    windows = RoadWindows(load_map("long_loop"))
+    rng = np.random.default_rng(3)
+    road_ = next(iter(windows.road_map.roads.values()))
+    idx = rng.integers(0, len(road_.path.points_m), 300)
+    xy = road_.path.points_m[idx] + rng.normal(0.0, 3.0, (300, 2))
+    reqs = windows.road_for_all([tuple(q) for q in xy])
+    ego = np.column_stack([xy, rng.uniform(-math.pi, math.pi, 300), rng.uniform(0, 35, 300),
+                           np.full(300, 4.5), np.full(300, 1.8), np.full(300, 2.7)])
+    gamma = rng.uniform(0.5, 2.0, 300).tolist()
+    rows = road.road_terms_rows([r["centerline"] for r in reqs], ego, [r["left_m"] for r in reqs],
+                                [r["right_m"] for r in reqs], gamma)
+    for i, r in enumerate(reqs):
+        one = road.road_terms(r["centerline"], r["left_m"], r["right_m"], *ego[i].tolist(), gamma[i])
+        assert rows[i].tolist() == [one.s_m, one.d_m, one.mu_rad, one.curvature_1pm, one.heading_rad, *one.h,
+                                    -float(one.G[0, 0]), -float(one.G[0, 1]), *one.b.tolist()]
+
+
+def test_path_store_starts_over_when_full() -> None:
+    store = road_kernel.PathStore(max_segments=10)
+    a, b, c = PATHS["straight"], PATHS["closed"], PATHS["curve"]  # 3, 60 and 27 segments
+    assert store.slots([a, a]).tolist() == [0, 0]
+    slots = store.slots([a, b, c])  # b does not fit beside a: the store starts over, every slot valid
+    tabs, seg_off = store.arrays()[:2]
+    for path, k in zip((a, b, c), slots.tolist(), strict=True):
+        assert np.array_equal(tabs[seg_off[k]:seg_off[k + 1]], path.packed()[0])

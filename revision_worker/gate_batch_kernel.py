@@ -1,0 +1,125 @@
+"""The gatekeeper's compiled check (:func:`revision_worker.gatekeeper_kernel.check`, unchanged) for many
+vehicles in one call: one candidate each, every vehicle with its own road, obstacles and horizon.
+
+Why: a passthrough vehicle's check is one kernel call, and the call itself (building the ``_Gate``, the
+argument arrays, numba's dispatch of 20 arguments) cost as much as the check; ``revise_many`` checks all
+of a frame's passthrough candidates through here instead. The verdicts are the kernel's own (the loop
+calls ``check`` with each vehicle's arguments exactly as ``core._Gate`` passes them); the batch
+equivalence tests compare every response with ``revise`` one by one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from revision_worker.gatekeeper import GatekeeperParams
+from revision_worker.gatekeeper_kernel import check, params_vector
+from revisor.reference_path import ReferencePath
+
+__all__ = ["RoadArrays", "check_each", "warm_up"]
+
+
+@njit(cache=True)
+def _check_each(ego, accel_min, cand_a, cand_t, obs, obs_off, path_of, starts, dirs, lens, heads, cums,
+                seg_off, vert_off, closed, length, params, lateral, steer_max, heading_error, steps, out):
+    """``out[v]``: vehicle ``v``'s candidate ``(cand_a[v], cand_t[v])`` verified by ``check`` on its obstacles
+    ``obs[obs_off[v]:obs_off[v + 1]]`` and its road (slot ``path_of[v]`` of the concatenated arrays)."""
+    for v in range(ego.shape[0]):
+        p = path_of[v]
+        s0, s1 = seg_off[p], seg_off[p + 1]
+        v0, v1 = vert_off[p], vert_off[p + 1]
+        verified, _, _ = check(ego[v], accel_min[v], cand_a[v:v + 1], cand_t[v:v + 1],
+                               obs[obs_off[v]:obs_off[v + 1]], True, starts[s0:s1], dirs[s0:s1], lens[s0:s1],
+                               heads[v0:v1], cums[v0:v1], closed[p], length[p], params, lateral[v],
+                               steer_max[v], heading_error[v], steps[v])
+        out[v] = verified[0]
+
+
+class RoadArrays:
+    """Paths' :meth:`ReferencePath.arrays` concatenated (kept by identity, rebuilt only when one is added;
+    past ``max_segments`` it starts over)."""
+
+    def __init__(self, max_segments: int = 2_000_000) -> None:
+        self.max_segments = max_segments
+        self._clear()
+
+    def _clear(self) -> None:
+        self._slot: dict[int, int] = {}
+        self._paths: list[ReferencePath] = []
+        self._segments = 0
+        self._arrays: tuple | None = None
+
+    def slots(self, paths: list[ReferencePath]) -> np.ndarray:
+        out = np.empty(len(paths), dtype=np.int64)
+        for attempt in range(2):  # a second pass (never clearing) only if the store started over
+            restarted = False
+            for i, path in enumerate(paths):
+                k = self._slot.get(id(path))
+                if k is None:
+                    n = path.arrays()[2].shape[0]
+                    if attempt == 0 and self._segments + n > self.max_segments and self._paths:
+                        self._clear()
+                        restarted = True
+                    k = self._slot[id(path)] = len(self._paths)
+                    self._paths.append(path)
+                    self._segments += n
+                    self._arrays = None
+                out[i] = k
+            if not restarted:
+                break
+        return out
+
+    def arrays(self) -> tuple:
+        """``(starts, dirs, lens, heads, cums, seg_off, vert_off, closed, length)``."""
+        if self._arrays is None:
+            parts = [p.arrays() for p in self._paths]
+            seg_off = np.zeros(len(parts) + 1, dtype=np.int64)
+            seg_off[1:] = np.cumsum([a[2].shape[0] for a in parts])
+            vert_off = np.zeros(len(parts) + 1, dtype=np.int64)
+            vert_off[1:] = np.cumsum([a[3].shape[0] for a in parts])
+            self._arrays = (np.ascontiguousarray(np.concatenate([a[0] for a in parts])),
+                            np.ascontiguousarray(np.concatenate([a[1] for a in parts])),
+                            np.concatenate([a[2] for a in parts]), np.concatenate([a[3] for a in parts]),
+                            np.concatenate([a[4] for a in parts]), seg_off, vert_off,
+                            np.array([a[5] for a in parts], dtype=np.bool_),
+                            np.array([a[6] for a in parts], dtype=np.float64))
+        return self._arrays
+
+
+_ROADS = RoadArrays()
+
+
+def check_each(ego: np.ndarray, accel_min: np.ndarray, cand_a: np.ndarray, cand_t: np.ndarray,
+               obs: list[np.ndarray], paths: list[ReferencePath], params: np.ndarray, lateral: np.ndarray,
+               steer_max: np.ndarray, heading_error: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Per vehicle (rows of ``ego``, one entry each in the other arguments; ``obs`` each vehicle's
+    obstacle rows, ``paths`` its road): whether ``check`` verifies its one candidate."""
+    n = ego.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    if n == 0:
+        return out
+    path_of = _ROADS.slots(paths)
+    starts, dirs, lens, heads, cums, seg_off, vert_off, closed, length = _ROADS.arrays()
+    obs_off = np.zeros(n + 1, dtype=np.int64)
+    obs_off[1:] = np.cumsum([o.shape[0] for o in obs])
+    _check_each(np.ascontiguousarray(ego, dtype=np.float64), np.asarray(accel_min, dtype=np.float64),
+                np.asarray(cand_a, dtype=np.float64), np.asarray(cand_t, dtype=np.float64),
+                np.ascontiguousarray(np.concatenate(obs), dtype=np.float64), obs_off, path_of, starts, dirs,
+                lens, heads, cums, seg_off, vert_off, closed, length, params,
+                np.asarray(lateral, dtype=np.float64), np.asarray(steer_max, dtype=np.float64),
+                np.asarray(heading_error, dtype=np.float64), np.asarray(steps, dtype=np.int64), out)
+    return out
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) now, on a tiny scene, not in the first control cycle."""
+    path = ReferencePath([[-10.0, 0.0], [100.0, 0.0]])
+    ego = np.array([[0.0, 0.0, 0.0, 10.0, 4.5, 1.8, 2.7, np.nan]])
+    obs = np.array([[30.0, 0.0, 4.5, 1.8, 0.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    check_each(ego, np.array([-6.0]), np.array([0.0]), np.array([0.0]), [obs], [path],
+               params_vector(GatekeeperParams()), np.array([0.0]), np.array([0.5]), np.array([0.0]),
+               np.array([40]))
+
+
+warm_up()
