@@ -47,7 +47,7 @@ from revisor.errors import InputError
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from revisor import contract  # noqa: E402
+from revisor import batch, contract  # noqa: E402
 from revisor.transport import client_config  # noqa: E402
 
 PERIOD_S = 0.05
@@ -133,13 +133,19 @@ class Recorder:
         self.recording = False
         self._subs = [session.declare_subscriber(key, self._cb(kind)) for kind, key in
                       (("state", contract.ALL_STATES), ("nominal", contract.ALL_NOMINAL),
-                       ("scene", contract.key_scene()))]
+                       ("scene", contract.key_scene()), ("state", contract.ALL_BATCH_STATES),
+                       ("nominal", contract.ALL_BATCH_NOMINAL))]
 
     def _cb(self, kind: str):
         def on(sample: zenoh.Sample) -> None:
             if self.recording:
                 payload = bytes(sample.payload.to_bytes())
-                self.items.append((kind, str(sample.key_expr), payload, time.time_ns()))
+                key = str(sample.key_expr)
+                now_ns = time.time_ns()
+                # A vehicle process's batch (revisor.batch): recorded as the per-vehicle messages it carried.
+                with contextlib.suppress(InputError):
+                    for k, item in batch.per_vehicle(key, payload) or [(key, payload)]:
+                        self.items.append((kind, k, item, now_ns))
         return on
 
     def close(self, path: str) -> None:

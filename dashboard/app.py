@@ -30,7 +30,9 @@ import zenoh
 from dashboard.barrier_outline import barrier_ellipses, polylines_to_segments
 from dashboard.model import FleetModel, Frame, Grid, MapGeometry
 from dashboard.render import Controls, Panels, SceneLayer, top_down_camera
-from revisor import contract
+from revisor import batch, contract
+from revisor.errors import InputError
+from revisor.reject_log import RejectLog
 from revisor.transport import (
     RX_MAX_FRAME_MESSAGE_BYTES,
     add_config_flag,
@@ -105,6 +107,10 @@ class FleetLink:
         ):
             self._subs.append(self.session.declare_subscriber(key, self._store(kind, parse)))
         self._subs.append(self.session.declare_subscriber(contract.ALL_REVISED, self._on_revised))
+        # The vehicle processes' and workers' batches (revisor.batch): each item as its per-vehicle message.
+        self._rejects = RejectLog(log)
+        for key in (contract.ALL_BATCH_STATES, contract.ALL_BATCH_NOMINAL, contract.ALL_BATCH_REVISED):
+            self._subs.append(self.session.declare_subscriber(key, self._on_batch))
         self._subs.append(self.session.declare_subscriber(
             contract.key_worker_status(), lambda sample: inbox.put_worker(sample.payload.to_bytes())))
         # Control messages are rare and must arrive: BLOCK + real-time priority, express (not batched).
@@ -132,6 +138,24 @@ class FleetLink:
         except ValueError:
             return
         self.inbox.put_revised(vid, sample.payload.to_bytes())
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        what = batch.kind_of(key)
+        if what is None:
+            return
+        try:
+            items, _ = batch.split(sample.payload.to_bytes())
+        except InputError as exc:
+            self._rejects.reject(f"batch on {key}", str(exc))
+            return
+        kind = what[0]
+        if kind == "revised":
+            for vid, payload in items:
+                self.inbox.put_revised(vid, payload)
+        else:
+            for vid, payload in items:
+                self.inbox.put(kind, vid, payload)
 
     def request_map(self, timeout_s: float = 2.0) -> bytes | None:
         """Ask the hub's queryable for the map (late joiner)."""

@@ -3,7 +3,8 @@
 ``revisor fuzz --connect EP --seconds S [--rate R] [--seed N] [--ids v0,v1] [--config FILE]`` finds the
 running vehicles (their states, for ``--discover-s``) and the map's cameras (``revisor/map``), then sends
 ``R`` messages a second, round-robin over the key families of :func:`hub.fuzz_payloads.families` (state,
-nominal, revised, the three camera arrays, the scene, the two control keys, the worker status), plus junk
+nominal, revised, the three camera arrays, the scene, the two control keys, the worker status, the fleet's
+batch keys), plus junk
 queries on ``revisor/map``. At the end it prints one JSON line ``fuzz: {...}`` with the messages sent per
 family and per mutation, and the achieved rate.
 
@@ -25,21 +26,30 @@ import time
 import zenoh
 
 from hub.fuzz_payloads import BIG_P, families
-from revisor import contract
+from revisor import batch, contract
 from revisor.transport import add_config_flag, add_connect_flag, open_role_session
 
 __all__ = ["discover", "main", "run_fuzz"]
 
 
-def discover(session: zenoh.Session, seconds: float) -> tuple[list[str], list[str]]:
-    """The vehicle ids publishing states for ``seconds``, and the map's camera ids (from the hub)."""
+def discover(session: zenoh.Session, seconds: float, groups: set[str] | None = None
+             ) -> tuple[list[str], list[str]]:
+    """The vehicle ids publishing states for ``seconds`` (on their own keys or in batches; the batches'
+    groups are added to ``groups`` if given), and the map's camera ids (from the hub)."""
     ids: set[str] = set()
 
     def on_state(sample: zenoh.Sample) -> None:
         with contextlib.suppress(ValueError):
             ids.add(contract.vehicle_id_of(str(sample.key_expr)))
 
+    def on_batch(sample: zenoh.Sample) -> None:
+        with contextlib.suppress(ValueError):
+            if groups is not None:
+                groups.add(contract.group_of(str(sample.key_expr)))
+            ids.update(vid for vid, _ in batch.split(sample.payload.to_bytes())[0])
+
     sub = session.declare_subscriber(contract.ALL_STATES, on_state)
+    batch_sub = session.declare_subscriber(contract.ALL_BATCH_STATES, on_batch)
     cameras: list[str] = []
     with contextlib.suppress(Exception):
         for reply in session.get(contract.key_map(), timeout=2.0):
@@ -47,15 +57,16 @@ def discover(session: zenoh.Session, seconds: float) -> tuple[list[str], list[st
                 cameras = [str(c["id"]) for c in contract.decode_json(reply.ok.payload.to_bytes())["cameras"]]
     time.sleep(max(0.0, seconds))
     sub.undeclare()
+    batch_sub.undeclare()
     return sorted(ids), cameras
 
 
 def run_fuzz(session: zenoh.Session, ids: list[str], cameras: list[str], seconds: float, rate_hz: float,
              seed: int = 0, stop: threading.Event | None = None, per_key: int | None = None,
-             only: list[str] | None = None, big_p: float = BIG_P) -> dict:
+             only: list[str] | None = None, big_p: float = BIG_P, groups: list[str] | None = None) -> dict:
     """Send junk for ``seconds`` (or until every family sent ``per_key``) at ``rate_hz`` messages a second
     in total; the per-family counts."""
-    fams = [f for f in families(ids, cameras, seed, big_p) if not only or f.name in only]
+    fams = [f for f in families(ids, cameras, seed, big_p, groups) if not only or f.name in only]
     stop = stop or threading.Event()
     period_s = 1.0 / rate_hz
     map_queries = 0
@@ -116,13 +127,14 @@ def main(argv: list[str] | None = None) -> int:
     if session is None:
         return 1
     try:
-        ids, cameras = discover(session, args.discover_s)
+        groups: set[str] = set()
+        ids, cameras = discover(session, args.discover_s, groups)
         if args.ids:
             ids = [i for i in args.ids.split(",") if i]
         print(f"fuzz: {len(ids)} vehicles ({','.join(ids)}), cameras {','.join(cameras) or '?'}, "
               f"{args.rate:g} msg/s for {args.seconds:g} s", flush=True)
         report = run_fuzz(session, ids, cameras, args.seconds, args.rate, args.seed, only=args.only,
-                          big_p=args.big_p)
+                          big_p=args.big_p, groups=sorted(groups) or None)
     finally:
         session.close()
     line = json.dumps(report, separators=(",", ":"))

@@ -10,7 +10,10 @@ camera ``camZ``), which must be detected or ignored, never crash or blank anyone
 The mutations (``MUTATIONS`` for JSON, ``ARRAY_MUTATIONS`` for arrays) are those of issue 10: random bytes,
 truncated JSON, wrong types, NaN as a string and as a bare token, 1e308, 401-digit numbers, negative
 sizes, megabyte payloads, deep nesting, non-UTF-8 bytes, array headers with wrong shapes / dtypes /
-lengths, invented camera names, huge ``x_m`` on made-up ids. Big payloads are rare (``BIG_P``) so a run
+lengths, invented camera names, huge ``x_m`` on made-up ids; and on the batch keys (``revisor/fleet/{group}/
+state|cmd/nominal|cmd/revised``, :mod:`revisor.batch`) broken envelopes (not JSON, ``items`` not an object,
+too many items, deep nesting, a wrong schema) and well-framed batches whose items are the mutations above
+(plus ids that are no key chunk). Big payloads are rare (``BIG_P``) so a run
 at 1000 msg/s stays within what a 2-core box can carry besides the fleet.
 """
 
@@ -308,6 +311,46 @@ def _array_maker(kind: str, keys: list[tuple[str, str]],
     return make
 
 
+def _batch_envelope(rng: random.Random, items: list[tuple[str, bytes]]) -> bytes:
+    """A batch whose framing is broken (its items cannot be told apart: rejected as a whole)."""
+    good = b"{" + b",".join(_dump(v) + b":" + p for v, p in items) + b"}"
+    return rng.choice([
+        b'{"schema":1,"items":' + good[:-1],  # cut short
+        b'{"schema":1,"items":[' + b",".join(p for _, p in items) + b"]}",  # a list, not an object
+        b'{"schema":2,"items":' + good + b"}",
+        b'{"schema":1,"items":' + b"[" * _DEEP + b"]" * _DEEP + b"}",
+        b'{"schema":1,"items":{' + b",".join(_dump(f"fz{i}") + b":{}" for i in range(5000)) + b"}}",
+        b'{"items":' + good + b"}",  # no schema
+        b"[" + good + b"]", b"\xff\xfe" + good, rng.randbytes(rng.randrange(0, 600)),
+    ])
+
+
+def _batch_maker(keys: list[tuple[str, str]], vids: list[str], big_p: float = BIG_P):
+    """Junk on batch keys (``keys``: (key, kind)): broken envelopes, or valid envelopes of mutated items
+    (every item invalid, each under a real or invented id, or under an id that is not a key chunk)."""
+    names = list(MUTATIONS)
+    bad_ids = ["a/b", "*", "**", "", "$x", "x" * 300, "@/x"]
+
+    def make(rng: random.Random) -> tuple[str, bytes, str]:
+        key, kind = rng.choice(keys)
+        items = []
+        for vid in rng.sample(vids, min(len(vids), rng.randrange(1, 5))):
+            item = MUTATIONS[rng.choice(names)](rng, _template(kind, vid), kind)
+            try:  # only JSON-shaped items keep the envelope well-formed (the others: see _batch_envelope)
+                json.loads(item)
+            except (ValueError, RecursionError):
+                item = _dump({**_template(kind, vid), "schema": 2})
+            items.append((rng.choice(bad_ids) if rng.random() < 0.1 else vid, item))
+        if rng.random() < big_p:
+            return key, b'{"schema":1,"items":{"fz0":"' + b"y" * _MB + b'"}}', "megabyte"
+        if rng.random() < 0.3:
+            return key, _batch_envelope(rng, items), "batch_envelope"
+        body = b",".join(_dump(v) + b":" + p for v, p in items)
+        return key, b'{"schema":1,"stamp_ns":%d,"seq":1,"items":{%s}}' % (_stale_ns(), body), "batch_items"
+
+    return make
+
+
 def _made_up_id(rng: random.Random) -> str:
     return f"fz{rng.randrange(1 << 20):x}"
 
@@ -331,8 +374,11 @@ def _hostile_frame(kind: str, cameras: list[str]):
     return make
 
 
-def families(vehicle_ids: list[str], cameras: list[str], seed: int = 0, big_p: float = BIG_P) -> list[Family]:
-    """One :class:`Family` per input key family; real ids and cameras plus invented ones."""
+def families(vehicle_ids: list[str], cameras: list[str], seed: int = 0, big_p: float = BIG_P,
+             groups: list[str] | None = None) -> list[Family]:
+    """One :class:`Family` per input key family; real ids and cameras plus invented ones. ``groups``: the
+    vehicle processes' names (their batch keys; default the launcher's ``g0`` and a lone process's
+    ``grp-<first id>``), plus invented ones."""
     real = list(vehicle_ids) or ["v0"]
     invented = [f"fz{i}" for i in range(8)]
     vids = real + invented
@@ -341,6 +387,11 @@ def families(vehicle_ids: list[str], cameras: list[str], seed: int = 0, big_p: f
 
     def vkeys(fn: Callable[[str], str]) -> list[tuple[str, str]]:
         return [(fn(v), v) for v in vids]
+
+    group_names = list(groups) if groups else ["g0", f"grp-{real[0]}"]
+    batch_kinds = (("state", contract.key_batch_states), ("nominal", contract.key_batch_nominals),
+                   ("revised", contract.key_batch_revised))
+    bkeys = [(key_of(g), kind) for g in [*group_names, "fzg0", "fzg1"] for kind, key_of in batch_kinds]
 
     def ckeys(fn: Callable[[str], str]) -> list[tuple[str, str]]:
         return [(fn(c), c) for c in cams + fake_cams if "/" not in c] + [(fn("camX") + "/extra", "camX")]
@@ -359,6 +410,7 @@ def families(vehicle_ids: list[str], cameras: list[str], seed: int = 0, big_p: f
         ("perception/grid", _array_maker("grid", ckeys(contract.key_grid), _hostile_frame("grid", cams),
                                          big_p)),
         ("scene/obstacles", _array_maker("scene", [(contract.key_scene(), "")], None, big_p)),
+        ("fleet batches", _batch_maker(bkeys, vids, big_p)),
     ]
     out = [Family(name, make, random.Random()) for name, make in specs]
     for i, fam in enumerate(out):

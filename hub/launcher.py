@@ -344,6 +344,10 @@ def _run(args: argparse.Namespace, scenario, launcher: Launcher, stop: threading
             vargs += ["--vehicles", str(args.vehicles)]
         for ext in args.external:
             vargs += ["--external", ext]
+        if args.secure:
+            # The access control grants each group the per-vehicle keys of its own vehicles only; a batch key
+            # would let a group speak for any id (revisor.contract, "Batches"): per-vehicle keys here.
+            vargs.append("--per-vehicle-keys")
         if args.vehicle_stats_dir:
             vargs += ["--stats-out", os.path.join(args.vehicle_stats_dir, f"g{g}.json")]
         launcher.spawn("vehicles", vargs)

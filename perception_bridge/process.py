@@ -1,6 +1,7 @@
 """`revisor perception`: the simulated BEV cameras as one Zenoh process.
 
-Consumes ``revisor/vehicle/*/state`` (the true poses; newest per vehicle) and the road map (from the hub,
+Consumes ``revisor/vehicle/*/state`` and the vehicle processes' batches ``revisor/fleet/*/state`` (the true
+poses; newest per vehicle) and the road map (from the hub,
 for the cameras' fields of view and the static objects such as debris). Produces, per camera and frame
 (default 20 Hz), in this order:
 
@@ -52,7 +53,7 @@ from perception_bridge.camera import (
     supplement_frame,
     vehicle_truth_from_state,
 )
-from revisor import contract
+from revisor import batch, contract
 from revisor.contract import parse_polygons
 from revisor.errors import InputError
 from revisor.map_client import fetch_map
@@ -212,6 +213,8 @@ class PerceptionBridge:
                                session.declare_publisher(contract.key_grid(c.name), **qos))
                       for c in cameras}
         self._sub = session.declare_subscriber(contract.ALL_STATES, self._on_state)
+        # The vehicle processes' batches (revisor.batch): each item stored as its vehicle's own state.
+        self._batch_sub = session.declare_subscriber(contract.ALL_BATCH_STATES, self._on_batch)
         self._token = session.liveliness().declare_token(contract.key_alive("perception", name))
         self._vehicles: set[str] = set()
         self._alive_sub = session.liveliness().declare_subscriber(contract.ALL_VEHICLES_ALIVE, self._on_alive,
@@ -229,6 +232,20 @@ class PerceptionBridge:
     def _on_state(self, sample: zenoh.Sample) -> None:
         # Short: store the bytes; parsing happens on the frame thread, only for the newest state.
         self.states.store(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        now_ns = time.time_ns()
+        try:
+            items, bad = batch.split(sample.payload.to_bytes())
+        except InputError as exc:
+            self.states.rejected += 1
+            self.states.rejects.reject(f"batch on {sample.key_expr}", str(exc))
+            return
+        for vid, reason in bad:
+            self.states.rejected += 1
+            self.states.rejects.reject(f"batch item {vid!r}", reason)
+        for vid, payload in items:
+            self.states.store(contract.key_state(vid), payload, now_ns)
 
     def frame(self) -> None:
         """Take one frame with every camera and publish it."""
@@ -272,7 +289,7 @@ class PerceptionBridge:
 
     def close(self) -> None:
         pubs = [p for trio in self._pubs.values() for p in trio]
-        for entity in (self._sub, self._alive_sub, self._token, *pubs):
+        for entity in (self._sub, self._batch_sub, self._alive_sub, self._token, *pubs):
             with contextlib.suppress(Exception):
                 entity.undeclare()
 

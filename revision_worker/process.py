@@ -54,6 +54,14 @@ real answers are not slowed by cold code paths.
 States and nominals of the vehicles another worker serves are kept as raw bytes (parsed only if they
 become this worker's), so a pool of n workers does not parse the whole fleet n times.
 
+Batches (:mod:`revisor.batch`): a vehicle process sends the states and the nominals of one cycle of all
+its vehicles as one message on ``revisor/fleet/{group}/state`` and ``.../cmd/nominal``; the worker takes
+each item exactly as if it had come on the vehicle's own key (same decoder, same per-vehicle rejection
+with a logged reason: one bad item costs only its own vehicle), and answers every vehicle whose newest
+nominal came in group G's batch with one message per cycle on ``revisor/fleet/{G}/cmd/revised``; a
+vehicle whose nominal came on its own key (an outside planner, a single vehicle) is answered on its own
+``cmd/revised`` key as before. A malformed batch envelope is rejected whole, logged (rate-limited).
+
 Static sharding remains: ``--shard i/n`` restricts this worker to the vehicles whose crc32(id) % n == i
 (the pool then runs among the workers of that shard).
 """
@@ -76,7 +84,7 @@ from revision_worker.coverage import CameraFields
 from revision_worker.cycle import STALE_MS, WorkerCycle
 from revision_worker.pool import HANDOFF_S, HEARTBEAT_S, TIMEOUT_S, WorkerPool
 from revision_worker.requests import RoadWindows, parse_nominal, parse_scene, parse_state
-from revisor import contract
+from revisor import batch, contract
 from revisor.contract import MODES
 from revisor.errors import InputError
 from revisor.map_client import fetch_map
@@ -97,6 +105,9 @@ __all__ = ["STALE_MS", "Worker", "main", "parse_shard"]
 log = logging.getLogger("revisor.worker")
 
 _INTAKE_S = 0.005  # between scenes, parse incoming states and nominals this often
+# Batches waiting for the next intake (every 5 ms: a few per vehicle process); beyond this a flood is
+# refused (logged), never queued without bound.
+MAX_PENDING_BATCHES = 256
 WARMUP_S = 1.0  # join the pool without a fresh scene after this long (a fleet without perception)
 
 
@@ -155,6 +166,12 @@ class Worker:
         self._new_states: dict[str, tuple[bytes, int]] = {}
         self._new_nominals: dict[str, tuple[bytes, int]] = {}
         self._new_scene: tuple[bytes, int] | None = None
+        self._new_batches: list[tuple[str, str, bytes, int]] = []  # (kind, group, payload, arrival ns)
+        # Where each vehicle's newest nominal came from: its group's batch (answered in that group's batch)
+        # or, absent, its own key (answered on its own key).
+        self._route: dict[str, str] = {}
+        self._batch_publishers: dict[str, Any] = {}
+        self._batch_seq = 0
         self._new_mode: bytes | None = None
         self._known: set[str] = set()  # every vehicle of this shard heard of
         self._parked_states: dict[str, tuple[bytes, int]] = {}  # raw, of vehicles another worker serves
@@ -175,6 +192,8 @@ class Worker:
         self._subs = [
             session.declare_subscriber(contract.ALL_STATES, self._on_state),
             session.declare_subscriber(contract.ALL_NOMINAL, self._on_nominal),
+            session.declare_subscriber(contract.ALL_BATCH_STATES, self._on_batch("state")),
+            session.declare_subscriber(contract.ALL_BATCH_NOMINAL, self._on_batch("nominal")),
             session.declare_subscriber(contract.key_scene(), self._on_scene),
             session.declare_subscriber(contract.key_worker_mode(), self._on_mode),
         ]
@@ -218,6 +237,22 @@ class Worker:
             with self._lock:
                 self._new_nominals[vid] = (payload, time.time_ns())
                 self._known.add(vid)
+
+    def _on_batch(self, kind: str):
+        def on_batch(sample: zenoh.Sample) -> None:
+            try:
+                group = contract.group_of(str(sample.key_expr))
+            except ValueError:
+                return
+            payload = sample.payload.to_bytes()
+            with self._lock:
+                full = len(self._new_batches) >= MAX_PENDING_BATCHES
+                if not full:
+                    self._new_batches.append((kind, group, payload, time.time_ns()))
+            if full:
+                self.rejects.reject(f"batch {kind}", f"more than {MAX_PENDING_BATCHES} batches waiting: "
+                                    f"dropped one of group {group!r}")
+        return on_batch
 
     def _on_heartbeat(self, sample: zenoh.Sample) -> None:
         # Judged by arrival on this clock, not by the stamp inside: another host's clock cannot fake it.
@@ -269,7 +304,13 @@ class Worker:
             nominals, self._new_nominals = self._new_nominals, {}
             scene, self._new_scene = self._new_scene, None
             mode, self._new_mode = self._new_mode, None
+            batches, self._new_batches = self._new_batches, []
         core = self.core
+        if self._route:
+            for vid in nominals:
+                self._route.pop(vid, None)  # came on its own key: answered on its own key
+        if batches:
+            self._unbatch(batches, states, nominals)
         if mode is not None:
             self._apply_mode(mode)
         if scene is not None:
@@ -290,6 +331,38 @@ class Worker:
             self._parked_nominals[vid] = nominals.pop(vid)
         self._parse(states, nominals)
         return new_scene
+
+    def _unbatch(self, batches: list[tuple[str, str, bytes, int]], states: dict[str, tuple[bytes, int]],
+                 nominals: dict[str, tuple[bytes, int]]) -> None:
+        """The items of this shard's vehicles into ``states`` / ``nominals`` (the newest per vehicle wins,
+        whichever way it came); a nominal's group is remembered as where to answer. A bad envelope or a
+        bad id is logged and counted here; a bad item's *message* is rejected later, by its vehicle's
+        parse, like any per-vehicle message."""
+        heard: list[str] = []
+        for kind, group, payload, rx_ns in batches:
+            try:
+                items, bad = batch.split(payload)
+            except InputError as exc:
+                self.core.stats["rejected"] += 1
+                self.rejects.reject(f"batch {kind} of {group}", str(exc))
+                continue
+            for vid, reason in bad:
+                self.core.stats["rejected"] += 1
+                self.rejects.reject(f"batch {kind} item", f"group {group}: item {vid!r}: {reason}")
+            into = states if kind == "state" else nominals
+            for vid, item in items:
+                if not self.core.mine(vid):
+                    continue
+                old = into.get(vid)
+                if old is not None and old[1] > rx_ns:
+                    continue
+                into[vid] = (item, rx_ns)
+                heard.append(vid)
+                if kind == "nominal":
+                    self._route[vid] = group
+        if heard:
+            with self._lock:
+                self._known.update(heard)
 
     def _parse(self, states: dict[str, tuple[bytes, int]], nominals: dict[str, tuple[bytes, int]]) -> None:
         core = self.core
@@ -400,6 +473,24 @@ class Worker:
                 priority=zenoh.Priority.REAL_TIME, express=True)
         return pub
 
+    def _batch_publisher(self, group: str) -> Any:
+        pub = self._batch_publishers.get(group)
+        if pub is None:
+            pub = self._batch_publishers[group] = self.session.declare_publisher(
+                contract.key_batch_revised(group), congestion_control=self.command_cc,
+                priority=zenoh.Priority.REAL_TIME, express=True)
+        return pub
+
+    def _forget_routes(self) -> None:
+        """Routes and batch publishers of vehicles neither served nor parked any more (bounded memory)."""
+        live = set(self.core.vehicle_ids()) | set(self._parked_nominals)
+        for vid in [v for v in self._route if v not in live]:
+            del self._route[vid]
+        groups = set(self._route.values())
+        for group in [g for g in self._batch_publishers if g not in groups]:
+            with contextlib.suppress(Exception):
+                self._batch_publishers.pop(group).undeclare()
+
     def cycle(self) -> int:
         """Decode what arrived, run one core cycle, stamp and publish; returns how many commands went out."""
         start_s = time.monotonic()
@@ -418,7 +509,11 @@ class Worker:
             self._leave_after_freeze(time.monotonic(), stood_s)
             self.core.stats["commands"] -= len(out)
             return 0
+        if len(self._route) > len(self.core.vehicle_ids()) + len(self._parked_nominals):
+            self._forget_routes()
         sent = 0
+        batches: dict[str, dict[str, bytes]] = {}
+        route = self._route
         for vid, body in out:
             seq = self._seq[vid] = self._seq.get(vid, 0) + 1
             try:
@@ -429,8 +524,18 @@ class Worker:
                     self._warned.add(key)
                     log.warning("vehicle %s: bad response %s", vid, exc)
                 continue
-            self._publisher(vid).put(payload)
+            group = route.get(vid)
+            if group is None:
+                self._publisher(vid).put(payload)
+            else:  # its nominal came in this group's batch: answered in one message for the group
+                batches.setdefault(group, {})[vid] = payload
             sent += 1
+        if batches:
+            self._batch_seq += 1
+            for group, items in batches.items():
+                pub = self._batch_publisher(group)
+                for message in batch.encode(items, self._batch_seq):
+                    pub.put(message)
         if self.joined:
             self._cycles_joined += 1
         stats = self.core.stats
@@ -478,7 +583,8 @@ class Worker:
                 self._publish_status()
 
     def close(self) -> None:
-        entities = [*self._subs, self._token, self._status_pub, self._hb_pub, *self._publishers.values()]
+        entities = [*self._subs, self._token, self._status_pub, self._hb_pub, *self._publishers.values(),
+                    *self._batch_publishers.values()]
         for entity in entities:
             with contextlib.suppress(Exception):
                 entity.undeclare()

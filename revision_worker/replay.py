@@ -29,7 +29,7 @@ from revisor import contract
 from revisor.errors import InputError
 from revisor.maps import RoadMap, parse_map
 from revisor.messages import ModeCommand, decode
-from revisor.recording import Recorded, RecordingWriter, read_recording
+from revisor.recording import Recorded, RecordingWriter, read_recording, unbatched
 
 __all__ = ["map_of_recording", "replay", "replay_file"]
 
@@ -52,7 +52,7 @@ def replay(records: Iterable[Recorded], road_map: RoadMap, *, mode: str = "full"
     core = WorkerCycle(RoadWindows(road_map), mode=mode, stale_ms=stale_ms, shard=shard, name=name,
                        warn=lambda message: None, timer=lambda: 0)
     seqs: dict[str, int] = {}
-    for rec in records:
+    for rec in unbatched(records):  # a vehicle process's batches: their per-vehicle messages
         parts = rec.key.split("/")
         rx_ns = rec.log_time_ns
         if len(parts) == 4 and parts[1] == "vehicle" and parts[3] == "state":

@@ -22,7 +22,24 @@ key expression                             codec      what
                                                       "disturb", "vehicle": id, "kind": "brake"|"cut_in"}``
 ``revisor/status/worker/heartbeat/{name}``  JSON      a pool worker's heartbeat, every 40 ms
 ``revisor/alive/{role}/{name}``            —          liveliness tokens of every process
+``revisor/fleet/{group}/state``            batch      the states of one cycle of a vehicle process (group)
+``revisor/fleet/{group}/cmd/nominal``      batch      its built-in planners' nominals of one cycle
+``revisor/fleet/{group}/cmd/revised``      batch      a worker's revised commands of one cycle for the group
 =========================================  =========  =====================================================
+
+Batches ("batch" codec, :mod:`revisor.batch`): a process hosting many vehicles (``revisor vehicles``,
+group = its ``--name``) publishes its vehicles' states (and nominals) of one cycle as ONE message, a JSON
+object ``{"schema": 1, "stamp_ns", "seq", "items": {vehicle id: <the per-vehicle message>}}`` whose items
+are byte for byte what the per-vehicle key would carry; each item is decoded and validated (or rejected,
+logged, alone) exactly as a per-vehicle message. One zenoh put and one subscriber callback per process and
+cycle instead of one per vehicle (at 200 vehicles x 20-50 Hz the per-message Python cost dominated).
+The per-vehicle keys stay the contract for everyone else, unchanged: a single vehicle or an outside planner
+publishes ``vehicle/{id}/...`` and gets ``vehicle/{id}/cmd/revised``. Reply rule of the worker: a vehicle
+whose newest nominal came in group G's batch is answered in G's batch (``fleet/G/cmd/revised``, one message
+per worker and cycle); a vehicle whose nominal came on its own key is answered on its own key. A vehicle
+process publishes per-vehicle keys for its vehicles driven by an outside planner (the planner reads its
+vehicle's state there) and listens on both revised keys of its vehicles. Observers (dashboard, recorder,
+perception) read both forms.
 
 JSON messages carry the field names of the revision core's request/response plus ``id`` (vehicle id),
 ``stamp_ns`` (UNIX time in ns from ``time.time_ns()``, the clock all processes share), ``seq`` (per
@@ -135,6 +152,20 @@ def key_alive(role: str, name: str) -> str:
     return f"{PREFIX}/alive/{role}/{name}"
 
 
+def key_batch_states(group: str) -> str:
+    """One message per cycle with the states of every vehicle of process ``group`` (:mod:`revisor.batch`)."""
+    return f"{PREFIX}/fleet/{group}/state"
+
+
+def key_batch_nominals(group: str) -> str:
+    return f"{PREFIX}/fleet/{group}/cmd/nominal"
+
+
+def key_batch_revised(group: str) -> str:
+    """A worker's revised commands of one cycle for the vehicles of ``group`` whose nominals came batched."""
+    return f"{PREFIX}/fleet/{group}/cmd/revised"
+
+
 # Wildcards for subscribers.
 ALL_STATES = f"{PREFIX}/vehicle/*/state"
 ALL_NOMINAL = f"{PREFIX}/vehicle/*/cmd/nominal"
@@ -147,6 +178,23 @@ ALL_ALIVE = f"{PREFIX}/alive/**"
 ALL_VEHICLES_ALIVE = f"{PREFIX}/alive/vehicle/*"
 ALL_WORKERS_ALIVE = f"{PREFIX}/alive/worker/*"
 ALL_WORKER_HEARTBEATS = f"{PREFIX}/status/worker/heartbeat/*"
+ALL_BATCH_STATES = f"{PREFIX}/fleet/*/state"
+ALL_BATCH_NOMINAL = f"{PREFIX}/fleet/*/cmd/nominal"
+ALL_BATCH_REVISED = f"{PREFIX}/fleet/*/cmd/revised"
+
+
+def is_key_chunk(name: str) -> bool:
+    """Whether ``name`` can be one chunk of a key expression (a vehicle id, a group, a worker name)."""
+    return (0 < len(name) <= 256 and name.isprintable() and not any(c in name for c in "/*$#?")
+            and not name.startswith("@"))
+
+
+def group_of(key: str) -> str:
+    """``revisor/fleet/{group}/...`` -> ``group``; ``ValueError`` for any other key."""
+    parts = str(key).split("/")
+    if len(parts) < 4 or parts[0] != PREFIX or parts[1] != "fleet":
+        raise ValueError(f"not a batch key: {key!r}")
+    return parts[2]
 
 
 def vehicle_id_of(key: str) -> str:

@@ -26,7 +26,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 __all__ = ["ENCODING_ARRAY", "ENCODING_JSON", "PROFILE", "Recorded", "RecordingWriter", "message_encoding",
-           "read_recording"]
+           "read_recording", "unbatched"]
 
 PROFILE = "revisor"
 ENCODING_JSON = "json"
@@ -98,3 +98,21 @@ def read_recording(path: str | Path, keys: Iterable[str] | None = None) -> Itera
                                                               log_time_order=True):
             yield Recorded(channel.topic, bytes(message.data), int(message.log_time),
                            int(message.publish_time), channel.message_encoding)
+
+
+def unbatched(records: Iterable[Recorded]) -> Iterator[Recorded]:
+    """``records`` with every batch (``revisor/fleet/{group}/...``, :mod:`revisor.batch`) replaced by the
+    per-vehicle messages it carried, at the batch's times; a malformed batch is left out (a replay sees
+    what a live consumer would accept)."""
+    from revisor import batch
+
+    for rec in records:
+        if batch.kind_of(rec.key) is None:
+            yield rec
+            continue
+        try:
+            items = batch.per_vehicle(rec.key, rec.payload)
+        except ValueError:
+            continue
+        for key, payload in items:
+            yield Recorded(key, payload, rec.log_time_ns, rec.publish_time_ns, rec.encoding)

@@ -166,18 +166,49 @@ def pytest_runtest_makereport(item, call):
 
 
 class Recorder:
-    """Every JSON sample on ``key_expr``: ``(rx_time_s, key, msg)``; malformed payloads are counted."""
+    """Every JSON sample on ``key_expr``: ``(rx_time_s, key, msg)``; malformed payloads are counted.
+
+    A per-vehicle key expression (``revisor/vehicle/*/state``, ``.../v0/cmd/revised``, ...) also gets the
+    batches of that kind (``revisor/fleet/*/...``, :mod:`revisor.batch`): each item is recorded as if it
+    had come on its vehicle's own key, so a test sees the fleet's messages whichever way they travel
+    (``batched`` counts the items that came in batches)."""
 
     def __init__(self, session, key_expr: str) -> None:
+        import zenoh
+
+        from revisor import batch
+
         self.samples: list[tuple[float, str, dict]] = []
         self.malformed = 0
+        self.batched = 0
         self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(key_expr, self._on)
+        self._want = zenoh.KeyExpr(key_expr)
+        self._subs = [session.declare_subscriber(key_expr, self._on)]
+        for key_of, batch_key_of in batch.KINDS.values():
+            if self._want.intersects(zenoh.KeyExpr(key_of("*"))):
+                self._subs.append(session.declare_subscriber(batch_key_of("*"), self._on_batch))
+
+    def _on_batch(self, sample) -> None:
+        import zenoh
+
+        from revisor import batch
+
+        try:
+            items = batch.per_vehicle(str(sample.key_expr), sample.payload.to_bytes())
+        except ValueError:
+            self.malformed += 1
+            return
+        for key, payload in items:
+            if self._want.intersects(zenoh.KeyExpr(key)):
+                self._add(key, payload, batched=True)
 
     def _on(self, sample) -> None:
+        self._add(str(sample.key_expr), sample.payload.to_bytes())
+
+    def _add(self, key: str, payload: bytes, batched: bool = False) -> None:
         t = time.time()
         try:
-            msg = json.loads(sample.payload.to_bytes())
+            msg = json.loads(payload)
         except (ValueError, RecursionError):  # (a fuzzed key: junk is expected there)
             self.malformed += 1
             return
@@ -185,7 +216,8 @@ class Recorder:
             self.malformed += 1
             return
         with self._lock:
-            self.samples.append((t, str(sample.key_expr), msg))
+            self.samples.append((t, key, msg))
+            self.batched += batched
 
     def snapshot(self) -> list[tuple[float, str, dict]]:
         with self._lock:
@@ -198,7 +230,8 @@ class Recorder:
         return out
 
     def close(self) -> None:
-        self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
 
 
 def first_overlap(states: dict[str, list[tuple[float, dict]]], step_s: float = 0.02,

@@ -13,11 +13,12 @@ import time
 from pathlib import Path
 
 from revisor import contract
-from revisor.recording import read_recording
+from revisor.recording import read_recording, unbatched
 from tests.conftest import REPO, Procs, Recorder, wait_until
 
 IDS = ["v0", "v1", "v2", "b0", "v3"]
 RECORD_S = 3.0
+GROUP = "grp-v0"  # the vehicle process's default name (its batch keys)
 
 
 class RawRecorder:
@@ -65,7 +66,11 @@ def test_record_play_and_a_deterministic_worker_replay(procs: Procs, hub: str, z
         p.wait(timeout=10)
 
     records = list(read_recording(rec))
-    by_key = collections.Counter(r.key for r in records)
+    # The vehicle process batches its states and nominals, the worker its commands (revisor.batch): counted
+    # per vehicle, as the consumers take them.
+    by_key = collections.Counter(r.key for r in unbatched(records))
+    assert by_key[contract.key_batch_states(GROUP)] == 0 and collections.Counter(
+        r.key for r in records)[contract.key_batch_states(GROUP)] >= 0.7 * 50 * RECORD_S
     span_s = (records[-1].log_time_ns - records[0].log_time_ns) * 1e-9
     assert by_key[contract.key_map()] == 1
     for vid in IDS:
@@ -76,9 +81,9 @@ def test_record_play_and_a_deterministic_worker_replay(procs: Procs, hub: str, z
     assert by_key[contract.key_boxes("cam0")] >= 0.5 * 20 * RECORD_S
     print("recorded", len(records), "messages on", len(by_key), "keys over", round(span_s, 2), "s")
 
-    # Play back into the router: every message of v0's state and of the scene, bit for bit, in order, with
-    # the recorded timing (real time), then 4x faster.
-    keys = [contract.key_state("v0"), contract.key_scene(), contract.key_revised("v1")]
+    # Play back into the router: every batch of the vehicles' states and commands and every scene, bit for
+    # bit, in order, with the recorded timing (real time), then 4x faster.
+    keys = [contract.key_batch_states(GROUP), contract.key_scene(), contract.key_batch_revised(GROUP)]
     for speed, tol in ((1.0, 0.1), (4.0, 0.15)):
         raw = RawRecorder(zsession, f"{contract.PREFIX}/**")
         try:
@@ -92,6 +97,7 @@ def test_record_play_and_a_deterministic_worker_replay(procs: Procs, hub: str, z
         got = raw.samples
         assert f"play: {len(records)} messages" in out, out
         for key in keys:
+            assert _messages(rec, key), key
             assert [p for _, k, p in got if k == key] == _messages(rec, key), key
         play_span = got[-1][0] - got[0][0]
         print(f"speed {speed}: {len(got)} messages in {play_span:.2f} s (recorded {span_s:.2f} s), "
@@ -109,7 +115,8 @@ def test_record_play_and_a_deterministic_worker_replay(procs: Procs, hub: str, z
     assert {m["id"] for m in replayed} == set(IDS)
     # How many live commands the replay reproduced exactly (same vehicle, nominal and scene, same command).
     live = {(m["id"], m.get("nominal_seq"), m.get("scene_seq")): (m["accel_mps2"], m["steer_rad"])
-            for m in (json.loads(p) for r in records if r.key.endswith("/cmd/revised") for p in [r.payload])}
+            for m in (json.loads(p) for r in unbatched(records) if r.key.endswith("/cmd/revised")
+                      for p in [r.payload])}
     again = {(m["id"], m.get("nominal_seq"), m.get("scene_seq")): (m["accel_mps2"], m["steer_rad"])
              for m in replayed}
     both = live.keys() & again.keys()

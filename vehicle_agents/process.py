@@ -6,6 +6,14 @@ scene: what the built-in planners see of the vehicles in other processes), ``rev
 50) and, for built-in planners, ``revisor/vehicle/{id}/cmd/nominal`` (``--nominal-hz``, default 20); a
 liveliness token ``revisor/alive/vehicles/{name}``. Physics at ``--physics-hz`` (default 50).
 
+Batched (the default; ``--per-vehicle-keys`` turns it off): the states of one tick go out as ONE message
+on ``revisor/fleet/{name}/state`` and the nominals of one planner cycle as one on
+``revisor/fleet/{name}/cmd/nominal`` (:mod:`revisor.batch`: items byte for byte the per-vehicle messages),
+and the process also listens on ``revisor/fleet/{name}/cmd/revised``, where a worker answers the vehicles
+whose nominals came batched. One zenoh put per tick instead of one per vehicle (~50 us of CPU each).
+A vehicle driven by an outside planner keeps its per-vehicle state key (its planner reads it there);
+every vehicle keeps listening on its own ``cmd/revised`` key as well.
+
 The fleet is multi-process: the launcher starts one such process per group of up to
 ``vehicles_per_process`` vehicles of the scenario (``--ids`` picks the group; every process resolves the
 same scenario). ``--stats-out FILE`` writes, at exit, per-vehicle counts and latencies of the revised
@@ -28,7 +36,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from revisor import contract
+from revisor import batch, contract
 from revisor.errors import InputError
 from revisor.fleet_scenarios import DEFAULT_SCENARIO, FleetScenario, list_scenarios, load_scenario
 from revisor.messages import Revised, SimControl, decode
@@ -88,11 +96,16 @@ class FleetProcess:
     def __init__(self, session: zenoh.Session, scenario: FleetScenario, ids: list[str], name: str,
                  physics_hz: float = 50.0, state_hz: float = 50.0, nominal_hz: float = 20.0,
                  watchdog_s: float = WATCHDOG_S, stats_warmup_s: float = 0.0,
-                 record_samples: bool = True) -> None:
+                 record_samples: bool = True, batched: bool = True) -> None:
         """``record_samples``: keep every revised command's arrival time and latencies (``--stats-out``,
         for the benchmark); off, only the counters are kept, so a long run does not grow (3 floats per
-        command: ~6 MB a minute for 50 vehicles)."""
+        command: ~6 MB a minute for 50 vehicles). ``batched``: states and nominals as one message per cycle
+        on the group's batch keys (``name`` is the group), else one per vehicle on its own keys."""
+        if batched and not contract.is_key_chunk(name):
+            raise ValueError(f"process name {name!r} must be one key chunk (it names the batch keys)")
         self.session = session
+        self.name = name
+        self.batched = batched
         self.record_samples = record_samples
         self.scenario = scenario
         self.physics_dt_s = 1.0 / physics_hz
@@ -117,11 +130,22 @@ class FleetProcess:
             return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
                                              priority=priority, express=False)
 
-        self._state_pub = {vid: publisher(contract.key_state(vid), zenoh.Priority.DATA_HIGH) for vid in ids}
+        # Per-vehicle keys: every vehicle unbatched; batched, only those an outside planner drives (it
+        # reads its vehicle's state on the vehicle's key; it publishes the nominal itself).
+        single = [vid for vid in ids if not batched or self.agents[vid].spec.external]
+        self._state_pub = {vid: publisher(contract.key_state(vid), zenoh.Priority.DATA_HIGH)
+                           for vid in single}
         self._nominal_pub = {vid: publisher(contract.key_nominal(vid), zenoh.Priority.REAL_TIME)
-                             for vid in ids if not self.agents[vid].spec.external}
+                             for vid in single if not self.agents[vid].spec.external}
+        self._batch_seq = 0
+        self._batch_state_pub = self._batch_nominal_pub = None
+        if batched:
+            self._batch_state_pub = publisher(contract.key_batch_states(name), zenoh.Priority.DATA_HIGH)
+            self._batch_nominal_pub = publisher(contract.key_batch_nominals(name), zenoh.Priority.REAL_TIME)
         self._subs = [session.declare_subscriber(contract.key_revised(vid), self._revised_cb(vid))
                       for vid in ids]
+        if batched:
+            self._subs.append(session.declare_subscriber(contract.key_batch_revised(name), self._on_batch))
         self._subs.append(session.declare_subscriber(contract.key_scene(), self._on_scene))
         self._subs.append(session.declare_subscriber(contract.key_sim_control(), self._on_control))
         self._token = session.liveliness().declare_token(contract.key_alive("vehicles", name))
@@ -131,36 +155,51 @@ class FleetProcess:
 
     # ------------------------------------------------------------------ callbacks (zenoh threads: short)
     def _revised_cb(self, vid: str):
-        stats = self.stats[vid]
-
         def on_revised(sample: zenoh.Sample) -> None:
-            rx_ns = time.time_ns()
-            rx_s = time.monotonic()
-            try:
-                # Typed and bounded at the edge: a 401-digit number or deep nesting is a rejection, not a
-                # crash of the vehicle process (and of its watchdog with it).
-                msg = decode(sample.payload.to_bytes(), Revised)
-            except InputError as exc:
-                stats.rejected += 1
-                self._warn(vid, f"{vid}: rejected revised command: {exc}")
-                return
-            self._inbox[vid] = (msg, rx_s, rx_ns)
-            if rx_s < self.stats_from_s:
-                return
-            stats.received += 1
-            stats.first_rx_s = stats.first_rx_s or rx_s
-            stats.last_rx_s = rx_s
-            if not self.record_samples:
-                return
-            stats.rx_s.append(rx_s)
-            frame_ns = msg.perception_stamp_ns  # the camera frame the worker used
-            if frame_ns is not None:
-                stats.e2e_ms.append((rx_ns - frame_ns) * 1e-6)
-            nominal_ns = msg.nominal_stamp_ns
-            if nominal_ns is not None:
-                stats.nominal_ms.append((rx_ns - nominal_ns) * 1e-6)
+            self._on_revised(vid, sample.payload.to_bytes(), time.monotonic(), time.time_ns())
 
         return on_revised
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        """A worker's batch for this group: each item as if it had come on its vehicle's own key."""
+        rx_ns = time.time_ns()
+        rx_s = time.monotonic()
+        try:
+            items, bad = batch.split(sample.payload.to_bytes())
+        except InputError as exc:
+            self._warn("revised batch", f"rejected revised batch: {exc}")
+            return
+        for vid, reason in bad:
+            self._warn("revised batch item", f"rejected revised batch item {vid!r}: {reason}")
+        for vid, payload in items:
+            if vid in self.agents:  # (another process of the same name's vehicle: not ours)
+                self._on_revised(vid, payload, rx_s, rx_ns)
+
+    def _on_revised(self, vid: str, payload: bytes, rx_s: float, rx_ns: int) -> None:
+        stats = self.stats[vid]
+        try:
+            # Typed and bounded at the edge: a 401-digit number or deep nesting is a rejection, not a
+            # crash of the vehicle process (and of its watchdog with it).
+            msg = decode(payload, Revised)
+        except InputError as exc:
+            stats.rejected += 1
+            self._warn(vid, f"{vid}: rejected revised command: {exc}")
+            return
+        self._inbox[vid] = (msg, rx_s, rx_ns)
+        if rx_s < self.stats_from_s:
+            return
+        stats.received += 1
+        stats.first_rx_s = stats.first_rx_s or rx_s
+        stats.last_rx_s = rx_s
+        if not self.record_samples:
+            return
+        stats.rx_s.append(rx_s)
+        frame_ns = msg.perception_stamp_ns  # the camera frame the worker used
+        if frame_ns is not None:
+            stats.e2e_ms.append((rx_ns - frame_ns) * 1e-6)
+        nominal_ns = msg.nominal_stamp_ns
+        if nominal_ns is not None:
+            stats.nominal_ms.append((rx_ns - nominal_ns) * 1e-6)
 
     def _on_scene(self, sample: zenoh.Sample) -> None:
         self._scene = (sample.payload.to_bytes(), time.monotonic())
@@ -261,6 +300,7 @@ class FleetProcess:
 
     def _publish_nominal(self, now_s: float) -> None:
         cand = self._candidates(now_s)
+        items: dict[str, bytes] = {}
         for i, (vid, agent) in enumerate(self.agents.items()):
             if agent.spec.external:
                 continue
@@ -269,20 +309,39 @@ class FleetProcess:
             except (ValueError, ArithmeticError) as exc:  # never let one bad input stop the fleet
                 self._warn(f"plan-{vid}", f"{vid}: planner failed ({exc}); no nominal this cycle")
                 continue
-            if cmd is None or vid not in self._nominal_pub:
+            if cmd is None:
                 continue
             if not agent.spec.revised:
                 continue  # an unrevised disturber applies its nominal itself; nobody revises it
             msg = {"accel_mps2": cmd[0], "steer_rad": cmd[1], "planner": agent.spec.planner.kind,
                    "disturbance": agent.disturbance.kind if agent.disturbance else None}
             self._seq += 1
-            self._nominal_pub[vid].put(contract.encode_json(contract.stamp(msg, self._seq, vid)))
+            payload = contract.encode_json(contract.stamp(msg, self._seq, vid))
+            pub = self._nominal_pub.get(vid)
+            if pub is not None:
+                pub.put(payload)
+            else:
+                items[vid] = payload
+        self._put_batch(self._batch_nominal_pub, items)
 
     def _publish_states(self) -> None:
+        items: dict[str, bytes] = {}
         for vid, agent in self.agents.items():
             self._seq += 1
-            msg = contract.stamp(agent.state_message(self.paused), self._seq, vid)
-            self._state_pub[vid].put(contract.encode_json(msg))
+            payload = contract.encode_json(contract.stamp(agent.state_message(self.paused), self._seq, vid))
+            pub = self._state_pub.get(vid)
+            if pub is not None:
+                pub.put(payload)
+            else:
+                items[vid] = payload
+        self._put_batch(self._batch_state_pub, items)
+
+    def _put_batch(self, pub: Any, items: dict[str, bytes]) -> None:
+        if pub is None or not items:
+            return
+        self._batch_seq += 1
+        for payload in batch.encode(items, self._batch_seq):
+            pub.put(payload)
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         t0 = last = time.monotonic()
@@ -328,7 +387,9 @@ class FleetProcess:
 
     def close(self) -> None:
         for entity in [*self._subs, self._token, *self._vehicle_tokens, *self._state_pub.values(),
-                       *self._nominal_pub.values()]:
+                       *self._nominal_pub.values(), self._batch_state_pub, self._batch_nominal_pub]:
+            if entity is None:
+                continue
             try:
                 entity.undeclare()
             except Exception as exc:  # closing must go on whatever one entity says
@@ -354,6 +415,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--seed", type=int, default=0, help="accepted for symmetry with `revisor up` (unused)")
     p.add_argument("--stats-out", default="", help="write per-vehicle revised-command statistics (JSON)")
+    p.add_argument("--per-vehicle-keys", action="store_true",
+                   help="publish each vehicle's state and nominal on its own key (no batches; e.g. under "
+                        "`revisor up --secure`, whose access control is per vehicle key)")
     p.add_argument("--stats-warmup", type=float, default=0.0, help="do not count the first S seconds")
     p.add_argument("--log-level", default="INFO")
     return p
@@ -379,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     fleet = FleetProcess(session, scenario, ids, args.name or f"grp-{ids[0]}", args.physics_hz, args.state_hz,
                          args.nominal_hz, args.watchdog_ms * 1e-3, args.stats_warmup,
-                         record_samples=bool(args.stats_out))
+                         record_samples=bool(args.stats_out), batched=not args.per_vehicle_keys)
     print(f"vehicles: running {','.join(ids)} ({scenario.name}) via {' '.join(endpoints)}", flush=True)
     try:
         fleet.run(stop, args.duration)
