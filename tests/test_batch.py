@@ -30,7 +30,8 @@ ROAD = load_map("mcct_sandbox").roads["loop"].path
 def _state(vid: str, s_m: float, seq: int) -> bytes:
     x, y, yaw = ROAD.pose_at(s_m, -0.2)
     msg = {"x_m": x, "y_m": y, "yaw_rad": yaw, "speed_mps": 1.0, "length_m": 0.45, "width_m": 0.18,
-           "wheelbase_m": 0.27, "limits": {"accel_min_mps2": -3.0, "accel_max_mps2": 1.5, "steer_max_rad": 0.5}}
+           "wheelbase_m": 0.27,
+           "limits": {"accel_min_mps2": -3.0, "accel_max_mps2": 1.5, "steer_max_rad": 0.5}}
     return contract.encode_json(contract.stamp(msg, seq, vid))
 
 
@@ -123,9 +124,9 @@ class BatchDouble:
             self.session.put(contract.key_state("solo"), _state("solo", 14.0, seq))
             self.session.put(contract.key_nominal("solo"), _nominal("solo", seq))
             x, y, yaw = ROAD.pose_at(20.0, -0.2)
+            row = [x, y, 0.45, 0.18, yaw, 0.0, 0.0, geometry.KIND_DETECTED]
             self.session.put(contract.key_scene(), contract.encode_array(
-                np.array([[x, y, 0.45, 0.18, yaw, 0.0, 0.0, geometry.KIND_DETECTED]]), stamp_ns=time.time_ns(),
-                seq=seq, labels=["car9"]))
+                np.array([row]), stamp_ns=time.time_ns(), seq=seq, labels=["car9"]))
             time.sleep(0.05)
 
     def close(self) -> None:
@@ -182,7 +183,8 @@ def test_batches_from_a_vehicle_process_are_served_bad_items_alone_rejected_per_
             procs.check_alive()
             got = raw.items(contract.key_batch_revised("tg"))
             tb = raw.items(contract.key_batch_revised("tb"))
-            return (all(got.get(v) for v in real) and all(len(tb.get(v, [])) >= 10 for v in ("t1", "t2", "t3"))
+            return (all(got.get(v) for v in real)
+                    and all(len(tb.get(v, [])) >= 10 for v in ("t1", "t2", "t3"))
                     and len(per_vehicle.by_key.get(contract.key_revised("solo"), [])) >= 10)
 
         wait_until(served, 60.0, "commands for the real process, group tb and solo")

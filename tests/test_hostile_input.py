@@ -115,7 +115,24 @@ def test_every_fuzz_mutation_is_rejected_by_the_typed_decoders():
                 continue
             with pytest.raises(InputError):
                 contract.decode_array(boxes)
-    assert len(families(["v0"], ["cam0"])) == 10
+    fams = families(["v0"], ["cam0"])
+    assert len(fams) == 11
+    # The batch keys: an envelope that is not a batch, or a batch none of whose items decodes as its kind.
+    from revisor import batch
+
+    decoders = {"state": messages.State, "nominal": messages.Nominal, "revised": messages.Revised}
+    (fleet,) = [f for f in fams if f.name == "fleet batches"]
+    for _ in range(500):
+        key, payload = fleet.next()
+        kind, _group = batch.kind_of(key)
+        try:
+            items, _bad = batch.split(payload)
+        except InputError:
+            continue
+        for _vid, item in items:
+            with pytest.raises(InputError):
+                messages.decode(item, decoders[kind])
+    assert {"batch_items", "batch_envelope"} <= set(fleet.counts)
 
 
 def test_an_invented_camera_with_a_nested_header_does_not_stop_the_fusion():
