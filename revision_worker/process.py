@@ -532,9 +532,18 @@ class Worker:
             sent += 1
         if batches:
             self._batch_seq += 1
-            for group, items in batches.items():
-                pub = self._batch_publisher(group)
-                for message in batch.encode(items, self._batch_seq):
+            encoded = [(self._batch_publisher(g), batch.encode(items, self._batch_seq))
+                       for g, items in batches.items()]
+            # The freeze check once more, just before the batches leave (they leave together, after the
+            # per-vehicle ones): a stop between the check above and here must not send them late.
+            stood_s = time.monotonic() - start_s
+            if stood_s > self.pool.timeout_s and self._has_peers():
+                self._leave_after_freeze(time.monotonic(), stood_s)
+                unsent = sum(len(items) for items in batches.values())
+                self.core.stats["commands"] -= len(out) - (sent - unsent)
+                return sent - unsent
+            for pub, messages in encoded:
+                for message in messages:
                     pub.put(message)
         if self.joined:
             self._cycles_joined += 1
