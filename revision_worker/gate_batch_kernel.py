@@ -10,6 +10,8 @@ equivalence tests compare every response with ``revise`` one by one.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from numba import njit
 
@@ -17,7 +19,7 @@ from revision_worker.gatekeeper import GatekeeperParams
 from revision_worker.gatekeeper_kernel import check, params_vector
 from revisor.reference_path import ReferencePath
 
-__all__ = ["RoadArrays", "check_each", "warm_up"]
+__all__ = ["RoadArrays", "check_each", "preload", "warm_up"]
 
 
 @njit(cache=True)
@@ -42,6 +44,7 @@ class RoadArrays:
 
     def __init__(self, max_segments: int = 2_000_000) -> None:
         self.max_segments = max_segments
+        self.lock = threading.Lock()  # callers hold it from slots() to arrays(): one store for both
         self._clear()
 
     def _clear(self) -> None:
@@ -99,8 +102,9 @@ def check_each(ego: np.ndarray, accel_min: np.ndarray, cand_a: np.ndarray, cand_
     out = np.zeros(n, dtype=np.bool_)
     if n == 0:
         return out
-    path_of = _ROADS.slots(paths)
-    starts, dirs, lens, heads, cums, seg_off, vert_off, closed, length = _ROADS.arrays()
+    with _ROADS.lock:
+        path_of = _ROADS.slots(paths)
+        starts, dirs, lens, heads, cums, seg_off, vert_off, closed, length = _ROADS.arrays()
     obs_off = np.zeros(n + 1, dtype=np.int64)
     obs_off[1:] = np.cumsum([o.shape[0] for o in obs])
     _check_each(np.ascontiguousarray(ego, dtype=np.float64), np.asarray(accel_min, dtype=np.float64),
@@ -110,6 +114,14 @@ def check_each(ego: np.ndarray, accel_min: np.ndarray, cand_a: np.ndarray, cand_
                 np.asarray(lateral, dtype=np.float64), np.asarray(steer_max, dtype=np.float64),
                 np.asarray(heading_error, dtype=np.float64), np.asarray(steps, dtype=np.int64), out)
     return out
+
+
+def preload(paths: list[ReferencePath]) -> None:
+    """Add these paths (e.g. every road window of a map, at start-up) to the store that
+    :func:`check_each` uses, so that no control cycle rebuilds it."""
+    with _ROADS.lock:
+        _ROADS.slots(paths)
+        _ROADS.arrays()
 
 
 def warm_up() -> None:

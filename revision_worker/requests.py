@@ -52,10 +52,11 @@ from revisor.geometry import (
 from revisor.maps import Road, RoadMap
 from revisor.reference_path import ReferencePath
 
-try:  # the compiled road projection (RoadWindows.road_for_all)
+try:  # the compiled road projection (RoadWindows.road_for_all) and the batch's gatekeeper call
+    from revision_worker import gate_batch_kernel as _gate_kernel
     from revision_worker import road_kernel as _road_kernel
 except ImportError:  # pragma: no cover - numba missing: road_for one point at a time
-    _road_kernel = None
+    _road_kernel = _gate_kernel = None
 
 __all__ = [
     "EgoState",
@@ -343,6 +344,10 @@ class RoadWindows:
         self._windows: dict[str, list[ReferencePath]] = {rid: self._cut(road) for rid,
                                                          road in road_map.roads.items()}
         self._batch: _RoadBatch | None = None
+        if _road_kernel is not None:  # the compiled passes' stores hold every window from the start
+            every = [w for wins in self._windows.values() for w in wins]
+            _road_kernel.preload(every)
+            _gate_kernel.preload(every)
 
     def _cut(self, road: Road) -> list[ReferencePath]:
         path = road.path

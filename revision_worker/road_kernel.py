@@ -20,13 +20,14 @@ waits for the compiler.
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 from numba import njit
 
 from revisor.reference_path import GRID_KEY_BASE, GRID_KEY_LIMIT, Projection, ReferencePath
 
-__all__ = ["PathStore", "project", "road_terms_many", "road_terms_tuple", "warm_up"]
+__all__ = ["PathStore", "preload", "project", "road_terms_many", "road_terms_tuple", "warm_up"]
 
 _MIN_METRIC = 0.1  # revision_worker.road._MIN_METRIC (1 - d kappa kept away from 0)
 _TWO_PI = 2.0 * math.pi
@@ -241,6 +242,7 @@ class PathStore:
 
     def __init__(self, max_segments: int = 2_000_000) -> None:
         self.max_segments = max_segments
+        self.lock = threading.Lock()  # callers hold it from slots() to arrays(): one store for both
         self._clear()
 
     def _clear(self) -> None:
@@ -300,13 +302,22 @@ def road_terms_many(paths: list[ReferencePath], ego: np.ndarray, left_m: np.ndar
                     gamma: np.ndarray) -> np.ndarray:
     """:func:`road_terms_tuple` for many egos at once (rows of ``ego``: x, y, yaw, speed, length, width,
     wheelbase, ...; one path each): an (n, 11) array of the flat tuples, row by row the same values."""
-    slot = _STORE.slots(paths)
     out = np.empty((len(paths), 11))
     if len(paths):
+        with _STORE.lock:
+            slot = _STORE.slots(paths)
+            arrays = _STORE.arrays()
         _road_terms_many(slot, np.ascontiguousarray(ego, dtype=np.float64), np.asarray(left_m, np.float64),
-                         np.asarray(right_m, np.float64), np.asarray(gamma, np.float64), *_STORE.arrays(),
-                         out)
+                         np.asarray(right_m, np.float64), np.asarray(gamma, np.float64), *arrays, out)
     return out
+
+
+def preload(paths: list[ReferencePath]) -> None:
+    """Add these paths (e.g. every road window of a map, at start-up) to the store that
+    :func:`road_terms_many` uses, so that no control cycle rebuilds it."""
+    with _STORE.lock:
+        _STORE.slots(paths)
+        _STORE.arrays()
 
 
 def warm_up() -> None:
