@@ -48,9 +48,9 @@ class Tree:
             self.bench = importlib.util.module_from_spec(spec)
             sys.modules["bench_worker_cycle"] = self.bench
             spec.loader.exec_module(self.bench)
-            import revision_worker.batch  # noqa: F401  (the modules stage_split wraps)
-            import revision_worker.cycle  # noqa: F401
-            import revision_worker.gatekeeper_kernel  # noqa: F401
+            import revision_worker.batch
+            import revision_worker.cycle
+            import revision_worker.gatekeeper_kernel
             import revision_worker.qp  # noqa: F401
         finally:
             while self.root in sys.path:
@@ -97,8 +97,10 @@ def main(argv: list[str] | None = None) -> int:
                 n = max(rp.served, 1)
                 stages[name].append({k: v * 1e6 / n for k, v in sec.items()})
     names = list(dict.fromkeys(k for name in trees for r in stages[name] for k in r))
-    med = {name: {k: statistics.median(r.get(k, 0.0) for r in stages[name]) for k in names} for name in trees}
-    print(f"| stage (µs CPU per vehicle per cycle, median of {args.rounds} interleaved replays) | old | new |")
+    med = {name: {k: statistics.median(r.get(k, 0.0) for r in stages[name]) for k in names}
+           for name in trees}
+    print(f"| stage (µs CPU per vehicle per cycle, median of {args.rounds} interleaved replays) "
+          "| old | new |")
     print("|---|---|---|")
     for k in names:
         print(f"| {k} | {med['old'][k]:.1f} | {med['new'][k]:.1f} |")
@@ -131,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     per = {k: v * 1e6 / vehicles for k, v in t.items()}
     print(f"revise_many, {n_frames} frames of {vehicles / args.repeats / n_frames:.0f} vehicles, old and new "
           f"alternating frame by frame: old {per['old']:.1f}, new {per['new']:.1f} µs per vehicle "
-          f"(new/old {per['new'] / per['old']:.2f}); PIQP solves per frame {solves['new'] / args.repeats / n_frames:.1f}"
+          f"(new/old {per['new'] / per['old']:.2f}); PIQP solves per frame "
+          f"{solves['new'] / args.repeats / n_frames:.1f}"
           f"; frames with identical responses: {same} of {n_frames}; load average {os.getloadavg()[0]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"stages_us": med, "many_us": per, "same_frames": same,
