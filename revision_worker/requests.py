@@ -348,6 +348,11 @@ class RoadWindows:
             every = [w for wins in self._windows.values() for w in wins]
             _road_kernel.preload(every)
             _gate_kernel.preload(every)
+            # ... and road_for_all's pass is compiled (or loaded from numba's cache) now, with the types
+            # the cycle will use, not in the first control cycle.
+            self._batch = _RoadBatch(self)
+            first = next(iter(road_map.roads.values())).path.points_m[0]
+            self._batch.road_for_all([(float(first[0]), float(first[1]))])
 
     def _cut(self, road: Road) -> list[ReferencePath]:
         path = road.path

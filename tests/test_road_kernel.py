@@ -164,3 +164,55 @@ def test_path_store_starts_over_when_full() -> None:
     tabs, seg_off = store.arrays()[:2]
     for path, k in zip((a, b, c), slots.tolist(), strict=True):
         assert np.array_equal(tabs[seg_off[k]:seg_off[k + 1]], path.packed()[0])
+
+
+_NO_COMPILE_SCRIPT = r'''
+import json, math, numpy as np
+from numba.core.registry import CPUDispatcher
+from revision_worker import gate_batch_kernel, gatekeeper_kernel, revise_many, road_kernel
+from revision_worker.core import revise_parsed
+from revision_worker.requests import EgoState, Nominal, RoadWindows, build_input
+from revisor.maps import load_map
+windows = RoadWindows(load_map("long_loop"))  # start-up: what the worker does before its first cycle
+mods = (road_kernel, gate_batch_kernel, gatekeeper_kernel)
+disp = {f"{m.__name__}.{n}": getattr(m, n) for m in mods for n in dir(m)
+        if isinstance(getattr(m, n), CPUDispatcher)}
+before = {k: len(d.signatures) for k, d in disp.items()}
+road = next(iter(windows.road_map.roads.values())).path
+rng = np.random.default_rng(5)
+for _ in range(3):  # three cycles of 40 vehicles, cars around them
+    idx = rng.integers(0, len(road.points_m) - 1, 40)
+    egos, inputs = [], []
+    for k, i in enumerate(idx.tolist()):
+        x, y = road.points_m[i]
+        yaw = math.atan2(*(road.points_m[i + 1] - road.points_m[i])[::-1])
+        egos.append(EgoState(f"v{k}", float(x), float(y), yaw, float(rng.uniform(0, 25)), 4.5, 1.8, 2.7, 0,
+                             {"accel_min_mps2": -6.0, "accel_max_mps2": 3.0, "steer_max_rad": 0.5}, ()))
+    roads = windows.road_for_all([(e.x_m, e.y_m) for e in egos])
+    for e, r in zip(egos, roads):
+        obs = np.zeros((3, 11))
+        obs[:, 0] = e.x_m + rng.uniform(-30, 30, 3)
+        obs[:, 1] = e.y_m + rng.uniform(-4, 4, 3)
+        obs[:, 2:4] = (4.5, 1.8)
+        obs[:, 5] = rng.uniform(-15, 15, 3)
+        nominal = Nominal(float(rng.uniform(-3, 2)), float(rng.uniform(-0.1, 0.1)), 0, 0)
+        inputs.append(build_input(e, nominal, obs, r, "full"))
+    revise_many(inputs)
+    for inp in inputs[:10]:  # the single-vehicle path too
+        revise_parsed(inp)
+    windows.road_for(egos[0].x_m, egos[0].y_m)
+after = {k: len(d.signatures) for k, d in disp.items()}
+print(json.dumps({k: [before[k], after[k]] for k in disp if after[k] != before[k]}))
+'''
+
+
+def test_no_compile_lands_in_a_control_cycle() -> None:
+    """In a fresh worker-like process, after the imports and the map's RoadWindows (start-up), revising
+    frames compiles nothing new: every compiled function was warmed up with the types the cycle uses."""
+    import json
+    import os
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-c", _NO_COMPILE_SCRIPT], capture_output=True, text=True,
+                         timeout=300, env=os.environ.copy(), check=True)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == {}, out.stdout
