@@ -196,20 +196,22 @@ def parse_limits(raw: Any) -> Limits:
     if not isinstance(raw, dict):
         raise InputError(f"limits must be an object, got {type(raw).__name__}")
     # A fleet sends the same few limit sets over and over: validate each once (values are part of the key).
+    # The value types are compared on a hit: True == 1.0 (and hashes alike) must not hit.
     try:
-        key = tuple((k, type(v), v) for k, v in raw.items())  # type too: True == 1.0 must not hit
+        key = tuple(raw.items())
         hit = _LIMITS_CACHE.get(key)
     except TypeError:  # an unhashable value: let the checks below name it
         key, hit = None, None
-    if hit is not None:
-        return hit
+    types = tuple(map(type, raw.values()))
+    if hit is not None and hit[0] == types:
+        return hit[1]
     lim = _validated_limits(raw)
     if key is not None and len(_LIMITS_CACHE) < 1024:
-        _LIMITS_CACHE[key] = lim
+        _LIMITS_CACHE[key] = (types, lim)
     return lim
 
 
-_LIMITS_CACHE: dict[tuple, Limits] = {}
+_LIMITS_CACHE: dict[tuple, tuple[tuple[type, ...], Limits]] = {}
 _LIMIT_NAMES = frozenset(f.name for f in fields(Limits))
 
 

@@ -25,6 +25,7 @@ Messages are validated here: :class:`InputError` (a ``ValueError``) names the fi
 
 from __future__ import annotations
 
+import itertools
 import math
 import zlib
 from collections.abc import Mapping, Sequence
@@ -276,7 +277,7 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
     near = keep & ~vehicle_row[None, :] & (dist <= touch)
     pair_i, pair_j = np.nonzero(near)
     if pair_i.size == 0:
-        return [obs[k] for k in keep]
+        return _rows_per_ego(obs, keep)
     # Every ego sees its own body in the scene, so nearly every ego has such rows: the rectangle tests
     # below run for all (ego, row) pairs in one pass (the same arithmetic as one ego at a time), and only
     # the pairs left undecided go to the polygon areas, ego by ego.
@@ -315,7 +316,14 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
             areas = np.maximum(shapely.area(polys), 1e-12)
             inside = shapely.area(shapely.intersection(polys, foot)) / areas
             keep[i, idx[inside >= own_frac]] = False
-    return [obs[k] for k in keep]
+    return _rows_per_ego(obs, keep)
+
+
+def _rows_per_ego(obs: NDArray[np.float64], keep: NDArray[np.bool_]) -> list[NDArray[np.float64]]:
+    """``[obs[k] for k in keep]`` (each ego's kept rows, in order) as slices of one gathered array."""
+    gathered = obs[np.nonzero(keep)[1]]
+    cut = np.concatenate([[0], np.cumsum(keep.sum(axis=1))]).tolist()
+    return [gathered[a:b] for a, b in itertools.pairwise(cut)]
 
 
 # ------------------------------------------------------------------------------------------ roads
