@@ -44,6 +44,7 @@ from revision_worker.core import (
     class_k_gains,
     decide,
     risky_obstacles,
+    road_terms_of,
 )
 from revision_worker.gatekeeper import oncoming_mask
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
@@ -119,7 +120,8 @@ def revise_many(requests: Sequence[dict[str, Any] | RevisionInput]) -> list[dict
         rows_ok = _risky_rows_hold(inputs, terms, risky, offsets, counts) if terms is not None else [True] * n
         prepared = _gate_prepared(inputs, obs, ego_rows, offsets, counts) if offsets[-1] else [None] * n
     h_list = barrier.h.tolist() if barrier is not None else []
-    roads = road_terms_many(inputs)
+    # A few vehicles (a single-ego harness): one kernel call each, the same arithmetic, no path store.
+    roads = road_terms_many(inputs) if n >= _SHORT_CUT_MIN else [road_terms_of(inp) for inp in inputs]
     passes = _gate_passes(inputs, roads, prepared, _passthrough_candidates(inputs, roads, rows_ok))
     out = []
     for i, inp in enumerate(inputs):

@@ -11,6 +11,7 @@ equivalence tests compare every response with ``revise`` one by one.
 from __future__ import annotations
 
 import threading
+import weakref
 
 import numpy as np
 from numba import njit
@@ -39,17 +40,18 @@ def _check_each(ego, accel_min, cand_a, cand_t, obs, obs_off, path_of, starts, d
 
 
 class RoadArrays:
-    """Paths' :meth:`ReferencePath.arrays` concatenated (kept by identity, rebuilt only when one is added;
-    past ``max_segments`` it starts over)."""
+    """Paths' :meth:`ReferencePath.arrays` concatenated (known by a weak reference, the arrays kept; rebuilt
+    only when one is added; past ``max_segments`` it starts over), as ``road_kernel.PathStore``."""
 
-    def __init__(self, max_segments: int = 2_000_000) -> None:
+    def __init__(self, max_segments: int = 50_000) -> None:
         self.max_segments = max_segments
         self.lock = threading.Lock()  # callers hold it from slots() to arrays(): one store for both
         self._clear()
 
     def _clear(self) -> None:
-        self._slot: dict[int, int] = {}
-        self._paths: list[ReferencePath] = []
+        self._slot: dict[int, int] = {}  # id(path) -> slot, valid while the slot's weak reference is it
+        self._refs: list[weakref.ref] = []
+        self._parts: list[tuple] = []
         self._segments = 0
         self._arrays: tuple | None = None
 
@@ -59,13 +61,15 @@ class RoadArrays:
             restarted = False
             for i, path in enumerate(paths):
                 k = self._slot.get(id(path))
-                if k is None:
-                    n = path.arrays()[2].shape[0]
-                    if attempt == 0 and self._segments + n > self.max_segments and self._paths:
+                if k is None or self._refs[k]() is not path:  # new, or a dead path's id reused
+                    parts = path.arrays()
+                    n = parts[2].shape[0]
+                    if attempt == 0 and self._segments + n > self.max_segments and self._refs:
                         self._clear()
                         restarted = True
-                    k = self._slot[id(path)] = len(self._paths)
-                    self._paths.append(path)
+                    k = self._slot[id(path)] = len(self._refs)
+                    self._refs.append(weakref.ref(path))
+                    self._parts.append(parts)
                     self._segments += n
                     self._arrays = None
                 out[i] = k
@@ -76,7 +80,7 @@ class RoadArrays:
     def arrays(self) -> tuple:
         """``(starts, dirs, lens, heads, cums, seg_off, vert_off, closed, length)``."""
         if self._arrays is None:
-            parts = [p.arrays() for p in self._paths]
+            parts = self._parts
             seg_off = np.zeros(len(parts) + 1, dtype=np.int64)
             seg_off[1:] = np.cumsum([a[2].shape[0] for a in parts])
             vert_off = np.zeros(len(parts) + 1, dtype=np.int64)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
 
 import numpy as np
 from numba import njit
@@ -236,18 +237,20 @@ class PathStore:
     """Many paths' packed arrays (:meth:`ReferencePath.packed`) concatenated, so that one kernel call serves
     a frame's vehicles, each on its own road window.
 
-    A path is added on first use and kept (by identity: the store holds it, so its ``id`` is not reused);
-    the concatenation is rebuilt only after paths were added (a fleet's road windows are prebuilt, so the
-    store stops growing once every window has been visited). Past ``max_segments`` it starts over."""
+    A path is added on first use, known by identity (a weak reference: the store keeps its arrays, not the
+    path, so a harness building a road per run does not keep every road alive); the concatenation is
+    rebuilt only after paths were added (a fleet's road windows are all added at start-up). Past
+    ``max_segments`` (a few MB of arrays; a 200-car fleet map has ~11 000) it starts over."""
 
-    def __init__(self, max_segments: int = 2_000_000) -> None:
+    def __init__(self, max_segments: int = 50_000) -> None:
         self.max_segments = max_segments
         self.lock = threading.Lock()  # callers hold it from slots() to arrays(): one store for both
         self._clear()
 
     def _clear(self) -> None:
-        self._slot: dict[int, int] = {}
-        self._paths: list[ReferencePath] = []
+        self._slot: dict[int, int] = {}  # id(path) -> slot, valid while the slot's weak reference is it
+        self._refs: list[weakref.ref] = []
+        self._parts: list[tuple] = []
         self._segments = 0
         self._arrays: tuple | None = None
 
@@ -258,13 +261,15 @@ class PathStore:
             restarted = False
             for i, path in enumerate(paths):
                 k = self._slot.get(id(path))
-                if k is None:
-                    n = path.packed()[0].shape[0]
-                    if attempt == 0 and self._segments + n > self.max_segments and self._paths:
+                if k is None or self._refs[k]() is not path:  # new, or a dead path's id reused
+                    parts = path.packed()
+                    n = parts[0].shape[0]
+                    if attempt == 0 and self._segments + n > self.max_segments and self._refs:
                         self._clear()
                         restarted = True
-                    k = self._slot[id(path)] = len(self._paths)
-                    self._paths.append(path)
+                    k = self._slot[id(path)] = len(self._refs)
+                    self._refs.append(weakref.ref(path))
+                    self._parts.append(parts)
                     self._segments += n
                     self._arrays = None
                 out[i] = k
@@ -276,7 +281,7 @@ class PathStore:
         """The concatenation: ``(tabs, seg_off, keys, key_off, starts, start_off, items, item_off, cells,
         closed)``, each path's own arrays at ``[off[p]:off[p + 1]]``."""
         if self._arrays is None:
-            packed = [p.packed() for p in self._paths] or [ReferencePath([[0.0, 0.0], [1.0, 0.0]]).packed()]
+            packed = self._parts or [ReferencePath([[0.0, 0.0], [1.0, 0.0]]).packed()]
 
             def cat(j: int, dtype: type, width: int | None = None) -> tuple[np.ndarray, np.ndarray]:
                 parts = [pk[j] for pk in packed]

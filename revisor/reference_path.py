@@ -52,6 +52,7 @@ class ReferencePath:
     """A polyline reference path with smoothed heading and curvature."""
 
     __slots__ = (
+        "__weakref__",  # compiled code's stores (revision_worker) know a path without keeping it alive
         "_cell_m",
         "_grid",
         "_heading_v",

@@ -156,6 +156,28 @@ def test_road_terms_rows_are_road_terms_one_by_one() -> None:
                                     -float(one.G[0, 0]), -float(one.G[0, 1]), *one.b.tolist()]
 
 
+def test_path_store_keeps_no_path_alive() -> None:
+    """The stores know a path by a weak reference: a harness building a road per run (the encounter
+    testbed: one RoadWindows per encounter) does not keep every road alive; a new path that happens to get
+    a dead path's id gets its own slot."""
+    import gc
+    import weakref
+    store = road_kernel.PathStore()
+    p = ReferencePath([[0.0, 0.0], [10.0, 0.0], [20.0, 2.0]])
+    ref = weakref.ref(p)
+    store.slots([p])
+    store.arrays()
+    del p
+    gc.collect()
+    assert ref() is None
+    for _ in range(20):  # new paths, some of them at a freed address
+        q = ReferencePath([[0.0, 1.0], [5.0, 1.0], [9.0, 4.0], [12.0, 9.0]])
+        k = int(store.slots([q])[0])
+        tabs, seg_off = store.arrays()[:2]
+        assert np.array_equal(tabs[seg_off[k]:seg_off[k + 1]], q.packed()[0])
+        del q
+
+
 def test_path_store_starts_over_when_full() -> None:
     store = road_kernel.PathStore(max_segments=10)
     a, b, c = PATHS["straight"], PATHS["closed"], PATHS["curve"]  # 3, 60 and 27 segments
