@@ -44,8 +44,20 @@ oriented rectangle that contains every position the obstacle can be in:
 **Responsibility.** A vehicle wholly behind the ego (its front behind the ego's rear), overlapping it
 sideways and heading the same way, is left out unless the ego moves sideways toward it (``toward_ratio``): the
 ego braking in its lane is never at fault for a follower (the fault rule, ``revisor.fault``), and counting
-it would freeze a stopped ego for good when a car creeps up behind. A follower in another lane, or one the
-ego is moving over toward, is kept, so a lane change in front of a fast follower is not verified.
+it would freeze a stopped ego for good when a car creeps up behind. One the ego is moving over toward is
+kept, so a lane change in front of a fast follower is not verified.
+**Side followers**: a vehicle wholly behind the ego in another lane, heading its way, the ego not moving
+over toward it now, is left out *for a candidate whose rollout does not move over toward it*: by the time
+of the overlap, the ego's body reaches toward its side no more than ``drive_off_lateral_ratio`` x the
+ego's width farther than now (:func:`body_reach_m`: the centre's sideways move on the road plus the swing
+of the corners as the heading turns), and the candidate's wheel is not turned toward it by more than
+``drive_off_steer_rad``. Whatever such a car then does to reach the ego (a lane change into the space
+beside or behind a braking ego) is its own move: the fault rule blames the one moving sideways, or the
+follower in a rear-end. Counting it made full braking in lane unverifiable in dense traffic: its
+predicted cut-in (``lane_change_ratio``) swept over the braking ego, and in the SUMO experiment such cars
+were 60 % of the steps where nothing verified and the ego braked at its limit. A candidate that steers
+toward it, or a rollout that drifts over, still counts it, so a lane change in front of it is not
+verified.
 Once the rollout stands, an overlap counts only if standing still *where the ego is now* would not
 overlap the same set at the same time: a standing ego is responsible only for the conflicts its own motion
 created (it stopped in the oncoming lane, or in front of a follower in a lane it moved into), never for
@@ -113,6 +125,13 @@ class GatekeeperParams:
     # front of it: the follower counts (the fault rule's 0.3 m/s for a car).
     toward_ratio: float = 0.15
     toward_heading_rad: float = math.radians(8.0)  # ... or heading toward it by more than this
+    # ... and its centre more than this x the ego's width off to that side (one right behind is left
+    # behind by any sideways move)
+    toward_offset_ratio: float = 0.5
+    # A follower in the ego's lane is left out outright only while its centre is within this x the ego's
+    # width of the ego's line (right behind); one further off to a side is a side follower, judged per
+    # candidate (module docstring). inf: every follower overlapping the ego sideways is left out outright.
+    follower_offset_ratio: float = math.inf
     # A follower in the lane the ego moves over into counts even once the rollout stands (False: the
     # standing rule absolves the ego of it like of anyone else).
     cut_in_counts_standing: bool = False
@@ -135,6 +154,12 @@ class GatekeeperParams:
     # car behind in that lane (SUMO seeds 37, 76: absolved, then rear-ended at fault). Lane keeping on a
     # road's curve needs ~L/R (0.02 rad for a car on R = 150 m), well inside it.
     drive_off_steer_rad: float = math.radians(3.0)
+    # Side followers (module docstring): a vehicle wholly behind the ego in another lane, heading its way,
+    # is absolved for a candidate whose rollout has not moved over toward it (by more than
+    # ``drive_off_lateral_ratio`` x the ego's width, its wheel not turned toward it by more than
+    # ``drive_off_steer_rad``). False: such a vehicle always counts, and in dense traffic its cut-in
+    # spread made even full braking in lane unverifiable (SUMO: 60 % of the "no command verified" steps).
+    side_followers_absolved: bool = True
 
 class Backup(NamedTuple):
     """The ego's rollouts of C candidates over K + 1 time steps (arrays (C, K + 1))."""
@@ -144,6 +169,10 @@ class Backup(NamedTuple):
     y_m: np.ndarray
     yaw_rad: np.ndarray
     speed_mps: np.ndarray
+    # sideways displacement from the start: of the Frenet offset on a road, else in the ego's start frame
+    lateral_m: np.ndarray | None = None
+    # heading relative to the road (Frenet mu) on a road, else relative to the start heading
+    heading_rel_rad: np.ndarray | None = None
 
 
 class ObstacleSets(NamedTuple):
@@ -157,6 +186,8 @@ class ObstacleSets(NamedTuple):
     considered: np.ndarray  # (N,) bool: not a follower in the ego's lane, not overlapping at t = 0
     cut_in: np.ndarray  # (N,) bool: behind, in the lane the ego moves over into (counted even standing)
     oncoming: np.ndarray  # (N,) bool: oncoming traffic (:func:`oncoming_mask`; never absolved while standing)
+    side_follower: np.ndarray | None = None  # (N,) bool: wholly behind in another lane, heading its way
+    side_sign: np.ndarray | None = None  # (N,) +1 left of the ego, -1 right (its frame, now)
 
 
 class Verdict(NamedTuple):
@@ -252,9 +283,15 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     delta = delta_end
     rate = prm.steer_rate_radps * prm.dt_s
     xb, yb, yawb = np.array(x), np.array(y), np.array(yaw)
+    lat = np.zeros(xb.shape)
+    rel = yawb - yaw0
     if road is not None:
         s_f, d_f, mu = _frenet_many(road, x1[:, 0], y1[:, 0], yaw1[:, 0])
         ell = float(ego[4])
+        d_start = road.project(x0, y0).d_m
+        for k in np.flatnonzero(t <= hold).tolist():
+            _, lat[:, k], rel[:, k] = _frenet_many(road, xb[:, k], yb[:, k], yawb[:, k])
+            lat[:, k] -= d_start
     else:
         px, py, pyaw = x1[:, 0].copy(), y1[:, 0].copy(), yaw1[:, 0].copy()
     for k in range(steps + 1):
@@ -271,6 +308,8 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
             d_f = d_f + vm * np.sin(mu) * prm.dt_s
             xk, yk, thk = road.poses_at(s_f, d_f)
             xb[:, k], yb[:, k], yawb[:, k] = xk, yk, thk + mu
+            lat[:, k] = d_f - d_start
+            rel[:, k] = mu
         else:
             delta = delta + np.clip(0.0 - delta, -rate, rate)
             pyaw = pyaw + vm * np.tan(delta) / wheelbase * prm.dt_s
@@ -278,7 +317,9 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
             py = py + vm * np.sin(pyaw) * prm.dt_s
             xb[:, k], yb[:, k], yawb[:, k] = px, py, pyaw
     speed = np.where(after, v, np.maximum(v0 + a * th, 0.0))
-    return Backup(t, xb, yb, yawb, speed)
+    if road is None:
+        lat = -(xb - x0) * math.sin(yaw0) + (yb - y0) * math.cos(yaw0)
+    return Backup(t, xb, yb, yawb, speed, lat, rel)
 
 
 def hold_wheel(steer_now_rad: float, steer_cand_rad: np.ndarray, rate_radps: float, hold_s: float
@@ -328,11 +369,11 @@ def moving_toward(d_lat: np.ndarray, ego_width_m: float, ego_lateral_mps: float,
     its width per second, or heading toward it by more than ``toward_heading_rad`` relative to the road (a
     lane change in progress, also while it stands)."""
     side = np.sign(d_lat)
-    # Only a vehicle off to one side (centre beyond half the ego's width) can be moved toward: from one
-    # right behind, any sideways move leaves its path.
+    # Only a vehicle off to one side (centre beyond ``toward_offset_ratio`` x the ego's width) can be moved
+    # toward: from one right behind, any sideways move leaves its path.
     return (((ego_lateral_mps * side > prm.toward_ratio * ego_width_m)
              | (math.sin(ego_heading_error_rad) * side > math.sin(prm.toward_heading_rad)))
-            & (np.abs(d_lat) > 0.5 * ego_width_m))
+            & (np.abs(d_lat) > prm.toward_offset_ratio * ego_width_m))
 
 
 def followers_behind(d_lon: np.ndarray, d_lat: np.ndarray, same_dir: np.ndarray, ego_length_m: float,
@@ -446,13 +487,18 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     # Responsibility: followers in the ego's lane (module docstring).
     follower = followers_behind(d_lon, d_lat, same_dir, elen, ewid, width, ego_lateral_mps, prm,
                                 ego_heading_error_rad, length)
+    follower &= np.abs(d_lat) <= prm.follower_offset_ratio * ewid
     considered = ~follower
     # Vehicles behind in the lane the ego is moving over into: standing does not absolve it of them.
     cut_in = behind & toward
     oncoming = moving & (np.cos(heading - eyaw) <= -math.cos(prm.follower_angle_rad))
     if road is not None and n and rows:  # along the road against its direction (oncoming_mask)
         oncoming[np.array(rows)] |= np.array(cos_psi) < 0.0
-    return ObstacleSets(px, py, pyaw, half_l, half_w, considered, cut_in, oncoming)
+    # Side followers: wholly behind, heading the ego's way, in another lane, the ego not moving over toward
+    # them now; absolved per candidate in :func:`verify`.
+    side = same_dir & (d_lon + 0.5 * length < -0.5 * elen) & ~follower & ~toward
+    return ObstacleSets(px, py, pyaw, half_l, half_w, considered, cut_in, oncoming, side,
+                        np.where(d_lat >= 0.0, 1.0, -1.0))
 
 
 def _driving_away(ego: np.ndarray, rollout: Backup, tan_steer: np.ndarray, ox0: np.ndarray, oy0: np.ndarray,
@@ -474,6 +520,31 @@ def _driving_away(ego: np.ndarray, rollout: Backup, tan_steer: np.ndarray, ox0: 
     return away & (lon_o < 0.0)[None, :, None]
 
 
+def body_reach_m(lateral_m: np.ndarray | float, heading_rel_rad: np.ndarray | float, side: np.ndarray | float,
+                 heading_rel0_rad: np.ndarray | float, length_m: float, width_m: float) -> np.ndarray | float:
+    """How much farther toward ``side`` (+1 left) the ego's body reaches than at the start: its centre's
+    sideways displacement ``lateral_m`` plus the change of its outermost corner's reach as its heading
+    relative to the road goes from ``heading_rel0_rad`` to ``heading_rel_rad`` (turning away swings the
+    rear toward that side)."""
+    def corner(mu):
+        return 0.5 * length_m * np.abs(np.sin(mu)) + 0.5 * width_m * np.cos(mu)
+    return lateral_m * side + corner(heading_rel_rad) - corner(heading_rel0_rad)
+
+
+def _toward_side(ego: np.ndarray, rollout: Backup, tan_steer: np.ndarray, side: np.ndarray,
+                 prm: GatekeeperParams) -> np.ndarray:
+    """(C, N', K + 1): by step k the rollout's body reaches toward the side ``side`` (N',) (+1 left) more
+    than ``drive_off_lateral_ratio`` x its width farther than at the start (:func:`body_reach_m`), or the
+    candidate's wheel is turned toward it by more than ``drive_off_steer_rad``: the side-follower rule of
+    the module docstring."""
+    tol = prm.drive_off_lateral_ratio * float(ego[5])
+    mu0 = rollout.heading_rel_rad[:, :1][:, None, :]
+    moved = body_reach_m(rollout.lateral_m[:, None, :], rollout.heading_rel_rad[:, None, :],
+                         side[None, :, None], mu0, float(ego[4]), float(ego[5])) > tol
+    wheel = np.arctan(np.asarray(tan_steer, dtype=np.float64))[:, None, None] * side[None, :, None]
+    return moved | (wheel > prm.drive_off_steer_rad)
+
+
 def _overlap(ax_, ay_, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> np.ndarray:
     """Separating-axis test of oriented rectangles (broadcasting); True where they overlap."""
     tx, ty = bx - ax_, by - ay_
@@ -491,7 +562,8 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
            accel_min_mps2: float | None = None, tan_steer: np.ndarray | None = None) -> Verdict:
     """Which candidates' rollouts stay clear of every considered obstacle's motion set.
     For the drive-off rule: ``accel_min_mps2``, the ego's braking limit (does it stand now, can it stop
-    within one step?), and ``tan_steer``, the candidates' wheels; either ``None``: that rule is off."""
+    within one step?), and ``tan_steer``, the candidates' wheels; either ``None``: that rule is off. The
+    side-follower rule needs ``tan_steer`` (``None``: off)."""
     c = rollout.x_m.shape[0]
     if sets.x_m.shape[0] == 0:
         return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
@@ -541,6 +613,10 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
             moving_away = moving_away | _driving_away(ego, rollout, tan_steer, sets.x_m[idx, 0],
                                                       sets.y_m[idx, 0], prm)
         hit &= ~(moving_away & absolved)
+    if prm.side_followers_absolved and sets.side_follower is not None and rollout.lateral_m is not None \
+            and tan_steer is not None:
+        hit &= ~(sets.side_follower[idx][None, :, None]
+                 & ~_toward_side(ego, rollout, tan_steer, sets.side_sign[idx], prm))
     any_k = hit.any(axis=1)  # (C, K + 1)
     verified = ~any_k.any(axis=1)
     first_k = np.where(verified, -1, np.argmax(any_k, axis=1))

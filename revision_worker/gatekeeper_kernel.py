@@ -30,7 +30,8 @@ def params_vector(prm: GatekeeperParams) -> np.ndarray:
                      prm.clearance_ratio, prm.aligned_rad, prm.lane_change_ratio, prm.follower_angle_rad,
                      prm.toward_ratio, prm.standing_s, prm.response_s, prm.response_brake_ratio,
                      prm.toward_heading_rad, float(prm.cut_in_counts_standing), prm.cut_in_response_s,
-                     float(prm.drive_off), prm.drive_off_lateral_ratio, prm.drive_off_steer_rad],
+                     float(prm.drive_off), prm.drive_off_lateral_ratio, prm.drive_off_steer_rad,
+                     float(prm.side_followers_absolved), prm.toward_offset_ratio, prm.follower_offset_ratio],
                     dtype=np.float64)
 
 
@@ -185,6 +186,9 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     considered = np.ones(n, dtype=np.bool_)
     cut_in = np.zeros(n, dtype=np.bool_)
     oncoming_ = np.zeros(n, dtype=np.bool_)
+    side_f = np.zeros(n, dtype=np.bool_)  # side followers (gatekeeper.obstacle_sets)
+    side_s = np.ones(n)
+    side_abs = p[24] > 0.5
     ce, se = math.cos(yaw0), math.sin(yaw0)
     for i in range(n):
         x, y, length_o, width, yaw = obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3], obs[i, 4]
@@ -211,7 +215,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
         sgn = 1.0 if d_lat > 0.0 else (-1.0 if d_lat < 0.0 else 0.0)
         drifting = lateral_mps * sgn > toward_ratio * ewid
         turned = math.sin(heading_err) * sgn > math.sin(toward_h)
-        toward = (drifting or turned) and abs(d_lat) > 0.5 * ewid
+        toward = (drifting or turned) and abs(d_lat) > p[25] * ewid
         r_s = cut_in_resp_s if behind and toward else resp_s
         v_r = v_hi + a_hi * r_s
         rel = abs(_remainder(yaw - heading))
@@ -262,9 +266,12 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
         cut_in[i] = behind and toward
         oncoming_[i] = moving and (math.cos(heading - yaw0) <= -math.cos(foll_angle)
                                    or (aligned_road and cos_psi < 0.0))  # gatekeeper.oncoming_mask
-        if same_dir and d_lon + 0.5 * length_o < -0.5 * elen and abs(d_lat) < 0.5 * (ewid + width) \
-                and not toward:
-            considered[i] = False
+        if same_dir and d_lon + 0.5 * length_o < -0.5 * elen and not toward:
+            if abs(d_lat) < 0.5 * (ewid + width) and abs(d_lat) <= p[26] * ewid:
+                considered[i] = False
+            else:
+                side_f[i] = True
+        side_s[i] = 1.0 if d_lat >= 0.0 else -1.0
     clear = clear_ratio * elen
     ehl, ehw = 0.5 * elen + clear, 0.5 * ewid + clear
     for i in range(n):  # already overlapping at t = 0
@@ -285,6 +292,12 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
         behind_[i] = (sx_[i, 0] - x0) * ce + (sy_[i, 0] - y0) * se < 0.0
         lat = -(sx_[i, 0] - x0) * se + (sy_[i, 0] - y0) * ce
         side_[i] = 1.0 if lat > 0.0 else (-1.0 if lat < 0.0 else 0.0)
+    d_start = 0.0
+    mu_start = 0.0
+    if has_road:
+        _, d_start, h_start = _project(x0, y0, start, seg_dir, seg_len, heading_v, cum, closed)
+        mu_start = _remainder(yaw0 - h_start)
+    reach0 = 0.5 * elen * abs(math.sin(mu_start)) + 0.5 * ewid * math.cos(mu_start)
     # ---- the ego's rollouts, candidate by candidate, stopping at the first conflict
     lag_ = max(lag, 1e-6)
     rate = steer_rate * dt
@@ -351,6 +364,21 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 if away and absolvable and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k],
                                                     syaw[i, k], shl[i, k], shw[i, k]):
                     continue  # standing where it is now would overlap too: not the ego's doing
+                if side_abs and side_f[i]:  # gatekeeper._toward_side, gatekeeper.body_reach_m
+                    if not has_road:
+                        lat_k = -(ex - x0) * se + (ey - y0) * ce
+                        mu_k = eyaw - yaw0
+                    elif tt <= hold:
+                        _, d_k, h_k = _project(ex, ey, start, seg_dir, seg_len, heading_v, cum, closed)
+                        lat_k = d_k - d_start
+                        mu_k = _remainder(eyaw - h_k)
+                    else:
+                        lat_k = d_f - d_start
+                        mu_k = mu
+                    reach = (lat_k * side_s[i] + 0.5 * elen * abs(math.sin(mu_k))
+                             + 0.5 * ewid * math.cos(mu_k) - reach0)
+                    if not (reach > drive_off_tol or math.atan(cand_t[c]) * side_s[i] > drive_off_steer):
+                        continue  # a side follower the rollout has not moved toward
                 hit = i
                 break
             if hit >= 0:

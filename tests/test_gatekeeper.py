@@ -17,6 +17,7 @@ STRAIGHT = [[-200.0, 0.0], [400.0, 0.0]]
 # Two-lane road, ego lane centred at 0, the adjacent (oncoming) lane at +3.5.
 ROAD = {"centerline": STRAIGHT, "left_m": 5.25, "right_m": -1.75}
 PRM = GatekeeperParams()
+NO_SIDE = GatekeeperParams(side_followers_absolved=False)
 
 
 def ego(speed: float = 15.0, **kw: float) -> dict:
@@ -31,16 +32,18 @@ def car(x: float, y: float, vx: float = 0.0, vy: float = 0.0, yaw: float = 0.0, 
             **motion}
 
 
-def check(req: dict, accel: float, steer_rad: float, drive_off: bool = False) -> bool:
-    """The numpy reference's verdict on one candidate (``drive_off``: with the drive-off rule's inputs)."""
+def check(req: dict, accel: float, steer_rad: float, drive_off: bool = False, prm: GatekeeperParams = PRM
+          ) -> bool:
+    """The numpy reference's verdict on one candidate (``drive_off``: with the inputs of the rules that
+    judge the candidate's own motion, drive-off and side followers, as the core passes them)."""
     inp = parse_request({"nominal": {"accel_mps2": 0.0, "steer_rad": 0.0}, **req})
     path = inp.road.path if inp.road is not None else None
     a_min = inp.limits.accel_min_mps2
-    steps = horizon_steps(float(inp.ego[3]), a_min, PRM)
-    sets = obstacle_sets(inp.ego, inp.obstacles, a_min, path, PRM, steps)
+    steps = horizon_steps(float(inp.ego[3]), a_min, prm)
+    sets = obstacle_sets(inp.ego, inp.obstacles, a_min, path, prm, steps)
     tan = np.array([math.tan(steer_rad)])
-    roll = ego_rollout(inp.ego, np.array([accel]), tan, a_min, path, PRM, steps)
-    return bool(verify(inp.ego, roll, sets, PRM, *((a_min, tan) if drive_off else ())).verified[0])
+    roll = ego_rollout(inp.ego, np.array([accel]), tan, a_min, path, prm, steps)
+    return bool(verify(inp.ego, roll, sets, prm, *((a_min, tan) if drive_off else ())).verified[0])
 
 
 def test_braking_behind_a_stopped_car_is_verified_only_with_room():
@@ -172,9 +175,9 @@ def _waiting_beside(dx_m: float, steer_rad: float = 0.0) -> dict:
             "road": {**ROAD, "right_m": -1.75}, "limits": {"accel_min_mps2": -8.0}, "mode": "full"}
 
 
-def _verified(req: dict, drive_off: bool) -> bool:
+def _verified(req: dict, drive_off: bool, prm: GatekeeperParams = PRM) -> bool:
     """:func:`check` of the request's own nominal."""
-    return check(req, req["nominal"]["accel_mps2"], req["nominal"]["steer_rad"], drive_off)
+    return check(req, req["nominal"]["accel_mps2"], req["nominal"]["steer_rad"], drive_off, prm)
 
 
 def test_a_standing_ego_may_drive_off_from_a_car_waiting_behind_beside_it():
@@ -191,14 +194,33 @@ def test_a_standing_ego_may_drive_off_from_a_car_waiting_behind_beside_it():
 def test_driving_off_does_not_absolve_what_is_ahead_or_a_swing_toward_it():
     # the same car ahead-beside: driving alongside it is the ego's own doing
     assert not _verified(_waiting_beside(4.75), drive_off=True)
-    # steering right swings the ego's rear left, into the car behind-beside it; steering left, toward it,
-    # is a lane change in front of it, however slowly the ego moves sideways (SUMO seeds 37, 76)
-    assert not _verified(_waiting_beside(-4.75, steer_rad=-0.3), drive_off=True)
+    # steering right swings the ego's rear left, into the car behind-beside it (judged by the drive-off
+    # rule alone: the side-follower rule absolves the car, wholly behind in the next lane, while the body's
+    # reach toward it grows by less than its tolerance); steering left, toward it, is a lane change in front
+    # of it, however slowly the ego moves sideways (SUMO seeds 37, 76)
+    assert not _verified(_waiting_beside(-4.75, steer_rad=-0.3), drive_off=True, prm=NO_SIDE)
     assert not _verified(_waiting_beside(-4.75, steer_rad=0.3), drive_off=True)
+    assert not _verified(_waiting_beside(-4.75, steer_rad=0.3), drive_off=True, prm=NO_SIDE)
     # an ego still moving cannot stand where it is: the rule is off
     moving = _waiting_beside(-4.75)
     moving["ego"]["speed_mps"] = 2.0
     assert _verified(moving, drive_off=True) == _verified(moving, drive_off=False)
+
+
+def test_a_car_behind_in_the_next_lane_does_not_block_braking_in_lane():
+    """SUMO: in dense traffic a car wholly behind in the next lane, drifting toward the ego's lane, made even
+    full braking in lane unverifiable (its predicted lane change swept over the braking ego): 60 % of the
+    steps where nothing verified and the ego braked at its limit. Whatever it does to reach the ego from
+    there is its own move; moving over toward it is still refused."""
+    req = {"ego": ego(15.0), "road": ROAD, "obstacles": [car(-8.0, 3.5, vx=22.0, vy=-0.6)]}
+    assert not check(req, -6.0, 0.0, drive_off=True, prm=NO_SIDE)  # without the rule
+    assert check(req, -6.0, 0.0, drive_off=True)
+    assert check(req, 0.0, 0.0, drive_off=True)  # holding speed in lane too
+    # a lane change toward it (wheel 0.1 rad) is not absolved
+    assert not check(req, 0.0, 0.1, drive_off=True)
+    # nor is a car alongside (its front beside the ego): only one wholly behind is a side follower
+    beside = {"ego": ego(15.0), "road": ROAD, "obstacles": [car(-2.0, 3.5, vx=22.0, vy=-0.6)]}
+    assert check(beside, -6.0, 0.0, drive_off=True) == check(beside, -6.0, 0.0, drive_off=True, prm=NO_SIDE)
 
 
 def test_passing_a_pedestrian_beats_braking_into_their_path():

@@ -12,6 +12,7 @@ from revision_worker.gatekeeper import GatekeeperParams, ego_rollout, horizon_st
 from revisor.reference_path import ReferencePath
 
 PRM = GatekeeperParams()
+NO_SIDE = GatekeeperParams(side_followers_absolved=False)
 
 
 def _road(curved: bool) -> ReferencePath:
@@ -62,7 +63,7 @@ def test_kernel_matches_the_numpy_reference(road_kind):
     params = gatekeeper_kernel.params_vector(PRM)
     no_road = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
     arrays = road.arrays() if road is not None else no_road
-    n_conflicts = 0
+    n_conflicts = n_side = 0
     for _ in range(300):
         ego, obs, cand_a, cand_t, lateral = _scene(rng, road)
         steps = horizon_steps(float(ego[3]), -6.0, PRM, ego, obs, road)
@@ -76,4 +77,6 @@ def test_kernel_matches_the_numpy_reference(road_kind):
         assert np.allclose(ref.first_conflict_s, got[1])
         assert np.array_equal(ref.obstacle, got[2])
         n_conflicts += int((~ref.verified).sum())
+        n_side += int((ref.verified != verify(ego, roll, sets, NO_SIDE, -6.0, cand_t).verified).sum())
     assert n_conflicts > 50  # the scenes exercise both verdicts
+    assert n_side > 0, n_side  # ... and the side-follower rule
