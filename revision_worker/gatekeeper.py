@@ -41,13 +41,16 @@ oriented rectangle that contains every position the obstacle can be in:
   width (a cut-in in progress completes): oncoming traffic on a curve stays in its lane; anything else
   moves in a straight line along its velocity.
 
-**Responsibility.** A vehicle wholly behind the ego (its front behind the ego's rear), overlapping it
-sideways and heading the same way, is left out unless the ego moves sideways toward it (``toward_ratio``): the
+**Responsibility.** A vehicle wholly behind the ego (its front behind the ego's rear), right behind it
+(its centre within ``follower_offset_ratio`` x the ego's width of the ego's line) and heading the same
+way, is left out unless the ego moves sideways toward it (``toward_ratio``): the
 ego braking in its lane is never at fault for a follower (the fault rule, ``revisor.fault``), and counting
 it would freeze a stopped ego for good when a car creeps up behind. One the ego is moving over toward is
 kept, so a lane change in front of a fast follower is not verified.
-**Side followers**: a vehicle wholly behind the ego in another lane, heading its way, the ego not moving
-over toward it now, is left out *for a candidate whose rollout does not move over toward it*: by the time
+**Side followers**: a vehicle wholly behind the ego, heading its way, off the ego's line (its centre more
+than ``follower_offset_ratio`` x the ego's width to a side: in another lane, or in the lane a straddling
+ego has half entered), the ego not moving over toward it now, is left out *for a candidate whose rollout
+does not move over toward it*: by the time
 of the overlap, the ego's body reaches toward its side no more than ``drive_off_lateral_ratio`` x the
 ego's width farther than now (:func:`body_reach_m`: the centre's sideways move on the road plus the swing
 of the corners as the heading turns), and the candidate's wheel is not turned toward it by more than
@@ -126,12 +129,15 @@ class GatekeeperParams:
     toward_ratio: float = 0.15
     toward_heading_rad: float = math.radians(8.0)  # ... or heading toward it by more than this
     # ... and its centre more than this x the ego's width off to that side (one right behind is left
-    # behind by any sideways move)
-    toward_offset_ratio: float = 0.5
+    # behind by any sideways move). Half the width (the centre beyond the ego's side) missed the ego that
+    # had already crossed into the lane of a follower now only 0.5-1 m off its line and went on moving
+    # over (SUMO seeds 1, 6, 83: rear-ended within 2 s of the lane change, at fault).
+    toward_offset_ratio: float = 0.1
     # A follower in the ego's lane is left out outright only while its centre is within this x the ego's
     # width of the ego's line (right behind); one further off to a side is a side follower, judged per
-    # candidate (module docstring). inf: every follower overlapping the ego sideways is left out outright.
-    follower_offset_ratio: float = math.inf
+    # candidate (module docstring). inf: every follower overlapping the ego sideways is left out outright,
+    # and a straddling ego steering on into the lane of the follower it half-overlaps was verified.
+    follower_offset_ratio: float = 0.25
     # A follower in the lane the ego moves over into counts even once the rollout stands (False: the
     # standing rule absolves the ego of it like of anyone else).
     cut_in_counts_standing: bool = False

@@ -223,6 +223,21 @@ def test_a_car_behind_in_the_next_lane_does_not_block_braking_in_lane():
     assert check(beside, -6.0, 0.0, drive_off=True) == check(beside, -6.0, 0.0, drive_off=True, prm=NO_SIDE)
 
 
+def test_steering_on_toward_a_half_overlapped_follower_is_not_absolved():
+    """SUMO seeds 1, 6: the ego had crossed into the next lane at a crawl; the fast follower there now
+    overlapped it sideways, 0.6-1 m off its line, so it was left out as "a follower in the ego's lane", and
+    the nominal steering on toward it was verified: rear-ended within 2 s of the lane change, at fault. A
+    follower off the ego's line is judged per candidate (a side follower); one right behind still is not."""
+    old = GatekeeperParams(toward_offset_ratio=0.5, follower_offset_ratio=math.inf)
+    for y in (-0.6, -1.0):
+        req = {"ego": ego(8.0), "road": ROAD, "obstacles": [car(-8.0, y, vx=18.0)]}
+        assert check(req, 3.0, -0.06, drive_off=True, prm=old)  # the hole
+        assert not check(req, 3.0, -0.06, drive_off=True)
+        assert check(req, 3.0, 0.0, drive_off=True) and check(req, -6.0, 0.0, drive_off=True)
+    behind = {"ego": ego(8.0), "road": ROAD, "obstacles": [car(-8.0, -0.3, vx=18.0)]}
+    assert check(behind, 3.0, -0.06, drive_off=True)  # right behind: any sideways move leaves its path
+
+
 def test_passing_a_pedestrian_beats_braking_into_their_path():
     """Encounters crossing #59 (seed 1) at 0.35 s: a pedestrian 35 m ahead walks toward the ego's lane;
     full braking would arrive at their crossing point just as they do, holding speed passes before they
