@@ -129,10 +129,11 @@ class GatekeeperParams:
     toward_ratio: float = 0.15
     toward_heading_rad: float = math.radians(8.0)  # ... or heading toward it by more than this
     # ... and its centre more than this x the ego's width off to that side (one right behind is left
-    # behind by any sideways move). Half the width (the centre beyond the ego's side) missed the ego that
-    # had already crossed into the lane of a follower now only 0.5-1 m off its line and went on moving
-    # over (SUMO seeds 1, 6, 83: rear-ended within 2 s of the lane change, at fault).
-    toward_offset_ratio: float = 0.1
+    # behind by any sideways move). 0.1 was tried (the ego half into a follower's lane, SUMO seeds 1, 6,
+    # 83): it counted a tailgater 0.2-0.5 m off the ego's line as cut in front of whenever the ego drifted
+    # a little, so nothing verified and the ego braked in front of it (encounters, tailgaters: 58 -> 88
+    # collisions of 286); ``follower_offset_ratio`` closes that hole per candidate instead.
+    toward_offset_ratio: float = 0.5
     # A follower in the ego's lane is left out outright only while its centre is within this x the ego's
     # width of the ego's line (right behind); one further off to a side is a side follower, judged per
     # candidate (module docstring). inf: every follower overlapping the ego sideways is left out outright,
@@ -166,6 +167,14 @@ class GatekeeperParams:
     # ``drive_off_steer_rad``). False: such a vehicle always counts, and in dense traffic its cut-in
     # spread made even full braking in lane unverifiable (SUMO: 60 % of the "no command verified" steps).
     side_followers_absolved: bool = True
+    # True: standing (and driving off) absolves nothing off to a side (centre beyond
+    # ``toward_offset_ratio`` x the ego's width) that the rollout moved over toward or turned its wheel
+    # toward (the side-follower test), against the crawl into the next lane one small verified step at a
+    # time, each ending where "standing here would be hit too" (SUMO seeds 45, 91: at fault at a crawl
+    # within 2 s of the lane change). Measured over the 100 SUMO seeds it traded those two at-fault runs
+    # for two others (42, 83) and cost liveness: accident runs 29 -> 32, at the goal 97 -> 92 (of 98
+    # compared), mean standstill 0.33 -> 1.46 s. Off.
+    standing_toward_counts: bool = False
 
 class Backup(NamedTuple):
     """The ego's rollouts of C candidates over K + 1 time steps (arrays (C, K + 1))."""
@@ -194,6 +203,7 @@ class ObstacleSets(NamedTuple):
     oncoming: np.ndarray  # (N,) bool: oncoming traffic (:func:`oncoming_mask`; never absolved while standing)
     side_follower: np.ndarray | None = None  # (N,) bool: wholly behind in another lane, heading its way
     side_sign: np.ndarray | None = None  # (N,) +1 left of the ego, -1 right (its frame, now)
+    off_line: np.ndarray | None = None  # (N,) bool: centre beyond toward_offset_ratio x the ego's width
 
 
 class Verdict(NamedTuple):
@@ -504,7 +514,7 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     # them now; absolved per candidate in :func:`verify`.
     side = same_dir & (d_lon + 0.5 * length < -0.5 * elen) & ~follower & ~toward
     return ObstacleSets(px, py, pyaw, half_l, half_w, considered, cut_in, oncoming, side,
-                        np.where(d_lat >= 0.0, 1.0, -1.0))
+                        np.where(d_lat >= 0.0, 1.0, -1.0), np.abs(d_lat) > prm.toward_offset_ratio * ewid)
 
 
 def _driving_away(ego: np.ndarray, rollout: Backup, tan_steer: np.ndarray, ox0: np.ndarray, oy0: np.ndarray,
@@ -614,6 +624,10 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
         absolved = stay[None, :, :] & ~sets.oncoming[idx][None, :, None]
         if prm.cut_in_counts_standing:
             absolved = absolved & ~sets.cut_in[idx][None, :, None]
+        if prm.standing_toward_counts and sets.off_line is not None and rollout.lateral_m is not None \
+                and tan_steer is not None:
+            absolved = absolved & ~(sets.off_line[idx][None, :, None]
+                                    & _toward_side(ego, rollout, tan_steer, sets.side_sign[idx], prm))
         moving_away = standing[:, None, :]
         if drive_off:
             moving_away = moving_away | _driving_away(ego, rollout, tan_steer, sets.x_m[idx, 0],

@@ -31,7 +31,8 @@ def params_vector(prm: GatekeeperParams) -> np.ndarray:
                      prm.toward_ratio, prm.standing_s, prm.response_s, prm.response_brake_ratio,
                      prm.toward_heading_rad, float(prm.cut_in_counts_standing), prm.cut_in_response_s,
                      float(prm.drive_off), prm.drive_off_lateral_ratio, prm.drive_off_steer_rad,
-                     float(prm.side_followers_absolved), prm.toward_offset_ratio, prm.follower_offset_ratio],
+                     float(prm.side_followers_absolved), prm.toward_offset_ratio, prm.follower_offset_ratio,
+                     float(prm.standing_toward_counts)],
                     dtype=np.float64)
 
 
@@ -189,6 +190,8 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
     side_f = np.zeros(n, dtype=np.bool_)  # side followers (gatekeeper.obstacle_sets)
     side_s = np.ones(n)
     side_abs = p[24] > 0.5
+    off_line = np.zeros(n, dtype=np.bool_)
+    standing_toward = p[27] > 0.5
     ce, se = math.cos(yaw0), math.sin(yaw0)
     for i in range(n):
         x, y, length_o, width, yaw = obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3], obs[i, 4]
@@ -272,6 +275,7 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
             else:
                 side_f[i] = True
         side_s[i] = 1.0 if d_lat >= 0.0 else -1.0
+        off_line[i] = abs(d_lat) > p[25] * ewid
     clear = clear_ratio * elen
     ehl, ehw = 0.5 * elen + clear, 0.5 * ewid + clear
     for i in range(n):  # already overlapping at t = 0
@@ -361,10 +365,8 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                     lat_e = -(ex - x0) * se + (ey - y0) * ce
                     away = (lon_e >= 0.0 and lat_e * side_[i] <= drive_off_tol
                             and math.atan(cand_t[c]) * side_[i] <= drive_off_steer)
-                if away and absolvable and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k],
-                                                    syaw[i, k], shl[i, k], shw[i, k]):
-                    continue  # standing where it is now would overlap too: not the ego's doing
-                if side_abs and side_f[i]:  # gatekeeper._toward_side, gatekeeper.body_reach_m
+                toward_i = False  # gatekeeper._toward_side, gatekeeper.body_reach_m
+                if (side_abs and side_f[i]) or (standing_toward and off_line[i] and away and absolvable):
                     if not has_road:
                         lat_k = -(ex - x0) * se + (ey - y0) * ce
                         mu_k = eyaw - yaw0
@@ -377,8 +379,13 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                         mu_k = mu
                     reach = (lat_k * side_s[i] + 0.5 * elen * abs(math.sin(mu_k))
                              + 0.5 * ewid * math.cos(mu_k) - reach0)
-                    if not (reach > drive_off_tol or math.atan(cand_t[c]) * side_s[i] > drive_off_steer):
-                        continue  # a side follower the rollout has not moved toward
+                    toward_i = reach > drive_off_tol or math.atan(cand_t[c]) * side_s[i] > drive_off_steer
+                if away and absolvable and not (standing_toward and off_line[i] and toward_i) \
+                        and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k], syaw[i, k], shl[i, k],
+                                     shw[i, k]):
+                    continue  # standing where it is now would overlap too: not the ego's doing
+                if side_abs and side_f[i] and not toward_i:
+                    continue  # a side follower the rollout has not moved toward
                 hit = i
                 break
             if hit >= 0:

@@ -228,7 +228,7 @@ def test_steering_on_toward_a_half_overlapped_follower_is_not_absolved():
     overlapped it sideways, 0.6-1 m off its line, so it was left out as "a follower in the ego's lane", and
     the nominal steering on toward it was verified: rear-ended within 2 s of the lane change, at fault. A
     follower off the ego's line is judged per candidate (a side follower); one right behind still is not."""
-    old = GatekeeperParams(toward_offset_ratio=0.5, follower_offset_ratio=math.inf)
+    old = GatekeeperParams(follower_offset_ratio=math.inf)
     for y in (-0.6, -1.0):
         req = {"ego": ego(8.0), "road": ROAD, "obstacles": [car(-8.0, y, vx=18.0)]}
         assert check(req, 3.0, -0.06, drive_off=True, prm=old)  # the hole
@@ -236,6 +236,23 @@ def test_steering_on_toward_a_half_overlapped_follower_is_not_absolved():
         assert check(req, 3.0, 0.0, drive_off=True) and check(req, -6.0, 0.0, drive_off=True)
     behind = {"ego": ego(8.0), "road": ROAD, "obstacles": [car(-8.0, -0.3, vx=18.0)]}
     assert check(behind, 3.0, -0.06, drive_off=True)  # right behind: any sideways move leaves its path
+
+
+def test_a_crawl_into_the_next_lane_is_not_absolved_by_standing():
+    """SUMO seeds 45, 91: the ego crept at 0.3 m/s into the next lane at full lock while a car came up
+    there at 15 m/s. Each step's rollout stops within the step and "standing where it is now would be hit
+    too" absolved it, so the crawl went on, one small verified step at a time, into the car's path (at
+    fault). With ``standing_toward_counts`` (off by default: it cost liveness in SUMO, see its comment),
+    standing absolves nothing off to a side the rollout moves or turns its wheel toward; braking straight
+    and steering back into the lane still verify."""
+    off, on = PRM, GatekeeperParams(standing_toward_counts=True)
+    for x in (-10.0, -20.0):
+        req = {"ego": ego(0.3, y_m=1.2, yaw_rad=0.3, steer_rad=0.3), "road": ROAD,
+               "limits": {"accel_min_mps2": -8.0}, "obstacles": [car(x, 3.5, vx=15.0)]}
+        assert check(req, 3.0, 0.32, drive_off=True, prm=off)  # the hole
+        assert not check(req, 3.0, 0.32, drive_off=True, prm=on)
+        assert not check(req, -8.0, 0.3, drive_off=True, prm=on)  # braking with the wheel still toward it
+        assert check(req, -8.0, 0.0, drive_off=True, prm=on) and check(req, 0.0, -0.1, drive_off=True, prm=on)
 
 
 def test_passing_a_pedestrian_beats_braking_into_their_path():

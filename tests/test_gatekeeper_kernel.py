@@ -13,6 +13,7 @@ from revisor.reference_path import ReferencePath
 
 PRM = GatekeeperParams()
 NO_SIDE = GatekeeperParams(side_followers_absolved=False)
+STANDING_TOWARD = GatekeeperParams(standing_toward_counts=True)
 
 
 def _road(curved: bool) -> ReferencePath:
@@ -61,9 +62,10 @@ def test_kernel_matches_the_numpy_reference(road_kind):
     rng = np.random.default_rng({"none": 1, "straight": 2, "curved": 3}[road_kind])
     road = None if road_kind == "none" else _road(road_kind == "curved")
     params = gatekeeper_kernel.params_vector(PRM)
+    params_st = gatekeeper_kernel.params_vector(STANDING_TOWARD)
     no_road = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
     arrays = road.arrays() if road is not None else no_road
-    n_conflicts = n_side = 0
+    n_conflicts = n_side = n_standing = 0
     for _ in range(300):
         ego, obs, cand_a, cand_t, lateral = _scene(rng, road)
         steps = horizon_steps(float(ego[3]), -6.0, PRM, ego, obs, road)
@@ -78,5 +80,11 @@ def test_kernel_matches_the_numpy_reference(road_kind):
         assert np.array_equal(ref.obstacle, got[2])
         n_conflicts += int((~ref.verified).sum())
         n_side += int((ref.verified != verify(ego, roll, sets, NO_SIDE, -6.0, cand_t).verified).sum())
+        ref_st = verify(ego, roll, sets, STANDING_TOWARD, -6.0, cand_t)
+        n_standing += int((ref.verified != ref_st.verified).sum())
+        got_st = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays,
+                                         params_st, lateral, 0.5, heading_err, steps)
+        assert np.array_equal(ref_st.verified, got_st[0]) and np.array_equal(ref_st.obstacle, got_st[2])
     assert n_conflicts > 50  # the scenes exercise both verdicts
     assert n_side > 0, n_side  # ... and the side-follower rule
+    assert n_standing > 0, n_standing  # ... and the standing rule's option
