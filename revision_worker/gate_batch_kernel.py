@@ -10,14 +10,12 @@ equivalence tests compare every response with ``revise`` one by one.
 
 from __future__ import annotations
 
-import threading
-import weakref
-
 import numpy as np
 from numba import njit
 
 from revision_worker.gatekeeper import GatekeeperParams
 from revision_worker.gatekeeper_kernel import check, params_vector
+from revision_worker.road_kernel import PathSlots
 from revisor.reference_path import ReferencePath
 
 __all__ = ["RoadArrays", "check_each", "preload", "warm_up"]
@@ -39,59 +37,28 @@ def _check_each(ego, accel_min, cand_a, cand_t, obs, obs_off, path_of, starts, d
         out[v] = verified[0]
 
 
-class RoadArrays:
-    """Paths' :meth:`ReferencePath.arrays` concatenated (known by a weak reference, the arrays kept; rebuilt
-    only when one is added; past ``max_segments`` it starts over), as ``road_kernel.PathStore``."""
+class RoadArrays(PathSlots):
+    """Paths' :meth:`ReferencePath.arrays` concatenated (the store of ``road_kernel.PathSlots``)."""
 
-    def __init__(self, max_segments: int = 50_000) -> None:
-        self.max_segments = max_segments
-        self.lock = threading.Lock()  # callers hold it from slots() to arrays(): one store for both
-        self._clear()
-
-    def _clear(self) -> None:
-        self._slot: dict[int, int] = {}  # id(path) -> slot, valid while the slot's weak reference is it
-        self._refs: list[weakref.ref] = []
-        self._parts: list[tuple] = []
-        self._segments = 0
-        self._arrays: tuple | None = None
-
-    def slots(self, paths: list[ReferencePath]) -> np.ndarray:
-        out = np.empty(len(paths), dtype=np.int64)
-        for attempt in range(2):  # a second pass (never clearing) only if the store started over
-            restarted = False
-            for i, path in enumerate(paths):
-                k = self._slot.get(id(path))
-                if k is None or self._refs[k]() is not path:  # new, or a dead path's id reused
-                    parts = path.arrays()
-                    n = parts[2].shape[0]
-                    if attempt == 0 and self._segments + n > self.max_segments and self._refs:
-                        self._clear()
-                        restarted = True
-                    k = self._slot[id(path)] = len(self._refs)
-                    self._refs.append(weakref.ref(path))
-                    self._parts.append(parts)
-                    self._segments += n
-                    self._arrays = None
-                out[i] = k
-            if not restarted:
-                break
-        return out
+    def _pack(self, path: ReferencePath) -> tuple[tuple, int]:
+        parts = path.arrays()
+        return parts, parts[2].shape[0]
 
     def arrays(self) -> tuple:
         """``(starts, dirs, lens, heads, cums, seg_off, vert_off, closed, length)``."""
-        if self._arrays is None:
-            parts = self._parts
-            seg_off = np.zeros(len(parts) + 1, dtype=np.int64)
-            seg_off[1:] = np.cumsum([a[2].shape[0] for a in parts])
-            vert_off = np.zeros(len(parts) + 1, dtype=np.int64)
-            vert_off[1:] = np.cumsum([a[3].shape[0] for a in parts])
-            self._arrays = (np.ascontiguousarray(np.concatenate([a[0] for a in parts])),
-                            np.ascontiguousarray(np.concatenate([a[1] for a in parts])),
-                            np.concatenate([a[2] for a in parts]), np.concatenate([a[3] for a in parts]),
-                            np.concatenate([a[4] for a in parts]), seg_off, vert_off,
-                            np.array([a[5] for a in parts], dtype=np.bool_),
-                            np.array([a[6] for a in parts], dtype=np.float64))
-        return self._arrays
+        return super().arrays()
+
+    def _concat(self, parts: list[tuple]) -> tuple:
+        seg_off = np.zeros(len(parts) + 1, dtype=np.int64)
+        seg_off[1:] = np.cumsum([a[2].shape[0] for a in parts])
+        vert_off = np.zeros(len(parts) + 1, dtype=np.int64)
+        vert_off[1:] = np.cumsum([a[3].shape[0] for a in parts])
+        return (np.ascontiguousarray(np.concatenate([a[0] for a in parts])),
+                np.ascontiguousarray(np.concatenate([a[1] for a in parts])),
+                np.concatenate([a[2] for a in parts]), np.concatenate([a[3] for a in parts]),
+                np.concatenate([a[4] for a in parts]), seg_off, vert_off,
+                np.array([a[5] for a in parts], dtype=np.bool_),
+                np.array([a[6] for a in parts], dtype=np.float64))
 
 
 _ROADS = RoadArrays()

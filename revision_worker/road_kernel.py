@@ -28,7 +28,7 @@ from numba import njit
 
 from revisor.reference_path import GRID_KEY_BASE, GRID_KEY_LIMIT, Projection, ReferencePath
 
-__all__ = ["PathStore", "preload", "project", "road_terms_many", "road_terms_tuple", "warm_up"]
+__all__ = ["PathSlots", "PathStore", "preload", "project", "road_terms_many", "road_terms_tuple", "warm_up"]
 
 _MIN_METRIC = 0.1  # revision_worker.road._MIN_METRIC (1 - d kappa kept away from 0)
 _TWO_PI = 2.0 * math.pi
@@ -233,9 +233,10 @@ def _road_at_many(xs, ys, road_slot, road_len, road_left, road_right, zone_off, 
         out_win[v] = k
 
 
-class PathStore:
-    """Many paths' packed arrays (:meth:`ReferencePath.packed`) concatenated, so that one kernel call serves
-    a frame's vehicles, each on its own road window.
+class PathSlots:
+    """Many paths' arrays concatenated, so that one kernel call serves a frame's vehicles, each on its own
+    road window; what a path contributes (:meth:`_pack`) and how the parts are joined (:meth:`_concat`) is
+    the subclass's.
 
     A path is added on first use, known by identity (a weak reference: the store keeps its arrays, not the
     path, so a harness building a road per run does not keep every road alive); the concatenation is
@@ -254,6 +255,14 @@ class PathStore:
         self._segments = 0
         self._arrays: tuple | None = None
 
+    def _pack(self, path: ReferencePath) -> tuple[tuple, int]:
+        """The path's own arrays and its number of segments."""
+        raise NotImplementedError
+
+    def _concat(self, parts: list[tuple]) -> tuple:
+        """The concatenation of the paths' arrays, in slot order."""
+        raise NotImplementedError
+
     def slots(self, paths: list[ReferencePath]) -> np.ndarray:
         """The store's slot of each path (added if new)."""
         out = np.empty(len(paths), dtype=np.int64)
@@ -262,8 +271,7 @@ class PathStore:
             for i, path in enumerate(paths):
                 k = self._slot.get(id(path))
                 if k is None or self._refs[k]() is not path:  # new, or a dead path's id reused
-                    parts = path.packed()
-                    n = parts[0].shape[0]
+                    parts, n = self._pack(path)
                     if attempt == 0 and self._segments + n > self.max_segments and self._refs:
                         self._clear()
                         restarted = True
@@ -278,26 +286,40 @@ class PathStore:
         return out
 
     def arrays(self) -> tuple:
+        if self._arrays is None:
+            self._arrays = self._concat(self._parts)
+        return self._arrays
+
+
+class PathStore(PathSlots):
+    """The paths' packed arrays (:meth:`ReferencePath.packed`) for the compiled projection and road rows."""
+
+    def _pack(self, path: ReferencePath) -> tuple[tuple, int]:
+        parts = path.packed()
+        return parts, parts[0].shape[0]
+
+    def arrays(self) -> tuple:
         """The concatenation: ``(tabs, seg_off, keys, key_off, starts, start_off, items, item_off, cells,
         closed)``, each path's own arrays at ``[off[p]:off[p + 1]]``."""
-        if self._arrays is None:
-            packed = self._parts or [ReferencePath([[0.0, 0.0], [1.0, 0.0]]).packed()]
+        return super().arrays()
 
-            def cat(j: int, dtype: type, width: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-                parts = [pk[j] for pk in packed]
-                off = np.zeros(len(parts) + 1, dtype=np.int64)
-                off[1:] = np.cumsum([len(a) for a in parts])
-                empty = np.empty((0, width) if width else 0, dtype=dtype)
-                return np.concatenate(parts).astype(dtype, copy=False) if parts else empty, off
+    def _concat(self, parts: list[tuple]) -> tuple:
+        packed = parts or [ReferencePath([[0.0, 0.0], [1.0, 0.0]]).packed()]
 
-            tabs, seg_off = cat(0, np.float64, 10)
-            keys, key_off = cat(1, np.int64)
-            starts, start_off = cat(2, np.int64)
-            items, item_off = cat(3, np.int64)
-            cells = np.array([pk[4] for pk in packed], dtype=np.float64)
-            closed = np.array([pk[5] for pk in packed], dtype=np.bool_)
-            self._arrays = (tabs, seg_off, keys, key_off, starts, start_off, items, item_off, cells, closed)
-        return self._arrays
+        def cat(j: int, dtype: type, width: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+            parts = [pk[j] for pk in packed]
+            off = np.zeros(len(parts) + 1, dtype=np.int64)
+            off[1:] = np.cumsum([len(a) for a in parts])
+            empty = np.empty((0, width) if width else 0, dtype=dtype)
+            return np.concatenate(parts).astype(dtype, copy=False) if parts else empty, off
+
+        tabs, seg_off = cat(0, np.float64, 10)
+        keys, key_off = cat(1, np.int64)
+        starts, start_off = cat(2, np.int64)
+        items, item_off = cat(3, np.int64)
+        cells = np.array([pk[4] for pk in packed], dtype=np.float64)
+        closed = np.array([pk[5] for pk in packed], dtype=np.bool_)
+        return (tabs, seg_off, keys, key_off, starts, start_off, items, item_off, cells, closed)
 
 
 _STORE = PathStore()
