@@ -73,9 +73,7 @@ def check_each(ego: np.ndarray, accel_min: np.ndarray, cand_a: np.ndarray, cand_
     out = np.zeros(n, dtype=np.bool_)
     if n == 0:
         return out
-    with _ROADS.lock:
-        path_of = _ROADS.slots(paths)
-        starts, dirs, lens, heads, cums, seg_off, vert_off, closed, length = _ROADS.arrays()
+    path_of, (starts, dirs, lens, heads, cums, seg_off, vert_off, closed, length) = _ROADS.lookup(paths)
     obs_off = np.zeros(n + 1, dtype=np.int64)
     obs_off[1:] = np.cumsum([o.shape[0] for o in obs])
     _check_each(np.ascontiguousarray(ego, dtype=np.float64), np.asarray(accel_min, dtype=np.float64),
@@ -90,9 +88,7 @@ def check_each(ego: np.ndarray, accel_min: np.ndarray, cand_a: np.ndarray, cand_
 def preload(paths: list[ReferencePath]) -> None:
     """Add these paths (e.g. every road window of a map, at start-up) to the store that
     :func:`check_each` uses, so that no control cycle rebuilds it."""
-    with _ROADS.lock:
-        _ROADS.slots(paths)
-        _ROADS.arrays()
+    _ROADS.lookup(paths)
 
 
 def warm_up() -> None:

@@ -618,25 +618,26 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
     standing = rollout.speed_mps <= _STANDING_MPS  # (C, K + 1)
     drive_off = accel_min_mps2 is not None and tan_steer is not None and prm.drive_off and \
         float(ego[3]) <= -accel_min_mps2 * prm.dt_s
+    # Which candidates move toward which side obstacles (the side-follower and standing rules' test), once.
+    toward = None
+    if (prm.side_followers_absolved or prm.standing_toward_counts) and tan_steer is not None \
+            and rollout.lateral_m is not None and sets.side_sign is not None:
+        toward = _toward_side(ego, rollout, tan_steer, sets.side_sign[idx], prm)
     if standing.any() or drive_off:
         stay = _overlap(float(ego[0]), float(ego[1]), float(ego[2]), ehl, ehw, ox[0], oy[0],
                         sets.yaw_rad[idx], ohl[0], ohw[0])  # (N', K + 1)
         absolved = stay[None, :, :] & ~sets.oncoming[idx][None, :, None]
         if prm.cut_in_counts_standing:
             absolved = absolved & ~sets.cut_in[idx][None, :, None]
-        if prm.standing_toward_counts and sets.off_line is not None and rollout.lateral_m is not None \
-                and tan_steer is not None:
-            absolved = absolved & ~(sets.off_line[idx][None, :, None]
-                                    & _toward_side(ego, rollout, tan_steer, sets.side_sign[idx], prm))
+        if prm.standing_toward_counts and toward is not None:
+            absolved = absolved & ~(sets.off_line[idx][None, :, None] & toward)
         moving_away = standing[:, None, :]
         if drive_off:
             moving_away = moving_away | _driving_away(ego, rollout, tan_steer, sets.x_m[idx, 0],
                                                       sets.y_m[idx, 0], prm)
         hit &= ~(moving_away & absolved)
-    if prm.side_followers_absolved and sets.side_follower is not None and rollout.lateral_m is not None \
-            and tan_steer is not None:
-        hit &= ~(sets.side_follower[idx][None, :, None]
-                 & ~_toward_side(ego, rollout, tan_steer, sets.side_sign[idx], prm))
+    if prm.side_followers_absolved and toward is not None:
+        hit &= ~(sets.side_follower[idx][None, :, None] & ~toward)
     any_k = hit.any(axis=1)  # (C, K + 1)
     verified = ~any_k.any(axis=1)
     first_k = np.where(verified, -1, np.argmax(any_k, axis=1))

@@ -245,7 +245,7 @@ class PathSlots:
 
     def __init__(self, max_segments: int = 50_000) -> None:
         self.max_segments = max_segments
-        self.lock = threading.Lock()  # callers hold it from slots() to arrays(): one store for both
+        self.lock = threading.Lock()  # held from slots() to arrays() (:meth:`lookup`): one store for both
         self._clear()
 
     def _clear(self) -> None:
@@ -290,6 +290,11 @@ class PathSlots:
             self._arrays = self._concat(self._parts)
         return self._arrays
 
+    def lookup(self, paths: list[ReferencePath]) -> tuple[np.ndarray, tuple]:
+        """Each path's slot and the concatenation, under the store's lock (new paths are added first)."""
+        with self.lock:
+            return self.slots(paths), self.arrays()
+
 
 class PathStore(PathSlots):
     """The paths' packed arrays (:meth:`ReferencePath.packed`) for the compiled projection and road rows."""
@@ -331,9 +336,7 @@ def road_terms_many(paths: list[ReferencePath], ego: np.ndarray, left_m: np.ndar
     wheelbase, ...; one path each): an (n, 11) array of the flat tuples, row by row the same values."""
     out = np.empty((len(paths), 11))
     if len(paths):
-        with _STORE.lock:
-            slot = _STORE.slots(paths)
-            arrays = _STORE.arrays()
+        slot, arrays = _STORE.lookup(paths)
         _road_terms_many(slot, np.ascontiguousarray(ego, dtype=np.float64), np.asarray(left_m, np.float64),
                          np.asarray(right_m, np.float64), np.asarray(gamma, np.float64), *arrays, out)
     return out
@@ -342,9 +345,7 @@ def road_terms_many(paths: list[ReferencePath], ego: np.ndarray, left_m: np.ndar
 def preload(paths: list[ReferencePath]) -> None:
     """Add these paths (e.g. every road window of a map, at start-up) to the store that
     :func:`road_terms_many` uses, so that no control cycle rebuilds it."""
-    with _STORE.lock:
-        _STORE.slots(paths)
-        _STORE.arrays()
+    _STORE.lookup(paths)
 
 
 def warm_up() -> None:
