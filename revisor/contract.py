@@ -253,6 +253,9 @@ def encode_json(msg: dict[str, Any]) -> bytes:
     return out
 
 
+_LEAVES = frozenset({str, int, bool, type(None)})  # JSON values that hold no float
+
+
 def _all_finite(obj: Any) -> bool:
     """No NaN or infinity anywhere in a JSON-shaped object (floats in dicts, lists, tuples)."""
     stack = [obj]
@@ -263,7 +266,17 @@ def _all_finite(obj: Any) -> bool:
             if o - o != 0.0:  # NaN and +-inf (inf - inf is NaN); cheaper than a math.isfinite call
                 return False
         elif t is dict:
-            stack.extend(o.values())
+            # A message's own fields first, without the stack: a state or command is a flat dict of ~30
+            # numbers, strings and None (every None sends the encoder's output here; docs/performance.md).
+            for v in o.values():
+                tv = type(v)
+                if tv is float:
+                    if v - v != 0.0:
+                        return False
+                elif tv not in _LEAVES:
+                    stack.append(v)
+        elif t in _LEAVES:
+            continue
         elif t is list or t is tuple:
             stack.extend(o)
         elif isinstance(o, float) and not math.isfinite(o):  # float subclasses (numpy scalars)

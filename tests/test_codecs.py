@@ -42,3 +42,24 @@ def test_a_revised_command_encodes_byte_for_byte_as_before():
                                                                                      "steer_rad": 0.0},
             "worker": "0of1", "schema": 1, "stamp_ns": 1797347308757906867, "seq": 5, "id": "v12"}
     assert contract.encode_json(body) == json.dumps(body, separators=(",", ":")).encode()
+
+
+def test_the_finite_walk_sees_every_number_wherever_it_is():
+    """``_all_finite``'s flat-dict fast path (a state: ~30 fields, several None) misses nothing nested,
+    and numpy scalars are judged by value like floats."""
+    import numpy as np
+
+    state = {"x_m": 1.0, "lane": "outer", "watchdog": False, "seq": 3, "cmd_worker": None,
+             "limits": {"accel_min_mps2": -6.0}, "extras": [[[0.1, 0.2], [0.3, 0.4]]]}
+    assert contract._all_finite(state)
+    for where in (("x_m",), ("limits", "accel_min_mps2"), ("extras", 0, 1, 0)):
+        for bad in (math.nan, math.inf, np.float64(math.nan), np.float64(-math.inf)):
+            msg = json.loads(json.dumps(state))
+            holder = msg
+            for k in where[:-1]:
+                holder = holder[k]
+            holder[where[-1]] = bad
+            assert not contract._all_finite(msg), (where, bad)
+            with pytest.raises(ValueError):
+                contract.encode_json(msg)
+    assert contract._all_finite({"a": np.float64(2.5), "b": (1.0, [np.int64(3)]), "c": True})
