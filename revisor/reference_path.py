@@ -54,6 +54,7 @@ class ReferencePath:
     __slots__ = (
         "__weakref__",  # compiled code's stores (revision_worker) know a path without keeping it alive
         "_cell_m",
+        "_cells",
         "_grid",
         "_heading_v",
         "_kappa_v",
@@ -126,6 +127,7 @@ class ReferencePath:
                                  strict=True))
         self._cell_m, self._grid = self._build_grid()
         self._packed: tuple | None = None
+        self._cells: tuple[np.ndarray, tuple[np.ndarray, ...]] | None = None
 
     def _build_grid(self) -> tuple[float, dict[tuple[int, int], tuple[int, ...]]]:
         cell = max(2.0 * float(np.median(self._seg_len)), 1e-3)
@@ -164,6 +166,71 @@ class ReferencePath:
             if best_d2 <= cell * cell:
                 return self._frenet_on_segment(best, x_m, y_m)
         return self._frenet_on_segment(self._nearest_segment_exhaustive(x_m, y_m), x_m, y_m)
+
+    def project_many(self, x_m: np.ndarray, y_m: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`project` for 1-D arrays of points, in one vectorised pass: ``(s, d, heading, curvature,
+        segment)`` arrays, each element equal (bit for bit) to what :meth:`project` gives for that point.
+
+        The same grid and the same arithmetic in the same order, only over arrays: each point's cell's
+        segments as (point, segment) pairs, the first nearest of each point's pairs (as the scalar loop's
+        strict ``<``), and the exhaustive search, point by point, for the points the grid does not decide
+        (far from the road: rare)."""
+        x = np.asarray(x_m, dtype=np.float64).reshape(-1)
+        y = np.asarray(y_m, dtype=np.float64).reshape(-1)
+        n = len(x)
+        if not (np.isfinite(x).all() and np.isfinite(y).all()):
+            raise ValueError("cannot project a non-finite point")  # (project: math.floor raises)
+        table, keys, _, _, cell, _ = self.packed()
+        if n and len(keys):
+            fx, fy = np.floor(x / cell), np.floor(y / cell)
+            # (A cell too far out for the key encoding is in no grid: those points go exhaustive.)
+            far = max(float(np.abs(fx).max()), float(np.abs(fy).max())) >= GRID_KEY_LIMIT
+            if far:
+                inside = (np.abs(fx) < GRID_KEY_LIMIT) & (np.abs(fy) < GRID_KEY_LIMIT)
+                fx, fy = np.where(inside, fx, 0.0), np.where(inside, fy, 0.0)
+            key = fx.astype(np.int64) * GRID_KEY_BASE + fy.astype(np.int64)
+            pos = np.minimum(np.searchsorted(keys, key), len(keys) - 1)
+            found = keys[pos] == key
+            if far:
+                found &= inside
+            # Each point's cell's segments as one row of the padded cell table (the last row: no cell), so
+            # the first nearest is an argmin along the row (the scalar loop's strict "<" keeps the first);
+            # a padding entry is a segment at 1e150 m, never nearer than a real one.
+            cell_seg, (sx, sy, ux, uy, seg_len) = self._cell_table()
+            j = np.where(found, pos, len(keys))
+            sx, sy, ux, uy, seg_len = sx[j], sy[j], ux[j], uy[j], seg_len[j]
+            rx = x[:, None] - sx
+            ry = y[:, None] - sy
+            t = rx * ux + ry * uy
+            # (the scalar clamp; it can differ only in the sign of a zero t, which d2 does not see)
+            t = np.minimum(np.maximum(t, 0.0), seg_len)
+            dx, dy = rx - t * ux, ry - t * uy
+            d2 = dx * dx + dy * dy
+            k = np.argmin(d2, axis=1)
+            at = np.arange(n)
+            best = cell_seg[j, k]
+            best[d2[at, k] > cell * cell] = -1
+        else:
+            best = np.full(n, -1, dtype=np.int64)
+        for i in np.flatnonzero(best < 0).tolist():
+            best[i] = self._nearest_segment_exhaustive(float(x[i]), float(y[i]))
+        # _frenet_on_segment, over arrays
+        row = table[best]
+        sx, sy, ux, uy, seg_len = row[:, 0], row[:, 1], row[:, 2], row[:, 3], row[:, 4]
+        along = (x - sx) * ux + (y - sy) * uy
+        along_c = np.minimum(np.maximum(along, 0.0), seg_len)
+        d = -(x - sx) * uy + (y - sy) * ux
+        f = along_c / seg_len
+        heading = row[:, 5] + f * (row[:, 6] - row[:, 5])
+        kappa = row[:, 7] + f * (row[:, 8] - row[:, 7])
+        s = row[:, 9] + along_c
+        if not self.closed:
+            last = len(table) - 1
+            extrapolate = ((best == 0) & (along < 0.0)) | ((best == last) & (along > seg_len))
+            s[extrapolate] = row[extrapolate, 9] + along[extrapolate]
+        heading = np.mod(heading + math.pi, 2.0 * math.pi) - math.pi  # wrap_angle
+        return s, d, heading, kappa, best
 
     def _nearest_segment_exhaustive(self, x_m: float, y_m: float) -> int:
         rel_x = x_m - self._seg_start[:, 0]
@@ -250,6 +317,27 @@ class ReferencePath:
             items = np.array([k for _, v in cells for k in v], dtype=np.int64)
             self._packed = (table, keys, starts, items, float(self._cell_m), self.closed)
         return self._packed
+
+    def _cell_table(self) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """:meth:`packed`'s grid as (cells + 1, most segments in a cell) tables, built on first use and
+        kept: the segment indices (-1 padded; cells in the order of the packed keys, segments ascending as
+        in ``_grid``; the last row empty) and, gathered the same way, each segment's start x, y, direction
+        x, y and length (padding: a point segment at x = y = 1e150 m: squared, still finite)."""
+        if self._cells is None:
+            table, keys, starts, items, _, _ = self.packed()
+            counts = np.diff(starts)
+            width = int(counts.max()) if len(keys) else 0
+            seg = np.full((len(keys) + 1, width), -1, dtype=np.int64)  # + a last row: no cell
+            for j in range(len(keys)):
+                seg[j, :counts[j]] = items[starts[j]:starts[j + 1]]
+            pad = seg < 0
+            cols = []
+            for c, fill in ((0, 1e150), (1, 1e150), (2, 0.0), (3, 0.0), (4, 0.0)):
+                col = table[np.maximum(seg, 0), c] if len(table) else np.zeros(seg.shape)
+                col[pad] = fill
+                cols.append(np.ascontiguousarray(col))
+            self._cells = (seg, tuple(cols))
+        return self._cells
 
     def offset_polyline(self, d_m: float) -> np.ndarray:
         """The polyline shifted laterally by ``d_m`` (left positive), e.g. a road edge for drawing."""

@@ -12,6 +12,8 @@ Produces: each vehicle's true state (``.../state``, ~50 Hz) and its planner's no
   vehicle wants at a time (lateral target offset, forced acceleration, look-ahead, over?); pure. The fleet's
   agents and the in-process scenarios (``hub.closed_loop``) both run it
 - ``agent.py``     one vehicle: planner, scripted disturbances, command intake, 200 ms watchdog (pure)
+- ``group.py``     the agents of one process stepped, planned and described in one vectorised pass (the
+  same results, bit for bit, as one by one)
 - ``process.py``   ``revisor vehicles``: a group of agents in one process over Zenoh
 
 Parameters: ``revisor.vehicle.VehicleParams`` (shape, actuator limits, lag; ``.scaled()`` for 1:10 minis) and

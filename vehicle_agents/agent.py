@@ -72,7 +72,12 @@ class VehicleAgent:
         self.start_s = start_s
         self.lane_id = spec.lane
         x, y, yaw = road_map.lanes[spec.lane].path.pose_at(spec.s_m, 0.0)
-        self.state = VehicleState(x_m=x, y_m=y, yaw_rad=yaw, speed_mps=spec.speed_mps)
+        # Python floats (pose_at's are numpy scalars): msgspec encodes no numpy scalar, and a state that
+        # held one went out through the slow json.dumps path on every publish.
+        self._group: Any = None  # an AgentGroup (vehicle_agents.group) holding the state as arrays, or None
+        self._slot = -1
+        self._state: VehicleState | None = VehicleState(x_m=float(x), y_m=float(y), yaw_rad=float(yaw),
+                                                        speed_mps=float(spec.speed_mps))
         self.idm = IdmParams(desired_speed_mps=spec.planner.desired_speed_mps,
                              time_headway_s=spec.planner.time_headway_s, min_gap_m=spec.planner.min_gap_m,
                              accel_mps2=spec.planner.accel_mps2,
@@ -91,6 +96,26 @@ class VehicleAgent:
         # The extras' extents in the vehicle frame (x0, y0, x1, y1), for recognising them in the scene.
         self._extras_boxes = [(min(p[0] for p in poly), min(p[1] for p in poly), max(p[0] for p in poly),
                                max(p[1] for p in poly)) for poly in spec.extras]
+
+    # ------------------------------------------------------------------ state
+    @property
+    def state(self) -> VehicleState:
+        """Pose, speed, actuators. In a group (:class:`vehicle_agents.group.AgentGroup`) the group's arrays
+        hold it (the group steps all its vehicles at once) and it is read from them when asked for."""
+        st = self._state
+        if st is None:
+            st = self._state = self._group.state_of(self._slot)
+        return st
+
+    @state.setter
+    def state(self, value: VehicleState) -> None:
+        self._state = value
+        if self._group is not None:
+            self._group.set_state(self._slot, value)
+
+    def _attach(self, group: Any, slot: int) -> None:
+        """From now on row ``slot`` of ``group``'s arrays is this vehicle's state (the group copied it)."""
+        self._group, self._slot = group, slot
 
     # ------------------------------------------------------------------ planning
     @property
@@ -135,11 +160,22 @@ class VehicleAgent:
 
     def nominal(self, now_s: float, neighbours: Iterable[Neighbour]) -> tuple[float, float] | None:
         """The built-in planner's nominal ``(accel_mps2, steer_rad)``; ``None`` for an external vehicle."""
-        kind = self.spec.planner.kind
-        if kind == "external":
+        if self.spec.planner.kind == "external":
             return None
+        self.prepare_nominal(now_s)
+        return self.plan_nominal(now_s, neighbours)
+
+    def prepare_nominal(self, now_s: float) -> None:
+        """The first half of :meth:`nominal`: start or end disturbances, move on to the next lane."""
         self._update_disturbance(now_s)
         self._advance_lane()
+
+    def plan_nominal(self, now_s: float, neighbours: Iterable[Neighbour],
+                     lane_command: tuple[float, float] | None = None) -> tuple[float, float]:
+        """The second half of :meth:`nominal` (after :meth:`prepare_nominal`). ``lane_command``: the lane
+        follower's command, if the caller computed it already (:class:`vehicle_agents.group.AgentGroup`
+        does, for all its lane followers at once); ``neighbours`` are then not looked at."""
+        kind = self.spec.planner.kind
         p = self.params
         dist = self.disturbance
         if kind == "stopped":
@@ -149,6 +185,8 @@ class VehicleAgent:
             accel = pl.speed_gain_1ps * (pl.desired_speed_mps - self.state.speed_mps)
             steer = pure_pursuit_steer(self.state, self.lane, p.wheelbase_m, self._lookahead_m())
             cmd = (accel, steer)
+        elif lane_command is not None:
+            cmd = lane_command
         else:
             cmd = self._follower().command(self.state, p, neighbours)
         if dist is not None:
@@ -257,14 +295,17 @@ class VehicleAgent:
             return math.inf
         return self.revised_rx_s + self.watchdog_s
 
-    def command(self, now_s: float) -> tuple[float, float]:
-        """What reaches the actuators now (updates ``watchdog``)."""
+    def command(self, now_s: float, steer_rad: float | None = None) -> tuple[float, float]:
+        """What reaches the actuators now (updates ``watchdog``). ``steer_rad``: the wheel's actual angle
+        (held when braking), if the caller has it at hand (else read from the state)."""
         if not self.spec.revised:
             self.watchdog = False
-            return self.nominal_cmd or (self.params.accel_min_mps2, self.state.steer_rad)
+            if self.nominal_cmd:
+                return self.nominal_cmd
+            return self.params.accel_min_mps2, self.state.steer_rad if steer_rad is None else steer_rad
         if self.revised is None or now_s - self.revised_rx_s > self.watchdog_s:
             self.watchdog = True
-            return self.params.accel_min_mps2, self.state.steer_rad
+            return self.params.accel_min_mps2, self.state.steer_rad if steer_rad is None else steer_rad
         self.watchdog = False
         return self.revised.accel_mps2, self.revised.steer_rad
 
@@ -278,12 +319,18 @@ class VehicleAgent:
 
     def state_message(self, paused: bool = False) -> dict[str, Any]:
         """The state as published on ``revisor/vehicle/{id}/state`` (before the envelope)."""
-        s, p = self.state, self.params
+        s = self.state
+        return self.state_message_of(s.x_m, s.y_m, s.yaw_rad, s.speed_mps, s.accel_mps2, s.steer_rad, paused)
+
+    def state_message_of(self, x_m: float, y_m: float, yaw_rad: float, speed_mps: float, accel_mps2: float,
+                         steer_rad: float, paused: bool = False) -> dict[str, Any]:
+        """:meth:`state_message` for the given state numbers (a group has them as arrays)."""
+        p = self.params
         r = None if self.watchdog else self.revised
         msg: dict[str, Any] = {
-            "x_m": s.x_m, "y_m": s.y_m, "yaw_rad": s.yaw_rad, "speed_mps": s.speed_mps,
+            "x_m": x_m, "y_m": y_m, "yaw_rad": yaw_rad, "speed_mps": speed_mps,
             "length_m": p.length_m, "width_m": p.width_m, "wheelbase_m": p.wheelbase_m,
-            "accel_mps2": s.accel_mps2, "steer_rad": s.steer_rad,
+            "accel_mps2": accel_mps2, "steer_rad": steer_rad,
             "watchdog": bool(self.watchdog), "paused": bool(paused), "planner": self.spec.planner.kind,
             "lane": self.lane_id, "role": self.spec.role, "revised": self.spec.revised,
             "disturbance": self.disturbance.kind if self.disturbance else None,

@@ -12,6 +12,8 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+import numpy as np
+
 from revisor.reference_path import ReferencePath, wrap_angle
 from vehicle_agents.dynamics import VehicleParams, VehicleState
 
@@ -48,8 +50,14 @@ def pure_pursuit_steer(state: VehicleState, path: ReferencePath, wheelbase_m: fl
     ``lateral_offset_m``, left positive, to follow a parallel line such as another lane)."""
     here = path.project(state.x_m, state.y_m)
     tx, ty, _ = path.pose_at(here.s_m + lookahead_m, lateral_offset_m)
-    alpha = wrap_angle(math.atan2(ty - state.y_m, tx - state.x_m) - state.yaw_rad)
-    dist = max(math.hypot(tx - state.x_m, ty - state.y_m), 1e-3)
+    return steer_toward(state.x_m, state.y_m, state.yaw_rad, tx, ty, wheelbase_m)
+
+
+def steer_toward(x_m: float, y_m: float, yaw_rad: float, target_x_m: float, target_y_m: float,
+                 wheelbase_m: float) -> float:
+    """Pure pursuit's front-wheel angle from the pose ``(x, y, yaw)`` toward the target point."""
+    alpha = wrap_angle(math.atan2(target_y_m - y_m, target_x_m - x_m) - yaw_rad)
+    dist = max(math.hypot(target_x_m - x_m, target_y_m - y_m), 1e-3)
     return math.atan2(2.0 * wheelbase_m * math.sin(alpha), dist)
 
 
@@ -103,8 +111,41 @@ class LaneFollower:
                 others: Iterable[Neighbour]) -> tuple[float, float]:
         """Nominal ``(accel_mps2, steer_rad)``."""
         gap, leader_speed = self.leader(ego, params, others)
-        accel = max(idm_accel(ego.speed_mps, gap, leader_speed, self.idm), -self.idm.max_decel_mps2)
-        lookahead = max(self.min_lookahead_m, self.lookahead_time_s * ego.speed_mps)
-        steer = pure_pursuit_steer(ego, self.lane, params.wheelbase_m, lookahead)
+        steer = pure_pursuit_steer(ego, self.lane, params.wheelbase_m, self.lookahead_m(ego.speed_mps))
+        return self.finish(ego.speed_mps, params, gap, leader_speed, steer)
+
+    def lookahead_m(self, speed_mps: float) -> float:
+        return max(self.min_lookahead_m, self.lookahead_time_s * speed_mps)
+
+    def finish(self, speed_mps: float, params: VehicleParams, gap_m: float | None, leader_speed_mps: float,
+               steer_rad: float) -> tuple[float, float]:
+        """The command from the leader's gap and speed and the pure-pursuit angle (within the limits)."""
+        accel = max(idm_accel(speed_mps, gap_m, leader_speed_mps, self.idm), -self.idm.max_decel_mps2)
         return (min(max(accel, params.accel_min_mps2), params.accel_max_mps2),
-                min(max(steer, -params.steer_max_rad), params.steer_max_rad))
+                min(max(steer_rad, -params.steer_max_rad), params.steer_max_rad))
+
+
+def leaders_many(lane: ReferencePath, ego_s_m: np.ndarray, ego_length_m: np.ndarray, horizon_m: np.ndarray,
+                 window_m: np.ndarray, pair_ego: np.ndarray, pair_cand: np.ndarray, cand_s_m: np.ndarray,
+                 cand_d_m: np.ndarray, cand_length_m: np.ndarray, n_cand: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`LaneFollower.leader`'s search for E egos on one lane at once. Ego ``e`` is at arc length
+    ``ego_s_m[e]`` on ``lane``; the (ego, candidate) pairs (``pair_ego``, ``pair_cand`` < ``n_cand``: the
+    candidates each ego's planner is given) come with the candidate's projection on the lane and length.
+    Returns each ego's leader's candidate index (-1: none) and bumper-to-bumper gap (NaN: none): of the
+    smallest gaps the one of the lowest candidate index, as the loop's strict ``<`` over them in order."""
+    ds = cand_s_m - ego_s_m[pair_ego]
+    if lane.closed:
+        ds = (ds + 0.5 * lane.length_m) % lane.length_m - 0.5 * lane.length_m
+    skip = (ds <= 0.0) | (ds > horizon_m[pair_ego]) | (np.abs(cand_d_m) > window_m[pair_ego])
+    gap = ds - 0.5 * (ego_length_m[pair_ego] + cand_length_m)
+    n_ego = len(ego_s_m)
+    dense = np.full((n_ego, n_cand), np.inf)
+    ok = ~skip
+    dense[pair_ego[ok], pair_cand[ok]] = gap[ok]
+    if not n_cand:
+        return np.full(n_ego, -1, dtype=np.int64), np.full(n_ego, np.nan)
+    k = np.argmin(dense, axis=1)
+    best = dense[np.arange(n_ego), k]
+    has = best < np.inf
+    return np.where(has, k, -1), np.where(has, best, np.nan)

@@ -18,7 +18,8 @@ The fleet is multi-process: the launcher starts one such process per group of up
 ``vehicles_per_process`` vehicles of the scenario (``--ids`` picks the group; every process resolves the
 same scenario). ``--stats-out FILE`` writes, at exit, per-vehicle counts and latencies of the revised
 commands received (end-to-end from the perception frame's stamp, and from the nominal's stamp).
-All the behaviour is in :mod:`vehicle_agents.agent`; this module only moves messages and keeps time.
+All the behaviour is in :mod:`vehicle_agents.agent`, run for all the process's vehicles at once by
+:class:`vehicle_agents.group.AgentGroup`; this module only moves messages and keeps time.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ from revisor.transport import (
     stop_on_signals,
 )
 from vehicle_agents.agent import SUPERSEDED, WATCHDOG_S, VehicleAgent
+from vehicle_agents.group import AgentGroup, PlanError
 from vehicle_agents.planners import Neighbour
 
 log = logging.getLogger("revisor.vehicles")
@@ -116,6 +118,9 @@ class FleetProcess:
         self.agents = {vid: VehicleAgent(scenario.vehicle(vid), scenario.road_map, now, watchdog_s=watchdog_s)
                        for vid in ids}
         self.stats = {vid: VehicleStats(record_samples) for vid in ids}
+        # All of them stepped, planned and described at once (vehicle_agents.group): same results as one
+        # by one, a fraction of the CPU.
+        self.group = AgentGroup(list(self.agents.values()))
         self.paused = False
         self._seq = 0
         self._inbox: dict[str, tuple[Revised, float, int]] = {}  # latest per vehicle, arrival s and ns
@@ -266,10 +271,8 @@ class FleetProcess:
             return np.zeros((0, 8)), []
         keep = np.array([not (isinstance(lb, str) and lb in self.agents) for lb in labels], dtype=bool)
         # The hub's rows are track ids: an own vehicle is the row centred on its body or on its load/door.
-        for a in self.agents.values():
-            if not keep.any():
-                break
-            keep &= ~a.own_rows(arr[:, 0], arr[:, 1])
+        if keep.any():
+            keep &= ~self.group.own_rows(arr[:, 0], arr[:, 1])
         idx = np.flatnonzero(keep)
         return arr[idx], [labels[i] for i in idx.tolist()]
 
@@ -278,8 +281,7 @@ class FleetProcess:
         (exact) then the fresh fused scene minus them. Columns x, y, length, width, yaw, speed, own-index
         (-1 for scene rows), so each planner's filter is a few numpy operations."""
         rows, _ = self._scene_rows(now_s)
-        own = np.array([[a.state.x_m, a.state.y_m, a.params.length_m, a.params.width_m, a.state.yaw_rad,
-                         a.state.speed_mps, i] for i, a in enumerate(self.agents.values())]).reshape(-1, 7)
+        own = self.group.own_candidates()
         if not len(rows):
             return own
         scene = np.column_stack([rows[:, :5], np.hypot(rows[:, 5], rows[:, 6]), np.full(len(rows), -1.0)])
@@ -301,13 +303,13 @@ class FleetProcess:
     def _publish_nominal(self, now_s: float) -> None:
         cand = self._candidates(now_s)
         items: dict[str, bytes] = {}
-        for i, (vid, agent) in enumerate(self.agents.items()):
+        agents = list(self.agents.values())
+        nominals = self.group.nominals(now_s, cand, lambda i: self._neighbours(agents[i], i, cand))
+        for (vid, agent), cmd in zip(self.agents.items(), nominals, strict=True):
             if agent.spec.external:
                 continue
-            try:
-                cmd = agent.nominal(now_s, self._neighbours(agent, i, cand))
-            except (ValueError, ArithmeticError) as exc:  # never let one bad input stop the fleet
-                self._warn(f"plan-{vid}", f"{vid}: planner failed ({exc}); no nominal this cycle")
+            if isinstance(cmd, PlanError):  # never let one bad input stop the fleet
+                self._warn(f"plan-{vid}", f"{vid}: planner failed ({cmd.__cause__}); no nominal this cycle")
                 continue
             if cmd is None:
                 continue
@@ -326,9 +328,11 @@ class FleetProcess:
 
     def _publish_states(self) -> None:
         items: dict[str, bytes] = {}
-        for vid, agent in self.agents.items():
+        rows = self.group.states.tolist()  # (Python floats: msgspec's fast path)
+        for (vid, agent), row in zip(self.agents.items(), rows, strict=True):
             self._seq += 1
-            payload = contract.encode_json(contract.stamp(agent.state_message(self.paused), self._seq, vid))
+            msg = agent.state_message_of(*row, paused=self.paused)
+            payload = contract.encode_json(contract.stamp(msg, self._seq, vid))
             pub = self._state_pub.get(vid)
             if pub is not None:
                 pub.put(payload)
@@ -362,12 +366,12 @@ class FleetProcess:
             dt = min(now - last, 3.0 * self.physics_dt_s)  # a stall must not teleport the vehicles
             last = now
             fired = False
-            for vid, agent in self.agents.items():
-                was = agent.watchdog
-                agent.step(now, dt, self.paused)
+            was = [agent.watchdog for agent in self.agents.values()]
+            self.group.step(now, dt, self.paused)  # every agent's command (and watchdog) its own
+            for (vid, agent), before in zip(self.agents.items(), was, strict=True):
                 if agent.watchdog:
                     self.stats[vid].watchdog_ticks += 1
-                    fired |= not was
+                    fired |= not before
             if now >= next_state or fired:  # a watchdog that fired is said at once, not a period later
                 self._publish_states()
             if now >= next_state:
