@@ -81,7 +81,7 @@ from typing import Any
 import zenoh
 
 from revision_worker.coverage import CameraFields
-from revision_worker.cycle import STALE_MS, WorkerCycle
+from revision_worker.cycle import FORGET_NS, MAX_SLOTS, STALE_MS, WorkerCycle
 from revision_worker.pool import HANDOFF_S, HEARTBEAT_S, TIMEOUT_S, WorkerPool
 from revision_worker.requests import RoadWindows, parse_nominal, parse_scene, parse_state
 from revisor import batch, contract
@@ -173,7 +173,11 @@ class Worker:
         self._batch_publishers: dict[str, Any] = {}
         self._batch_seq = 0
         self._new_mode: bytes | None = None
-        self._known: set[str] = set()  # every vehicle of this shard heard of
+        # Every vehicle of this shard heard of -> when last (ns): forgotten after FORGET_NS of silence and
+        # beyond MAX_SLOTS (the least recently heard), as the core forgets its slots, so ids a fuzzer
+        # invents do not grow the worker (nor the pool's hashing of them every cycle) without bound.
+        self._known: dict[str, int] = {}
+        self._next_forget_s = -math.inf
         self._parked_states: dict[str, tuple[bytes, int]] = {}  # raw, of vehicles another worker serves
         self._parked_nominals: dict[str, tuple[bytes, int]] = {}
         self._serving: set[str] = set()
@@ -226,17 +230,19 @@ class Worker:
         vid = self._mine(str(sample.key_expr))
         if vid is not None:
             payload = sample.payload.to_bytes()
+            rx_ns = time.time_ns()
             with self._lock:
-                self._new_states[vid] = (payload, time.time_ns())
-                self._known.add(vid)
+                self._new_states[vid] = (payload, rx_ns)
+                self._known[vid] = rx_ns
 
     def _on_nominal(self, sample: zenoh.Sample) -> None:
         vid = self._mine(str(sample.key_expr))
         if vid is not None:
             payload = sample.payload.to_bytes()
+            rx_ns = time.time_ns()
             with self._lock:
-                self._new_nominals[vid] = (payload, time.time_ns())
-                self._known.add(vid)
+                self._new_nominals[vid] = (payload, rx_ns)
+                self._known[vid] = rx_ns
 
     def _on_batch(self, kind: str):
         def on_batch(sample: zenoh.Sample) -> None:
@@ -338,7 +344,7 @@ class Worker:
         whichever way it came); a nominal's group is remembered as where to answer. A bad envelope or a
         bad id is logged and counted here; a bad item's *message* is rejected later, by its vehicle's
         parse, like any per-vehicle message."""
-        heard: list[str] = []
+        heard: dict[str, int] = {}
         for kind, group, payload, rx_ns in batches:
             try:
                 items, bad = batch.split(payload)
@@ -357,12 +363,14 @@ class Worker:
                 if old is not None and old[1] > rx_ns:
                     continue
                 into[vid] = (item, rx_ns)
-                heard.append(vid)
+                heard[vid] = max(rx_ns, heard.get(vid, 0))
                 if kind == "nominal":
                     self._route[vid] = group
         if heard:
             with self._lock:
-                self._known.update(heard)
+                known = self._known
+                for vid, rx_ns in heard.items():
+                    known[vid] = max(rx_ns, known.get(vid, 0))
 
     def _parse(self, states: dict[str, tuple[bytes, int]], nominals: dict[str, tuple[bytes, int]]) -> None:
         core = self.core
@@ -384,6 +392,9 @@ class Worker:
     # ------------------------------------------------------------------ the pool
     def _update_serving(self, now_s: float) -> None:
         """Which vehicles this worker answers now; newly taken ones get their parked messages parsed."""
+        if now_s >= self._next_forget_s or len(self._known) > MAX_SLOTS:
+            self._forget_silent(time.time_ns())
+            self._next_forget_s = now_s + 1.0
         if not self.joined:
             serving: set[str] = set()
         else:
@@ -397,6 +408,28 @@ class Worker:
             self._parse(states, nominals)
         self._serving = serving
         self.core.serving = serving
+
+    def _forget_silent(self, now_ns: int) -> list[str]:
+        """Forget the vehicles not heard of for ``FORGET_NS`` and, beyond ``MAX_SLOTS``, the least recently
+        heard (their parked messages and sequence numbers with them); returns their ids."""
+        with self._lock:
+            known = self._known
+            gone = [vid for vid, rx_ns in known.items() if now_ns - rx_ns > FORGET_NS]
+            for vid in gone:
+                del known[vid]
+            if len(known) > MAX_SLOTS:
+                oldest = sorted(known, key=known.__getitem__)[:len(known) - MAX_SLOTS]
+                for vid in oldest:
+                    del known[vid]
+                gone += oldest
+        for table in (self._parked_states, self._parked_nominals):
+            for vid in [v for v in table if v not in known]:
+                del table[vid]
+        if len(self._seq) > len(known):
+            live = set(self.core.vehicle_ids())
+            for vid in [v for v in self._seq if v not in known and v not in live]:
+                del self._seq[vid]
+        return gone
 
     def _maybe_join(self, now_s: float) -> None:
         if self.joined:

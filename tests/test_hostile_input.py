@@ -239,3 +239,47 @@ def test_the_worker_forgets_vehicles_it_has_not_heard_of_for_a_while():
     cycle.step(40_000_000_000)
     assert cycle.vehicle_ids() == []
     np.testing.assert_equal(cycle.stats["rejected"], 100)
+
+
+class _Liveliness:
+    """What a worker uses of ``session.liveliness()`` (tokens, a subscriber), doing nothing."""
+
+    class _Entity:
+        def undeclare(self) -> None:
+            pass
+
+    def declare_subscriber(self, *args, **kwargs):
+        return self._Entity()
+
+    def declare_token(self, *args, **kwargs):
+        return self._Entity()
+
+
+def test_the_worker_process_forgets_invented_vehicle_ids_and_keeps_at_most_max_slots():
+    """The worker's own record of the vehicles heard of (``_known``, which the pool hashes every cycle) and
+    the raw messages it parks for other workers' vehicles are bounded like the core's slots: silent for
+    ``FORGET_NS``, or the least recently heard beyond ``MAX_SLOTS``, an id is forgotten."""
+    from revision_worker import process
+    from revision_worker.cycle import FORGET_NS, MAX_SLOTS
+    from tests.membus import Sample
+
+    bus = MemBus()
+    bus.liveliness = _Liveliness
+    worker = process.Worker(bus, load_map("long_loop"), warmup_s=0.0)
+    try:
+        for i in range(MAX_SLOTS + 300):  # a fuzzer's invented ids, then one real vehicle, heard last
+            worker._on_state(Sample(contract.key_state(f"fz{i}"), b"{}"))
+        worker._on_nominal(Sample(contract.key_nominal("v0"), contract.encode_json({"accel_mps2": 0.0})))
+        worker._intake()  # (not serving yet: all parked)
+        assert len(worker._known) == MAX_SLOTS + 301 and len(worker._parked_states) == MAX_SLOTS + 300
+        worker._update_serving(time.monotonic())
+        assert len(worker._known) == MAX_SLOTS and "v0" in worker._known
+        assert "fz0" not in worker._known and f"fz{MAX_SLOTS + 299}" in worker._known  # the oldest went
+        assert set(worker._parked_states) <= set(worker._known)
+        gone = worker._forget_silent(time.time_ns() + FORGET_NS + 1)  # then all fall silent
+        assert len(gone) == MAX_SLOTS and not worker._known
+        assert not worker._parked_states and not worker._parked_nominals
+        worker._on_state(Sample(contract.key_state("v0"), b"{}"))  # heard again: known again
+        assert list(worker._known) == ["v0"]
+    finally:
+        worker.close()
