@@ -27,15 +27,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from typing import Annotated
+from typing import Annotated, Any, TypeVar
 
 import msgspec
 
 from revisor import contract
 from revisor.errors import InputError
 from revisor.messages import Count, Stamp
+from revisor.messages import decode as decode_message
 
-__all__ = ["KINDS", "MAX_BATCH_BYTES", "MAX_ITEMS", "Batch", "encode", "kind_of", "per_vehicle", "split"]
+__all__ = ["KINDS", "MAX_BATCH_BYTES", "MAX_ITEMS", "Batch", "decode_items", "encode", "kind_of",
+           "per_vehicle", "split"]
 
 # One batch message is at most this long: a cycle of more is sent as several batches (a state is
 # ~0.6 kB, a revised command ~0.5 kB: 400+ vehicles per message). Far below every receiver's cap
@@ -115,6 +117,51 @@ def split(payload: bytes | bytearray | memoryview) -> tuple[list[tuple[str, byte
             good.append((vid, bytes(raw)))
         else:
             bad.append((vid[:64], "not a vehicle id (empty, too long, or a key-expression character)"))
+    return good, bad
+
+
+M = TypeVar("M", bound=msgspec.Struct)
+_TYPED: dict[type, msgspec.json.Decoder] = {}
+
+
+def decode_items(payload: bytes | bytearray | memoryview, kind: type[M]
+                 ) -> tuple[list[tuple[str, M | InputError]], list[tuple[str, str]]]:
+    """A batch's items decoded as ``kind`` messages: ``[(vehicle id, message, or the InputError its
+    decode raised)]`` in the order sent, and the items under ids that are not vehicle ids as ``[(id,
+    reason)]`` (as :func:`split`); :class:`InputError` for a malformed envelope.
+
+    The same result as :func:`split` then :func:`revisor.messages.decode` of each item, in one typed
+    decode of the whole batch when every item is good (the common case: one call instead of one per
+    item); if any item is not (the typed decode fails), item by item, so a bad item is rejected alone
+    with its own reason. (Every item fits the per-message size bound: the batch as a whole does.)"""
+    if len(payload) > MAX_RX_BATCH_BYTES:
+        raise InputError(f"batch of {len(payload)} bytes > {MAX_RX_BATCH_BYTES}")
+    dec = _TYPED.get(kind)
+    if dec is None:
+        typed: Any = msgspec.defstruct(f"{kind.__name__}Batch", [
+            ("schema", int), ("stamp_ns", Stamp | None, None), ("seq", Count | None, None),
+            ("items", Annotated[dict[str, kind], msgspec.Meta(max_length=MAX_ITEMS)])], kw_only=True)
+        dec = _TYPED[kind] = msgspec.json.Decoder(typed)
+    try:
+        whole = dec.decode(payload)
+    except (msgspec.MsgspecError, RecursionError):
+        whole = None
+    if whole is not None and whole.schema == contract.SCHEMA_VERSION:
+        good: list[tuple[str, M | InputError]] = []
+        bad: list[tuple[str, str]] = []
+        for vid, msg in whole.items.items():
+            if contract.is_key_chunk(vid):
+                good.append((vid, msg))
+            else:
+                bad.append((vid[:64], "not a vehicle id (empty, too long, or a key-expression character)"))
+        return good, bad
+    items, bad = split(payload)
+    good = []
+    for vid, item in items:
+        try:
+            good.append((vid, decode_message(item, kind)))
+        except InputError as exc:
+            good.append((vid, exc))
     return good, bad
 
 

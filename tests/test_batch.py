@@ -18,7 +18,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from revisor import batch, contract, geometry
+from revisor import batch, contract, geometry, messages
 from revisor.errors import InputError
 from revisor.maps import load_map
 from revisor.recording import Recorded, unbatched
@@ -81,6 +81,55 @@ def test_an_item_under_a_bad_id_is_rejected_alone():
     # The bad *message* of v2 is not judged here: its consumer's per-vehicle decoder rejects it.
     assert [v for v, _ in items] == ["v1", "v2"] and items[0][1] == good
     assert sorted(v for v, _ in bad) == ["", "*", "a/b"] and all("not a vehicle id" in r for _, r in bad)
+
+
+def _revised(vid: str, seq: int, **over) -> bytes:
+    body = {"accel_mps2": -0.5, "steer_rad": 0.01, "status": "passthrough", "barriers": [3.2, 5.1],
+            "perception_stamp_ns": 1797347308757904067, "nominal": {"accel_mps2": 1.5, "steer_rad": 0.0},
+            "worker": "w1", **over}
+    return contract.encode_json(contract.stamp(body, seq, vid))
+
+
+def _split_then_decode(payload: bytes) -> tuple[list, list]:
+    """The reference: split, then each item through its per-vehicle decoder."""
+    items, bad = batch.split(payload)
+    out = []
+    for vid, item in items:
+        try:
+            out.append((vid, messages.decode(item, messages.Revised)))
+        except InputError as exc:
+            out.append((vid, str(exc)))
+    return out, bad
+
+
+def _judged(items: list) -> list:
+    return [(vid, str(m) if isinstance(m, InputError) else m) for vid, m in items]
+
+
+def test_decoding_a_batch_at_once_equals_splitting_it_and_decoding_each_item():
+    items = {f"v{i}": _revised(f"v{i}", i) for i in range(40)}
+    (payload,) = batch.encode(items, 3)
+    assert _judged(batch.decode_items(payload, messages.Revised)[0]) == _split_then_decode(payload)[0]
+    # One bad item (a string for a number, a NaN's null, a second schema, deep nesting), bad ids: the bad
+    # item is rejected alone with its own reason, its siblings decoded as ever.
+    for bad_item in (_revised("v3", 3, accel_mps2="fast"), _revised("v3", 3, steer_rad=None),
+                     _revised("v3", 3).replace(b'"schema":1', b'"schema":2'),
+                     _revised("v3", 3).replace(b'"reason"', b'"x"').replace(b'"worker"', b'"reason":'
+                                                                              + b"[" * 10 + b"]" * 10
+                                                                              + b',"worker"')):
+        mixed = {**items, "v3": bad_item, "a/b": items["v1"], "": items["v2"]}
+        payload = msgspec.json.encode({"schema": 1, "stamp_ns": 5, "seq": 2,
+                                       "items": {k: msgspec.Raw(v) for k, v in mixed.items()}})
+        got, bad = batch.decode_items(payload, messages.Revised)
+        want, want_bad = _split_then_decode(payload)
+        assert _judged(got) == want and bad == want_bad
+        assert isinstance(dict(got)["v3"], InputError) and sum(isinstance(m, InputError) for _, m in got) == 1
+    deep = b'{"schema": 1, "items": {"v1": {"reason": ' + b"[" * 100_000 + b"]" * 100_000 + b"}}}"
+    for malformed in (b"{not json", b'{"schema": 2, "items": {}}', b"[" * 100_000, deep):
+        with pytest.raises(InputError):
+            batch.split(malformed)
+        with pytest.raises(InputError):
+            batch.decode_items(malformed, messages.Revised)
 
 
 def test_a_recording_of_batches_reads_as_per_vehicle_messages():

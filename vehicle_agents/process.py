@@ -169,26 +169,31 @@ class FleetProcess:
         """A worker's batch for this group: each item as if it had come on its vehicle's own key."""
         rx_ns = time.time_ns()
         rx_s = time.monotonic()
-        try:
-            items, bad = batch.split(sample.payload.to_bytes())
+        try:  # (one typed decode of the whole batch; item by item only if an item is bad)
+            items, bad = batch.decode_items(sample.payload.to_bytes(), Revised)
         except InputError as exc:
             self._warn("revised batch", f"rejected revised batch: {exc}")
             return
         for vid, reason in bad:
             self._warn("revised batch item", f"rejected revised batch item {vid!r}: {reason}")
-        for vid, payload in items:
+        for vid, msg in items:
             if vid in self.agents:  # (another process of the same name's vehicle: not ours)
-                self._on_revised(vid, payload, rx_s, rx_ns)
+                self._on_decoded(vid, msg, rx_s, rx_ns)
 
     def _on_revised(self, vid: str, payload: bytes, rx_s: float, rx_ns: int) -> None:
-        stats = self.stats[vid]
         try:
             # Typed and bounded at the edge: a 401-digit number or deep nesting is a rejection, not a
             # crash of the vehicle process (and of its watchdog with it).
-            msg = decode(payload, Revised)
+            msg: Revised | InputError = decode(payload, Revised)
         except InputError as exc:
+            msg = exc
+        self._on_decoded(vid, msg, rx_s, rx_ns)
+
+    def _on_decoded(self, vid: str, msg: Revised | InputError, rx_s: float, rx_ns: int) -> None:
+        stats = self.stats[vid]
+        if isinstance(msg, InputError):
             stats.rejected += 1
-            self._warn(vid, f"{vid}: rejected revised command: {exc}")
+            self._warn(vid, f"{vid}: rejected revised command: {msg}")
             return
         self._inbox[vid] = (msg, rx_s, rx_ns)
         if rx_s < self.stats_from_s:
