@@ -9,6 +9,12 @@ give the same verdicts on random scenes.
 
 Compiled once per machine (``cache=True`` writes the machine code next to this file's bytecode) and
 loaded at import by :func:`warm_up`, so no control cycle ever waits for the compiler.
+
+The road helpers (:func:`_project`, :func:`_pose_at`, :func:`_heading_at`, :func:`_lookahead_curvature`)
+only read the path's arrays, so they are compiled without numba's reference counting (``_nrt=False``):
+with it, every call increfs and decrefs each of its five to seven array arguments (atomic operations),
+~60 of the ~90 ns a pose lookup cost, and the obstacle sets and the ego's backup look one up per
+obstacle per step. The arithmetic is unchanged.
 """
 
 from __future__ import annotations
@@ -64,7 +70,7 @@ def _hold_wheel(delta_now, delta_cand, rate_radps, hold_s):
     return math.tan(mean), delta_end
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _project(px, py, start, seg_dir, seg_len, heading_v, cum, closed):
     """``ReferencePath.project``: (s, d, heading) of the nearest segment (exhaustive search)."""
     nseg = seg_len.shape[0]
@@ -93,7 +99,7 @@ def _project(px, py, start, seg_dir, seg_len, heading_v, cum, closed):
     return s, d, heading
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _pose_at(s, d, start, seg_dir, seg_len, heading_v, cum, closed, length):
     """``ReferencePath.poses_at`` for one point."""
     nseg = seg_len.shape[0]
@@ -109,7 +115,7 @@ def _pose_at(s, d, start, seg_dir, seg_len, heading_v, cum, closed, length):
     return x, y, heading
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _heading_at(s, seg_len, heading_v, cum, closed, length):
     nseg = seg_len.shape[0]
     if closed:
@@ -120,7 +126,7 @@ def _heading_at(s, seg_len, heading_v, cum, closed, length):
     return heading_v[i] + f * (heading_v[i + 1] - heading_v[i])
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _lookahead_curvature(s, ell, seg_len, heading_v, cum, closed, length):
     """``gatekeeper.lookahead_curvature`` for one point."""
     d = (_heading_at(s + ell, seg_len, heading_v, cum, closed, length)

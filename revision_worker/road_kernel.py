@@ -14,7 +14,9 @@ stays the reference (``tests/test_road_kernel.py`` compares both on straight, cu
 points beyond the ends).
 
 Compiled once per machine (``cache=True``) and loaded at import by :func:`warm_up`, so no control cycle
-waits for the compiler.
+waits for the compiler. The per-point helpers only read arrays and are compiled without numba's reference
+counting (``_nrt=False``: no atomic incref/decref of each array argument per call, see
+:mod:`revision_worker.gatekeeper_kernel`).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ def _wrap(angle):
     return (angle + math.pi) % _TWO_PI - math.pi
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _nearest(x, y, tab, keys, starts, items, cell):
     """Index of the nearest segment: the grid cell's candidates if the best is within a cell, else all."""
     n_keys = keys.shape[0]
@@ -87,7 +89,7 @@ def _nearest(x, y, tab, keys, starts, items, cell):
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _project(x, y, tab, keys, starts, items, cell, closed):
     """``(s, d, heading (wrapped), curvature, segment)``: ``ReferencePath._frenet_on_segment``."""
     i = _nearest(x, y, tab, keys, starts, items, cell)
@@ -107,7 +109,7 @@ def _project(x, y, tab, keys, starts, items, cell, closed):
     return s, d, _wrap(heading), kappa, i
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _road_terms(x, y, yaw, speed, length, width, wheelbase, left, right, gamma, tab, keys, starts, items,
                 cell, closed):
     """``revision_worker.road.road_terms`` as a flat tuple:
@@ -164,7 +166,7 @@ def _road_terms_many(slot, ego, left, right, gamma, tabs, seg_off, keys, key_off
             out[v, j] = r[j]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _offsets_src(r, s, closed, length, zone_off, zone_from, zone_to, zone_has_left, zone_has_right):
     """``revisor.maps.Road.offsets_at`` as the sources of (left, right): the index of the zone that set
     each (the last one containing ``s``), -1 for the road's default."""
