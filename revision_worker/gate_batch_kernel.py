@@ -6,35 +6,24 @@ argument arrays, numba's dispatch of 20 arguments) cost as much as the check; ``
 of a frame's passthrough candidates through here instead. The verdicts are the kernel's own (the loop
 calls ``check`` with each vehicle's arguments exactly as ``core._Gate`` passes them); the batch
 equivalence tests compare every response with ``revise`` one by one.
+
+The compiled loop itself (:func:`revision_worker.gatekeeper_kernel.check_each`) lives in the kernel's own
+file: numba's cache keys a function's machine code on its own file only, so a loop compiled here with
+``cache=True`` kept running the ``check`` of the day it was cached after ``gatekeeper_kernel.py`` changed
+(tested: ``tests/test_gatekeeper_kernel.py::test_cached_kernels_call_only_their_own_file``).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from revision_worker.gatekeeper import GatekeeperParams
-from revision_worker.gatekeeper_kernel import check, params_vector
+from revision_worker.gatekeeper_kernel import check_each as _check_each
+from revision_worker.gatekeeper_kernel import params_vector
 from revision_worker.road_kernel import PathSlots
 from revisor.reference_path import ReferencePath
 
 __all__ = ["RoadArrays", "check_each", "preload", "warm_up"]
-
-
-@njit(cache=True)
-def _check_each(ego, accel_min, cand_a, cand_t, obs, obs_off, path_of, starts, dirs, lens, heads, cums,
-                seg_off, vert_off, closed, length, params, lateral, steer_max, heading_error, steps, out):
-    """``out[v]``: vehicle ``v``'s candidate ``(cand_a[v], cand_t[v])`` verified by ``check`` on its obstacles
-    ``obs[obs_off[v]:obs_off[v + 1]]`` and its road (slot ``path_of[v]`` of the concatenated arrays)."""
-    for v in range(ego.shape[0]):
-        p = path_of[v]
-        s0, s1 = seg_off[p], seg_off[p + 1]
-        v0, v1 = vert_off[p], vert_off[p + 1]
-        verified, _, _ = check(ego[v], accel_min[v], cand_a[v:v + 1], cand_t[v:v + 1],
-                               obs[obs_off[v]:obs_off[v + 1]], True, starts[s0:s1], dirs[s0:s1], lens[s0:s1],
-                               heads[v0:v1], cums[v0:v1], closed[p], length[p], params, lateral[v],
-                               steer_max[v], heading_error[v], steps[v])
-        out[v] = verified[0]
 
 
 class RoadArrays(PathSlots):

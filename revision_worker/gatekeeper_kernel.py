@@ -26,7 +26,7 @@ from numba import njit
 
 from revision_worker.gatekeeper import GatekeeperParams
 
-__all__ = ["check", "params_vector", "warm_up"]
+__all__ = ["check", "check_each", "params_vector", "warm_up"]
 
 
 def params_vector(prm: GatekeeperParams) -> np.ndarray:
@@ -400,6 +400,25 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 which[c] = hit
                 break
     return verified, first, which
+
+
+@njit(cache=True)
+def check_each(ego, accel_min, cand_a, cand_t, obs, obs_off, path_of, starts, dirs, lens, heads, cums,
+                seg_off, vert_off, closed, length, params, lateral, steer_max, heading_error, steps, out):
+    """``out[v]``: vehicle ``v``'s candidate ``(cand_a[v], cand_t[v])`` verified by :func:`check` on its
+    obstacles ``obs[obs_off[v]:obs_off[v + 1]]`` and its road (slot ``path_of[v]`` of the concatenated
+    arrays); :func:`revision_worker.gate_batch_kernel.check_each` packs the arguments. Here, in the file of
+    :func:`check`, because numba's cache sees only a function's own file: compiled in another file, it
+    would keep an old ``check`` after this file changed."""
+    for v in range(ego.shape[0]):
+        p = path_of[v]
+        s0, s1 = seg_off[p], seg_off[p + 1]
+        v0, v1 = vert_off[p], vert_off[p + 1]
+        verified, _, _ = check(ego[v], accel_min[v], cand_a[v:v + 1], cand_t[v:v + 1],
+                               obs[obs_off[v]:obs_off[v + 1]], True, starts[s0:s1], dirs[s0:s1], lens[s0:s1],
+                               heads[v0:v1], cums[v0:v1], closed[p], length[p], params, lateral[v],
+                               steer_max[v], heading_error[v], steps[v])
+        out[v] = verified[0]
 
 
 def warm_up() -> None:

@@ -88,3 +88,37 @@ def test_kernel_matches_the_numpy_reference(road_kind):
     assert n_conflicts > 50  # the scenes exercise both verdicts
     assert n_side > 0, n_side  # ... and the side-follower rule
     assert n_standing > 0, n_standing  # ... and the standing rule's option
+
+
+def test_cached_kernels_call_only_their_own_file():
+    """numba's cache keys a function's machine code on the stamp of its own source file only: a
+    ``cache=True`` function calling a compiled function of another file keeps the callee of the day it was
+    cached after that file changes (``gate_batch_kernel``'s loop ran an old ``check`` so). Every cached
+    compiled function of the package calls compiled functions of its own file only."""
+    import ast
+    import importlib
+    from pathlib import Path
+
+    from numba.core.registry import CPUDispatcher
+
+    root = Path(gatekeeper_kernel.__file__).parent
+    checked = 0
+    for path in sorted(root.glob("*.py")):
+        tree = ast.parse(path.read_text())
+        module = None
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.FunctionDef):
+                continue
+            cached = any(isinstance(d, ast.Call) and getattr(d.func, "id", "") == "njit"
+                         and any(k.arg == "cache" for k in d.keywords) for d in node.decorator_list)
+            if not cached:
+                continue
+            module = module or importlib.import_module(f"revision_worker.{path.stem}")
+            for call in ast.walk(node):
+                if isinstance(call, ast.Call) and isinstance(call.func, ast.Name):
+                    target = getattr(module, call.func.id, None)
+                    if isinstance(target, CPUDispatcher):
+                        checked += 1
+                        assert target.py_func.__module__ == module.__name__, (
+                            f"{path.name}:{node.name} calls {call.func.id} of {target.py_func.__module__}")
+    assert checked > 10
