@@ -388,6 +388,10 @@ class _Gate:
         self.lateral_mps = _lateral_speed_mps(inp, road)
         self.heading_error_rad = road.mu_rad if road is not None else 0.0
         self._sets: ObstacleSets | None = None
+        # The kernel's obstacle sets (gatekeeper_kernel.obstacle_sets), built on the first check and kept for
+        # the gate's later ones (the fallback stages check several times, the drive-through with a longer
+        # hold, contact only): they depend on neither the hold nor the clearance (:meth:`_ok_with`).
+        self._kernel_sets: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.last: Verdict | None = None
         if prepared is not None:
             self.steps, self.obs = prepared
@@ -420,13 +424,17 @@ class _Gate:
             return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
         if _kernel is not None and USE_KERNEL:
             road = self.road.arrays() if self.road is not None else _NO_ROAD
+            has_road = self.road is not None
+            if self._kernel_sets is None:  # built once per gate, with the gate's own parameters
+                self._kernel_sets = _kernel.obstacle_sets(self.inp.ego, self.accel_min, self.obs, has_road,
+                                                          *road, _KERNEL_PARAMS, self.lateral_mps,
+                                                          self.heading_error_rad, self.steps)
             params = _KERNEL_PARAMS if prm is self.prm else _kernel.params_vector(prm)
-            v, first, which = _kernel.check(self.inp.ego, self.accel_min,
-                                            np.asarray(accel_mps2, dtype=np.float64),
-                                            np.asarray(tan_steer, dtype=np.float64), self.obs,
-                                            self.road is not None, *road, params, self.lateral_mps,
-                                            self.inp.limits.steer_max_rad, self.heading_error_rad,
-                                            self.steps)
+            v, first, which = _kernel.check_sets(self.inp.ego, self.accel_min,
+                                                 np.asarray(accel_mps2, dtype=np.float64),
+                                                 np.asarray(tan_steer, dtype=np.float64), *self._kernel_sets,
+                                                 has_road, *road, params, self.inp.limits.steer_max_rad,
+                                                 self.steps)
             return Verdict(v, first, which)
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,
@@ -449,7 +457,9 @@ class _Gate:
                              clearance_ratio=0.0 if contact_only else self.prm.clearance_ratio)
 
     def _ok_with(self, accel_mps2: float, tan_steer: float, **changes: float) -> bool:
-        """One candidate's verdict with the gate's parameters changed by ``changes``."""
+        """One candidate's verdict with the gate's parameters changed by ``changes`` (the hold and the
+        clearance only: the obstacle sets, built with the gate's own, do not depend on them)."""
+        assert changes.keys() <= {"hold_s", "clearance_ratio"}, changes
         prm = dataclasses.replace(self.prm, **changes)
         return bool(self._verdict(np.array([accel_mps2]), np.array([tan_steer]), prm).verified[0])
 

@@ -26,7 +26,7 @@ from numba import njit
 
 from revision_worker.gatekeeper import GatekeeperParams
 
-__all__ = ["check", "check_each", "params_vector", "warm_up"]
+__all__ = ["check", "check_each", "check_sets", "obstacle_sets", "params_vector", "warm_up"]
 
 
 def params_vector(prm: GatekeeperParams) -> np.ndarray:
@@ -166,38 +166,42 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
           length, p, lateral_mps, steer_max, heading_err, n_steps):
     """Verdicts ``(verified, first_conflict_s, obstacle)`` of the candidates ``(cand_a, cand_t)``; the
     arguments are :func:`revision_worker.gatekeeper` inputs as arrays (road: ``ReferencePath.arrays()``,
-    ignored when ``has_road`` is False; ``p``: :func:`params_vector`)."""
-    hold, lag, dt, steer_rate = p[0], p[1], p[2], p[4]
+    ignored when ``has_road`` is False; ``p``: :func:`params_vector`). :func:`obstacle_sets` then
+    :func:`check_sets`."""
+    sets_f, flags, side_s = obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, heading_v,
+                                          cum, closed, length, p, lateral_mps, heading_err, n_steps)
+    return check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, start, seg_dir,
+                      seg_len, heading_v, cum, closed, length, p, steer_max, n_steps)
+
+
+@njit(cache=True)
+def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, heading_v, cum, closed, length, p,
+                  lateral_mps, heading_err, n_steps):
+    """The obstacles' motion sets and responsibility flags (``gatekeeper.obstacle_sets`` and the t = 0
+    overlap of ``gatekeeper.verify``), as ``(sets_f, flags, side_s)``: ``sets_f`` (5, N, K + 1) the sets'
+    x, y, yaw, half length, half width; ``flags`` (5, N) considered, cut in, oncoming, side follower, off
+    the ego's line; ``side_s`` (N,) the side (+1 left).
+
+    They depend on neither the hold nor the clearance (``p[0]``, ``p[10]``), so one build serves every
+    check of a gate (``core._Gate``: the fallback stages' several checks, the drive-through's longer
+    hold, the contact-only checks). An obstacle not considered (a follower in the ego's lane, or already
+    overlapping at t = 0) gets only its step 0: :func:`check_sets` reads nothing else of it, so its
+    later steps are left unset."""
+    dt = p[2]
     brake_ratio, lat_ratio, lat_time, sigma_k, sigma_cap = p[5], p[6], p[7], p[8], p[9]
-    clear_ratio, aligned, lc_ratio, foll_angle, toward_ratio = p[10], p[11], p[12], p[13], p[14]
+    aligned, lc_ratio, foll_angle, toward_ratio = p[11], p[12], p[13], p[14]
     resp_s, b_r, toward_h = p[16], p[17] * -accel_min, p[18]
-    cut_in_standing = p[19] > 0.5
     cut_in_resp_s = p[20]
-    drive_off_tol, drive_off_steer = p[22] * ego[5], p[23]
-    x0, y0, yaw0, v0, elen, ewid, wheelbase = ego[0], ego[1], ego[2], ego[3], ego[4], ego[5], ego[6]
-    steps = n_steps  # gatekeeper.horizon_steps (with the oncoming traffic's arrival)
-    nk = steps + 1
-    c_n = cand_a.shape[0]
+    x0, y0, yaw0, elen, ewid = ego[0], ego[1], ego[2], ego[4], ego[5]
+    nk = n_steps + 1
     n = obs.shape[0]
-    verified = np.ones(c_n, dtype=np.bool_)
-    first = np.full(c_n, np.inf)
-    which = np.full(c_n, -1, dtype=np.int64)
-    if n == 0:
-        return verified, first, which
     # ---- obstacle sets (N, K + 1)
-    sx_ = np.empty((n, nk))
-    sy_ = np.empty((n, nk))
-    syaw = np.empty((n, nk))
-    shl = np.empty((n, nk))
-    shw = np.empty((n, nk))
-    considered = np.ones(n, dtype=np.bool_)
-    cut_in = np.zeros(n, dtype=np.bool_)
-    oncoming_ = np.zeros(n, dtype=np.bool_)
-    side_f = np.zeros(n, dtype=np.bool_)  # side followers (gatekeeper.obstacle_sets)
+    sets_f = np.empty((5, n, nk))
+    sx_, sy_, syaw, shl, shw = sets_f[0], sets_f[1], sets_f[2], sets_f[3], sets_f[4]
+    flags = np.zeros((5, n), dtype=np.bool_)
+    considered, cut_in, oncoming_, side_f, off_line = flags[0], flags[1], flags[2], flags[3], flags[4]
+    considered[:] = True  # side_f: side followers (gatekeeper.obstacle_sets)
     side_s = np.ones(n)
-    side_abs = p[24] > 0.5
-    off_line = np.zeros(n, dtype=np.bool_)
-    standing_toward = p[27] > 0.5
     ce, se = math.cos(yaw0), math.sin(yaw0)
     for i in range(n):
         x, y, length_o, width, yaw = obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3], obs[i, 4]
@@ -243,6 +247,17 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 cos_psi = math.cos(dpsi)
                 v_d = speed * math.sin(dpsi)
         cap = lc_ratio * width
+        # responsibility: followers behind (gatekeeper.followers_behind)
+        cut_in[i] = behind and toward
+        oncoming_[i] = moving and (math.cos(heading - yaw0) <= -math.cos(foll_angle)
+                                   or (aligned_road and cos_psi < 0.0))  # gatekeeper.oncoming_mask
+        if same_dir and d_lon + 0.5 * length_o < -0.5 * elen and not toward:
+            if abs(d_lat) < 0.5 * (ewid + width) and abs(d_lat) <= p[26] * ewid:
+                considered[i] = False
+            else:
+                side_f[i] = True
+        side_s[i] = 1.0 if d_lat >= 0.0 else -1.0
+        off_line[i] = abs(d_lat) > p[25] * ewid
         for k in range(nk):
             tt = k * dt
             tm = min(tt, t_stop)
@@ -271,23 +286,41 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                 sx_[i, k] = x + s_mid * ch
                 sy_[i, k] = y + s_mid * sh
                 syaw[i, k] = heading if sideways else box_yaw
-        # responsibility: followers behind (gatekeeper.followers_behind)
-        cut_in[i] = behind and toward
-        oncoming_[i] = moving and (math.cos(heading - yaw0) <= -math.cos(foll_angle)
-                                   or (aligned_road and cos_psi < 0.0))  # gatekeeper.oncoming_mask
-        if same_dir and d_lon + 0.5 * length_o < -0.5 * elen and not toward:
-            if abs(d_lat) < 0.5 * (ewid + width) and abs(d_lat) <= p[26] * ewid:
-                considered[i] = False
-            else:
-                side_f[i] = True
-        side_s[i] = 1.0 if d_lat >= 0.0 else -1.0
-        off_line[i] = abs(d_lat) > p[25] * ewid
+            if k == 0:  # already overlapping at t = 0 (gatekeeper.verify): not considered
+                if considered[i] and _overlap(x0, y0, yaw0, 0.5 * elen, 0.5 * ewid, sx_[i, 0], sy_[i, 0],
+                                              syaw[i, 0], shl[i, 0], shw[i, 0]):
+                    considered[i] = False
+                if not considered[i]:
+                    break  # nothing reads its later steps
+    return sets_f, flags, side_s
+
+
+@njit(cache=True)
+def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, start, seg_dir, seg_len,
+               heading_v, cum, closed, length, p, steer_max, n_steps):
+    """:func:`check` on sets built by :func:`obstacle_sets` (with the same ``ego``, ``accel_min``, road
+    and ``n_steps``; ``p`` may differ from theirs in the hold and the clearance only)."""
+    hold, lag, dt, steer_rate = p[0], p[1], p[2], p[4]
+    clear_ratio = p[10]
+    cut_in_standing = p[19] > 0.5
+    drive_off_tol, drive_off_steer = p[22] * ego[5], p[23]
+    x0, y0, yaw0, v0, elen, ewid, wheelbase = ego[0], ego[1], ego[2], ego[3], ego[4], ego[5], ego[6]
+    steps = n_steps  # gatekeeper.horizon_steps (with the oncoming traffic's arrival)
+    nk = steps + 1
+    c_n = cand_a.shape[0]
+    n = sets_f.shape[1]
+    verified = np.ones(c_n, dtype=np.bool_)
+    first = np.full(c_n, np.inf)
+    which = np.full(c_n, -1, dtype=np.int64)
+    if n == 0:
+        return verified, first, which
+    sx_, sy_, syaw, shl, shw = sets_f[0], sets_f[1], sets_f[2], sets_f[3], sets_f[4]
+    considered, cut_in, oncoming_, side_f, off_line = flags[0], flags[1], flags[2], flags[3], flags[4]
+    side_abs = p[24] > 0.5
+    standing_toward = p[27] > 0.5
+    ce, se = math.cos(yaw0), math.sin(yaw0)
     clear = clear_ratio * elen
     ehl, ehw = 0.5 * elen + clear, 0.5 * ewid + clear
-    for i in range(n):  # already overlapping at t = 0
-        if considered[i] and _overlap(x0, y0, yaw0, 0.5 * elen, 0.5 * ewid, sx_[i, 0], sy_[i, 0], syaw[i, 0],
-                                      shl[i, 0], shw[i, 0]):
-            considered[i] = False
     clear_n = np.full(n, clear)  # where the clearance is already eaten at t = 0, only contact counts
     for i in range(n):
         if considered[i] and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, 0], sy_[i, 0], syaw[i, 0], shl[i, 0],

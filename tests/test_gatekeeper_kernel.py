@@ -122,3 +122,37 @@ def test_cached_kernels_call_only_their_own_file():
                         assert target.py_func.__module__ == module.__name__, (
                             f"{path.name}:{node.name} calls {call.func.id} of {target.py_func.__module__}")
     assert checked > 10
+
+
+@pytest.mark.parametrize("road_kind", ["none", "curved"])
+def test_sets_built_once_serve_every_hold_and_clearance(road_kind):
+    """``core._Gate`` builds the kernel's obstacle sets once and checks the fallback stages, the
+    drive-through's whole-horizon hold and the contact-only checks on them: the same verdicts as
+    :func:`gatekeeper_kernel.check` building them with each parameter set."""
+    import dataclasses
+
+    rng = np.random.default_rng({"none": 11, "curved": 13}[road_kind])
+    road = None if road_kind == "none" else _road(True)
+    no_road = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
+    arrays = road.arrays() if road is not None else no_road
+    params = gatekeeper_kernel.params_vector(PRM)
+    n_differ = 0
+    for _ in range(150):
+        ego, obs, cand_a, cand_t, lateral = _scene(rng, road)
+        steps = horizon_steps(float(ego[3]), -6.0, PRM, ego, obs, road)
+        heading_err = float(rng.normal(0.0, 0.1))
+        sets = gatekeeper_kernel.obstacle_sets(ego, -6.0, obs, road is not None, *arrays, params, lateral,
+                                               heading_err, steps)
+        verdicts = []
+        for changes in ({}, {"clearance_ratio": 0.0}, {"hold_s": steps * PRM.dt_s},
+                        {"hold_s": steps * PRM.dt_s, "clearance_ratio": 0.0}):
+            p = gatekeeper_kernel.params_vector(dataclasses.replace(PRM, **changes))
+            got = gatekeeper_kernel.check_sets(ego, -6.0, cand_a, cand_t, *sets, road is not None, *arrays, p,
+                                               0.5, steps)
+            ref = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays, p,
+                                          lateral, 0.5, heading_err, steps)
+            for a, b in zip(got, ref, strict=True):
+                assert np.array_equal(a, b), changes
+            verdicts.append(got[0])
+        n_differ += any(not np.array_equal(verdicts[0], v) for v in verdicts[1:])
+    assert n_differ > 5  # the variants do change verdicts: the test tells them apart
