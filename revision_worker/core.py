@@ -97,6 +97,9 @@ except ImportError:  # pragma: no cover - numba missing: the numpy reference, sl
     _kernel = None
 USE_KERNEL = True  # False: the numpy reference (the kernel's equivalence tests switch it)
 _NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
+# _Gate._ok_with's parameter variants (the drive-through's hold, contact only) and their kernel vectors,
+# keyed by the gate's parameters and the changes: a handful (one hold per horizon length), built once.
+_VARIANTS: dict[tuple, tuple[GatekeeperParams, GatekeeperParams, np.ndarray | None]] = {}
 _BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
 _LATER_S = 0.3  # an unverified command beats full braking only if it keeps clear this much longer
 
@@ -416,9 +419,11 @@ class _Gate:
         self.last = self._verdict(accel_mps2, tan_steer, self.prm)
         return self.last
 
-    def _verdict(self, accel_mps2: np.ndarray, tan_steer: np.ndarray, prm: GatekeeperParams) -> Verdict:
+    def _verdict(self, accel_mps2: np.ndarray, tan_steer: np.ndarray, prm: GatekeeperParams,
+                 params: np.ndarray | None = None) -> Verdict:
         """The candidates' verdict with ``prm`` (the gate's own, or :meth:`ok_through`'s longer hold; the
-        obstacle sets do not depend on the hold, so they are built once for both)."""
+        obstacle sets do not depend on the hold, so they are built once for both); ``params``: ``prm`` as
+        the kernel's vector, if known."""
         if self.obs.shape[0] == 0:
             c = len(accel_mps2)
             return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
@@ -429,7 +434,8 @@ class _Gate:
                 self._kernel_sets = _kernel.obstacle_sets(self.inp.ego, self.accel_min, self.obs, has_road,
                                                           *road, _KERNEL_PARAMS, self.lateral_mps,
                                                           self.heading_error_rad, self.steps)
-            params = _KERNEL_PARAMS if prm is self.prm else _kernel.params_vector(prm)
+            if params is None:
+                params = _KERNEL_PARAMS if prm is self.prm else _kernel.params_vector(prm)
             v, first, which = _kernel.check_sets(self.inp.ego, self.accel_min,
                                                  np.asarray(accel_mps2, dtype=np.float64),
                                                  np.asarray(tan_steer, dtype=np.float64), *self._kernel_sets,
@@ -460,8 +466,14 @@ class _Gate:
         """One candidate's verdict with the gate's parameters changed by ``changes`` (the hold and the
         clearance only: the obstacle sets, built with the gate's own, do not depend on them)."""
         assert changes.keys() <= {"hold_s", "clearance_ratio"}, changes
-        prm = dataclasses.replace(self.prm, **changes)
-        return bool(self._verdict(np.array([accel_mps2]), np.array([tan_steer]), prm).verified[0])
+        key = (id(self.prm), *sorted(changes.items()))
+        variant = _VARIANTS.get(key)
+        if variant is None or variant[0] is not self.prm:  # a few per horizon length; replace() is ~10 us
+            prm = dataclasses.replace(self.prm, **changes)
+            variant = _VARIANTS[key] = (self.prm, prm, _kernel.params_vector(prm) if _kernel is not None
+                                        else None)
+        return bool(self._verdict(np.array([accel_mps2]), np.array([tan_steer]), variant[1],
+                                  variant[2]).verified[0])
 
     def first_conflict_s(self) -> float:
         """Of the last single-candidate check."""

@@ -178,9 +178,9 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
 def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, heading_v, cum, closed, length, p,
                   lateral_mps, heading_err, n_steps):
     """The obstacles' motion sets and responsibility flags (``gatekeeper.obstacle_sets`` and the t = 0
-    overlap of ``gatekeeper.verify``), as ``(sets_f, flags, side_s)``: ``sets_f`` (5, N, K + 1) the sets'
-    x, y, yaw, half length, half width; ``flags`` (5, N) considered, cut in, oncoming, side follower, off
-    the ego's line; ``side_s`` (N,) the side (+1 left).
+    overlap of ``gatekeeper.verify``), as ``(sets_f, flags, side_s)``: ``sets_f`` (6, N, K + 1) the sets'
+    x, y, yaw, half length, half width, circumradius; ``flags`` (5, N) considered, cut in, oncoming, side
+    follower, off the ego's line; ``side_s`` (N,) the side (+1 left).
 
     They depend on neither the hold nor the clearance (``p[0]``, ``p[10]``), so one build serves every
     check of a gate (``core._Gate``: the fallback stages' several checks, the drive-through's longer
@@ -196,8 +196,8 @@ def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, headin
     nk = n_steps + 1
     n = obs.shape[0]
     # ---- obstacle sets (N, K + 1)
-    sets_f = np.empty((5, n, nk))
-    sx_, sy_, syaw, shl, shw = sets_f[0], sets_f[1], sets_f[2], sets_f[3], sets_f[4]
+    sets_f = np.empty((6, n, nk))
+    sx_, sy_, syaw, shl, shw, srad = sets_f[0], sets_f[1], sets_f[2], sets_f[3], sets_f[4], sets_f[5]
     flags = np.zeros((5, n), dtype=np.bool_)
     considered, cut_in, oncoming_, side_f, off_line = flags[0], flags[1], flags[2], flags[3], flags[4]
     considered[:] = True  # side_f: side followers (gatekeeper.obstacle_sets)
@@ -275,6 +275,7 @@ def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, headin
             lat = (lat_ratio * width + min(sigma_k * v_sig * lat_time, sigma_cap * width)) * ramp
             shl[i, k] = 0.5 * l_along + 0.5 * (s_hi - s_lo)
             shw[i, k] = 0.5 * w_across + lat
+            srad[i, k] = math.hypot(shl[i, k], shw[i, k])  # the set's circumradius (check_sets' near test)
             if aligned_road:
                 d_t = d0 + min(max(v_d * tt, -cap), cap)
                 rx, ry, th = _pose_at(s0 + cos_psi * s_mid, d_t, start, seg_dir, seg_len, heading_v, cum,
@@ -314,7 +315,7 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
     which = np.full(c_n, -1, dtype=np.int64)
     if n == 0:
         return verified, first, which
-    sx_, sy_, syaw, shl, shw = sets_f[0], sets_f[1], sets_f[2], sets_f[3], sets_f[4]
+    sx_, sy_, syaw, shl, shw, srad = sets_f[0], sets_f[1], sets_f[2], sets_f[3], sets_f[4], sets_f[5]
     considered, cut_in, oncoming_, side_f, off_line = flags[0], flags[1], flags[2], flags[3], flags[4]
     side_abs = p[24] > 0.5
     standing_toward = p[27] > 0.5
@@ -392,8 +393,11 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
             for i in range(n):
                 if not considered[i]:
                     continue
-                if math.hypot(sx_[i, k] - ex, sy_[i, k] - ey) > r_e + math.hypot(shl[i, k], shw[i, k]):
-                    continue
+                dx = sx_[i, k] - ex
+                dy = sy_[i, k] - ey
+                near = r_e + srad[i, k]
+                if abs(dx) > near or abs(dy) > near or math.hypot(dx, dy) > near:
+                    continue  # (hypot >= each leg: the cheap tests decide the same)
                 if not _overlap(ex, ey, eyaw, 0.5 * elen + clear_n[i], 0.5 * ewid + clear_n[i], sx_[i, k],
                                 sy_[i, k], syaw[i, k], shl[i, k], shw[i, k]):
                     continue
