@@ -87,7 +87,7 @@ def revise_many(requests: Sequence[dict[str, Any] | RevisionInput]) -> list[dict
         def per_row(values: list[float]) -> np.ndarray:
             return np.repeat(np.asarray(values, dtype=np.float64), rep)
 
-        ego_rows = np.repeat(np.stack([inputs[i].ego for i in owners]), rep, axis=0)
+        ego_rows = np.repeat(np.array([inputs[i].ego for i in owners]), rep, axis=0)
         prm = [inputs[i].params for i in owners]
         lim = [inputs[i].limits for i in owners]
         barrier = barrier_state(ego_rows, obs, per_row([p.margin_ratio * float(inputs[i].ego[4])
@@ -253,7 +253,7 @@ def road_terms_many(inputs: list[RevisionInput]) -> list[RoadTerms | None]:
     if not with_road:
         return out
     sel = [inputs[i] for i in with_road]
-    rows = road_terms_rows([inp.road.path for inp in sel], np.stack([inp.ego for inp in sel]),
+    rows = road_terms_rows([inp.road.path for inp in sel], np.array([inp.ego for inp in sel]),
                            [inp.road.left_m for inp in sel], [inp.road.right_m for inp in sel],
                            [inp.params.gamma for inp in sel])
     G = np.empty((len(sel), 2, 2))
@@ -282,15 +282,15 @@ def _passthrough_candidates(inputs: list[RevisionInput], roads: list[RoadTerms |
     tan_of: dict[float, float] = {}
     lims = [inputs[i].limits for i in idx]
     t_max = np.array([tan_of.setdefault(lm.steer_max_rad, math.tan(lm.steer_max_rad)) for lm in lims])
-    u0 = np.stack([inputs[i].nominal for i in idx])
+    u0 = np.array([inputs[i].nominal for i in idx])
     a0, t0 = u0[:, 0], u0[:, 1]
     ok = ((np.array([lm.accel_min_mps2 for lm in lims]) <= a0) & (a0 <= np.array([lm.accel_max_mps2
                                                                                    for lm in lims]))
           & (-t_max <= t0) & (t0 <= t_max))
     full_road = [k for k, i in enumerate(idx) if roads[i] is not None and inputs[i].mode == "full"]
     if full_road:
-        G = np.stack([roads[idx[k]].G for k in full_road])
-        b = np.stack([roads[idx[k]].b for k in full_road])
+        G = np.array([roads[idx[k]].G for k in full_road])
+        b = np.array([roads[idx[k]].b for k in full_road])
         tol = np.array([inputs[idx[k]].params.tolerance for k in full_road])[:, None]
         a, t = a0[full_road][:, None], t0[full_road][:, None]
         holds = (G[:, :, 0] * a + G[:, :, 1] * t <= b + tol * np.maximum(1.0, np.abs(b))).all(axis=1)
@@ -327,7 +327,7 @@ def _gate_passes(inputs: list[RevisionInput], roads: list[RoadTerms | None],
     if batch:
         sel = [inputs[i] for i in batch]
         verified = _gate_kernel.check_each(
-            np.stack([inp.ego for inp in sel]), [inp.limits.accel_min_mps2 for inp in sel],
+            np.array([inp.ego for inp in sel]), [inp.limits.accel_min_mps2 for inp in sel],
             [float(inp.nominal[0]) for inp in sel], [float(inp.nominal[1]) for inp in sel],
             [prepared[i][1] for i in batch], [inp.road.path for inp in sel], core._KERNEL_PARAMS,
             [_lateral_speed_mps(inp, roads[i]) for i, inp in zip(batch, sel, strict=True)],
