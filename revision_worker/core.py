@@ -191,14 +191,26 @@ def road_terms_of(inp: RevisionInput) -> RoadTerms | None:
                       length_m, width_m, wheelbase_m, inp.params.gamma)
 
 
+_LAST_BRAKING_STEER: tuple[Any, Any, float] = (None, None, 0.0)  # (inp, road, steer) of the last call
+
+
 def braking_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float:
-    """The wheel while braking hard: along the road at the current offset, straight without a road."""
+    """The wheel while braking hard: along the road at the current offset, straight without a road.
+
+    The last answer is kept (for these very ``inp`` and ``road`` objects): a fallback asks for it once per
+    stage and clamp (:func:`_no_more_aggressive`), ~20 us of path lookups each time."""
+    global _LAST_BRAKING_STEER
     if road is None or inp.road is None:
         return 0.0
+    last = _LAST_BRAKING_STEER
+    if last[0] is inp and last[1] is road:
+        return last[2]
     ego = inp.ego
     kappa = float(lookahead_curvature(inp.road.path, road.s_m, float(ego[4])))
-    return lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]), float(ego[3]),
-                                  float(ego[6]), inp.limits.steer_max_rad, curvature_1pm=kappa)
+    steer = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]), float(ego[3]),
+                                   float(ego[6]), inp.limits.steer_max_rad, curvature_1pm=kappa)
+    _LAST_BRAKING_STEER = (inp, road, steer)
+    return steer
 
 
 def _telemetry(barrier: BarrierState | None, road: RoadTerms | None) -> dict[str, Any]:
