@@ -442,17 +442,21 @@ class _Gate:
         if _kernel is not None and USE_KERNEL:
             road = self.road.arrays() if self.road is not None else _NO_ROAD
             has_road = self.road is not None
-            if self._kernel_sets is None:  # built once per gate, with the gate's own parameters
-                self._kernel_sets = _kernel.obstacle_sets(self.inp.ego, self.accel_min, self.obs, has_road,
-                                                          *road, _KERNEL_PARAMS, self.lateral_mps,
-                                                          self.heading_error_rad, self.steps)
+            cand_a = np.asarray(accel_mps2, dtype=np.float64)
+            cand_t = np.asarray(tan_steer, dtype=np.float64)
             if params is None:
                 params = _KERNEL_PARAMS if prm is self.prm else _kernel.params_vector(prm)
-            v, first, which = _kernel.check_sets(self.inp.ego, self.accel_min,
-                                                 np.asarray(accel_mps2, dtype=np.float64),
-                                                 np.asarray(tan_steer, dtype=np.float64), *self._kernel_sets,
-                                                 has_road, *road, params, self.inp.limits.steer_max_rad,
-                                                 self.steps)
+            if self._kernel_sets is None:  # the first check builds the sets, with the gate's own parameters
+                own = params is _KERNEL_PARAMS  # (else: no candidates now, the check on them below)
+                first_a, first_t = (cand_a, cand_t) if own else (cand_a[:0], cand_t[:0])
+                v, first, which, self._kernel_sets = _kernel.check_keeping_sets(
+                    self.inp.ego, self.accel_min, first_a, first_t, self.obs, has_road, *road, _KERNEL_PARAMS,
+                    self.lateral_mps, self.inp.limits.steer_max_rad, self.heading_error_rad, self.steps)
+                if own:
+                    return Verdict(v, first, which)
+            v, first, which = _kernel.check_sets(self.inp.ego, self.accel_min, cand_a, cand_t,
+                                                 *self._kernel_sets, has_road, *road, params,
+                                                 self.inp.limits.steer_max_rad, self.steps)
             return Verdict(v, first, which)
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,

@@ -26,7 +26,8 @@ from numba import njit
 
 from revision_worker.gatekeeper import GatekeeperParams
 
-__all__ = ["check", "check_each", "check_sets", "obstacle_sets", "params_vector", "warm_up"]
+__all__ = ["check", "check_each", "check_keeping_sets", "check_sets", "obstacle_sets", "params_vector",
+           "warm_up"]
 
 
 def params_vector(prm: GatekeeperParams) -> np.ndarray:
@@ -172,6 +173,19 @@ def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len
                                           cum, closed, length, p, lateral_mps, heading_err, n_steps)
     return check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, start, seg_dir,
                       seg_len, heading_v, cum, closed, length, p, steer_max, n_steps)
+
+
+@njit(cache=True)
+def check_keeping_sets(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len, heading_v, cum,
+                       closed, length, p, lateral_mps, steer_max, heading_err, n_steps):
+    """:func:`check`, also returning the sets: ``(verified, first_conflict_s, obstacle, (sets_f, flags,
+    side_s))``; a gate's first check (one dispatch instead of two), its later ones :func:`check_sets`."""
+    sets_f, flags, side_s = obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, heading_v,
+                                          cum, closed, length, p, lateral_mps, heading_err, n_steps)
+    verified, first, which = check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road,
+                                        start, seg_dir, seg_len, heading_v, cum, closed, length, p, steer_max,
+                                        n_steps)
+    return verified, first, which, (sets_f, flags, side_s)
 
 
 @njit(cache=True)
@@ -465,9 +479,13 @@ def warm_up() -> None:
     pts = np.array([[-10.0, 0.0], [100.0, 0.0]])
     seg = np.diff(pts, axis=0)
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
-    check(ego, -6.0, np.array([0.0]), np.array([0.0]), obs, True, pts[:-1], seg / seg_len[:, None],
-          seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]),
-          params_vector(GatekeeperParams()), 0.0, 0.5, 0.0, 40)
+    args = (ego, -6.0, np.array([0.0]), np.array([0.0]), obs, True, pts[:-1], seg / seg_len[:, None],
+            seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]),
+            params_vector(GatekeeperParams()), 0.0, 0.5, 0.0, 40)
+    check(*args)
+    # core._Gate's entry points: the first check keeping the sets, the later ones on them
+    *_, sets = check_keeping_sets(*args)
+    check_sets(*args[:4], *sets, *args[5:14], args[15], args[17])
 
 
 warm_up()
