@@ -129,6 +129,9 @@ def stage_split(items: list) -> tuple[dict[str, float], Replay]:
     st.wrap(batch, "constraint_rows", "rows: obstacle rows + gains")
     st.wrap(batch, "class_k_gains", "rows: obstacle rows + gains")
     st.wrap(kernel, "check", "gatekeeper check (numba kernel)")
+    for name in ("check_keeping_sets", "check_sets"):  # core._Gate's entry points (newer trees)
+        if hasattr(kernel, name):
+            st.wrap(kernel, name, "gatekeeper check (numba kernel)")
     try:  # the passthrough candidates' checks, all in one call (newer trees)
         import revision_worker.gate_batch_kernel as gate_batch
         st.wrap(gate_batch, "check_each", "gatekeeper check (numba kernel)")

@@ -566,7 +566,9 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
     levels = _brake_levels(inp, accel_cap_mps2)
     a_q = min(max(rejected[0], inp.limits.accel_min_mps2), inp.limits.accel_max_mps2)
     a_r, t_r = _no_more_aggressive(inp, parts, road, *rejected)
-    verdict = gate.check(np.r_[a_q, levels, a_r], np.r_[t_lane, np.full(levels.shape, t_lane), t_r])
+    # (np.concatenate, not np.r_: the same arrays for a fraction of np.r_'s ~5 us of index parsing)
+    verdict = gate.check(np.concatenate(([a_q], levels, [a_r])),
+                         np.concatenate(([t_lane], np.full(levels.shape, t_lane), [t_r])))
     where = " along the road" if road is not None else ""
     if verdict.verified[0] and a_q > float(levels[0]):
         response.update(accel_mps2=a_q, steer_rad=steer, status="revised", active=[],
@@ -681,7 +683,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
     road_rows = np.arange(qp.n_obstacle, G.shape[0])
     # (a) without the feasibility rows: collision rows and road rows stay.
     if qp.n_obstacle > qp.n_cbf:
-        keep = np.r_[0:qp.n_cbf, road_rows]
+        keep = np.concatenate((np.arange(qp.n_cbf), road_rows))
         G_a, b_a = G[keep], b[keep]
         u, _ = _SOLVER.solve(qp.u0, qp.q_diag, G_a, b_a, qp.u_min, qp.u_max)
         if u is not None and _satisfied(G_a, b_a, u, 1e-5):
@@ -694,7 +696,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
         obs_idx = np.array([int(n.split(":")[1]) for n in names[:qp.n_cbf]])
         rear = _rear_followers(inp, parts, obs_idx)
         if rear.any():
-            keep = np.r_[np.flatnonzero(~rear), road_rows]
+            keep = np.concatenate((np.flatnonzero(~rear), road_rows))
             G_b, b_b = G[keep], b[keep]
             u, _ = _SOLVER.solve(qp.u0, qp.q_diag, G_b, b_b, qp.u_min, qp.u_max)
             if u is not None and _satisfied(G_b, b_b, u, 1e-5):
