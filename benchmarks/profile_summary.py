@@ -58,11 +58,17 @@ STAGES: dict[str, list[tuple[str, str]]] = {
     ],
     "vehicles": [
         ("publish (put)", r"\bput \("),
-        ("encode", r"encode_json|encode\b|stamp \("),
+        ("encode (state and nominal messages)", r"encode_json|encode\b|stamp \(|state_message"),
         ("decode", r"decode|messages\.py|loads"),
-        ("planner", r"planner|idm|pursuit"),
+        ("planner", r"planner|idm|pursuit|_publish_nominal|nominals|_lane_commands|\bnear \(|own_rows"
+                    r"|_scene_rows|_candidates|_neighbours|project|poses_at|leaders_many|steer_toward"),
         ("vehicle sim", r"vehicle_agents/"),
     ],
+}
+# Stacks charged to a stage whatever their innermost frame (checked first, on every frame).
+WHOLE: dict[str, list[tuple[str, str]]] = {
+    # --stats-out's JSON dump when the process exits (at the window's end): the benchmark's, not the fleet's
+    "vehicles": [("stats dump at exit (benchmark only)", r"^dump \(json/__init__\.py")],
 }
 _FRAME = re.compile(r"^(.*) (\d+)$")
 # Innermost frames that are waits, not work (sampled as active by a non-blocking py-spy).
@@ -89,6 +95,7 @@ def _is_put(frame: str) -> bool:
 
 def summarise(path: Path, role: str) -> tuple[collections.Counter, collections.Counter, int]:
     stages = [(name, re.compile(rx)) for name, rx in STAGES.get(role, [])]
+    wholes = [(name, re.compile(rx)) for name, rx in WHOLE.get(role, [])]
     per_stage: collections.Counter = collections.Counter()
     leaves: collections.Counter = collections.Counter()
     total = 0
@@ -104,6 +111,10 @@ def summarise(path: Path, role: str) -> tuple[collections.Counter, collections.C
         total += count
         leaves[frames[-1]] += count
         stage = "other python"
+        whole = next((name for name, rx in wholes if any(rx.search(f) for f in frames)), None)
+        if whole is not None:
+            per_stage[whole] += count
+            continue
         if _is_put(frames[-1]):
             per_stage["publish (put)"] += count
             continue
