@@ -51,6 +51,7 @@ from revisor import batch, contract  # noqa: E402
 from revisor.transport import client_config  # noqa: E402
 
 PERIOD_S = 0.05
+VEHICLES_PAST_WINDOW_S = 3.0
 
 
 class Group:
@@ -235,7 +236,11 @@ def run_size(n: int, args: argparse.Namespace, work: Path) -> dict:
         from revisor.fleet_scenarios import load_scenario
 
         ids = [v.id for v in load_scenario("bench_long", vehicles=n).vehicles]
-        total_s = args.warmup + args.measure
+        # The vehicles run on past the window: at exit each writes its --stats-out JSON (0.1-0.25 s of CPU
+        # per process at 200 vehicles), which could land inside the window (or py-spy's, which ends a
+        # little after it) and counted as the vehicles' work. (Their latency samples then span a few
+        # seconds more than the window: the same steady state.)
+        total_s = args.warmup + args.measure + VEHICLES_PAST_WINDOW_S
         vehicle_procs = []
         for g, start in enumerate(range(0, n, args.per_process)):
             vehicle_procs.append(group.start(
