@@ -402,7 +402,7 @@ def ego_state_of(vid: str, s: VehicleState, p: VehicleParams, extras: tuple[NDAr
     limits = {"accel_min_mps2": p.accel_min_mps2, "accel_max_mps2": p.accel_max_mps2,
               "steer_max_rad": p.steer_max_rad}
     return EgoState(vid, s.x_m, s.y_m, s.yaw_rad, s.speed_mps, p.length_m, p.width_m, p.wheelbase_m, stamp_ns,
-                    limits, tuple(np.asarray(e, dtype=np.float64) for e in extras), s.steer_rad)
+                    limits, tuple(np.asarray(e, dtype=np.float64) for e in extras), s.steer_rad, s.accel_mps2)
 
 
 def run_world(world: World, *, mode: str, perception: Perception, duration_s: float,

@@ -65,7 +65,11 @@ Once the rollout stands, an overlap counts only if standing still *where the ego
 overlap the same set at the same time: a standing ego is responsible only for the conflicts its own motion
 created (it stopped in the oncoming lane, or in front of a follower in a lane it moved into), never for
 traffic that would run into it where it already is (a car changing lanes into a waiting ego, a truck
-passing it closely). Without this a waiting ego could never verify driving off again.
+passing it closely). Without this a waiting ego could never verify driving off again. But the stop must
+be no deeper in that set than the ego is now (``standing_no_deeper``, :func:`separation_m`): a rollout
+that creeps on toward a set it nearly touches before it stands has moved into the conflict itself, and
+absolving it let a crawl go on one small verified step at a time (into a truck passing alongside, into
+the next lane in front of a fast car).
 **Driving off**: an ego that stands now (it could stop within one step, so standing where it is *is* one
 of its options) is absolved in the same way while its rollout drives away from an obstacle now behind its
 centre (forward of where it stands, not displaced sideways toward it, its wheel not turned toward it):
@@ -175,6 +179,23 @@ class GatekeeperParams:
     # for two others (42, 83) and cost liveness: accident runs 29 -> 32, at the goal 97 -> 92 (of 98
     # compared), mean standstill 0.33 -> 1.46 s. Off.
     standing_toward_counts: bool = False
+    # Standing absolves an overlap only where the standing ego is no deeper in the obstacle's set than it
+    # is now (:func:`separation_m`, the rectangles' signed separation, worse by at most
+    # ``standing_deeper_ratio`` x the ego's width): a rollout that creeps on within the step toward a set
+    # it already nearly touches (inside the clearance) before it stands has moved *into* the conflict,
+    # and "standing where it is now would overlap too" must not absolve that. Without it an ego at a
+    # crawl turned its wheel into a truck passing alongside one verified step at a time (SUMO seed 91:
+    # each rollout stood within 0.2 m of where it started, each overlap absolved, the ego hit the truck's
+    # side). False: any standing overlap that staying would share is absolved, however much deeper.
+    standing_no_deeper: bool = True
+    standing_deeper_ratio: float = 0.005
+    # The hold starts from the ego's actual acceleration (the request's ``ego.accel_mps2``, if given) and
+    # reaches the candidate's through the actuator lag ``lag_s``, as the wheel turns from its actual angle
+    # (:func:`hold_accel`). False (or not reported): the candidate's acceleration from the first instant,
+    # which for a cruising ego told to brake is ``speed x lag`` of stopping distance it does not have
+    # (encounters crossing #32: 17.9 m/s, braking "verified" with a 0.45 m margin one step after the
+    # decision, then a contact at 1.8 m/s).
+    accel_from_actual: bool = True
 
 class Backup(NamedTuple):
     """The ego's rollouts of C candidates over K + 1 time steps (arrays (C, K + 1))."""
@@ -275,7 +296,9 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     compiled.
     """
     x0, y0, yaw0, v0, _, _, wheelbase = (float(v) for v in ego[:7])
-    a = np.asarray(accel_mps2, dtype=np.float64)[:, None]
+    accel_now = float(ego[8]) if len(ego) > 8 and prm.accel_from_actual else math.nan
+    a_mean, a_end = hold_accel(accel_now, accel_mps2, prm.lag_s, prm.hold_s)
+    a = a_mean[:, None]  # the hold's (mean) acceleration
     steer_now = float(ego[7]) if len(ego) > 7 else math.nan
     tan_hold, delta_end = hold_wheel(steer_now, np.arctan(np.asarray(tan_steer, dtype=np.float64)),
                                      prm.steer_rate_radps, prm.hold_s)
@@ -288,7 +311,7 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     # Backup after the hold: speed from the lagged deceleration.
     tb = np.maximum(t - hold, 0.0)[None, :]
     lag = max(prm.lag_s, 1e-6)
-    integral_a = accel_min_mps2 * tb + (a - accel_min_mps2) * lag * (1.0 - np.exp(-tb / lag))
+    integral_a = accel_min_mps2 * tb + (a_end[:, None] - accel_min_mps2) * lag * (1.0 - np.exp(-tb / lag))
     v = np.maximum(v1 + integral_a, 0.0)
     # Once stopped it stays stopped (the lagged acceleration may be positive at first).
     stopped = np.maximum.accumulate(v <= 0.0, axis=1)
@@ -336,6 +359,22 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
     if road is None:
         lat = -(xb - x0) * math.sin(yaw0) + (yb - y0) * math.cos(yaw0)
     return Backup(t, xb, yb, yawb, speed, lat, rel)
+
+
+def hold_accel(accel_now_mps2: float, accel_cand_mps2: np.ndarray, lag_s: float, hold_s: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The acceleration during the hold: from the actual ``accel_now_mps2`` toward each candidate's through
+    the first-order actuator lag ``lag_s`` (``revisor.vehicle.VehicleParams.actuator_tau_s``). Returns
+    ``(its mean over the hold, its value at the end)``; the hold is then driven at that mean (the same
+    speed at its end as the lagged profile), and the backup's braking builds up from the end value.
+    ``accel_now_mps2`` NaN (not in the request): the candidate's acceleration from the first instant."""
+    cand = np.asarray(accel_cand_mps2, dtype=np.float64)
+    if math.isnan(accel_now_mps2):
+        return cand, cand
+    lag = max(lag_s, 1e-6)
+    decay = math.exp(-hold_s / lag)
+    gap = accel_now_mps2 - cand
+    return cand + gap * lag * (1.0 - decay) / max(hold_s, 1e-9), cand + gap * decay
 
 
 def hold_wheel(steer_now_rad: float, steer_cand_rad: np.ndarray, rate_radps: float, hold_s: float
@@ -561,6 +600,21 @@ def _toward_side(ego: np.ndarray, rollout: Backup, tan_steer: np.ndarray, side: 
     return moved | (wheel > prm.drive_off_steer_rad)
 
 
+def separation_m(ax_, ay_, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> np.ndarray:
+    """Signed separation of oriented rectangles (broadcasting): the largest gap along the four
+    separating axes, > 0 apart, <= 0 overlapping (then minus the least penetration depth along them)."""
+    tx, ty = bx - ax_, by - ay_
+    ca, sa, cb, sb = np.cos(ayaw), np.sin(ayaw), np.cos(byaw), np.sin(byaw)
+    best = None
+    for ux, uy in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
+        dist = np.abs(tx * ux + ty * uy)
+        ra = ahl * np.abs(ca * ux + sa * uy) + ahw * np.abs(-sa * ux + ca * uy)
+        rb = bhl * np.abs(cb * ux + sb * uy) + bhw * np.abs(-sb * ux + cb * uy)
+        gap = dist - ra - rb
+        best = gap if best is None else np.maximum(best, gap)
+    return best
+
+
 def _overlap(ax_, ay_, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> np.ndarray:
     """Separating-axis test of oriented rectangles (broadcasting); True where they overlap."""
     tx, ty = bx - ax_, by - ay_
@@ -632,6 +686,21 @@ def verify(ego: np.ndarray, rollout: Backup, sets: ObstacleSets, prm: Gatekeeper
         if prm.standing_toward_counts and toward is not None:
             absolved = absolved & ~(sets.off_line[idx][None, :, None] & toward)
         moving_away = standing[:, None, :]
+        if prm.standing_no_deeper:
+            # Standing no deeper in the set than now (``standing_no_deeper``): only where it matters.
+            cand = hit & moving_away & absolved
+            cj, nj, kj = np.nonzero(cand)
+            if cj.size:
+                oyaw_ = sets.yaw_rad[idx]
+                sep_k = separation_m(rollout.x_m[cj, kj], rollout.y_m[cj, kj], rollout.yaw_rad[cj, kj],
+                                     0.5 * elen, 0.5 * ewid, ox[0, nj, kj], oy[0, nj, kj], oyaw_[nj, kj],
+                                     ohl[0, nj, kj], ohw[0, nj, kj])
+                sep_0 = separation_m(float(ego[0]), float(ego[1]), float(ego[2]), 0.5 * elen, 0.5 * ewid,
+                                     ox[0, nj, kj], oy[0, nj, kj], oyaw_[nj, kj], ohl[0, nj, kj],
+                                     ohw[0, nj, kj])
+                deeper = np.zeros(hit.shape, dtype=bool)
+                deeper[cj, nj, kj] = sep_k < sep_0 - prm.standing_deeper_ratio * ewid
+                moving_away = moving_away & ~deeper
         if drive_off:
             moving_away = moving_away | _driving_away(ego, rollout, tan_steer, sets.x_m[idx, 0],
                                                       sets.y_m[idx, 0], prm)

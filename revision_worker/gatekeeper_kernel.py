@@ -39,7 +39,8 @@ def params_vector(prm: GatekeeperParams) -> np.ndarray:
                      prm.toward_heading_rad, float(prm.cut_in_counts_standing), prm.cut_in_response_s,
                      float(prm.drive_off), prm.drive_off_lateral_ratio, prm.drive_off_steer_rad,
                      float(prm.side_followers_absolved), prm.toward_offset_ratio, prm.follower_offset_ratio,
-                     float(prm.standing_toward_counts)],
+                     float(prm.standing_toward_counts), float(prm.standing_no_deeper),
+                     prm.standing_deeper_ratio, float(prm.accel_from_actual)],
                     dtype=np.float64)
 
 
@@ -57,6 +58,17 @@ def _arc(x0, y0, yaw0, v0, a, kappa, t):
         sx = (math.sin(yaw0 + dyaw) - math.sin(yaw0)) / kappa
         sy = (math.cos(yaw0) - math.cos(yaw0 + dyaw)) / kappa
     return x0 + sx, y0 + sy, yaw0 + dyaw, max(v0 + a * t, 0.0)
+
+
+@njit(cache=True)
+def _hold_accel(accel_now, accel_cand, lag_s, hold_s):
+    """``gatekeeper.hold_accel`` for one candidate: (mean over the hold, value at its end)."""
+    if math.isnan(accel_now):
+        return accel_cand, accel_cand
+    lag = max(lag_s, 1e-6)
+    decay = math.exp(-hold_s / lag)
+    gap = accel_now - accel_cand
+    return accel_cand + gap * lag * (1.0 - decay) / max(hold_s, 1e-9), accel_cand + gap * decay
 
 
 @njit(cache=True)
@@ -139,6 +151,28 @@ def _lookahead_curvature(s, ell, seg_len, heading_v, cum, closed, length):
 def _remainder(a):
     """``math.remainder(a, 2 pi)``: into [-pi, pi]."""
     return a - 2.0 * math.pi * math.floor(a / (2.0 * math.pi) + 0.5)
+
+
+@njit(cache=True)
+def _separation(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw):
+    """``gatekeeper.separation_m`` for one pair."""
+    tx, ty = bx - ax, by - ay
+    ca, sa, cb, sb = math.cos(ayaw), math.sin(ayaw), math.cos(byaw), math.sin(byaw)
+    best = -np.inf
+    for q in range(4):
+        if q == 0:
+            ux, uy = ca, sa
+        elif q == 1:
+            ux, uy = -sa, ca
+        elif q == 2:
+            ux, uy = cb, sb
+        else:
+            ux, uy = -sb, cb
+        dist = abs(tx * ux + ty * uy)
+        ra = ahl * abs(ca * ux + sa * uy) + ahw * abs(-sa * ux + ca * uy)
+        rb = bhl * abs(cb * ux + sb * uy) + bhw * abs(-sb * ux + cb * uy)
+        best = max(best, dist - ra - rb)
+    return best
 
 
 @njit(cache=True)
@@ -333,6 +367,7 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
     considered, cut_in, oncoming_, side_f, off_line = flags[0], flags[1], flags[2], flags[3], flags[4]
     side_abs = p[24] > 0.5
     standing_toward = p[27] > 0.5
+    no_deeper, deeper_tol = p[28] > 0.5, p[29] * ego[5]
     ce, se = math.cos(yaw0), math.sin(yaw0)
     clear = clear_ratio * elen
     ehl, ehw = 0.5 * elen + clear, 0.5 * ewid + clear
@@ -360,8 +395,9 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
     lag_ = max(lag, 1e-6)
     rate = steer_rate * dt
     steer_now = ego[7] if ego.shape[0] > 7 else np.nan
+    accel_now = ego[8] if ego.shape[0] > 8 and p[30] > 0.5 else np.nan
     for c in range(c_n):
-        a = cand_a[c]
+        a, a_end = _hold_accel(accel_now, cand_a[c], lag, hold)
         tan_hold, delta = _hold_wheel(steer_now, math.atan(cand_t[c]), steer_rate, hold)
         kappa = tan_hold / wheelbase
         x1, y1, yaw1, v1 = _arc(x0, y0, yaw0, v0, a, kappa, hold)
@@ -379,7 +415,7 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
                 ev = max(v0 + a * tt, 0.0)
             else:
                 tb = tt - hold
-                v = max(v1 + accel_min * tb + (a - accel_min) * lag_ * (1.0 - math.exp(-tb / lag_)), 0.0)
+                v = max(v1 + accel_min * tb + (a_end - accel_min) * lag_ * (1.0 - math.exp(-tb / lag_)), 0.0)
                 if stopped or v <= 0.0:
                     stopped = True
                     v = 0.0
@@ -417,6 +453,11 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
                     continue
                 absolvable = not (cut_in_standing and cut_in[i]) and not oncoming_[i]
                 away = standing
+                if away and no_deeper and absolvable and _separation(
+                        ex, ey, eyaw, 0.5 * elen, 0.5 * ewid, sx_[i, k], sy_[i, k], syaw[i, k], shl[i, k],
+                        shw[i, k]) < _separation(x0, y0, yaw0, 0.5 * elen, 0.5 * ewid, sx_[i, k], sy_[i, k],
+                                                 syaw[i, k], shl[i, k], shw[i, k]) - deeper_tol:
+                    away = False  # standing deeper in the set than now (gatekeeper.standing_no_deeper)
                 if drive_off and not away and behind_[i]:
                     lon_e = (ex - x0) * ce + (ey - y0) * se
                     lat_e = -(ex - x0) * se + (ey - y0) * ce

@@ -69,7 +69,7 @@ class Road(NamedTuple):
 
 
 class RevisionInput(NamedTuple):
-    ego: np.ndarray  # EGO_FIELDS, then the actual wheel angle ``steer_rad`` (NaN: unknown)
+    ego: np.ndarray  # EGO_FIELDS, then the actual wheel angle ``steer_rad`` and acceleration (NaN: unknown)
     nominal: np.ndarray  # [accel_mps2, tan(steer)]
     nominal_steer_rad: float
     obstacles: np.ndarray  # (N, 11) TRACKED_OBSTACLE_COLUMNS (motion columns 0 when unknown)
@@ -277,13 +277,17 @@ def parse_request(request: Any) -> RevisionInput:
         steer_now = _number(ego["steer_rad"], "ego.steer_rad")
         if abs(steer_now) >= 0.5 * math.pi:
             raise InputError(f"ego.steer_rad must be within (-pi/2, pi/2), got {steer_now}")
+    # Optional: the actual acceleration (the gatekeeper's hold starts from it, through the actuator lag).
+    accel_now = math.nan
+    if ego.get("accel_mps2") is not None:
+        accel_now = _number(ego["accel_mps2"], "ego.accel_mps2")
     if abs(nom_v[1]) >= 0.5 * math.pi:
         raise InputError(f"nominal.steer_rad must be within (-pi/2, pi/2), got {nom_v[1]}")
     mode = request.get("mode", "full")
     if mode not in MODES:
         raise InputError(f"mode must be one of {MODES}, got {mode!r}")
     return RevisionInput(
-        ego=np.array([*ego_v, steer_now]),
+        ego=np.array([*ego_v, steer_now, accel_now]),
         nominal=np.array([nom_v[0], math.tan(nom_v[1])]),
         nominal_steer_rad=nom_v[1],
         obstacles=_obstacles(request.get("obstacles")),

@@ -93,12 +93,15 @@ class EgoState:
     limits: dict[str, float] | None
     extras: tuple[NDArray[np.float64], ...]
     steer_rad: float = math.nan  # the actual front-wheel angle (NaN: not reported)
+    accel_mps2: float = math.nan  # the actual acceleration (the actuator's state; NaN: not reported)
 
     def ego_dict(self) -> dict[str, float]:
         out = {"x_m": self.x_m, "y_m": self.y_m, "yaw_rad": self.yaw_rad, "speed_mps": self.speed_mps,
                "length_m": self.length_m, "width_m": self.width_m, "wheelbase_m": self.wheelbase_m}
         if math.isfinite(self.steer_rad):
             out["steer_rad"] = self.steer_rad
+        if math.isfinite(self.accel_mps2):
+            out["accel_mps2"] = self.accel_mps2
         return out
 
 
@@ -125,7 +128,7 @@ def parse_state(msg: messages.State | Mapping[str, Any] | bytes, vehicle_id: str
                "steer_max_rad": lim.steer_max_rad})
     extras = tuple(np.asarray(p, dtype=np.float64) for p in st.extras or ())
     return EgoState(vehicle_id, st.x_m, st.y_m, st.yaw_rad, st.speed_mps, st.length_m, st.width_m,
-                    st.wheelbase_m, st.stamp_ns, limits, extras, st.steer_rad)
+                    st.wheelbase_m, st.stamp_ns, limits, extras, st.steer_rad, st.accel_mps2)
 
 
 def parse_nominal(msg: messages.Nominal | Mapping[str, Any] | bytes, vehicle_id: str) -> Nominal:
@@ -494,7 +497,7 @@ def build_input(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64],
     limits = parse_limits(ego.limits)
     return RevisionInput(
         ego=np.array([ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps, ego.length_m, ego.width_m,
-                      ego.wheelbase_m, ego.steer_rad]),
+                      ego.wheelbase_m, ego.steer_rad, ego.accel_mps2]),
         nominal=np.array([nominal.accel_mps2, math.tan(nominal.steer_rad)]),
         nominal_steer_rad=nominal.steer_rad,
         obstacles=obstacles,

@@ -239,20 +239,64 @@ def test_steering_on_toward_a_half_overlapped_follower_is_not_absolved():
 
 
 def test_a_crawl_into_the_next_lane_is_not_absolved_by_standing():
-    """SUMO seeds 45, 91: the ego crept at 0.3 m/s into the next lane at full lock while a car came up
-    there at 15 m/s. Each step's rollout stops within the step and "standing where it is now would be hit
-    too" absolved it, so the crawl went on, one small verified step at a time, into the car's path (at
-    fault). With ``standing_toward_counts`` (off by default: it cost liveness in SUMO, see its comment),
-    standing absolves nothing off to a side the rollout moves or turns its wheel toward; braking straight
-    and steering back into the lane still verify."""
-    off, on = PRM, GatekeeperParams(standing_toward_counts=True)
+    """SUMO seed 45: the ego crept at 0.3 m/s into the next lane at full lock while a car came up there at
+    15 m/s. Each step's rollout stops within the step and "standing where it is now would be hit too"
+    absolved it, so the crawl went on, one small verified step at a time, into the car's path (at fault).
+    Standing now absolves only a stop no deeper in the set than the ego is now (``standing_no_deeper``);
+    ``standing_toward_counts`` (off: it cost liveness in SUMO, see its comment) closes it too. Braking
+    straight and steering back into the lane still verify."""
+    old = GatekeeperParams(standing_no_deeper=False)
+    toward = GatekeeperParams(standing_no_deeper=False, standing_toward_counts=True)
     for x in (-10.0, -20.0):
         req = {"ego": ego(0.3, y_m=1.2, yaw_rad=0.3, steer_rad=0.3), "road": ROAD,
                "limits": {"accel_min_mps2": -8.0}, "obstacles": [car(x, 3.5, vx=15.0)]}
-        assert check(req, 3.0, 0.32, drive_off=True, prm=off)  # the hole
-        assert not check(req, 3.0, 0.32, drive_off=True, prm=on)
-        assert not check(req, -8.0, 0.3, drive_off=True, prm=on)  # braking with the wheel still toward it
-        assert check(req, -8.0, 0.0, drive_off=True, prm=on) and check(req, 0.0, -0.1, drive_off=True, prm=on)
+        assert check(req, 3.0, 0.32, drive_off=True, prm=old)  # the hole
+        for prm in (PRM, toward):
+            assert not check(req, 3.0, 0.32, drive_off=True, prm=prm)
+            assert check(req, -8.0, 0.0, drive_off=True, prm=prm)
+            assert check(req, 0.0, -0.1, drive_off=True, prm=prm)
+        assert not check(req, -8.0, 0.3, drive_off=True, prm=toward)  # braking with the wheel still toward it
+
+
+def test_creeping_into_a_truck_passing_alongside_is_not_absolved_by_standing():
+    """SUMO seed 91: at 0.4 m/s, the wheel at 0.2 rad turning to 0.32 toward a 10 m truck passing at
+    14.5 m/s 2.45 m to the left, within the clearance. Every rollout stood within 0.2 m of where it began
+    and its overlap with the truck's set was absolved ("standing where it is now would overlap too"): the
+    ego accelerated on, one verified step at a time, into the truck's side (at fault). A stop deeper in
+    the set than the ego is now is its own doing: not verified; braking with the wheel straight still is."""
+    old = GatekeeperParams(standing_no_deeper=False)
+    truck = {**car(1.25, 2.45, vx=14.5, v_sigma_mps=0.1), "length_m": 10.0, "width_m": 2.5}
+    req = {"ego": ego(0.4, length_m=4.6, width_m=1.9, wheelbase_m=2.8, steer_rad=0.2), "road": ROAD,
+           "limits": {"accel_min_mps2": -8.0}, "obstacles": [truck]}
+    assert check(req, 3.0, 0.32, drive_off=True, prm=old)  # the hole
+    assert not check(req, 3.0, 0.32, drive_off=True)
+    assert check(req, -8.0, 0.0, drive_off=True)
+
+
+def _least_gap_m(accel_now: float | None, speed: float = 20.0) -> float:
+    """The smallest gap to a car stopped ahead at which full braking is verified (0.25 m resolution)."""
+    for gap in np.arange(10.0, 60.0, 0.25):
+        e = ego(speed) if accel_now is None else ego(speed, accel_mps2=accel_now)
+        req = {"ego": e, "road": ROAD, "limits": {"accel_min_mps2": -8.0},
+               "obstacles": [car(float(gap) + 4.5, 0.0)]}
+        if check(req, -8.0, 0.0):
+            return float(gap)
+    raise AssertionError("never verified")
+
+
+def test_braking_starts_from_the_actual_acceleration():
+    """Encounters crossing #32: a cruising ego told to brake does not decelerate at its limit from the first
+    instant; the actuator lag costs about speed x lag of stopping distance. With the actual acceleration
+    reported (``ego.accel_mps2``) the hold reaches the candidate's through the lag: a cruising ego needs
+    more room than one already braking at its limit, which needs what the check assumed before."""
+    unknown, cruising, braking = _least_gap_m(None), _least_gap_m(0.0), _least_gap_m(-8.0)
+    lag = PRM.lag_s
+    assert cruising - unknown >= 0.5 * 20.0 * lag  # ~ speed x lag (less the hold's mean: about 1-2 m)
+    assert braking == unknown
+    off = GatekeeperParams(accel_from_actual=False)
+    req = {"ego": ego(20.0, accel_mps2=0.0), "road": ROAD, "limits": {"accel_min_mps2": -8.0},
+           "obstacles": [car(unknown + 4.5, 0.0)]}
+    assert check(req, -8.0, 0.0, prm=off) and not check(req, -8.0, 0.0)
 
 
 def test_passing_a_pedestrian_beats_braking_into_their_path():

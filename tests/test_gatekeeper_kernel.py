@@ -14,6 +14,7 @@ from revisor.reference_path import ReferencePath
 PRM = GatekeeperParams()
 NO_SIDE = GatekeeperParams(side_followers_absolved=False)
 STANDING_TOWARD = GatekeeperParams(standing_toward_counts=True)
+NO_DEEPER = GatekeeperParams(standing_no_deeper=False)
 
 
 def _road(curved: bool) -> ReferencePath:
@@ -34,6 +35,8 @@ def _scene(rng: np.random.Generator, road: ReferencePath | None):
     ego = np.array([x, y, yaw, rng.uniform(0.0, 25.0) * (rng.random() > 0.15), 4.5, 1.8, 2.7])
     if rng.random() < 0.5:  # the actual wheel angle reported (the hold then turns the wheel from it)
         ego = np.append(ego, rng.uniform(-0.4, 0.4))
+        if rng.random() < 0.6:  # ... and the actual acceleration (the hold reaches the candidate's from it)
+            ego = np.append(ego, rng.uniform(-6.0, 3.0) if rng.random() < 0.8 else np.nan)
     n = int(rng.integers(1, 7))
     obs = np.zeros((n, 11))
     for i in range(n):
@@ -65,7 +68,8 @@ def test_kernel_matches_the_numpy_reference(road_kind):
     params_st = gatekeeper_kernel.params_vector(STANDING_TOWARD)
     no_road = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
     arrays = road.arrays() if road is not None else no_road
-    n_conflicts = n_side = n_standing = 0
+    params_nd = gatekeeper_kernel.params_vector(NO_DEEPER)
+    n_conflicts = n_side = n_standing = n_deeper = 0
     for _ in range(300):
         ego, obs, cand_a, cand_t, lateral = _scene(rng, road)
         steps = horizon_steps(float(ego[3]), -6.0, PRM, ego, obs, road)
@@ -85,9 +89,15 @@ def test_kernel_matches_the_numpy_reference(road_kind):
         got_st = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays,
                                          params_st, lateral, 0.5, heading_err, steps)
         assert np.array_equal(ref_st.verified, got_st[0]) and np.array_equal(ref_st.obstacle, got_st[2])
+        ref_nd = verify(ego, roll, sets, NO_DEEPER, -6.0, cand_t)
+        n_deeper += int((ref.verified != ref_nd.verified).sum())
+        got_nd = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays,
+                                         params_nd, lateral, 0.5, heading_err, steps)
+        assert np.array_equal(ref_nd.verified, got_nd[0]) and np.array_equal(ref_nd.obstacle, got_nd[2])
     assert n_conflicts > 50  # the scenes exercise both verdicts
     assert n_side > 0, n_side  # ... and the side-follower rule
     assert n_standing > 0, n_standing  # ... and the standing rule's option
+    assert n_deeper > 0, n_deeper  # ... and the no-deeper standing rule
 
 
 def test_cached_kernels_call_only_their_own_file():

@@ -232,3 +232,27 @@ def test_the_quick_own_body_test_equals_the_polygon_areas(dx, dy, dyaw, length, 
     plain = parse_state(_state("ego", 2.0, 1.5, 0.3), "ego")
     inner = parse_state(_state("ego", 2.0, 1.5, 0.3, extras=[[[0.0, 0.0], [0.01, 0.0], [0.0, 0.01]]]), "ego")
     assert len(obstacles_for(plain, scene, now_ns=NOW_NS)) == len(obstacles_for(inner, scene, now_ns=NOW_NS))
+
+
+def test_the_actual_actuators_reach_the_core():
+    """The state's actual wheel angle and acceleration reach the gatekeeper (its hold starts from them):
+    through the request (``ego.steer_rad``, ``ego.accel_mps2``) and through the worker's own path
+    (:func:`build_input`), the same ego row both ways."""
+    from revision_worker.request import parse_request
+    from revision_worker.requests import build_input
+
+    x, y, yaw = SANDBOX.roads["loop"].path.pose_at(2.0, -0.2)
+    ego = parse_state({**_state("ego", x, y, yaw), "accel_mps2": -1.25, "steer_rad": 0.05}, "ego")
+    assert (ego.accel_mps2, ego.steer_rad) == (-1.25, 0.05)
+    nominal = parse_nominal({"accel_mps2": 1.5, "steer_rad": 0.0}, "ego")
+    road = RoadWindows(SANDBOX).road_for(x, y)
+    req = build_request(ego, nominal, np.zeros((0, len(TRACKED_OBSTACLE_COLUMNS))), road, "full")
+    assert req["ego"]["accel_mps2"] == -1.25 and req["ego"]["steer_rad"] == 0.05
+    via_request = parse_request(req).ego
+    direct = build_input(ego, nominal, np.zeros((0, len(TRACKED_OBSTACLE_COLUMNS))), road, "full").ego
+    assert via_request[7:].tolist() == direct[7:].tolist() == [0.05, -1.25]
+    # not reported: NaN, the gatekeeper then starts from the candidate's
+    del req["ego"]["accel_mps2"]
+    assert math.isnan(parse_request(req).ego[8])
+    with pytest.raises(InputError, match=r"ego\.accel_mps2"):
+        parse_request({**req, "ego": {**req["ego"], "accel_mps2": float("nan")}})
