@@ -465,31 +465,51 @@ class _Gate:
                            self.steps, self.inp.limits.steer_max_rad)
         return verify(self.inp.ego, roll, self._sets, prm, self.accel_min, tan_steer)
 
-    def ok(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
-        """Verified? ``contact_only``: judged without the clearance (leaves :attr:`last` as it was)."""
+    def ok(self, accel_mps2: float, tan_steer: float, contact_only: bool = False, mean_only: bool = False
+           ) -> bool:
+        """Verified? ``contact_only``: judged without the clearance; ``mean_only``: touching nobody's
+        estimated motion (:data:`_MEAN_MOTION`, without the clearance); either leaves :attr:`last` as it
+        was."""
+        if mean_only:  # touching nobody's estimated motion (no clearance)
+            return self._ok_with(accel_mps2, tan_steer, clearance_ratio=0.0, **_MEAN_MOTION)
         if contact_only:
             return self._ok_with(accel_mps2, tan_steer, clearance_ratio=0.0)
         return bool(self.check(np.array([accel_mps2]), np.array([tan_steer])).verified[0])
 
-    def ok_through(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
+    def ok_through(self, accel_mps2: float, tan_steer: float, contact_only: bool = False,
+                   mean_only: bool = False) -> bool:
         """The candidate held for the whole horizon, no braking backup after it: clear of every motion
-        set? (:func:`_drive_through`; ``contact_only``: without the clearance; leaves :attr:`last` as it
-        was)."""
-        return self._ok_with(accel_mps2, tan_steer, hold_s=self.steps * self.prm.dt_s,
-                             clearance_ratio=0.0 if contact_only else self.prm.clearance_ratio)
+        set? (:func:`_drive_through`; ``contact_only``: without the clearance; ``mean_only``: against the
+        estimated motion alone, with the clearance; leaves :attr:`last` as it was)."""
+        # mean_only: keeping the clearance to everyone's estimated motion
+        changes = dict(_MEAN_MOTION) if mean_only else \
+            {"clearance_ratio": 0.0 if contact_only else self.prm.clearance_ratio}
+        return self._ok_with(accel_mps2, tan_steer, hold_s=self.steps * self.prm.dt_s, **changes)
 
     def _ok_with(self, accel_mps2: float, tan_steer: float, **changes: float) -> bool:
-        """One candidate's verdict with the gate's parameters changed by ``changes`` (the hold and the
-        clearance only: the obstacle sets, built with the gate's own, do not depend on them)."""
-        assert changes.keys() <= {"hold_s", "clearance_ratio"}, changes
+        """One candidate's verdict with the gate's parameters changed by ``changes``. The hold and the
+        clearance leave the obstacle sets (built once, with the gate's own parameters) as they are; a
+        change of what the sets depend on (``_SET_FIELDS``: :data:`_MEAN_MOTION`) builds its own."""
         key = (id(self.prm), *sorted(changes.items()))
         variant = _VARIANTS.get(key)
         if variant is None or variant[0] is not self.prm:  # a few per horizon length; replace() is ~10 us
             prm = dataclasses.replace(self.prm, **changes)
             variant = _VARIANTS[key] = (self.prm, prm, _kernel.params_vector(prm) if _kernel is not None
                                         else None)
-        return bool(self._verdict(np.array([accel_mps2]), np.array([tan_steer]), variant[1],
-                                  variant[2]).verified[0])
+        a, t = np.array([accel_mps2]), np.array([tan_steer])
+        if not changes.keys() & _SET_FIELDS or self.obs.shape[0] == 0:
+            return bool(self._verdict(a, t, variant[1], variant[2]).verified[0])
+        prm = variant[1]
+        if _kernel is not None and USE_KERNEL:
+            road = self.road.arrays() if self.road is not None else _NO_ROAD
+            return bool(_kernel.check(self.inp.ego, self.accel_min, a, t, self.obs, self.road is not None,
+                                      *road, variant[2], self.lateral_mps, self.inp.limits.steer_max_rad,
+                                      self.heading_error_rad, self.steps)[0][0])
+        sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, prm, self.steps,
+                             self.lateral_mps, self.heading_error_rad)
+        roll = ego_rollout(self.inp.ego, a, t, self.accel_min, self.road, prm, self.steps,
+                           self.inp.limits.steer_max_rad)
+        return bool(verify(self.inp.ego, roll, sets, prm, self.accel_min, t).verified[0])
 
     def first_conflict_s(self) -> float:
         """Of the last single-candidate check."""
@@ -503,6 +523,14 @@ class _Gate:
         return f"conflict at {float(v.first_conflict_s[j]):.1f} s with obstacle {int(v.obstacle[j])}"
 
 
+#: The obstacles' *estimated* motion, without the sets' spread (no braking or sideways bound, no velocity
+#: sigmas): :func:`_drive_through`'s last tie-break between passing and full braking.
+_MEAN_MOTION = {"sigma_k": 0.0, "lateral_ratio": 0.0, "brake_ratio": 0.0}
+#: GatekeeperParams fields the obstacle sets depend on (the reference builds the sets once per gate).
+_SET_FIELDS = frozenset({"sigma_k", "lateral_ratio", "brake_ratio", "lateral_time_s", "sigma_cap_ratio",
+                         "aligned_rad", "lane_change_ratio", "response_s", "response_brake_ratio"})
+
+
 class _NoGate:
     """``params.gatekeeper = False``: every candidate counts as verified (the paper's plain CBF-QP)."""
 
@@ -512,10 +540,12 @@ class _NoGate:
         c = len(accel_mps2)
         return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
 
-    def ok(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
+    def ok(self, accel_mps2: float, tan_steer: float, contact_only: bool = False, mean_only: bool = False
+           ) -> bool:
         return True
 
-    def ok_through(self, accel_mps2: float, tan_steer: float, contact_only: bool = False) -> bool:
+    def ok_through(self, accel_mps2: float, tan_steer: float, contact_only: bool = False,
+                   mean_only: bool = False) -> bool:
         return True
 
     def first_conflict_s(self) -> float:
@@ -606,19 +636,31 @@ def _drive_through(inp: RevisionInput, gate: _Gate, steer_rad: float, response: 
     Judged with the clearance first; if it only fails for want of the clearance (the margin for model
     mismatch), it is still sent when full braking cannot even avoid *contact* with the predicted sets: of
     two options without the margin, the one predicted to touch nobody beats the one predicted to touch
-    (encounters: a cyclist 0.6 m short of the passing ego's flank, braking stopped in its path)."""
+    (encounters: a cyclist 0.6 m short of the passing ego's flank, braking stopped in its path). If it
+    touches even the sets without the clearance, the same tie-break is made on the obstacles' *estimated*
+    motion alone (:data:`_MEAN_MOTION`: no braking, sideways or sigma spread): sent if passing keeps the
+    clearance to it while full braking touches it even so (encounters crossing #249: a cyclist whose
+    sets' spread was wider than the passing margin, so nothing verified, and full braking arrived at the
+    crossing point with them, at fault; holding the speed passed in front of them). Judged without the
+    clearance for passing too, it passed on a margin of centimetres one step and braked the next (crossing
+    #32: the contact came earlier and faster)."""
     if not inp.params.gatekeeper:
         return False
     a = max(min(float(inp.nominal[0]), inp.limits.accel_max_mps2), inp.limits.accel_min_mps2)
     if a <= inp.limits.accel_min_mps2:
         return False
     t_s = math.tan(steer_rad)
+    a_min = inp.limits.accel_min_mps2
     how = "stays clear"
     if not gate.ok_through(a, t_s):
-        if not gate.ok_through(a, t_s, contact_only=True) or gate.ok(inp.limits.accel_min_mps2, t_s,
-                                                                     contact_only=True):
+        if gate.ok_through(a, t_s, contact_only=True):
+            if gate.ok(a_min, t_s, contact_only=True):
+                return False
+            how = "touches no predicted motion (without the clearance), full braking does"
+        elif gate.ok_through(a, t_s, mean_only=True) and not gate.ok(a_min, t_s, mean_only=True):
+            how = "keeps the clearance to everyone's estimated motion, full braking touches it"
+        else:
             return False
-        how = "touches no predicted motion (without the clearance), full braking does"
     response.update(accel_mps2=a, steer_rad=steer_rad, status="fallback", active=[],
                     reason=f"{reason}; no braking verified: the nominal's {a:+.2f} m/s^2 along the road held "
                            f"through the horizon {how} (verified)")

@@ -322,3 +322,32 @@ def test_passing_a_pedestrian_beats_braking_into_their_path():
         return False
 
     assert contact(-6.0) and not contact(0.07)
+
+
+def test_passing_a_crossing_cyclist_on_its_estimated_motion_beats_braking_into_it():
+    """Encounters crossing #249 (seed 1) at 0.5 s: a cyclist 36 m ahead crosses toward the ego's lane at
+    3.7 m/s; nothing verifies against the motion sets, even without the clearance (their spread is wider
+    than the passing margin). On the cyclist's estimated motion the nominal (easing off, held through the
+    horizon) keeps the clearance while full braking would stop in its path: the nominal is sent (it was
+    full braking into the cyclist: at fault)."""
+    cyclist = {"x_m": 77.13, "y_m": 13.40, "yaw_rad": -1.109, "length_m": 1.8, "width_m": 0.7,
+               "vx_mps": 1.651, "vy_mps": -3.319, "v_sigma_mps": 0.105, "a_sigma_mps2": 4.06}
+    follower = {**car(10.28, 3.5, vx=20.29), "v_sigma_mps": 0.105, "a_sigma_mps2": 4.06}
+    leader = {**car(103.11, 3.5, vx=19.56), "v_sigma_mps": 0.105, "a_sigma_mps2": 4.06}
+    req = {"ego": ego(22.22, x_m=41.11, y_m=3.5, steer_rad=0.0, accel_mps2=-2.36),
+           "nominal": {"accel_mps2": -0.97, "steer_rad": 0.0}, "obstacles": [cyclist, follower, leader],
+           "road": {"centerline": [[0.0, 0.0], [290.0, 0.0]], "left_m": 9.47, "right_m": -2.613},
+           "limits": {"accel_min_mps2": -6.0}, "mode": "full"}
+    out = revise(req)
+    assert out["accel_mps2"] == -0.97 and "estimated motion" in out["reason"], out
+
+    def contact(accel: float) -> bool:  # the cyclist's straight-line ride against the ego's open-loop motion
+        for t in np.arange(0.0, 5.0, 0.01):
+            t_m = min(t, 22.22 / -accel)
+            x = 41.11 + 22.22 * t_m + 0.5 * accel * t_m ** 2
+            px, py = 77.13 + 1.651 * t, 13.40 - 3.319 * t
+            if abs(px - x) < 0.5 * (4.5 + 1.8) and abs(py - 3.5) < 0.5 * (1.8 + 1.8):
+                return True
+        return False
+
+    assert contact(-6.0) and not contact(-0.97)
