@@ -470,7 +470,7 @@ class _Gate:
         """Verified? ``contact_only``: judged without the clearance; ``mean_only``: touching nobody's
         estimated motion (:data:`_MEAN_MOTION`, without the clearance); either leaves :attr:`last` as it
         was."""
-        if mean_only:  # touching nobody's estimated motion (no clearance)
+        if mean_only:
             return self._ok_with(accel_mps2, tan_steer, clearance_ratio=0.0, **_MEAN_MOTION)
         if contact_only:
             return self._ok_with(accel_mps2, tan_steer, clearance_ratio=0.0)
@@ -481,7 +481,6 @@ class _Gate:
         """The candidate held for the whole horizon, no braking backup after it: clear of every motion
         set? (:func:`_drive_through`; ``contact_only``: without the clearance; ``mean_only``: against the
         estimated motion alone, with the clearance; leaves :attr:`last` as it was)."""
-        # mean_only: keeping the clearance to everyone's estimated motion
         changes = dict(_MEAN_MOTION) if mean_only else \
             {"clearance_ratio": 0.0 if contact_only else self.prm.clearance_ratio}
         return self._ok_with(accel_mps2, tan_steer, hold_s=self.steps * self.prm.dt_s, **changes)
@@ -489,7 +488,7 @@ class _Gate:
     def _ok_with(self, accel_mps2: float, tan_steer: float, **changes: float) -> bool:
         """One candidate's verdict with the gate's parameters changed by ``changes``. The hold and the
         clearance leave the obstacle sets (built once, with the gate's own parameters) as they are; a
-        change of what the sets depend on (``_SET_FIELDS``: :data:`_MEAN_MOTION`) builds its own."""
+        change of anything else (:data:`_MEAN_MOTION`) builds its own."""
         key = (id(self.prm), *sorted(changes.items()))
         variant = _VARIANTS.get(key)
         if variant is None or variant[0] is not self.prm:  # a few per horizon length; replace() is ~10 us
@@ -497,7 +496,7 @@ class _Gate:
             variant = _VARIANTS[key] = (self.prm, prm, _kernel.params_vector(prm) if _kernel is not None
                                         else None)
         a, t = np.array([accel_mps2]), np.array([tan_steer])
-        if not changes.keys() & _SET_FIELDS or self.obs.shape[0] == 0:
+        if changes.keys() <= _KEEPS_SETS or self.obs.shape[0] == 0:
             return bool(self._verdict(a, t, variant[1], variant[2]).verified[0])
         prm = variant[1]
         if _kernel is not None and USE_KERNEL:
@@ -526,9 +525,9 @@ class _Gate:
 #: The obstacles' *estimated* motion, without the sets' spread (no braking or sideways bound, no velocity
 #: sigmas): :func:`_drive_through`'s last tie-break between passing and full braking.
 _MEAN_MOTION = {"sigma_k": 0.0, "lateral_ratio": 0.0, "brake_ratio": 0.0}
-#: GatekeeperParams fields the obstacle sets depend on (the reference builds the sets once per gate).
-_SET_FIELDS = frozenset({"sigma_k", "lateral_ratio", "brake_ratio", "lateral_time_s", "sigma_cap_ratio",
-                         "aligned_rad", "lane_change_ratio", "response_s", "response_brake_ratio"})
+#: The GatekeeperParams fields a gate's kept obstacle sets do not depend on
+#: (``gatekeeper_kernel.obstacle_sets``): a variant changing only these reuses them, any other builds its own.
+_KEEPS_SETS = frozenset({"hold_s", "clearance_ratio"})
 
 
 class _NoGate:
@@ -646,11 +645,11 @@ def _drive_through(inp: RevisionInput, gate: _Gate, steer_rad: float, response: 
     #32: the contact came earlier and faster)."""
     if not inp.params.gatekeeper:
         return False
-    a = max(min(float(inp.nominal[0]), inp.limits.accel_max_mps2), inp.limits.accel_min_mps2)
-    if a <= inp.limits.accel_min_mps2:
+    a_min = inp.limits.accel_min_mps2
+    a = max(min(float(inp.nominal[0]), inp.limits.accel_max_mps2), a_min)
+    if a <= a_min:
         return False
     t_s = math.tan(steer_rad)
-    a_min = inp.limits.accel_min_mps2
     how = "stays clear"
     if not gate.ok_through(a, t_s):
         if gate.ok_through(a, t_s, contact_only=True):
