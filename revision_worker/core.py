@@ -79,7 +79,7 @@ from revision_worker.qp import QpSolver
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
 from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms
 from revisor.fault import LATERAL_SPEED_MPS
-from revisor.geometry import TRACKED_OBSTACLE_COLUMNS
+from revisor.geometry import TRACKED_OBSTACLE_COLUMNS, UNKNOWN_SPEED_SIGMA_MPS
 
 _SOLVER = QpSolver()
 _EMPTY_G = np.zeros((0, 2))
@@ -480,8 +480,8 @@ class _Gate:
                    mean_only: bool = False) -> bool:
         """The candidate held for the whole horizon, no braking backup after it: clear of every motion
         set? (:func:`_drive_through`; ``contact_only``: without the clearance; ``mean_only``: against the
-        estimated motion alone, with the clearance; leaves :attr:`last` as it was)."""
-        changes = dict(_MEAN_MOTION) if mean_only else \
+        estimated motion alone, without the clearance; leaves :attr:`last` as it was)."""
+        changes = dict(_MEAN_MOTION, clearance_ratio=0.0) if mean_only else \
             {"clearance_ratio": 0.0 if contact_only else self.prm.clearance_ratio}
         return self._ok_with(accel_mps2, tan_steer, hold_s=self.steps * self.prm.dt_s, **changes)
 
@@ -609,6 +609,8 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
         response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
                         reason=f"{reason}; in lane{where} at {a:+.2f} m/s^2 (verified)")
         return response
+    if _unmeasured_standing(inp, parts, gate, response, reason):
+        return response
     latest = float(verdict.first_conflict_s[1:-1].max())
     conflict_r = float(verdict.first_conflict_s[-1])
     if conflict_r > latest + _LATER_S:
@@ -624,6 +626,36 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
     return response
 
 
+def _unmeasured_standing(inp: RevisionInput, parts: Assembled, gate: _Gate, response: dict[str, Any],
+                         reason: str) -> bool:
+    """Nothing verified, and some obstacle near has no velocity measured yet (a track's first frame:
+    ``v_sigma_mps >= UNKNOWN_SPEED_SIGMA_MPS``), so its motion sets cover every way it could go at up to
+    ~40 m/s. Full braking on that guess is no safe default: through the actuator lag one frame of it already
+    cost the pass in front of a crossing cyclist that the nominal cleared (encounters crossing #32, #130: the
+    ego braked from t = 0 and stopped in the cyclist's path, at fault; the velocity arrived one frame later).
+    For this frame the nominal, made no more aggressive (:func:`_no_more_aggressive`), is sent if it
+    verifies with those obstacles standing where they are seen (their velocity, acceleration and velocity
+    sigma 0; every other obstacle as it is): one frame of the nominal costs what one more frame of
+    perception latency would.
+    Sent or not, :attr:`_Gate.last` of ``gate`` is left as it was."""
+    obs = inp.obstacles
+    if not inp.params.gatekeeper or obs.shape[1] < len(TRACKED_OBSTACLE_COLUMNS) or gate.obs.shape[0] == 0:
+        return False
+    unknown = obs[:, 9] >= UNKNOWN_SPEED_SIGMA_MPS
+    if not bool(unknown.any()):
+        return False
+    standing = obs.copy()
+    standing[unknown, 5:10] = 0.0  # vx, vy, ax, ay, v_sigma (TRACKED_OBSTACLE_COLUMNS)
+    a, t = _no_more_aggressive(inp, parts, parts.road, *inp.nominal.tolist())
+    if not _Gate(inp._replace(obstacles=standing), parts.road).ok(a, t):
+        return False
+    which = ", ".join(str(int(i)) for i in np.flatnonzero(unknown))
+    response.update(accel_mps2=a, steer_rad=math.atan(t), status="fallback", active=[],
+                    reason=f"{reason}; obstacle {which} has no velocity measured yet (a new track): "
+                           f"the nominal {a:+.2f} m/s^2, verified with it standing where seen, this frame")
+    return True
+
+
 def _drive_through(inp: RevisionInput, gate: _Gate, steer_rad: float, response: dict[str, Any],
                    reason: str) -> bool:
     """The last resort before unverified full braking: the nominal's acceleration (never more), with the
@@ -637,12 +669,15 @@ def _drive_through(inp: RevisionInput, gate: _Gate, steer_rad: float, response: 
     two options without the margin, the one predicted to touch nobody beats the one predicted to touch
     (encounters: a cyclist 0.6 m short of the passing ego's flank, braking stopped in its path). If it
     touches even the sets without the clearance, the same tie-break is made on the obstacles' *estimated*
-    motion alone (:data:`_MEAN_MOTION`: no braking, sideways or sigma spread): sent if passing keeps the
-    clearance to it while full braking touches it even so (encounters crossing #249: a cyclist whose
-    sets' spread was wider than the passing margin, so nothing verified, and full braking arrived at the
-    crossing point with them, at fault; holding the speed passed in front of them). Judged without the
-    clearance for passing too, it passed on a margin of centimetres one step and braked the next (crossing
-    #32: the contact came earlier and faster)."""
+    motion alone (:data:`_MEAN_MOTION`: no braking, sideways or sigma spread, no clearance): sent if
+    passing touches nobody's while full braking does (encounters crossing #249: a cyclist whose sets'
+    spread was wider than the passing margin, so nothing verified, and full braking arrived at the crossing
+    point with them, at fault; holding the speed passed in front of them). The clearance is left out here
+    for both: in crossing #32 and #130 the nominal passed a cyclist by 3-4 cm and nothing with more margin
+    existed short of more throttle than the nominal (which no fallback may send); with the clearance kept
+    for passing the ego braked into them, at fault, where without revision it had not touched them. (That
+    variant once made #32 worse, passing one step and braking the next; that was with the first frame's
+    full braking on an unmeasured velocity, which :func:`_unmeasured_standing` no longer sends.)"""
     if not inp.params.gatekeeper:
         return False
     a_min = inp.limits.accel_min_mps2
@@ -657,7 +692,7 @@ def _drive_through(inp: RevisionInput, gate: _Gate, steer_rad: float, response: 
                 return False
             how = "touches no predicted motion (without the clearance), full braking does"
         elif gate.ok_through(a, t_s, mean_only=True) and not gate.ok(a_min, t_s, mean_only=True):
-            how = "keeps the clearance to everyone's estimated motion, full braking touches it"
+            how = "touches nobody's estimated motion, full braking does"
         else:
             return False
     response.update(accel_mps2=a, steer_rad=steer_rad, status="fallback", active=[],
@@ -774,7 +809,8 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
     # violation" stage here (collision rows softened too) was tried and measured: it pulled a stopped ego
     # away from a car creeping up behind, but it raised the SUMO experiment's at-fault runs from 3 to 6-8
     # of 50 (it drove into leaders), so braking it is.
-    if _drive_through(inp, gate, steer_brake, response, reason):
+    if _unmeasured_standing(inp, parts, gate, response, reason) \
+            or _drive_through(inp, gate, steer_brake, response, reason):
         return response
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",
                     reason=f"{reason}; maximum braking{where} (no command verified)", active=[])

@@ -24,8 +24,8 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["BOX_COLUMNS", "DEFAULT_MARGIN_RATIO", "KIND_DETECTED", "KIND_SUPPLEMENTARY", "MOTION_COLUMNS",
            "OBSTACLE_COLUMNS", "SCENE_COLUMNS", "SUPPLEMENTARY_COLUMNS", "TRACKED_OBSTACLE_COLUMNS",
-           "box_corners", "box_polygons", "boxes_corners", "ellipse_axes", "overlapping_pairs",
-           "rectangles_overlap"]
+           "UNKNOWN_SPEED_SIGMA_MPS", "box_corners", "box_polygons", "boxes_corners", "ellipse_axes",
+           "overlapping_pairs", "rectangles_overlap"]
 
 BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad", "vx_mps", "vy_mps", "kind")
 OBSTACLE_COLUMNS = BOX_COLUMNS[:7]  # what the revision core reads of an obstacle
@@ -36,6 +36,9 @@ OBSTACLE_COLUMNS = BOX_COLUMNS[:7]  # what the revision core reads of an obstacl
 MOTION_COLUMNS = ("ax_mps2", "ay_mps2", "v_sigma_mps", "a_sigma_mps2")
 TRACKED_OBSTACLE_COLUMNS = OBSTACLE_COLUMNS + MOTION_COLUMNS
 SCENE_COLUMNS = BOX_COLUMNS + MOTION_COLUMNS
+#: A ``v_sigma_mps`` at or above this says no velocity has been measured yet: a new track's first frame (the
+#: hub's tracker starts a track at 20 m/s; one more frame with a camera's noise brings it under 2 m/s).
+UNKNOWN_SPEED_SIGMA_MPS = 10.0
 SUPPLEMENTARY_COLUMNS = BOX_COLUMNS[:5]
 KIND_DETECTED = 0.0
 KIND_SUPPLEMENTARY = 1.0

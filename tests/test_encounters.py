@@ -112,3 +112,17 @@ def test_command_json_worst_cases_and_jobs_invariance(tmp_path, capsys):
     assert doc2["encounters"] == doc["encounters"]
     for arm in ("with_revision", "without_revision"):
         assert doc2[arm] == doc[arm]
+
+
+def test_a_crossing_cyclist_the_nominal_passes_is_passed_not_braked_into():
+    """Crossing #32 of seed 1: a cyclist crosses 27.6 m ahead of the ego at 17.87 m/s. Without revision the
+    nominal passes in front of it (by centimetres); full braking stops in its path and the ego is at fault.
+    With revision it was at fault too: it braked on the cyclist's first frame (its velocity not yet
+    measured), which lost the pass, and on the estimated motion it demanded the clearance of passing that
+    no option short of more throttle than the nominal had. Now it passes (tests/test_gatekeeper.py has both
+    decisions on their own)."""
+    sc = scenario_mod.parse(enc.encounter(1, "crossing", 32))
+    assert enc.oracle(sc, ("brake",))[0].event == "contact:cyclist"
+    assert not enc.run_off_direct(sc)["collision"]
+    res = run(sc, "full")
+    assert enc.judge(res) is None and not res.collisions

@@ -351,3 +351,49 @@ def test_passing_a_crossing_cyclist_on_its_estimated_motion_beats_braking_into_i
         return False
 
     assert contact(-6.0) and not contact(-0.97)
+
+
+def _crossing_32(cyclist: dict, x_m: float = 40.0) -> dict:
+    """Encounters crossing #32 (seed 1): the ego at 17.87 m/s, a cyclist 27.6 m ahead and 7.9 m to the
+    right crossing toward the ego's lane (3.56 m/s at 72 deg); the nominal holds the speed."""
+    return {"ego": ego(17.87, x_m=x_m, y_m=3.5, steer_rad=0.0, accel_mps2=0.0),
+            "nominal": {"accel_mps2": 0.0, "steer_rad": 0.0}, "obstacles": [cyclist],
+            "road": {"centerline": [[0.0, 0.0], [220.0, 0.0]], "left_m": 6.14, "right_m": -2.323},
+            "limits": {"accel_min_mps2": -6.0}, "mode": "full"}
+
+
+def _cyclist(x_m: float, y_m: float, vx: float, vy: float, v_sigma: float) -> dict:
+    return {"x_m": x_m, "y_m": y_m, "yaw_rad": 1.265, "length_m": 1.8, "width_m": 0.7, "vx_mps": vx,
+            "vy_mps": vy, "v_sigma_mps": v_sigma, "a_sigma_mps2": 4.0}
+
+
+def test_a_new_track_without_a_velocity_gets_the_nominal_for_its_first_frame_not_full_braking():
+    """Crossing #32 at t = 0: the cyclist's track is one frame old, its velocity unknown (the tracker's
+    prior sigma, 20 m/s), so its motion sets cover everything and nothing verifies. Full braking on that
+    guess lost the pass in front of it (one frame of -6 m/s^2 through the lag; the ego then stopped in
+    its path, at fault). Standing where it is seen, it leaves the nominal verified: the nominal is sent for
+    this frame."""
+    new = _cyclist(67.584, -4.359, 0.0, 0.0, 20.0)
+    out = revise(_crossing_32(new))
+    assert out["accel_mps2"] == 0.0 and "no velocity measured yet" in out["reason"], out
+    # A new track that blocks the nominal even standing still gets the braking: a car first seen standing
+    # 20 m ahead in the ego's lane.
+    blocking = {**car(60.0, 3.5), "v_sigma_mps": 20.0, "a_sigma_mps2": 4.0}
+    out = revise({**_crossing_32(new), "obstacles": [blocking]})
+    assert out["accel_mps2"] == -6.0 and "no velocity measured yet" not in out["reason"], out
+    # One frame later the velocity is measured: the rule has nothing to say.
+    known = _cyclist(67.637, -4.189, 1.072, 3.389, 0.105)
+    out = revise(_crossing_32(known, x_m=40.894))
+    assert "no velocity measured yet" not in out["reason"], out
+
+
+def test_passing_that_touches_no_estimated_motion_beats_braking_that_does_without_the_clearance():
+    """Crossing #32 at 0.05 s (the velocity now measured): holding the speed passes the cyclist by
+    centimetres and no option short of more throttle than the nominal passes by more; full braking stops
+    in its path. Neither keeps the clearance, nothing verifies: the one touching nobody's estimated
+    motion is sent (with the clearance demanded of passing too, the ego braked into the cyclist, at fault,
+    where without revision it had not touched it). The whole encounter, in the world:
+    tests/test_encounters.py."""
+    req = _crossing_32(_cyclist(67.637, -4.189, 1.072, 3.389, 0.105), x_m=40.894)
+    out = revise(req)
+    assert out["accel_mps2"] == 0.0 and "estimated motion" in out["reason"], out
