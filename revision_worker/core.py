@@ -34,9 +34,12 @@
    d. collision rows hard, road rows *soft* (one slack, a linear exact penalty): a sideways escape off
       the road, taken only if step 7 verifies it;
    e. the backup: maximum braking with the wheel following the road at the current offset (straight
-      without a road) -- unless no braking verifies and the nominal's acceleration along the road, held
-      through the whole horizon, does (:func:`_drive_through`: passing before a crossing pedestrian
-      arrives, where braking would arrive just in time to meet them).
+      without a road) -- unless no braking verifies and either some obstacle near is a track whose
+      velocity is not measured yet and the nominal verifies with it standing where seen (its first frame:
+      :func:`_unmeasured_standing`, one frame of the nominal instead of full braking on the tracker's
+      prior), or the nominal's acceleration along the road, held through the whole horizon, passes
+      (:func:`_drive_through`: passing before a crossing pedestrian arrives, where braking would arrive
+      just in time to meet them).
 
 7. **The gatekeeper** (:mod:`revision_worker.gatekeeper`, compiled in
    :mod:`revision_worker.gatekeeper_kernel`): in modes "obstacles" and "full" every command that goes
