@@ -198,7 +198,13 @@ _LAST_BRAKING_STEER: tuple[Any, Any, float] = (None, None, 0.0)  # (inp, road, s
 
 
 def braking_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float:
-    """The wheel while braking hard: along the road at the current offset, straight without a road.
+    """The wheel while braking hard: along the road at the current offset, straight without a road, and the
+    nominal's where the road is not the lane the ego follows: its heading more than the gatekeeper's
+    ``aligned_rad`` (30 deg) off the road's. At an intersection the road lookup (by position) can hand the
+    ego a connector it is not taking: recorded Peachtree traffic, a right-turn connector 31-44 deg off an
+    ego whose planner went straight and then left, and following it meant full lock to the right for
+    0.7 s and 1.4 m off the drivable area. The planner knows where the ego is going; braking along its
+    wheel keeps that.
 
     The last answer is kept (for these very ``inp`` and ``road`` objects): a fallback asks for it once per
     stage and clamp (:func:`_no_more_aggressive`), ~20 us of path lookups each time."""
@@ -209,9 +215,14 @@ def braking_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float:
     if last[0] is inp and last[1] is road:
         return last[2]
     ego = inp.ego
+    lim = inp.limits.steer_max_rad
+    if abs(road.mu_rad) > GATEKEEPER.aligned_rad:
+        steer = min(max(inp.nominal_steer_rad, -lim), lim)
+        _LAST_BRAKING_STEER = (inp, road, steer)
+        return steer
     kappa = float(lookahead_curvature(inp.road.path, road.s_m, float(ego[4])))
     steer = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]), float(ego[3]),
-                                   float(ego[6]), inp.limits.steer_max_rad, curvature_1pm=kappa)
+                                   float(ego[6]), lim, curvature_1pm=kappa)
     _LAST_BRAKING_STEER = (inp, road, steer)
     return steer
 

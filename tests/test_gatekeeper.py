@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -397,3 +398,26 @@ def test_passing_that_touches_no_estimated_motion_beats_braking_that_does_withou
     req = _crossing_32(_cyclist(67.637, -4.189, 1.072, 3.389, 0.105), x_m=40.894)
     out = revise(req)
     assert out["accel_mps2"] == 0.0 and "estimated motion" in out["reason"], out
+
+
+def test_braking_keeps_the_nominal_wheel_on_a_road_that_is_not_the_egos_lane():
+    """At an intersection the road lookup (by position) can hand the ego a connector it is not taking
+    (recorded Peachtree traffic: a right-turn connector 31-44 deg off an ego going straight; the braking
+    wheel "following the road" was full lock to the right, 1.4 m off the drivable area). A road more than
+    ``aligned_rad`` off the ego's heading is not its lane: braking keeps the nominal's wheel. On a road it
+    is aligned with, the braking wheel still follows the road."""
+    blocked = [car(9.0, 0.0)]  # a stopped car 9 m ahead of an ego at 10 m/s: nothing verifies
+    heading = math.radians(-35.0)  # a connector turning away to the right
+    connector = {"centerline": [[-20.0 * math.cos(heading), -20.0 * math.sin(heading)],
+                                [20.0 * math.cos(heading), 20.0 * math.sin(heading)]],
+                 "left_m": 3.0, "right_m": -3.0}
+    base = {"ego": ego(10.0), "obstacles": blocked, "nominal": {"accel_mps2": 0.0, "steer_rad": 0.05},
+            "limits": {"accel_min_mps2": -6.0}, "mode": "full"}
+    out = revise({**base, "road": connector})
+    assert out["accel_mps2"] == -6.0 and out["steer_rad"] == pytest.approx(0.05), out
+    # The same connector turned only 10 deg: the ego's lane, its wheel follows it (turning right).
+    heading = math.radians(-10.0)
+    aligned = {**connector, "centerline": [[-20.0 * math.cos(heading), -20.0 * math.sin(heading)],
+                                           [20.0 * math.cos(heading), 20.0 * math.sin(heading)]]}
+    out = revise({**base, "road": aligned})
+    assert out["accel_mps2"] == -6.0 and out["steer_rad"] < -0.1, out
