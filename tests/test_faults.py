@@ -244,8 +244,12 @@ def test_a_frozen_workers_vehicles_are_taken_over_and_its_late_answers_are_harml
             if ev["cont"] <= t <= ev["rejoined"] + 0.5 and m.get("worker") == VICTIM]
     for t, m in late:  # what it sends after the freeze: a fallback, or a revision on fresh inputs
         if m["status"] != "fallback":
+            # Age on arrival here: the worker judged the frame fresh when it decided, and this machine's own
+            # stalls (the ambient yardstick, as for the takeover above) come on top. A revision on the frame
+            # from before the freeze would be FREEZE_S (1 s) old, far beyond either.
             age_s = t - m["perception_stamp_ns"] * 1e-9
-            assert age_s <= INPUT_STALE_S, f"revision on a {age_s:.2f} s old frame after the freeze"
+            assert age_s <= INPUT_STALE_S + slack, \
+                f"revision on a {age_s:.2f} s old frame after the freeze (ambient slack {slack:.2f} s)"
     assert ev["rejoined"] - ev["cont"] < 3.0
 
 
