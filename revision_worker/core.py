@@ -218,11 +218,10 @@ def braking_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float:
     lim = inp.limits.steer_max_rad
     if abs(road.mu_rad) > GATEKEEPER.aligned_rad:
         steer = min(max(inp.nominal_steer_rad, -lim), lim)
-        _LAST_BRAKING_STEER = (inp, road, steer)
-        return steer
-    kappa = float(lookahead_curvature(inp.road.path, road.s_m, float(ego[4])))
-    steer = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]), float(ego[3]),
-                                   float(ego[6]), lim, curvature_1pm=kappa)
+    else:
+        kappa = float(lookahead_curvature(inp.road.path, road.s_m, float(ego[4])))
+        steer = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]),
+                                       float(ego[3]), float(ego[6]), lim, curvature_1pm=kappa)
     _LAST_BRAKING_STEER = (inp, road, steer)
     return steer
 
@@ -485,7 +484,7 @@ class _Gate:
         estimated motion (:data:`_MEAN_MOTION`, without the clearance); either leaves :attr:`last` as it
         was."""
         if mean_only:
-            return self._ok_with(accel_mps2, tan_steer, clearance_ratio=0.0, **_MEAN_MOTION)
+            return self._ok_with(accel_mps2, tan_steer, **_MEAN_MOTION)
         if contact_only:
             return self._ok_with(accel_mps2, tan_steer, clearance_ratio=0.0)
         return bool(self.check(np.array([accel_mps2]), np.array([tan_steer])).verified[0])
@@ -495,7 +494,7 @@ class _Gate:
         """The candidate held for the whole horizon, no braking backup after it: clear of every motion
         set? (:func:`_drive_through`; ``contact_only``: without the clearance; ``mean_only``: against the
         estimated motion alone, without the clearance; leaves :attr:`last` as it was)."""
-        changes = dict(_MEAN_MOTION, clearance_ratio=0.0) if mean_only else \
+        changes = dict(_MEAN_MOTION) if mean_only else \
             {"clearance_ratio": 0.0 if contact_only else self.prm.clearance_ratio}
         return self._ok_with(accel_mps2, tan_steer, hold_s=self.steps * self.prm.dt_s, **changes)
 
@@ -537,8 +536,9 @@ class _Gate:
 
 
 #: The obstacles' *estimated* motion, without the sets' spread (no braking or sideways bound, no velocity
-#: sigmas): :func:`_drive_through`'s last tie-break between passing and full braking.
-_MEAN_MOTION = {"sigma_k": 0.0, "lateral_ratio": 0.0, "brake_ratio": 0.0}
+#: sigmas) and without the clearance: :func:`_drive_through`'s last tie-break between passing and full
+#: braking, both judged alike.
+_MEAN_MOTION = {"sigma_k": 0.0, "lateral_ratio": 0.0, "brake_ratio": 0.0, "clearance_ratio": 0.0}
 #: The GatekeeperParams fields a gate's kept obstacle sets do not depend on
 #: (``gatekeeper_kernel.obstacle_sets``): a variant changing only these reuses them, any other builds its own.
 _KEEPS_SETS = frozenset({"hold_s", "clearance_ratio"})
