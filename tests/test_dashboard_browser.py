@@ -46,7 +46,7 @@ TWO_FRAMES_MS = ("() => new Promise(r => { const t = performance.now(); "
 def start_fleet(procs: Procs, vehicles: int, replay_dir: Path) -> tuple[str, str]:
     """``revisor up`` without dashboard + ``revisor dashboard``: (endpoint, dashboard url)."""
     up = procs.revisor("up", "up", "--no-dashboard", "--listen", "tcp/127.0.0.1:0",
-                       "--vehicles", str(vehicles), "--duration", "150")
+                       "--vehicles", str(vehicles), "--duration", "400")
     endpoint = procs.wait_line(up, "revisor up: endpoint ", 60.0).split()[3]
     dash = procs.revisor("dashboard", "dashboard", "--connect", endpoint, "--port", "0",
                          "--replay-dir", str(replay_dir))
@@ -68,6 +68,12 @@ def warm_up(pg, timeout_s: float = 30.0) -> None:
         print(f"WebGL warm-up: animation frames still slow after {timeout_s:g} s, going on")
 
 
+# Loading the page is not what these tests judge. On a 2-core CI machine under a 50-vehicle fleet the
+# renderer gets little CPU: viser's bundle took 22 s to open its websocket there, and a 30 s bound on the
+# first canvas failed although the page came up. The scene's rate and pixels are judged once it is loaded.
+PAGE_LOAD_TIMEOUT_MS = 120_000
+
+
 @contextlib.contextmanager
 def browser_page(url: str, warm: bool = True):
     """A headless Chromium page on the dashboard (warmed up unless ``warm`` is False: no pixels to judge);
@@ -81,12 +87,15 @@ def browser_page(url: str, warm: bool = True):
                                                    viewport={"width": 1280, "height": 800})
         try:
             pg = ctx.pages[0]
+            pg.set_default_timeout(PAGE_LOAD_TIMEOUT_MS)  # a starved renderer is slow, not wrong
             frames: list[float] = []
             pg.on("websocket", lambda ws: ws.on("framereceived", lambda _payload: frames.append(time.time())))
             pg.ws_frames = frames  # type: ignore[attr-defined]
+            t_load = time.monotonic()
             pg.goto(url, wait_until="domcontentloaded")
             pg.wait_for_selector("canvas", state="attached")
-            pg.get_by_role("button", name="Pause").wait_for(timeout=30_000)  # GUI arrived => scene arrived
+            pg.get_by_role("button", name="Pause").wait_for()  # GUI arrived => scene arrived
+            print(f"dashboard page loaded in {time.monotonic() - t_load:.1f} s")
             if warm:
                 warm_up(pg)
             close_notification(pg)
