@@ -71,11 +71,13 @@ from revision_worker.gatekeeper import (
     GatekeeperParams,
     ObstacleSets,
     Verdict,
+    along_road,
     ego_rollout,
     followers_behind,
     horizon_steps,
     lookahead_curvature,
     obstacle_sets,
+    responsibility_lateral_m,
     verify,
 )
 from revision_worker.qp import QpSolver
@@ -751,7 +753,11 @@ def _rear_followers(inp: RevisionInput, parts: Assembled, idx: np.ndarray) -> np
     same = np.cos(heading - float(ego[2])) >= math.cos(GATEKEEPER.follower_angle_rad)
     road = parts.road
     mu = road.mu_rad if road is not None else 0.0
-    return followers_behind(b.d1[idx], b.d2[idx], same, float(ego[4]), float(ego[5]), obs[:, 3],
+    # sideways offsets as the gatekeeper's rule reads them: across the road where both follow it
+    path = inp.road.path if inp.road is not None else None
+    rows = along_road(obs, heading, speed > 1e-3, path, GATEKEEPER) if path is not None and len(idx) else None
+    d_lat = responsibility_lateral_m(ego, obs, path, rows, GATEKEEPER, mu)
+    return followers_behind(b.d1[idx], d_lat, same, float(ego[4]), float(ego[5]), obs[:, 3],
                             _lateral_speed_mps(inp, road), GATEKEEPER, mu, obs[:, 2])
 
 

@@ -446,6 +446,58 @@ def followers_behind(d_lon: np.ndarray, d_lat: np.ndarray, same_dir: np.ndarray,
             & ~toward)
 
 
+class RoadRows(NamedTuple):
+    """The moving obstacles that move along the road (or against it) within ``aligned_rad``, inside the
+    road window: their rows and Frenet coordinates (:func:`along_road`)."""
+    rows: list[int]
+    s_m: np.ndarray
+    d_m: np.ndarray
+    dpsi: np.ndarray  # their heading relative to the road's there
+    heading_rad: np.ndarray  # the road's heading there
+
+
+def along_road(obs: np.ndarray, heading: np.ndarray, moving: np.ndarray, road: ReferencePath,
+                prm: GatekeeperParams) -> RoadRows:
+    rows, s0, d0, dpsi_, road_h = [], [], [], [], []
+    for i in np.flatnonzero(moving).tolist():
+        pr = road.project(float(obs[i, 0]), float(obs[i, 1]))
+        dpsi = math.remainder(float(heading[i]) - pr.heading_rad, math.tau)
+        if prm.aligned_rad < abs(dpsi) < math.pi - prm.aligned_rad:
+            continue  # crossing the road: a straight line
+        if not road.closed and not 0.0 <= pr.s_m <= road.length_m:
+            continue  # beyond the window's ends its Frenet frame is extrapolated, not the road
+        rows.append(i)
+        s0.append(pr.s_m)
+        d0.append(pr.d_m)
+        dpsi_.append(dpsi)
+        road_h.append(pr.heading_rad)
+    return RoadRows(rows, np.array(s0), np.array(d0), np.array(dpsi_), np.array(road_h))
+
+
+def responsibility_lateral_m(ego: np.ndarray, obs: np.ndarray, road: ReferencePath | None,
+                             road_rows: RoadRows | None, prm: GatekeeperParams,
+                             ego_heading_error_rad: float) -> np.ndarray:
+    """(N,) each obstacle's sideways offset from the ego (+ left) as the responsibility rule reads it (right
+    behind, off to a side, which side): across the road (the Frenet ``d`` of the obstacle minus the ego's)
+    for an obstacle moving along the road while the ego follows it too (within ``aligned_rad``), else across
+    the ego's own heading. The ego's body frame misreads a follower in the same lane once the ego is turned:
+    0.05 rad of yaw puts a car 20 m behind 1 m to the side, and on a curve the bend does the same, while
+    the rollouts' sideways moves are measured across the road (encounters crossing #1253: braking in lane
+    refused for the follower right behind, read as off to the side the rollout moved toward)."""
+    ex, ey, eyaw = float(ego[0]), float(ego[1]), float(ego[2])
+    c, s = math.cos(eyaw), math.sin(eyaw)
+    d_lat = c * (obs[:, 1] - ey) - s * (obs[:, 0] - ex)
+    if road is None or road_rows is None or not road_rows.rows \
+            or abs(ego_heading_error_rad) > prm.aligned_rad:
+        return d_lat
+    pe = road.project(ex, ey)
+    if not road.closed and not 0.0 <= pe.s_m <= road.length_m:
+        return d_lat
+    d_lat = d_lat.copy()
+    d_lat[np.array(road_rows.rows)] = road_rows.d_m - pe.d_m
+    return d_lat
+
+
 def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road: ReferencePath | None,
                   prm: GatekeeperParams, steps: int, ego_lateral_mps: float = 0.0,
                   ego_heading_error_rad: float = 0.0) -> ObstacleSets:
@@ -479,7 +531,8 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     ex, ey, eyaw, _, elen, ewid = (float(v) for v in ego[:6])
     c, s = math.cos(eyaw), math.sin(eyaw)
     d_lon = c * (x - ex) + s * (y - ey)
-    d_lat = c * (y - ey) - s * (x - ex)
+    road_rows = along_road(obs, heading, moving, road, prm) if road is not None and n else None
+    d_lat = responsibility_lateral_m(ego, obs, road, road_rows, prm, ego_heading_error_rad)
     same_dir = np.cos(heading - eyaw) >= math.cos(prm.follower_angle_rad)
     behind = same_dir & (d_lon < 0.0)
     toward = moving_toward(d_lat, ewid, ego_lateral_mps, ego_heading_error_rad, prm)
@@ -513,32 +566,21 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     px = x[:, None] + s_mid * ch[:, None]
     py = y[:, None] + s_mid * sh[:, None]
     pyaw = np.broadcast_to(np.where(sideways, heading, box_yaw)[:, None], px.shape).copy()
-    if road is not None and n:
+    rows: list[int] = []
+    if road is not None and road_rows is not None and road_rows.rows:
         # Along the road (module docstring), all such obstacles in one vectorised pass.
-        rows, s0, d0, cos_psi, v_d, road_h = [], [], [], [], [], []
-        for i in np.flatnonzero(moving).tolist():
-            pr = road.project(float(x[i]), float(y[i]))
-            dpsi = math.remainder(float(heading[i]) - pr.heading_rad, math.tau)
-            if prm.aligned_rad < abs(dpsi) < math.pi - prm.aligned_rad:
-                continue  # crossing the road: a straight line
-            if not road.closed and not 0.0 <= pr.s_m <= road.length_m:
-                continue  # beyond the window's ends its Frenet frame is extrapolated, not the road
-            rows.append(i)
-            s0.append(pr.s_m)
-            d0.append(pr.d_m)
-            cos_psi.append(math.cos(dpsi))  # < 0: oncoming
-            v_d.append(float(speed[i]) * math.sin(dpsi))
-            road_h.append(pr.heading_rad)
-        if rows:
-            r = np.array(rows)
-            # Its sideways speed relative to the road persists (a cut-in in progress), up to a lane change
-            # of ``lane_change_ratio`` x its width.
-            cap = (prm.lane_change_ratio * width[r])[:, None]
-            d_t = np.array(d0)[:, None] + np.minimum(np.maximum(np.array(v_d)[:, None] * tt, -cap), cap)
-            rx, ry, th = road.poses_at(np.array(s0)[:, None] + np.array(cos_psi)[:, None] * s_mid[r], d_t)
-            px[r], py[r] = rx, ry
-            # the box keeps its yaw relative to the road
-            pyaw[r] = th + (box_yaw[r] - np.array(road_h))[:, None]
+        rows = road_rows.rows
+        r = np.array(rows)
+        cos_psi = np.cos(road_rows.dpsi)  # < 0: oncoming
+        v_d = speed[r] * np.sin(road_rows.dpsi)
+        # Its sideways speed relative to the road persists (a cut-in in progress), up to a lane change
+        # of ``lane_change_ratio`` x its width.
+        cap = (prm.lane_change_ratio * width[r])[:, None]
+        d_t = road_rows.d_m[:, None] + np.minimum(np.maximum(v_d[:, None] * tt, -cap), cap)
+        rx, ry, th = road.poses_at(road_rows.s_m[:, None] + cos_psi[:, None] * s_mid[r], d_t)
+        px[r], py[r] = rx, ry
+        # the box keeps its yaw relative to the road
+        pyaw[r] = th + (box_yaw[r] - road_rows.heading_rad)[:, None]
     # Responsibility: followers in the ego's lane (module docstring).
     follower = followers_behind(d_lon, d_lat, same_dir, elen, ewid, width, ego_lateral_mps, prm,
                                 ego_heading_error_rad, length)
@@ -547,8 +589,8 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     # Vehicles behind in the lane the ego is moving over into: standing does not absolve it of them.
     cut_in = behind & toward
     oncoming = moving & (np.cos(heading - eyaw) <= -math.cos(prm.follower_angle_rad))
-    if road is not None and n and rows:  # along the road against its direction (oncoming_mask)
-        oncoming[np.array(rows)] |= np.array(cos_psi) < 0.0
+    if rows:  # along the road against its direction (oncoming_mask)
+        oncoming[np.array(rows)] |= cos_psi < 0.0
     # Side followers: wholly behind, heading the ego's way, in another lane, the ego not moving over toward
     # them now; absolved per candidate in :func:`verify`.
     side = same_dir & (d_lon + 0.5 * length < -0.5 * elen) & ~follower & ~toward
@@ -590,14 +632,18 @@ def _toward_side(ego: np.ndarray, rollout: Backup, tan_steer: np.ndarray, side: 
                  prm: GatekeeperParams) -> np.ndarray:
     """(C, N', K + 1): by step k the rollout's body reaches toward the side ``side`` (N',) (+1 left) more
     than ``drive_off_lateral_ratio`` x its width farther than at the start (:func:`body_reach_m`), or the
-    candidate's wheel is turned toward it by more than ``drive_off_steer_rad``: the side-follower rule of
-    the module docstring."""
+    candidate's wheel is turned toward it by more than ``drive_off_steer_rad``, both as it is and beyond
+    the wheel that straightens the ego along the road (minus its heading error there): the side-follower
+    rule of the module docstring. Straightening is no move toward that side: an ego turned 0.23 rad to the
+    right of its lane, braking with the wheel 0.23 rad to the left to follow the road again, had its
+    follower behind-left counted as cut in front of, so braking in lane was refused and the ego went on
+    into a pedestrian's path (encounters crossing #1253)."""
     tol = prm.drive_off_lateral_ratio * float(ego[5])
     mu0 = rollout.heading_rel_rad[:, :1][:, None, :]
     moved = body_reach_m(rollout.lateral_m[:, None, :], rollout.heading_rel_rad[:, None, :],
                          side[None, :, None], mu0, float(ego[4]), float(ego[5])) > tol
     wheel = np.arctan(np.asarray(tan_steer, dtype=np.float64))[:, None, None] * side[None, :, None]
-    return moved | (wheel > prm.drive_off_steer_rad)
+    return moved | (np.minimum(wheel, wheel + mu0 * side[None, :, None]) > prm.drive_off_steer_rad)
 
 
 def separation_m(ax_, ay_, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> np.ndarray:

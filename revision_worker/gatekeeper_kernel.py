@@ -251,6 +251,13 @@ def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, headin
     considered[:] = True  # side_f: side followers (gatekeeper.obstacle_sets)
     side_s = np.ones(n)
     ce, se = math.cos(yaw0), math.sin(yaw0)
+    # the responsibility rule reads offsets across the road where both follow it
+    # (gatekeeper.responsibility_lateral_m)
+    ego_on_road = False
+    d_ego = 0.0
+    if has_road and abs(heading_err) <= aligned:
+        s_ego, d_ego, _ = _project(x0, y0, start, seg_dir, seg_len, heading_v, cum, closed)
+        ego_on_road = closed or 0.0 <= s_ego <= length
     for i in range(n):
         x, y, length_o, width, yaw = obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3], obs[i, 4]
         vx, vy = obs[i, 5], obs[i, 6]
@@ -268,8 +275,18 @@ def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, headin
         t_stop = v_lo / max(brake, 1e-6)
         v_hi = speed + sigma_k * v_sig
         a_hi = max(a_along, 0.0)
+        aligned_road = False
+        s0 = d0 = cos_psi = v_d = road_h = 0.0
+        if has_road and moving:
+            s0, d0, road_h = _project(x, y, start, seg_dir, seg_len, heading_v, cum, closed)
+            dpsi = _remainder(heading - road_h)
+            inside = closed or 0.0 <= s0 <= length  # beyond the window: its Frenet frame is made up
+            if inside and not (aligned < abs(dpsi) < math.pi - aligned):
+                aligned_road = True
+                cos_psi = math.cos(dpsi)
+                v_d = speed * math.sin(dpsi)
         d_lon = ce * (x - x0) + se * (y - y0)
-        d_lat = ce * (y - y0) - se * (x - x0)
+        d_lat = d0 - d_ego if aligned_road and ego_on_road else ce * (y - y0) - se * (x - x0)
         same_dir = math.cos(heading - yaw0) >= math.cos(foll_angle)
         behind = same_dir and d_lon < 0.0
         # the ego moving over toward it (gatekeeper.moving_toward)
@@ -284,16 +301,6 @@ def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, headin
         sideways = rel > 0.25 * math.pi and rel < 0.75 * math.pi and moving
         l_along = width if sideways else length_o
         w_across = length_o if sideways else width
-        aligned_road = False
-        s0 = d0 = cos_psi = v_d = road_h = 0.0
-        if has_road and moving:
-            s0, d0, road_h = _project(x, y, start, seg_dir, seg_len, heading_v, cum, closed)
-            dpsi = _remainder(heading - road_h)
-            inside = closed or 0.0 <= s0 <= length  # beyond the window: its Frenet frame is made up
-            if inside and not (aligned < abs(dpsi) < math.pi - aligned):
-                aligned_road = True
-                cos_psi = math.cos(dpsi)
-                v_d = speed * math.sin(dpsi)
         cap = lc_ratio * width
         # responsibility: followers behind (gatekeeper.followers_behind)
         cut_in[i] = behind and toward
@@ -477,7 +484,10 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
                         mu_k = mu
                     reach = (lat_k * side_s[i] + 0.5 * elen * abs(math.sin(mu_k))
                              + 0.5 * ewid * math.cos(mu_k) - reach0)
-                    toward_i = reach > drive_off_tol or math.atan(cand_t[c]) * side_s[i] > drive_off_steer
+                    # the wheel toward it, also beyond straightening along the road (gatekeeper._toward_side)
+                    w_side = math.atan(cand_t[c]) * side_s[i]
+                    toward_i = reach > drive_off_tol or \
+                        min(w_side, w_side + mu_start * side_s[i]) > drive_off_steer
                 if away and absolvable and not (standing_toward and off_line[i] and toward_i) \
                         and _overlap(x0, y0, yaw0, ehl, ehw, sx_[i, k], sy_[i, k], syaw[i, k], shl[i, k],
                                      shw[i, k]):
