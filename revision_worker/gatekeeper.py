@@ -223,7 +223,7 @@ class ObstacleSets(NamedTuple):
     cut_in: np.ndarray  # (N,) bool: behind, in the lane the ego moves over into (counted even standing)
     oncoming: np.ndarray  # (N,) bool: oncoming traffic (:func:`oncoming_mask`; never absolved while standing)
     side_follower: np.ndarray | None = None  # (N,) bool: wholly behind in another lane, heading its way
-    side_sign: np.ndarray | None = None  # (N,) +1 left of the ego, -1 right (its frame, now)
+    side_sign: np.ndarray | None = None  # (N,) +1 left of the ego, -1 right (responsibility_lateral_m, now)
     off_line: np.ndarray | None = None  # (N,) bool: centre beyond toward_offset_ratio x the ego's width
 
 

@@ -421,3 +421,19 @@ def test_braking_keeps_the_nominal_wheel_on_a_road_that_is_not_the_egos_lane():
                                            [20.0 * math.cos(heading), 20.0 * math.sin(heading)]]}
     out = revise({**base, "road": aligned})
     assert out["accel_mps2"] == -6.0 and out["steer_rad"] < -0.1, out
+
+
+
+def test_a_follower_in_the_lane_is_judged_across_the_road_and_straightening_is_no_move_toward_it():
+    """Encounters crossing #1253: the ego had swerved right, its heading 0.17-0.23 rad off its lane, a car
+    following 20 m behind in that lane (braking gently). Across the ego's own heading that car sat metres to
+    the ego's right; and braking with the wheel that turns the ego back along the road counted as turning
+    toward it. Braking in lane was refused (before: every wheel in scene B, the straightening one in scene
+    A) and the ego went on into a pedestrian. The responsibility rule now reads offsets across the road,
+    and the straightening wheel is no move toward the follower; a wheel beyond it still is."""
+    follower = car(-20.0, 0.0, vx=17.9, ax_mps2=-2.7, v_sigma_mps=0.03, a_sigma_mps2=0.8)
+    for yaw, y, wheel in ((-0.234, -1.24, -0.029), (-0.173, -0.46, -0.076)):  # scenes A, B (t 0.55, 0.35 s)
+        req = {"ego": ego(18.7, y_m=y, yaw_rad=yaw, steer_rad=wheel), "road": ROAD, "obstacles": [follower]}
+        for straightening_or_less in (-yaw, 0.0, wheel):
+            assert check(req, -6.0, straightening_or_less, drive_off=True), (yaw, straightening_or_less)
+        assert not check(req, -6.0, -yaw + 0.1, drive_off=True)  # beyond it: turning in front of the car
