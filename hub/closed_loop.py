@@ -349,7 +349,7 @@ def _party(road: ReferencePath, scenario: Scenario, t: np.ndarray, pose: np.ndar
     corners = [road.project(float(cx), float(cy)).d_m for cx, cy in box_corners(x, y, length_m, width_m, yaw)]
     return fault.Party(x, y, yaw, length_m, width_m, facts.lateral_speed_mps, facts.since_lane_change_s,
                        facts.changing_lane, None, fault.outside_lanes((min(corners), max(corners)), lanes),
-                       speed)
+                       speed, facts.lane, facts.lane_before)
 
 
 def judge(scenario: Scenario, trace: Mapping[str, np.ndarray], contact: Contact) -> dict[str, Any]:

@@ -29,6 +29,10 @@ are along the left normal of the ego's lane:
      cut in, i.e. changed lane within the last ``CUT_IN_WINDOW_S`` = 2 s or is still mid lane change;
    - ego in front: the ego is at fault only if it itself cut in within the last 2 s (or is mid lane
      change). Braking hard in its own lane never makes a leader at fault.
+   A cut-in is a lane change into the other's lane: where both parties' lanes are known
+   (``Party.lane``, ``Party.lane_before``), a move out of the other's lane (it left the lane the other is
+   in, or it has been in the other's lane since before the window and is now leaving it) is none: the one
+   behind in that lane had it ahead all along.
 5. **Same direction, side contact** (otherwise): the vehicle moving laterally toward the other is at fault.
    The ego is at fault iff its lateral speed toward the other exceeds ``LATERAL_SPEED_MPS`` = 0.3 m/s and
    is at least the other's lateral speed toward the ego.
@@ -80,6 +84,11 @@ class Party:
     link_has_prio: bool | None = None  # SUMO hasPrio of its junction approach link; None away from a junction
     outside_own_lanes: bool | None = None  # body beyond its own direction's lanes (rule 2a); None: unknown
     speed_mps: float = 0.0  # along its heading (rule 2c)
+    # Rule 4's cut-in is a lane change *into the other's lane*. The lane its centre is in now, and the one it
+    # was in before its last lane change (ids comparable between the two parties; None: unknown, and then
+    # any lane change within the window counts, as before these were known).
+    lane: str | None = None
+    lane_before: str | None = None
 
 
 @dataclass(frozen=True)
@@ -89,8 +98,20 @@ class Verdict:
     reason: str
 
 
-def _cut_in(p: Party) -> bool:
-    return p.changing_lane or p.since_lane_change_s <= CUT_IN_WINDOW_S
+def _cut_in(p: Party, other: Party) -> bool:
+    """``p`` cut in in front of (or behind) ``other``: a lane change in progress or within the window, unless
+    the lanes show it was a move *out of* the other's lane: it left the lane the other is in, or it has
+    been in the other's lane since before the window and is now leaving it. (Encounters hard_brake #117,
+    #1102, #1378: the ego swerved from its lane toward the next, stopped with its centre a few centimetres
+    over the lane line, and the follower in the ego's own lane ran into it. It was called the ego's
+    cut-in, though the follower had been behind it in that lane all along.)"""
+    if not (p.changing_lane or p.since_lane_change_s <= CUT_IN_WINDOW_S):
+        return False
+    if p.lane is None or other.lane is None:
+        return True
+    if p.lane_before is not None and p.lane_before == other.lane and p.lane != other.lane:
+        return False  # it left the other's lane
+    return not (p.lane == other.lane and p.since_lane_change_s > CUT_IN_WINDOW_S)
 
 
 def _toward(ego: Party, other: Party, d_lat: float) -> tuple[float, float]:
@@ -142,10 +163,10 @@ def classify(ego: Party, other: Party) -> Verdict:
                        else "equal rights, the other drove into the ego")
     if abs(d_lon) >= 0.5 * (ego.length_m + other.length_m) - REAR_END_OVERLAP_M:
         if d_lon > 0.0:
-            if _cut_in(other):
+            if _cut_in(other, ego):
                 return Verdict("rear_end_ego_behind", False, "the leader cut in within the last 2 s")
             return Verdict("rear_end_ego_behind", True, "ego hit its leader")
-        if _cut_in(ego):
+        if _cut_in(ego, other):
             return Verdict("rear_end_ego_ahead", True, "ego cut in front of the follower within 2 s")
         return Verdict("rear_end_ego_ahead", False, "the follower hit the ego")
     ego_toward, other_toward = _toward(ego, other, d_lat)
@@ -163,6 +184,8 @@ class LaneFacts(NamedTuple):
     since_lane_change_s: float  # inf: its lane never changed in the history
     changing_lane: bool
     lateral_speed_mps: float  # d's rate, left positive
+    lane: str | None = None  # the lane its centre is in now (the interval's index), None: unknown
+    lane_before: str | None = None  # ... before its last lane change (None: no change in the history)
 
 
 def lane_facts(t_s: Sequence[float], d_m: Sequence[float], boundaries_m: Sequence[float],
@@ -189,7 +212,8 @@ def lane_facts(t_s: Sequence[float], d_m: Sequence[float], boundaries_m: Sequenc
     k = min(k, len(t) - 2) if len(t) > 1 else 0
     lat_v = 0.0 if len(t) == 1 or t[-1] <= t[k] else float((d[-1] - d[k]) / (t[-1] - t[k]))
     straddles = bool(np.any(np.abs(bounds - d[-1]) < half_width_m))
-    return LaneFacts(since, straddles and abs(lat_v) > LATERAL_SPEED_MPS, lat_v)
+    before = None if not len(changed) else str(int(lane[int(changed[-1])]))
+    return LaneFacts(since, straddles and abs(lat_v) > LATERAL_SPEED_MPS, lat_v, str(int(lane[-1])), before)
 
 
 def outside_lanes(d_extent_m: tuple[float, float], lanes_m: tuple[float, float] | None) -> bool | None:

@@ -45,6 +45,37 @@ def test_being_rear_ended_is_not_the_ego_s_fault_unless_the_ego_cut_in_within_2_
     assert fault.classify(party(0, 0, changing=True), party(-gap, lat)).ego_at_fault
 
 
+def test_a_lane_change_out_of_the_others_lane_is_no_cut_in():
+    """Encounters hard_brake #117, #1102, #1378: the ego swerved toward the next lane, stopped with its centre
+    just over the lane line, and the follower in the ego's own lane ran into it. Leaving the follower's
+    lane is no cut-in in front of it; entering it is. Without lanes (None) any change counts, as before;
+    the same holds for a leader (the ego hitting a leader that is leaving its lane is the ego's fault)."""
+    follower = fault.Party(-4.4, -1.8, 0.0, 4.5, 1.8, 0.0, math.inf, False, lane="2")
+    left = party(0, 0, since=1.0)
+    for ego_lane, before, at_fault in (("3", "2", False), ("2", "3", True), ("3", None, True),
+                                      (None, None, True)):
+        ego = fault.Party(0.0, 0.0, 0.0, 4.5, 1.8, 0.0, 1.0, False, lane=ego_lane, lane_before=before)
+        v = fault.classify(ego, follower)
+        assert v.kind == "rear_end_ego_ahead" and v.ego_at_fault == at_fault, (ego_lane, before, v)
+    # in the follower's lane for longer than the window, straddling on the way out: no cut-in either
+    leaving = fault.Party(0.0, 0.0, 0.0, 4.5, 1.8, 0.3, 5.0, True, lane="2")
+    assert not fault.classify(leaving, follower).ego_at_fault
+    assert fault.classify(left, follower).ego_at_fault  # lanes unknown
+    # the leader leaving the ego's lane is no cut-in either: hitting it is the ego's fault
+    leader_out = fault.Party(4.4, 1.8, 0.0, 4.5, 1.8, 0.0, 1.0, False, lane="3", lane_before="2")
+    leader_in = fault.Party(4.4, 1.8, 0.0, 4.5, 1.8, 0.0, 1.0, False, lane="2", lane_before="3")
+    ego_in_2 = fault.Party(0.0, 0.0, 0.0, 4.5, 1.8, 0.0, math.inf, False, lane="2")
+    assert fault.classify(ego_in_2, leader_out).ego_at_fault
+    assert not fault.classify(ego_in_2, leader_in).ego_at_fault
+
+
+def test_lane_facts_name_the_lane_left_in_the_last_change():
+    t = np.arange(0.0, 3.0, 0.05)
+    d = np.minimum(0.0 + 2.0 * t, 3.5)  # from the lane (-2.5, 1.75] into (1.75, 5.25]
+    f = fault.lane_facts(t, d, BOUNDS, 0.9)
+    assert (f.lane, f.lane_before) == ("2", "1")
+
+
 def test_a_leader_braking_hard_in_its_lane_is_never_at_fault():
     v = fault.classify(party(0, 0, speed=20.0), party(4.4, 0.0, speed=2.0))
     assert v.ego_at_fault and v.reason == "ego hit its leader"
@@ -132,8 +163,8 @@ BOUNDS = (-2.5, 1.75, 5.25)
 def test_lane_facts_of_a_vehicle_that_never_changed_lane():
     t = np.arange(0.0, 3.0, 0.05)
     f = fault.lane_facts(t, np.full_like(t, 0.2), BOUNDS, 0.9)
-    assert f == fault.LaneFacts(math.inf, False, 0.0)
-    assert fault.lane_facts([1.0], [0.0], BOUNDS, 0.9) == fault.LaneFacts(math.inf, False, 0.0)
+    assert f == fault.LaneFacts(math.inf, False, 0.0, "1", None)
+    assert fault.lane_facts([1.0], [0.0], BOUNDS, 0.9) == fault.LaneFacts(math.inf, False, 0.0, "1", None)
 
 
 @laws

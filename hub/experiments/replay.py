@@ -286,7 +286,7 @@ def _party(road: ReferencePath, bounds: tuple[float, ...], hist: list[tuple[floa
     facts = (fault.lane_facts(t, d, bounds, 0.5 * width_m) if bounds
              else fault.LaneFacts(math.inf, False, fault.lane_facts(t, d, (0.0,), 0.0).lateral_speed_mps))
     return fault.Party(x, y, yaw, length_m, width_m, facts.lateral_speed_mps, facts.since_lane_change_s,
-                       facts.changing_lane, None, None, v)
+                       facts.changing_lane, None, None, v, facts.lane, facts.lane_before)
 
 
 def judge(world: ReplayWorld, contact: Contact) -> dict[str, Any]:

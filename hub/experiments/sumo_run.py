@@ -195,6 +195,7 @@ class SumoWorld:
         self._lane_paths: dict[str, tuple[ReferencePath, float, float] | None] = {}
         self._lane_chain: dict[str, list[str]] = {}
         self._lc: dict[str, tuple[str, int, float]] = {}  # vid -> (edge, lane index, t of last change)
+        self._lane_before: dict[str, str] = {}  # vid -> the lane it left in its last lane change
         self._prio: dict[str, bool] = {}  # vid -> hasPrio of its approach link at the next junction
         self._prev_xy: dict[str, tuple[float, float]] = {}
         self._pending: list[tuple[float, str, tuple]] = []  # (t, action, args)
@@ -319,6 +320,7 @@ class SumoWorld:
             self._lc[vid] = (edge, int(idx), -math.inf if old is None else old[2])
         elif old[1] != int(idx):
             self._lc[vid] = (edge, int(idx), t)
+            self._lane_before[vid] = f"{edge}_{old[1]}"  # fault.Party.lane_before
 
     # ------------------------------------------------------------------ disturbances
     def _disturb(self, t: float, ego_lane: str) -> None:
@@ -689,10 +691,12 @@ class SumoWorld:
         o_lat_v = ((o.x - px) * nx + (o.y - py) * ny) / dt
         at_junction = ego_lane.startswith(":") or o.lane.startswith(":") or not ego_lane
 
-        def party(vid, x, y, yaw, length, width, lat_v, changing):
+        def party(vid, x, y, yaw, length, width, lat_v, changing, lane):
             since = t - self._lc.get(vid, ("", 0, -math.inf))[2]
+            normal = bool(lane) and not lane.startswith(":")  # junction lanes: no lane to compare
             return fault.Party(x, y, yaw, length, width, lat_v, since, changing,
-                               self._prio.get(vid) if at_junction else None)
+                               self._prio.get(vid) if at_junction else None,
+                               lane=lane if normal else None, lane_before=self._lane_before.get(vid))
 
         # Mid lane change (fault.Party.changing_lane) is what the ego's body does, as in the Frenet worlds
         # (fault.lane_facts): moving sideways faster than fault.LATERAL_SPEED_MPS toward a vehicle in the
@@ -702,8 +706,9 @@ class SumoWorld:
         d_lat_o = (o.x - ego.x_m) * nx + (o.y - ego.y_m) * ny
         ego_toward_mps = ego_lat_v * (1.0 if d_lat_o > 0.0 else -1.0)
         ego_changing = intended and ego_toward_mps > fault.LATERAL_SPEED_MPS
-        ego_p = party(EGO, ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m, ego_lat_v, ego_changing)
-        o_p = party(o.vid, o.x, o.y, o.yaw, o.length, o.width, o_lat_v, abs(o.lat) > 0.3)
+        ego_p = party(EGO, ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m, ego_lat_v, ego_changing,
+                      ego_lane)
+        o_p = party(o.vid, o.x, o.y, o.yaw, o.length, o.width, o_lat_v, abs(o.lat) > 0.3, o.lane)
         verdict = fault.classify(ego_p, o_p)
         return Collision(t_s=round(t, 2), other=o.vid, kind=verdict.kind, ego_at_fault=verdict.ego_at_fault,
                          reason=verdict.reason, ego_speed_mps=round(ego.speed_mps, 2),
