@@ -458,6 +458,8 @@ class RoadRows(NamedTuple):
 
 def along_road(obs: np.ndarray, heading: np.ndarray, moving: np.ndarray, road: ReferencePath,
                 prm: GatekeeperParams) -> RoadRows:
+    """The obstacles of ``obs`` (moving ones only, ``heading`` their direction of travel) that follow
+    ``road``: the sets along the road and the responsibility rule's offsets across it."""
     rows, s0, d0, dpsi_, road_h = [], [], [], [], []
     for i in np.flatnonzero(moving).tolist():
         pr = road.project(float(obs[i, 0]), float(obs[i, 1]))
@@ -567,7 +569,7 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     py = y[:, None] + s_mid * sh[:, None]
     pyaw = np.broadcast_to(np.where(sideways, heading, box_yaw)[:, None], px.shape).copy()
     rows: list[int] = []
-    if road is not None and road_rows is not None and road_rows.rows:
+    if road is not None and road_rows is not None and road_rows.rows:  # (road_rows implies a road)
         # Along the road (module docstring), all such obstacles in one vectorised pass.
         rows = road_rows.rows
         r = np.array(rows)
