@@ -76,6 +76,10 @@ __all__ = [
 DEFAULT_PARAMS = RevisionParams()
 GATEKEEPER = GatekeeperParams()  # the core's (revision_worker.core.GATEKEEPER): how far ahead it looks
 _N_TRACKED = len(TRACKED_OBSTACLE_COLUMNS)
+#: A row moving within this of the line toward an ego is coming at it (:func:`obstacles_for_all`). On a
+#: curve of radius R an oncoming car d ahead heads d / (2 R) off that line (16 deg at 100 m on R = 181 m).
+APPROACH_ANGLE_RAD = math.radians(40.0)
+_COS_APPROACH = math.cos(APPROACH_ANGLE_RAD)
 
 
 
@@ -269,6 +273,17 @@ def obstacles_for_all(egos: Sequence[EgoState], scene: SceneArrays, *, now_ns: i
     look = np.maximum(horizon_s, GATEKEEPER.hold_s + 2.0 * GATEKEEPER.lag_s + speed / np.maximum(brake, 1e-3)
                       + GATEKEEPER.standing_s)
     keep = dist <= touch + (speed[:, None] + scene.speed_mps[None, :]) * look[:, None]
+    # Traffic coming at the ego (its velocity within APPROACH_ANGLE_RAD of the line to the ego: oncoming
+    # traffic, on a curve too) is kept for as long as the gatekeeper may look: it runs its horizon until
+    # the nearest oncoming car could have arrived where the ego would stand (gatekeeper.horizon_steps),
+    # and a car dropped here was never checked. Encounters oncoming_escape #77: a car ~110 m off at 22 m/s
+    # flickered in and out of the braking ego's requests with the ego's speed; without it, verified steps
+    # led the ego into its lane, each next frame (with it) found nothing safe, and it stopped there.
+    vx, vy = obs[None, :, 5], obs[None, :, 6]
+    toward = vx * (ex[:, None] - obs[None, :, 0]) + vy * (ey[:, None] - obs[None, :, 1])
+    approaching = toward >= _COS_APPROACH * np.hypot(vx, vy) * dist
+    far = touch + (speed[:, None] + scene.speed_mps[None, :]) * GATEKEEPER.max_horizon_s
+    keep |= approaching & (toward > 0.0) & (dist <= far)
     # A row labelled with an ego's id is that ego (a scene from a source that knows identities): not its
     # own obstacle, and not one of the others' own parts either.
     ids = {e.vehicle_id: i for i, e in enumerate(egos)}

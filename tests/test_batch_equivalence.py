@@ -204,6 +204,14 @@ def _masks(egos, scene, now_ns):
     brake = np.array([abs((e.limits or {}).get("accel_min_mps2", -6.0)) for e in egos])
     look = np.maximum(2.0, g.hold_s + 2.0 * g.lag_s + speed / np.maximum(brake, 1e-3) + g.standing_s)
     keep = dist <= touch + (speed[:, None] + scene.speed_mps[None, :]) * look[:, None]
+    for i, e in enumerate(egos):  # traffic coming at the ego: kept for the gatekeeper's whole horizon
+        for j in range(obs.shape[0]):
+            v = obs[j, 5:7]
+            to_ego = np.array([e.x_m - obs[j, 0], e.y_m - obs[j, 1]])
+            within = float(v @ to_ego) >= math.cos(rq.APPROACH_ANGLE_RAD) * float(np.hypot(*v)) * dist[i, j]
+            if within and float(v @ to_ego) > 0.0 and \
+                    dist[i, j] <= touch[i, j] + (speed[i] + scene.speed_mps[j]) * g.max_horizon_s:
+                keep[i, j] = True
     ids = {e.vehicle_id: i for i, e in enumerate(egos)}
     vehicle_row = np.array([lab in ids for lab in scene.labels.tolist()], dtype=bool)
     for j in np.flatnonzero(vehicle_row).tolist():

@@ -116,6 +116,23 @@ def test_far_obstacles_are_left_out_and_the_batch_equals_one_by_one():
     np.testing.assert_array_equal(batch[0][0], [3.0, 1.5, 0.45, 0.18, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 
 
+def test_oncoming_traffic_stays_in_the_request_as_long_as_the_gatekeeper_looks():
+    """Encounters oncoming_escape #77: a car ~110 m off coming at 22 m/s dropped out of the braking ego's
+    requests whenever the ego's stop plus standing time got short of its arrival, so the gatekeeper, which
+    runs its horizon until oncoming traffic could arrive, never saw it on those frames. Coming at the ego
+    (a curve's bend included), it is kept up to the gatekeeper's whole horizon; going away, it is not."""
+    def scene_of(vx: float, vy: float = 0.0, x: float = 110.0, y: float = 0.0):
+        rows = np.array([[x, y, 4.5, 1.8, math.atan2(vy, vx), vx, vy, 0.0]])
+        return parse_scene(rows, {"labels": ["t1"], "stamp_ns": NOW_NS})
+    ego = parse_state({**_state("e", 0.0, 0.0, 0.0), "speed_mps": 5.0, "length_m": 4.5, "width_m": 1.8,
+                       "wheelbase_m": 2.7}, "e")
+    assert len(obstacles_for(ego, scene_of(-22.0), now_ns=NOW_NS)) == 1  # oncoming, 5 s off
+    assert len(obstacles_for(ego, scene_of(-21.0, 6.0, y=-15.0), now_ns=NOW_NS)) == 1  # on a bend
+    assert len(obstacles_for(ego, scene_of(22.0), now_ns=NOW_NS)) == 0  # driving away
+    assert len(obstacles_for(ego, scene_of(0.0, 22.0), now_ns=NOW_NS)) == 0  # crossing far ahead, not at it
+    assert len(obstacles_for(ego, scene_of(-22.0, x=400.0), now_ns=NOW_NS)) == 0  # beyond 10 s
+
+
 def test_a_tracked_scene_keeps_its_motion_columns_and_bad_ones_are_refused():
     row = [3.0, 1.5, 0.45, 0.18, 0.1, 0.4, 0.05, 0.0, -1.5, 0.2, 0.03, 0.4]
     scene = parse_scene(np.array([row]), {"labels": ["t4"], "stamp_ns": NOW_NS})
