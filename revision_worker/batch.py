@@ -207,7 +207,7 @@ def _gate_prepared(inputs: list[RevisionInput], obs: np.ndarray, ego_rows: np.nd
         onc_any = np.logical_or.reduceat(onc, starts)
         latest = np.maximum.reduceat(arrive, starts)
         late = has[onc_any]
-        stand_s[late] = np.maximum(prm.standing_s, latest[onc_any] - stop_s[late])
+        stand_s[late] = prm.standing_s + np.maximum(latest[onc_any] - stop_s[late], 0.0)
     steps_v = np.maximum(1, np.ceil(np.minimum(stop_s + stand_s, prm.max_horizon_s) / prm.dt_s))
     steps = steps_v.astype(np.int64).tolist()
     horizon = (steps_v * prm.dt_s)[owner]

@@ -257,9 +257,19 @@ def horizon_steps(speed_mps: float, accel_min_mps2: float, prm: GatekeeperParams
                   ego: np.ndarray | None = None, obs: np.ndarray | None = None,
                   road: ReferencePath | None = None) -> int:
     """Steps until the backup has certainly stopped, plus ``standing_s``, and, with oncoming traffic
-    (``ego``, ``obs`` given; :func:`oncoming_mask`), until the nearest oncoming obstacle could have
-    reached the ego: a stop in its lane must be seen as the conflict it is, however far off the car still
-    is (capped)."""
+    (``ego``, ``obs`` given; :func:`oncoming_mask`), until ``standing_s`` after the farthest oncoming
+    obstacle could have reached the ego (capped at ``max_horizon_s``): a stop in its lane must be seen as
+    the conflict it is, however far off the car still is.
+
+    Why ``standing_s`` *after* the arrival: the arrival is a straight line at the obstacle's speed, but
+    its motion set keeps widening after its front has passed (the velocity sigma, the sideways drift), so
+    a stop half in its lane can first overlap the set a second or two later. A horizon that ended at the
+    arrival moved *earlier* in absolute time as the ego slowed (encounters oncoming_escape #77: 6.35 s
+    at t = 0.75 s, 6.15 s at 1.15 s) and let through, step by step, a sideways move whose conflict lay
+    0.1-2 s beyond it; at 1.2 s the conflict entered the horizon and nothing verified, with the ego
+    standing 0.7 m into the oncoming lane. With the margin the horizon's end holds still in absolute
+    time while the oncoming car keeps its speed, and the check's verdicts hold from one step to the next
+    (the gatekeeper's recursion)."""
     stop_s = prm.hold_s + 2.0 * prm.lag_s + max(speed_mps, 0.0) / max(-accel_min_mps2, 1e-3)
     stand_s = prm.standing_s
     if ego is not None and obs is not None and obs.shape[0]:
@@ -269,7 +279,8 @@ def horizon_steps(speed_mps: float, accel_min_mps2: float, prm: GatekeeperParams
         if onc.any():
             dist = np.hypot(obs[onc, 0] - float(ego[0]), obs[onc, 1] - float(ego[1]))
             v_hi = speed[onc] + (prm.sigma_k * obs[onc, 9] if obs.shape[1] >= 11 else 0.0)
-            stand_s = max(stand_s, float(np.max(dist / np.maximum(v_hi, 1e-3))) - stop_s)
+            arrive_s = float(np.max(dist / np.maximum(v_hi, 1e-3)))
+            stand_s += max(arrive_s - stop_s, 0.0)
     return max(1, math.ceil(min(stop_s + stand_s, prm.max_horizon_s) / prm.dt_s))
 
 
