@@ -437,3 +437,22 @@ def test_a_follower_in_the_lane_is_judged_across_the_road_and_straightening_is_n
         for straightening_or_less in (-yaw, 0.0, wheel):
             assert check(req, -6.0, straightening_or_less, drive_off=True), (yaw, straightening_or_less)
         assert not check(req, -6.0, -yaw + 0.1, drive_off=True)  # beyond it: turning in front of the car
+
+
+def test_the_horizon_runs_standing_time_past_an_oncoming_cars_arrival():
+    """With oncoming traffic the check runs until ``standing_s`` after the farthest oncoming car could have
+    reached the ego (capped): its motion set keeps widening after its front has passed, and a horizon that
+    ended at the arrival moved earlier step by step as the ego closed in, so a conflict just beyond it
+    surfaced only once the ego stood in the oncoming lane (encounters oncoming_escape #77)."""
+    inp = parse_request({"ego": ego(12.0), "road": ROAD, "nominal": {"accel_mps2": 0.0, "steer_rad": 0.0},
+                         "obstacles": [car(120.0, 3.5, vx=-20.0, yaw=math.pi)]})
+    a_min = inp.limits.accel_min_mps2
+    alone = horizon_steps(12.0, a_min, PRM) * PRM.dt_s
+    steps = horizon_steps(12.0, a_min, PRM, inp.ego, inp.obstacles, inp.road.path)
+    arrival_s = math.hypot(120.0, 3.5) / 20.0
+    assert steps * PRM.dt_s >= arrival_s + PRM.standing_s > alone
+    assert steps * PRM.dt_s <= arrival_s + PRM.standing_s + PRM.dt_s
+    far = parse_request({"ego": ego(12.0), "road": ROAD, "nominal": {"accel_mps2": 0.0, "steer_rad": 0.0},
+                         "obstacles": [car(400.0, 3.5, vx=-20.0, yaw=math.pi)]})
+    assert horizon_steps(12.0, a_min, PRM, far.ego, far.obstacles, far.road.path) * PRM.dt_s \
+        == pytest.approx(PRM.max_horizon_s)
