@@ -480,10 +480,12 @@ class _Gate:
         return self.last
 
     def _verdict(self, accel_mps2: np.ndarray, tan_steer: np.ndarray, prm: GatekeeperParams,
-                 params: np.ndarray | None = None) -> Verdict:
-        """The candidates' verdict with ``prm`` (the gate's own, or :meth:`ok_through`'s longer hold; the
-        obstacle sets do not depend on the hold, so they are built once for both); ``params``: ``prm`` as
-        the kernel's vector, if known."""
+                 params: np.ndarray | None = None, backup_mps2: float | None = None) -> Verdict:
+        """The candidates' verdict with ``prm`` (the gate's own, or a variant's clearance; the obstacle
+        sets do not depend on the hold or the clearance, so they are built once for all); ``params``:
+        ``prm`` as the kernel's vector, if known; ``backup_mps2``: the backup's acceleration after the
+        hold (default the ego's braking limit; :meth:`ok_through` passes the candidate's own)."""
+        backup = self.accel_min if backup_mps2 is None else backup_mps2
         if self.obs.shape[0] == 0:
             c = len(accel_mps2)
             return Verdict(np.ones(c, dtype=bool), np.full(c, np.inf), np.full(c, -1))
@@ -495,23 +497,24 @@ class _Gate:
             if params is None:
                 params = _KERNEL_PARAMS if prm is self.prm else _kernel.params_vector(prm)
             if self._kernel_sets is None:  # the first check builds the sets, with the gate's own parameters
-                own = params is _KERNEL_PARAMS  # (else: no candidates now, the check on them below)
+                # (else: no candidates now, the check on them below)
+                own = params is _KERNEL_PARAMS and backup_mps2 is None
                 first_a, first_t = (cand_a, cand_t) if own else (cand_a[:0], cand_t[:0])
                 v, first, which, self._kernel_sets = _kernel.check_keeping_sets(
                     self.inp.ego, self.accel_min, first_a, first_t, self.obs, has_road, *road, _KERNEL_PARAMS,
                     self.lateral_mps, self.inp.limits.steer_max_rad, self.heading_error_rad, self.steps)
                 if own:
                     return Verdict(v, first, which)
-            v, first, which = _kernel.check_sets(self.inp.ego, self.accel_min, cand_a, cand_t,
+            v, first, which = _kernel.check_sets(self.inp.ego, backup, cand_a, cand_t,
                                                  *self._kernel_sets, has_road, *road, params,
                                                  self.inp.limits.steer_max_rad, self.steps)
             return Verdict(v, first, which)
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,
                                        self.steps, self.lateral_mps, self.heading_error_rad)
-        roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, self.accel_min, self.road, prm,
+        roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, backup, self.road, prm,
                            self.steps, self.inp.limits.steer_max_rad)
-        return verify(self.inp.ego, roll, self._sets, prm, self.accel_min, tan_steer)
+        return verify(self.inp.ego, roll, self._sets, prm, backup, tan_steer)
 
     def ok(self, accel_mps2: float, tan_steer: float, contact_only: bool = False, mean_only: bool = False
            ) -> bool:
@@ -526,17 +529,24 @@ class _Gate:
 
     def ok_through(self, accel_mps2: float, tan_steer: float, contact_only: bool = False,
                    mean_only: bool = False) -> bool:
-        """The candidate held for the whole horizon, no braking backup after it: clear of every motion
-        set? (:func:`_drive_through`; ``contact_only``: without the clearance; ``mean_only``: against the
-        estimated motion alone, without the clearance; leaves :attr:`last` as it was)."""
+        """The candidate's acceleration kept through the whole horizon, no braking backup after it: the
+        candidate for the hold, then its acceleration with the backup's wheel following the road. Clear
+        of every motion set? (:func:`_drive_through`; ``contact_only``: without the clearance;
+        ``mean_only``: against the estimated motion alone, without the clearance; leaves :attr:`last` as
+        it was.) The wheel follows the road after the hold as the backup's does: the candidate's wheel
+        held for the whole horizon was one arc, which on a curve left the road within a few seconds and
+        "passed" a stopped car by driving round it on the inside (encounters oncoming_escape #1202, a
+        10 s horizon: the nominal's -3.5 m/s^2 sent instead of braking, into the stopped car)."""
         changes = dict(_MEAN_MOTION) if mean_only else \
             {"clearance_ratio": 0.0 if contact_only else self.prm.clearance_ratio}
-        return self._ok_with(accel_mps2, tan_steer, hold_s=self.steps * self.prm.dt_s, **changes)
+        return self._ok_with(accel_mps2, tan_steer, backup_mps2=accel_mps2, **changes)
 
-    def _ok_with(self, accel_mps2: float, tan_steer: float, **changes: float) -> bool:
-        """One candidate's verdict with the gate's parameters changed by ``changes``. The hold and the
-        clearance leave the obstacle sets (built once, with the gate's own parameters) as they are; a
-        change of anything else (:data:`_MEAN_MOTION`) builds its own."""
+    def _ok_with(self, accel_mps2: float, tan_steer: float, backup_mps2: float | None = None,
+                 **changes: float) -> bool:
+        """One candidate's verdict with the gate's parameters changed by ``changes`` (and the backup's
+        acceleration ``backup_mps2``, see :meth:`_verdict`). The hold and the clearance leave the obstacle
+        sets (built once, with the gate's own parameters) as they are; a change of anything else
+        (:data:`_MEAN_MOTION`) builds its own."""
         key = (id(self.prm), *sorted(changes.items()))
         variant = _VARIANTS.get(key)
         if variant is None or variant[0] is not self.prm:  # a few per horizon length; replace() is ~10 us
@@ -545,18 +555,21 @@ class _Gate:
                                         else None)
         a, t = np.array([accel_mps2]), np.array([tan_steer])
         if changes.keys() <= _KEEPS_SETS or self.obs.shape[0] == 0:
-            return bool(self._verdict(a, t, variant[1], variant[2]).verified[0])
+            return bool(self._verdict(a, t, variant[1], variant[2], backup_mps2).verified[0])
         prm = variant[1]
+        backup = self.accel_min if backup_mps2 is None else backup_mps2
         if _kernel is not None and USE_KERNEL:
             road = self.road.arrays() if self.road is not None else _NO_ROAD
-            return bool(_kernel.check(self.inp.ego, self.accel_min, a, t, self.obs, self.road is not None,
-                                      *road, variant[2], self.lateral_mps, self.inp.limits.steer_max_rad,
-                                      self.heading_error_rad, self.steps)[0][0])
+            has_road = self.road is not None
+            sets = _kernel.obstacle_sets(self.inp.ego, self.accel_min, self.obs, has_road, *road, variant[2],
+                                         self.lateral_mps, self.heading_error_rad, self.steps)
+            return bool(_kernel.check_sets(self.inp.ego, backup, a, t, *sets, has_road, *road, variant[2],
+                                           self.inp.limits.steer_max_rad, self.steps)[0][0])
         sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, prm, self.steps,
                              self.lateral_mps, self.heading_error_rad)
-        roll = ego_rollout(self.inp.ego, a, t, self.accel_min, self.road, prm, self.steps,
+        roll = ego_rollout(self.inp.ego, a, t, backup, self.road, prm, self.steps,
                            self.inp.limits.steer_max_rad)
-        return bool(verify(self.inp.ego, roll, sets, prm, self.accel_min, t).verified[0])
+        return bool(verify(self.inp.ego, roll, sets, prm, backup, t).verified[0])
 
     def first_conflict_s(self) -> float:
         """Of the last single-candidate check."""

@@ -140,3 +140,13 @@ def test_a_stopped_car_ahead_with_oncoming_traffic_is_braked_for_in_lane_not_swe
     assert not res.collisions
     half_lane, half_width = 1.75, 0.9
     assert res.metrics["max_lateral_offset_m"] < half_lane - half_width  # the body never left its lane
+
+
+def test_the_drive_through_does_not_pass_a_stopped_car_on_a_curve():
+    """Oncoming_escape #1202 of seed 1: a stopped car 44 m ahead of the ego at 21 m/s on a curve. Nothing
+    verified for a few frames, and the drive-through (the nominal's -3.5 m/s^2 kept through the horizon),
+    its wheel held as one arc, "stayed clear" by curving round the stopped car: sent instead of braking,
+    the ego ran into it. The drive-through follows the road now, and the ego stops short."""
+    sc = scenario_mod.parse(enc.encounter(1, "oncoming_escape", 1202))
+    assert enc.oracle(sc, ("brake",))[0].ok
+    assert not run(sc, "full").collisions

@@ -456,3 +456,19 @@ def test_the_horizon_runs_standing_time_past_an_oncoming_cars_arrival():
                          "obstacles": [car(400.0, 3.5, vx=-20.0, yaw=math.pi)]})
     assert horizon_steps(12.0, a_min, PRM, far.ego, far.obstacles, far.road.path) * PRM.dt_s \
         == pytest.approx(PRM.max_horizon_s)
+
+
+def test_the_drive_through_follows_the_road_and_does_not_arc_round_a_stopped_car():
+    """The drive-through (the nominal's acceleration kept through the horizon, no braking) follows the
+    road after the hold, as the backup does. Its wheel held for the whole horizon was one arc: a slight
+    left wheel "passed" a stopped car 30 m ahead in the ego's lane by curving round it into the next
+    lane, and that was sent instead of braking (encounters oncoming_escape #1202, on a curve)."""
+    from revision_worker import core
+
+    for tan_steer in (0.0, 0.02, 0.03):
+        inp = parse_request({"ego": ego(15.0), "road": ROAD, "obstacles": [car(30.0, 0.0)],
+                             "nominal": {"accel_mps2": -3.5, "steer_rad": math.atan(tan_steer)}})
+        gate = core._Gate(inp, core.road_terms_of(inp))
+        assert gate.ok(-6.0, 0.0)  # braking stops short of it
+        assert not gate.ok_through(-3.5, tan_steer)  # -3.5 m/s^2 kept does not
+        assert not gate.ok_through(-3.5, tan_steer, contact_only=True)
