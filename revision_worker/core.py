@@ -348,9 +348,10 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
             in_lane = _in_lane_instead(inp, parts, qp, gate, u)
             if in_lane is not None:
                 response.update(accel_mps2=in_lane[0], steer_rad=in_lane[1], status="revised", active=[],
-                                reason="braking in lane verified by the backup check (the QP's answer "
-                                       f"steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f} rad around a "
-                                       "threat ahead)")
+                                reason="braking with the nominal's steering verified by the backup check "
+                                       "(the QP's answer steered "
+                                       f"{math.atan(t_u) - inp.nominal_steer_rad:+.3f} rad around a threat "
+                                       "ahead)")
                 return response
         if gate.ok(a_u, t_u):
             response.update(accel_mps2=a_u, steer_rad=math.atan(t_u), status="revised",
@@ -364,18 +365,22 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
 
 def _in_lane_instead(inp: RevisionInput, parts: Assembled, qp: RevisionQp, gate: _Gate, u: np.ndarray
                      ) -> tuple[float, float] | None:
-    """Braking in lane (:func:`_least_braking`, from the lower of ``u``'s and the nominal's acceleration)
-    instead of ``u``, if ``u`` swerves away from the nominal's wheel around threats ahead
-    (:func:`_threats_ahead`) and the gatekeeper verifies braking in lane: ``(accel, steer_rad)``, else
-    ``None``.
+    """Braking with the nominal's wheel instead of ``u``, if ``u`` swerves away from the nominal's wheel
+    around threats ahead (:func:`_threats_ahead`) and the gatekeeper verifies braking: the largest of
+    :func:`_brake_levels` (from the lower of ``u``'s and the nominal's acceleration) that the gatekeeper
+    verifies and that keeps the QP's road rows, as ``(accel, steer_rad)``; else ``None``.
 
     The rows may want more than braking can give (the ellipse is conservative at speed) while the
-    gatekeeper -- the check that certifies what goes out -- still verifies braking in lane. A swerve
-    around a threat ahead that braking in lane survives is a lane change the nominal never asked for,
-    verified only to the knife edge of the predicted sets: in encounters oncoming_escape #77 the QP's
-    swerve toward the only escape lane was verified step by step until the stop it led to lay 0.7 m into
-    the oncoming car's lane, where nothing verified any more; braking in lane from the start stopped 2 m
-    short of the stopped car. Used for the QP's answer and for fallback stages (a) and (b)."""
+    gatekeeper -- the check that certifies what goes out -- still verifies braking. A swerve around a
+    threat ahead that braking survives is a lane change the nominal never asked for, verified only to
+    the knife edge of the predicted sets: in encounters oncoming_escape #77 the QP's swerve toward the only
+    escape lane was verified step by step until the stop it led to lay 0.7 m into the oncoming car's lane,
+    where nothing verified any more; braking from the start stopped short of the stopped car. The wheel is
+    the nominal's, as in brake-before-steering: the replacement changes the acceleration only. (The wheel
+    following the road was tried first: mid-curve, with a heading error, it steered more than the QP's
+    answer did, and in the SUMO experiment it held an ego out of the lane change its route needed until
+    that lane ended: seeds 23, 41, 55, 59 drove 15-22 s off the road.) Used for the QP's answer and for
+    fallback stages (a) and (b)."""
     prm = inp.params
     a0, t0 = inp.nominal.tolist()
     if not (prm.brake_before_steer and prm.gatekeeper) \
@@ -384,8 +389,13 @@ def _in_lane_instead(inp: RevisionInput, parts: Assembled, qp: RevisionQp, gate:
     if not (qp.u_min[0] <= a0 <= qp.u_max[0] and qp.u_min[1] <= t0 <= qp.u_max[1]) \
             or not _threats_ahead(inp, parts, qp, u):
         return None
-    a_l, steer_l = _least_braking(inp, parts.road, gate, min(float(u[0]), a0))
-    return None if a_l is None else (a_l, steer_l)
+    levels = _brake_levels(inp, min(float(u[0]), a0))
+    G_r, b_r = qp.G[qp.n_obstacle:], qp.b[qp.n_obstacle:]
+    verdict = gate.check(levels, np.full(levels.shape, t0))
+    for a, ok in zip(levels.tolist(), verdict.verified.tolist(), strict=True):
+        if ok and _satisfied(G_r, b_r, np.array([a, t0]), 1e-5):
+            return a, inp.nominal_steer_rad
+    return None
 
 
 def _threats_ahead(inp: RevisionInput, parts: Assembled, qp: RevisionQp, u: np.ndarray) -> bool:
@@ -820,7 +830,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
             response.update(accel_mps2=in_lane[0], steer_rad=in_lane[1], status="fallback", active=[],
                             reason=f"{reason}; {why}: its answer steered "
                                    f"{math.atan(float(u[1])) - inp.nominal_steer_rad:+.3f} rad around a "
-                                   f"threat ahead, braking in lane at {in_lane[0]:+.2f} m/s^2 (verified)")
+                                   f"threat ahead, braking at {in_lane[0]:+.2f} m/s^2 (verified)")
             return response
         a, t = _no_more_aggressive(inp, parts, road, float(u[0]), float(u[1]))
         if not gate.ok(a, t):

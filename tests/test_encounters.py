@@ -132,8 +132,8 @@ def test_a_stopped_car_ahead_with_oncoming_traffic_is_braked_for_in_lane_not_swe
     """Oncoming_escape #77 of seed 1: a car coming to a stop 25 m ahead of the ego at 13.8 m/s on a curve,
     a car at 22 m/s ~110 m off in the only escape lane. The QP's answer swerved toward that lane (the
     ellipse's rows wanted more than braking), the backup check verified it step by step, and the ego ended
-    standing 0.7 m into the oncoming lane, hit head-on. Braking in lane, which the check verified all
-    along, is what is sent now: the ego stops in its lane, without contact."""
+    standing 0.7 m into the oncoming lane, hit head-on. Braking with the nominal's wheel, which the check
+    verifies, is what is sent now: the ego stops in its lane, without contact."""
     sc = scenario_mod.parse(enc.encounter(1, "oncoming_escape", 77))
     assert enc.oracle(sc, ("brake",))[0].ok
     res = run(sc, "full")
