@@ -102,8 +102,8 @@ except ImportError:  # pragma: no cover - numba missing: the numpy reference, sl
     _kernel = None
 USE_KERNEL = True  # False: the numpy reference (the kernel's equivalence tests switch it)
 _NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
-# _Gate._ok_with's parameter variants (the drive-through's hold, contact only) and their kernel vectors,
-# keyed by the gate's parameters and the changes: a handful (one hold per horizon length), built once.
+# _Gate._ok_with's parameter variants (contact only, the estimated motion alone) and their kernel vectors,
+# keyed by the gate's parameters and the changes: a handful, built once.
 _VARIANTS: dict[tuple, tuple[GatekeeperParams, GatekeeperParams, np.ndarray | None]] = {}
 _BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
 _LATER_S = 0.3  # an unverified command beats full braking only if it keeps clear this much longer
@@ -559,7 +559,7 @@ class _Gate:
         (:data:`_MEAN_MOTION`) builds its own."""
         key = (id(self.prm), *sorted(changes.items()))
         variant = _VARIANTS.get(key)
-        if variant is None or variant[0] is not self.prm:  # a few per horizon length; replace() is ~10 us
+        if variant is None or variant[0] is not self.prm:  # a handful in all; replace() is ~10 us
             prm = dataclasses.replace(self.prm, **changes)
             variant = _VARIANTS[key] = (self.prm, prm, _kernel.params_vector(prm) if _kernel is not None
                                         else None)
