@@ -537,6 +537,8 @@ def warm_up() -> None:
     # core._Gate's entry points: the first check keeping the sets, the later ones on them
     *_, sets = check_keeping_sets(*args)
     check_sets(*args[:4], *sets, *args[5:14], args[15], args[17])
+    # ... and a variant's own sets (core._Gate._ok_with: the estimated motion alone)
+    obstacle_sets(args[0], args[1], *args[4:15], args[16], args[17])
 
 
 warm_up()
