@@ -330,9 +330,7 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
     u, status = _SOLVER.solve(u0, qp.q_diag, qp.G, qp.b, qp.u_min, qp.u_max)
     if u is not None and _satisfied(qp.G, qp.b, u, 1e-5):
         a_u, t_u = float(u[0]), float(u[1])
-        prm = inp.params
-        if prm.brake_before_steer and prm.gatekeeper and _sideways_mps(inp, t_u - t0) > LATERAL_SPEED_MPS \
-                and in_bounds and _threats_ahead(inp, parts, qp, u):
+        if _swerves_around_threat_ahead(inp, parts, qp, u):
             # With the nominal's wheel: a revision that steers less than the QP's, never more than the
             # nominal. (The wheel following the road was tried for a nominal steering out of its lane; on
             # recorded Peachtree traffic the road frame at an intersection put that wheel at full lock and
@@ -345,9 +343,9 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
                                        f"QP's answer steered {math.atan(t_u) - inp.nominal_steer_rad:+.3f}"
                                        " rad)")
                 return response
-            in_lane = _in_lane_instead(inp, parts, qp, gate, u)
-            if in_lane is not None:
-                response.update(accel_mps2=in_lane[0], steer_rad=in_lane[1], status="revised", active=[],
+            a_v = _verified_braking(inp, qp, gate, u)
+            if a_v is not None:
+                response.update(accel_mps2=a_v, steer_rad=inp.nominal_steer_rad, status="revised", active=[],
                                 reason="braking with the nominal's steering verified by the backup check "
                                        "(the QP's answer steered "
                                        f"{math.atan(t_u) - inp.nominal_steer_rad:+.3f} rad around a threat "
@@ -363,12 +361,24 @@ def decide(inp: RevisionInput, parts: Assembled) -> dict[str, Any]:
     return _fallback(inp, qp, parts, gate, response, f"QP infeasible or unsolved (PIQP status {status})")
 
 
-def _in_lane_instead(inp: RevisionInput, parts: Assembled, qp: RevisionQp, gate: _Gate, u: np.ndarray
-                     ) -> tuple[float, float] | None:
-    """Braking with the nominal's wheel instead of ``u``, if ``u`` swerves away from the nominal's wheel
-    around threats ahead (:func:`_threats_ahead`) and the gatekeeper verifies braking: the largest of
-    :func:`_brake_levels` (from the lower of ``u``'s and the nominal's acceleration) that the gatekeeper
-    verifies and that keeps the QP's road rows, as ``(accel, steer_rad)``; else ``None``.
+def _swerves_around_threat_ahead(inp: RevisionInput, parts: Assembled, qp: RevisionQp, u: np.ndarray
+                                 ) -> bool:
+    """``u`` swerves away from the nominal's wheel (beyond the fault rule's lateral scale within a second)
+    around threats ahead (:func:`_threats_ahead`), with brake-before-steering and the gatekeeper on and
+    the nominal inside the actuator bounds: the case in which braking with the nominal's wheel is tried
+    first (:func:`braking_only` on the rows, then :func:`_verified_braking` by the gatekeeper)."""
+    prm = inp.params
+    a0, t0 = inp.nominal.tolist()
+    return bool(prm.brake_before_steer and prm.gatekeeper
+                and _sideways_mps(inp, float(u[1]) - t0) > LATERAL_SPEED_MPS
+                and qp.u_min[0] <= a0 <= qp.u_max[0] and qp.u_min[1] <= t0 <= qp.u_max[1]
+                and _threats_ahead(inp, parts, qp, u))
+
+
+def _verified_braking(inp: RevisionInput, qp: RevisionQp, gate: _Gate, u: np.ndarray) -> float | None:
+    """For a swerve ``u`` (:func:`_swerves_around_threat_ahead`): the acceleration to send with the
+    nominal's wheel instead -- the largest of :func:`_brake_levels` (from the lower of ``u``'s and the
+    nominal's acceleration) that the gatekeeper verifies and that keeps the QP's road rows -- or ``None``.
 
     The rows may want more than braking can give (the ellipse is conservative at speed) while the
     gatekeeper -- the check that certifies what goes out -- still verifies braking. A swerve around a
@@ -381,20 +391,13 @@ def _in_lane_instead(inp: RevisionInput, parts: Assembled, qp: RevisionQp, gate:
     answer did, and in the SUMO experiment it held an ego out of the lane change its route needed until
     that lane ended: seeds 23, 41, 55, 59 drove 15-22 s off the road.) Used for the QP's answer and for
     fallback stages (a) and (b)."""
-    prm = inp.params
     a0, t0 = inp.nominal.tolist()
-    if not (prm.brake_before_steer and prm.gatekeeper) \
-            or _sideways_mps(inp, float(u[1]) - t0) <= LATERAL_SPEED_MPS:
-        return None
-    if not (qp.u_min[0] <= a0 <= qp.u_max[0] and qp.u_min[1] <= t0 <= qp.u_max[1]) \
-            or not _threats_ahead(inp, parts, qp, u):
-        return None
     levels = _brake_levels(inp, min(float(u[0]), a0))
     G_r, b_r = qp.G[qp.n_obstacle:], qp.b[qp.n_obstacle:]
     verdict = gate.check(levels, np.full(levels.shape, t0))
     for a, ok in zip(levels.tolist(), verdict.verified.tolist(), strict=True):
         if ok and _satisfied(G_r, b_r, np.array([a, t0]), 1e-5):
-            return a, inp.nominal_steer_rad
+            return a
     return None
 
 
@@ -825,12 +828,12 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
     G, b, names = qp.G, qp.b, qp.names
 
     def accept(u: np.ndarray, why: str, active: list[str]) -> dict[str, Any] | None:
-        in_lane = _in_lane_instead(inp, parts, qp, gate, u)
-        if in_lane is not None:
-            response.update(accel_mps2=in_lane[0], steer_rad=in_lane[1], status="fallback", active=[],
+        a_v = _verified_braking(inp, qp, gate, u) if _swerves_around_threat_ahead(inp, parts, qp, u) else None
+        if a_v is not None:
+            response.update(accel_mps2=a_v, steer_rad=inp.nominal_steer_rad, status="fallback", active=[],
                             reason=f"{reason}; {why}: its answer steered "
                                    f"{math.atan(float(u[1])) - inp.nominal_steer_rad:+.3f} rad around a "
-                                   f"threat ahead, braking at {in_lane[0]:+.2f} m/s^2 (verified)")
+                                   f"threat ahead, braking at {a_v:+.2f} m/s^2 (verified)")
             return response
         a, t = _no_more_aggressive(inp, parts, road, float(u[0]), float(u[1]))
         if not gate.ok(a, t):
