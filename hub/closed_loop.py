@@ -248,7 +248,8 @@ class ScenarioWorld:
         self.road = ReferencePath(scenario.road.centerline_m)
         ego = scenario.ego
         self.roads = RoadWindows(single_road_map(scenario.name, self.road, scenario.road.left_m,
-                                                 scenario.road.right_m, ego.params))
+                                                 scenario.road.right_m, ego.params,
+                                                 lane_lines_m=scenario.road.lane_lines_m))
         self.planner = EgoPlanner(self.road, ego)
         x, y, yaw = self.road.pose_at(ego.s_m, ego.lane_offset_m)
         self.ego = VehicleState(x_m=x, y_m=y, yaw_rad=yaw, speed_mps=ego.speed_mps)

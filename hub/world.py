@@ -175,12 +175,13 @@ class World(Protocol):
 
 
 def single_road_map(name: str, centerline: ReferencePath, left_m: float, right_m: float,
-                    vehicle: VehicleParams) -> RoadMap:
+                    vehicle: VehicleParams, lane_lines_m: Sequence[float] = ()) -> RoadMap:
     """A one-road :class:`revisor.maps.RoadMap` (for :class:`revision_worker.requests.RoadWindows`: the
-    worker's own road windows on a scenario's road)."""
+    worker's own road windows on a scenario's road; ``lane_lines_m``: its lane lines, increasing)."""
     pts = centerline.points_m
     lo, hi = pts.min(axis=0) - (left_m - right_m), pts.max(axis=0) + (left_m - right_m)
-    road = Road(id=name, path=centerline, left_m=float(left_m), right_m=float(right_m), zones=())
+    road = Road(id=name, path=centerline, left_m=float(left_m), right_m=float(right_m), zones=(),
+                lane_lines_m=tuple(sorted(float(d) for d in lane_lines_m if right_m < d < left_m)))
     return RoadMap(name=name, scale=vehicle.length_m / 4.5, lane_width_m=float(left_m - right_m),
                    speed_limit_mps=vehicle.speed_max_mps, bounds_m=(float(lo[0]), float(lo[1]),
                                                                     float(hi[0]), float(hi[1])),

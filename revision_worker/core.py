@@ -30,7 +30,9 @@
       way, and the ego not moving over toward them): liveness, a car creeping up behind a stopped ego
       must not freeze it for good once the way ahead is clear;
    c. in lane: the wheel following the road at the current offset, the largest of a few accelerations
-      from the nominal's down to full braking that step 7 verifies;
+      from the nominal's down to full braking that step 7 verifies; an ego straddling a lane line (the
+      road's ``lane_lines_m``) first tries the wheel back to the centre of the lane that holds its centre
+      (:func:`lane_return_steer_rad`);
    d. collision rows hard, road rows *soft* (one slack, a linear exact penalty): a sideways escape off
       the road, taken only if step 7 verifies it;
    e. the backup: maximum braking with the wheel following the road at the current offset (straight
@@ -82,7 +84,7 @@ from revision_worker.gatekeeper import (
 )
 from revision_worker.qp import QpSolver
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
-from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms
+from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms, straddled_lane_centre_m
 from revisor.fault import LATERAL_SPEED_MPS
 from revisor.geometry import TRACKED_OBSTACLE_COLUMNS, UNKNOWN_SPEED_SIGMA_MPS
 
@@ -107,6 +109,9 @@ _NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros
 _VARIANTS: dict[tuple, tuple[GatekeeperParams, GatekeeperParams, np.ndarray | None]] = {}
 _BRAKE_LEVELS = 6  # braking in lane: levels from the nominal's acceleration down to full braking
 _LATER_S = 0.3  # an unverified command beats full braking only if it keeps clear this much longer
+#: A body reaching across a lane line by more than this x its width straddles the line
+#: (:func:`lane_return_steer_rad`).
+_STRADDLE_RATIO = 0.1
 
 
 def _satisfied(G: np.ndarray, b: np.ndarray, u: np.ndarray, tol: float) -> bool:
@@ -226,6 +231,40 @@ def braking_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float:
                                        float(ego[3]), float(ego[6]), lim, curvature_1pm=kappa)
     _LAST_BRAKING_STEER = (inp, road, steer)
     return steer
+
+
+def lane_return_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float | None:
+    """The braking wheel that takes an ego straddling a lane line back to the centre of the lane that
+    holds its centre (:func:`revision_worker.road.straddled_lane_centre_m`, the road's ``lane_lines_m``),
+    else ``None`` (no lane lines, not straddling, off the road's frame as in :func:`braking_steer_rad`).
+
+    Why: braking at the current offset (:func:`braking_steer_rad`) keeps a lane change the gatekeeper
+    stopped half done. In the SUMO experiment (seed 99) the ego stood 0.45 m into the target lane for 10 s,
+    0.25 m beside a truck passing in it: every step in which its wheel had turned toward the truck counted
+    the truck against the braking backup, so full braking alternated with the planner's next try, and the
+    run missed its goal. Back in its lane nothing conflicts, and the planner can try again when the gap is
+    there."""
+    if road is None or inp.road is None or not inp.road.lane_lines_m \
+            or abs(road.mu_rad) > GATEKEEPER.aligned_rad:
+        return None
+    ego = inp.ego
+    width = float(ego[5])
+    centre = straddled_lane_centre_m(road.d_m, width, inp.road.right_m, inp.road.left_m,
+                                     inp.road.lane_lines_m, _STRADDLE_RATIO * width)
+    if centre is None:
+        return None
+    kappa = float(lookahead_curvature(inp.road.path, road.s_m, float(ego[4])))
+    return lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, width, float(ego[3]),
+                                  float(ego[6]), inp.limits.steer_max_rad, curvature_1pm=kappa,
+                                  d_target_m=centre)
+
+
+def _in_lane_wheels(inp: RevisionInput, road: RoadTerms | None) -> list[tuple[float, str]]:
+    """The wheels braking in lane tries, in order, with how the reason names them: back into the lane
+    for a straddling ego (:func:`lane_return_steer_rad`), then along the road at the current offset."""
+    back = lane_return_steer_rad(inp, road)
+    at_offset = (braking_steer_rad(inp, road), "")
+    return [(back, ", back into its lane"), at_offset] if back is not None else [at_offset]
 
 
 def _telemetry(barrier: BarrierState | None, road: RoadTerms | None) -> dict[str, Any]:
@@ -641,14 +680,16 @@ def _brake_levels(inp: RevisionInput, accel_cap_mps2: float) -> np.ndarray:
 
 
 def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, accel_cap_mps2: float
-                   ) -> tuple[float | None, float]:
-    """Braking in lane, as little as verifies: ``(accel, steer)`` with the wheel following the road at the
-    current offset and the largest of :func:`_brake_levels` that the gatekeeper verifies (accel ``None``
-    if none does)."""
-    steer = braking_steer_rad(inp, road)
+                   ) -> tuple[float | None, float, str]:
+    """Braking in lane, as little as verifies: ``(accel, steer, how)`` with the first wheel of
+    :func:`_in_lane_wheels` for which some of :func:`_brake_levels` verifies, at the largest such level
+    (accel ``None`` if none does; the steer is then the one at the current offset)."""
     levels = _brake_levels(inp, accel_cap_mps2)
-    ok = np.flatnonzero(gate.check(levels, np.full(levels.shape, math.tan(steer))).verified)
-    return (float(levels[ok[0]]) if ok.size else None), steer
+    for steer, how in _in_lane_wheels(inp, road):
+        ok = np.flatnonzero(gate.check(levels, np.full(levels.shape, math.tan(steer))).verified)
+        if ok.size:
+            return float(levels[ok[0]]), steer, how
+    return None, braking_steer_rad(inp, road), ""
 
 
 def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: dict[str, Any],
@@ -665,25 +706,28 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
        fallback never has more throttle than the nominal: only a verified revision (1) may speed up.
     """
     road = parts.road
-    steer = braking_steer_rad(inp, road)
-    t_lane = math.tan(steer)
     levels = _brake_levels(inp, accel_cap_mps2)
     a_q = min(max(rejected[0], inp.limits.accel_min_mps2), inp.limits.accel_max_mps2)
     a_r, t_r = _no_more_aggressive(inp, parts, road, *rejected)
-    # (np.concatenate, not np.r_: the same arrays for a fraction of np.r_'s ~5 us of index parsing)
-    verdict = gate.check(np.concatenate(([a_q], levels, [a_r])),
-                         np.concatenate(([t_lane], np.full(levels.shape, t_lane), [t_r])))
     where = " along the road" if road is not None else ""
-    if verdict.verified[0] and a_q > float(levels[0]):
-        response.update(accel_mps2=a_q, steer_rad=steer, status="revised", active=[],
-                        reason=f"{reason}; its acceleration {a_q:+.2f} m/s^2 kept in lane{where} (verified)")
-        return response
-    ok = np.flatnonzero(verdict.verified[1:-1])
-    if ok.size:
-        a = float(levels[ok[0]])
-        response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
-                        reason=f"{reason}; in lane{where} at {a:+.2f} m/s^2 (verified)")
-        return response
+    # Each wheel of _in_lane_wheels in turn (back into the lane first, for a straddling ego).
+    for steer, how in _in_lane_wheels(inp, road):
+        t_lane = math.tan(steer)
+        # (np.concatenate, not np.r_: the same arrays for a fraction of np.r_'s ~5 us of index parsing)
+        verdict = gate.check(np.concatenate(([a_q], levels, [a_r])),
+                             np.concatenate(([t_lane], np.full(levels.shape, t_lane), [t_r])))
+        if verdict.verified[0] and a_q > float(levels[0]):
+            response.update(accel_mps2=a_q, steer_rad=steer, status="revised", active=[],
+                            reason=f"{reason}; its acceleration {a_q:+.2f} m/s^2 kept in lane{where}{how} "
+                                   "(verified)")
+            return response
+        ok = np.flatnonzero(verdict.verified[1:-1])
+        if ok.size:
+            a = float(levels[ok[0]])
+            response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
+                            reason=f"{reason}; in lane{where}{how} at {a:+.2f} m/s^2 (verified)")
+            return response
+    # Nothing verified: the rest goes on from the last verdict, the wheel at the current offset.
     if _unmeasured_standing(inp, parts, gate, response, reason):
         return response
     latest = float(verdict.first_conflict_s[1:-1].max())
@@ -868,11 +912,11 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
                     return out
     # (c) braking in lane, as little as verifies.
     lim = inp.limits
-    a_c, steer_brake = _least_braking(inp, road, gate, float(qp.u0[0]))
+    a_c, steer_brake, how = _least_braking(inp, road, gate, float(qp.u0[0]))
     where = " along the road" if road is not None else ""
     if a_c is not None:
         response.update(accel_mps2=a_c, steer_rad=steer_brake, status="fallback", active=[],
-                        reason=f"{reason}; in lane{where} at {a_c:+.2f} m/s^2 (verified)")
+                        reason=f"{reason}; in lane{where}{how} at {a_c:+.2f} m/s^2 (verified)")
         return response
     t_b = math.tan(steer_brake)
     # (d) collision rows hard, road rows softened by one slack s >= 0:  G_road u - s <= b_road: a sideways

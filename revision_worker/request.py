@@ -66,6 +66,9 @@ class Road(NamedTuple):
     path: ReferencePath
     left_m: float
     right_m: float
+    # Offsets of the lane lines between the edges, increasing (optional: () = lanes unknown). They let the
+    # braking fallback steer a straddling ego back into one lane (core.braking_steer_rad).
+    lane_lines_m: tuple[float, ...] = ()
 
 
 class RevisionInput(NamedTuple):
@@ -186,7 +189,22 @@ def _road(raw: Any) -> Road | None:
         raise InputError(f"missing field road.{'left_m' if left is None else 'right_m'}")
     if not right < left:
         raise InputError(f"road.right_m ({right}) must be less than road.left_m ({left})")
-    return Road(path=_path(raw["centerline"]), left_m=left, right_m=right)
+    return Road(path=_path(raw["centerline"]), left_m=left, right_m=right, lane_lines_m=_lane_lines(raw))
+
+
+def _lane_lines(raw: dict) -> tuple[float, ...]:
+    """``road.lane_lines_m`` (optional): finite offsets, increasing. Lines outside the drivable band are
+    dropped (a zone narrowing the band leaves the lines of the map's road beyond it)."""
+    lines = raw.get("lane_lines_m")
+    if lines is None:
+        return ()
+    if not isinstance(lines, (list, tuple)):
+        raise InputError(f"road.lane_lines_m must be a list, got {type(lines).__name__}")
+    out = tuple(_number(d, f"road.lane_lines_m[{i}]") for i, d in enumerate(lines))
+    if any(out[i + 1] <= out[i] for i in range(len(out) - 1)):
+        raise InputError(f"road.lane_lines_m must increase, got {list(out)}")
+    left, right = float(raw["left_m"]), float(raw["right_m"])
+    return tuple(d for d in out if right < d < left)
 
 
 def parse_limits(raw: Any) -> Limits:

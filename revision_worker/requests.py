@@ -427,7 +427,8 @@ class RoadWindows:
                 s0 %= road.path.length_m
             k = min(max(math.floor(s0 / self.stride_m), 0), len(wins) - 1)
             win = wins[k]
-        return {"centerline": win, "left_m": left, "right_m": right, "road_id": road.id}
+        return {"centerline": win, "left_m": left, "right_m": right, "road_id": road.id,
+                "lane_lines_m": road.lane_lines_within(left, right)}
 
 
 class _RoadBatch:
@@ -472,8 +473,10 @@ class _RoadBatch:
         for r, zl, zr, k in zip(road_i.tolist(), left_i.tolist(), right_i.tolist(), win_i.tolist(),
                                 strict=True):
             road = roads[r]
-            out.append({"centerline": wins[r][k], "left_m": zones[zl].left_m if zl >= 0 else road.left_m,
-                        "right_m": zones[zr].right_m if zr >= 0 else road.right_m, "road_id": road.id})
+            left = zones[zl].left_m if zl >= 0 else road.left_m
+            right = zones[zr].right_m if zr >= 0 else road.right_m
+            out.append({"centerline": wins[r][k], "left_m": left, "right_m": right, "road_id": road.id,
+                        "lane_lines_m": road.lane_lines_within(left, right)})
         return out
 
 
@@ -486,6 +489,8 @@ def build_request(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64
                            "obstacles": obstacles, "mode": mode}
     if road is not None:
         req["road"] = {"centerline": road["centerline"], "left_m": road["left_m"], "right_m": road["right_m"]}
+        if road.get("lane_lines_m"):
+            req["road"]["lane_lines_m"] = list(road["lane_lines_m"])
     if ego.limits and len(ego.limits) == 3:
         req["limits"] = dict(ego.limits)
     if params:
@@ -508,7 +513,8 @@ def build_input(ego: EgoState, nominal: Nominal, obstacles: NDArray[np.float64],
         if not road["right_m"] < road["left_m"]:
             raise InputError(f"road.right_m ({road['right_m']}) must be less than road.left_m "
                              f"({road['left_m']})")
-        core_road = CoreRoad(road["centerline"], float(road["left_m"]), float(road["right_m"]))
+        core_road = CoreRoad(road["centerline"], float(road["left_m"]), float(road["right_m"]),
+                             tuple(road.get("lane_lines_m") or ()))
     limits = parse_limits(ego.limits)
     return RevisionInput(
         ego=np.array([ego.x_m, ego.y_m, ego.yaw_rad, ego.speed_mps, ego.length_m, ego.width_m,

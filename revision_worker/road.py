@@ -112,19 +112,41 @@ def road_terms_reference(path: ReferencePath, left_m: float, right_m: float, x_m
                      h=(h_r0, h_r1), G=G, b=b)
 
 
+def straddled_lane_centre_m(d_m: float, width_m: float, right_m: float, left_m: float,
+                            lane_lines_m: tuple[float, ...], tolerance_m: float) -> float | None:
+    """The centre offset of the lane that holds the ego's centre ``d_m`` if its body (``width_m``) reaches
+    across one of that lane's *lane lines* (not the road's edges) by more than ``tolerance_m``; ``None``
+    if it does not, if the road has no lane lines, if the centre is off the drivable band, or if the lane
+    is too narrow to hold the body with that tolerance. Lanes are the intervals between ``right_m``, the
+    lines and ``left_m``."""
+    if not lane_lines_m or not right_m <= d_m <= left_m:
+        return None
+    bounds = (right_m, *lane_lines_m, left_m)
+    i = max(j for j in range(len(bounds) - 1) if bounds[j] <= d_m)
+    lo, hi = bounds[i], bounds[i + 1]
+    half = 0.5 * width_m
+    if hi - lo < width_m + 2.0 * tolerance_m:
+        return None
+    over_right = i > 0 and d_m - half < lo - tolerance_m
+    over_left = i + 1 < len(bounds) - 1 and d_m + half > hi + tolerance_m
+    return 0.5 * (lo + hi) if over_right or over_left else None
+
+
 def lane_keeping_steer_rad(terms: RoadTerms, left_m: float, right_m: float, width_m: float,
                            speed_mps: float, wheelbase_m: float, steer_max_rad: float,
-                           curvature_1pm: float | None = None) -> float:
-    """Steer that follows the road's curvature at the current offset.
+                           curvature_1pm: float | None = None, d_target_m: float | None = None) -> float:
+    """Steer that follows the road's curvature at the current offset (or toward ``d_target_m``).
 
     Used by the braking fallback and the gatekeeper's backup: on a curve, braking with the wheel straight
     leaves the road, so the backup steers along the road (curvature feed-forward and heading feedback,
     Stanley-like; ``curvature_1pm``: the curvature to feed forward, by default the road's at the ego) at
     the offset it has, even off the drivable band: steering back onto the road while
     braking hard would cross the traffic there, and the gatekeeper certifies the backup as "brake where
-    you are" (``left_m``/``right_m`` are kept for the caller's signature).
+    you are" (``left_m``/``right_m`` are kept for the caller's signature). With ``d_target_m`` the
+    Stanley term ``atan2(e, v + 0.5)`` (gain 1/s) also steers the offset error ``e`` to it: the fallback
+    taking a straddling ego back into one lane (:func:`straddled_lane_centre_m`).
     """
-    d_target = terms.d_m
+    d_target = terms.d_m if d_target_m is None else d_target_m
     kappa = terms.curvature_1pm if curvature_1pm is None else curvature_1pm  # the caller's (smoother)
     kappa_here = kappa / max(1.0 - terms.d_m * kappa, _MIN_METRIC)
     steer = (math.atan(wheelbase_m * kappa_here) - terms.mu_rad

@@ -70,6 +70,22 @@ def test_map_unknown_key_is_rejected_with_its_path() -> None:
         parse_map(bad)
 
 
+def test_lane_lines_reach_the_request_inside_the_drivable_band_only() -> None:
+    """The loop's lane line (offset 0 between its two lanes) is in every request on it; the ramp has
+    one lane and none. A line outside the band or out of order is rejected with its path."""
+    m = load_map("mcct_sandbox")
+    assert m.road_request(5.0, 0.0)["lane_lines_m"] == (0.0,)
+    assert m.road_request(-4.4, -3.9)["lane_lines_m"] == ()
+    data = json.loads((MAPS_DIR / "mcct_sandbox.json").read_text())
+    bad = copy.deepcopy(data)
+    bad["roads"][0]["lane_lines_m"] = [0.5]  # beyond left_m 0.4
+    with pytest.raises(InputError, match=r"roads\[0\]\.lane_lines_m\[0\]: 0.5 is not between"):
+        parse_map(bad)
+    bad["roads"][0]["lane_lines_m"] = [0.1, -0.1]
+    with pytest.raises(InputError, match=r"roads\[0\]\.lane_lines_m\[1\]: -0.1 does not increase"):
+        parse_map(bad)
+
+
 # ------------------------------------------------------------------ scenarios
 @pytest.mark.parametrize("name", list_scenarios())
 def test_every_scenario_loads(name: str) -> None:

@@ -316,3 +316,29 @@ def test_cached_limits_still_reject_a_bool_that_equals_a_cached_number():
     revise(request(limits=ok))
     with pytest.raises(ValueError, match=r"limits\.accel_max_mps2"):
         revise(request(limits={**ok, "accel_max_mps2": True}))
+
+
+# ------------------------------------------------------------------ a lane change stopped half done
+def test_a_straddling_ego_brakes_back_into_its_lane_not_at_the_line():
+    """The planner steers the ego over the lane line at 1.75 m, in front of a car coming up in the target
+    lane: the change is refused. With the lane lines in the request the ego goes back toward the centre of
+    the lane that holds its centre (0 m) at the acceleration it had, verified; at its offset, 0.35 m across
+    the line, nothing verifies and it brakes at its limit (the fallback without lane lines)."""
+    road = {"centerline": STRAIGHT, "left_m": 5.25, "right_m": -1.75, "lane_lines_m": [1.75]}
+    req = request(ego={"x_m": 0.0, "y_m": 1.2, "yaw_rad": 0.03, "speed_mps": 12.0, "length_m": 4.5,
+                       "width_m": 1.8, "wheelbase_m": 2.7},
+                  nominal={"accel_mps2": 0.0, "steer_rad": 0.06},
+                  obstacles=[car(-14.0, 3.5, vx=16.0)], road=road)
+    out = revise(req)
+    assert "back into its lane" in out["reason"] and "(verified)" in out["reason"], out["reason"]
+    assert out["steer_rad"] < -0.05 and out["accel_mps2"] > -1.0  # toward the lane centre, not braking hard
+    plain = revise(request(**{**req, "road": {k: v for k, v in road.items() if k != "lane_lines_m"}}))
+    assert plain["accel_mps2"] == -6.0 and "no command verified" in plain["reason"]
+
+
+@pytest.mark.parametrize("lines", [[2.0, 1.0], [float("nan")], "1.75", [True]])
+def test_bad_lane_lines_are_rejected(lines):
+    req = request()
+    req["road"]["lane_lines_m"] = lines
+    with pytest.raises(ValueError, match="road.lane_lines_m"):
+        revise(req)

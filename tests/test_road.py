@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from revision_worker.road import road_terms
+from revision_worker.road import road_terms, straddled_lane_centre_m
 from revisor.reference_path import ReferencePath
 
 RADIUS = 50.0
@@ -112,3 +112,31 @@ def test_indexed_projection_equals_exhaustive_search(seed, x, y):
         t = min(max((x - sx) * ux + (y - sy) * uy, 0.0), seg_len)
         return math.hypot(x - sx - t * ux, y - sy - t * uy)
     assert dist(fast) == pytest.approx(dist(slow), abs=1e-9)
+
+
+# ------------------------------------------------------------------ straddling a lane line
+LANES = (-5.25, -1.75, 1.75, 5.25)  # three 3.5 m lanes: the band and its two lane lines
+LINES = LANES[1:-1]
+
+
+@settings(max_examples=300, deadline=None)
+@given(d=st.floats(-6.0, 6.0), width=st.floats(0.5, 2.5), tol=st.floats(0.0, 0.3))
+def test_a_straddling_body_gets_the_centre_of_the_lane_that_holds_its_centre(d, width, tol):
+    """The centre of the lane holding ``d`` exactly when the body reaches across one of that lane's lane
+    lines by more than ``tol``; never for the road's edges (off the band the offset is kept)."""
+    got = straddled_lane_centre_m(d, width, LANES[0], LANES[-1], LINES, tol)
+    if not LANES[0] <= d <= LANES[-1]:
+        assert got is None
+        return
+    i = max(j for j in range(3) if LANES[j] <= d)
+    lo, hi = LANES[i], LANES[i + 1]
+    across = (i > 0 and d - 0.5 * width < lo - tol) or (i < 2 and d + 0.5 * width > hi + tol)
+    assert (got is not None) == across
+    if got is not None:
+        assert got == pytest.approx(0.5 * (lo + hi))
+        assert lo + 0.5 * width <= got <= hi - 0.5 * width  # the body fits there
+
+
+def test_no_lane_lines_or_a_lane_too_narrow_means_no_target():
+    assert straddled_lane_centre_m(1.5, 1.8, -3.5, 3.5, (), 0.1) is None
+    assert straddled_lane_centre_m(0.3, 1.8, -1.0, 1.0, (0.0,), 0.1) is None  # 1 m lanes, 1.8 m body

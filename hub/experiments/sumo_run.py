@@ -175,7 +175,8 @@ class SumoRoads:
         pp = self.run._path_of(lane)
         if pp is None:
             raise ValueError(f"no lane path for {lane!r}")
-        return {"centerline": pp[0], "left_m": pp[1], "right_m": pp[2], "road_id": lane}
+        return {"centerline": pp[0], "left_m": pp[1], "right_m": pp[2], "road_id": lane,
+                "lane_lines_m": self.run._lane_lines_of(lane)}
 
 
 class SumoWorld:
@@ -194,6 +195,7 @@ class SumoWorld:
         self._dims: dict[str, tuple[float, float]] = {}
         self._lane_paths: dict[str, tuple[ReferencePath, float, float] | None] = {}
         self._lane_chain: dict[str, list[str]] = {}
+        self._lane_lines: dict[str, tuple[float, ...]] = {}
         self._lc: dict[str, tuple[str, int, float]] = {}  # vid -> (edge, lane index, t of last change)
         self._lane_before: dict[str, str] = {}  # vid -> the lane it left in its last lane change
         self._prio: dict[str, bool] = {}  # vid -> hasPrio of its approach link at the next junction
@@ -297,6 +299,22 @@ class SumoWorld:
         res = (ReferencePath(pts), left, right)
         self._lane_paths[lane_id] = res
         return res
+
+    def _lane_lines_of(self, lane_id: str) -> tuple[float, ...]:
+        """The lane lines of the edge of :meth:`_path_of`'s lane, as offsets from that lane's centre."""
+        lines = self._lane_lines.get(lane_id)
+        if lines is not None:
+            return lines
+        normal = [c for c in self._lane_chain_of(lane_id) if not c.startswith(":")]
+        lines = ()
+        if normal:
+            edge, idx = normal[0].rsplit("_", 1)
+            widths = [self.ls.lane.getWidth(f"{edge}_{i}") for i in range(self.ls.edge.getLaneNumber(edge))]
+            i = int(idx)
+            right = -(0.5 * widths[i] + sum(widths[:i]))
+            lines = tuple(right + sum(widths[:j]) for j in range(1, len(widths)))
+        self._lane_lines[lane_id] = lines
+        return lines
 
     def _approach_prio(self, vid: str, lane: str) -> None:
         if not lane or lane.startswith(":"):

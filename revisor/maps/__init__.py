@@ -12,6 +12,7 @@ Map file schema (all lengths in metres, unknown keys are rejected with their pat
      "dimensions": {...free-form, documentation only...},
      "vehicle": {VehicleParams fields},
      "roads": [{"id", "closed", "centerline": [[x, y], ...], "left_m" (> 0), "right_m" (< 0),
+                "lane_lines_m"?: [d, ...] (the lane lines between the edges, increasing),
                 "zones": [{"id", "kind": "merge"|"virtual_boundary"|"narrowing", "s_from_m", "s_to_m",
                            "left_m"?, "right_m"?, "note"?}]}],
      "lanes": [{"id", "road", "closed", "polyline": [[x, y], ...], "next": lane id | null}],
@@ -70,6 +71,11 @@ class Road:
     left_m: float
     right_m: float
     zones: tuple[Zone, ...]
+    lane_lines_m: tuple[float, ...] = ()  # offsets of the lane lines between the edges, increasing
+
+    def lane_lines_within(self, left_m: float, right_m: float) -> tuple[float, ...]:
+        """The lane lines strictly inside the drivable band ``(right_m, left_m)`` (a zone may narrow it)."""
+        return tuple(d for d in self.lane_lines_m if right_m < d < left_m)
 
     def offsets_at(self, s_m: float) -> tuple[float, float]:
         """(left_m, right_m) of the drivable area at arc length ``s_m`` (zones override the defaults)."""
@@ -130,7 +136,8 @@ class RoadMap:
         offsets."""
         road, s_m, _ = self.road_at(x_m, y_m)
         left, right = road.offsets_at(s_m)
-        return {"centerline": road.path, "left_m": left, "right_m": right, "road_id": road.id}
+        return {"centerline": road.path, "left_m": left, "right_m": right, "road_id": road.id,
+                "lane_lines_m": road.lane_lines_within(left, right)}
 
 
 def _zone(z: Any, path: str) -> Zone:
@@ -142,6 +149,19 @@ def _zone(z: Any, path: str) -> Zone:
     if zone.s_to_m < zone.s_from_m:
         raise InputError(f"{path}: s_to_m {zone.s_to_m} < s_from_m {zone.s_from_m}")
     return zone
+
+
+def _lane_lines(r: dict, path: str, left_m: float, right_m: float) -> tuple[float, ...]:
+    """A road's optional ``lane_lines_m``: finite, increasing, strictly between its edges."""
+    lines = tuple(number({"d": d}, "d", f"{path}.lane_lines_m[{i}]")
+                  for i, d in enumerate(array(r, "lane_lines_m", path, [])))
+    for i, d in enumerate(lines):
+        if not right_m < d < left_m:
+            raise InputError(f"{path}.lane_lines_m[{i}]: {d} is not between right_m {right_m} and "
+                             f"left_m {left_m}")
+        if i and d <= lines[i - 1]:
+            raise InputError(f"{path}.lane_lines_m[{i}]: {d} does not increase")
+    return lines
 
 
 def _path(pts: list, closed: bool, where: str) -> ReferencePath:
@@ -186,15 +206,17 @@ def parse_map(data: Any, source: str = "map") -> RoadMap:
         roads: dict[str, Road] = {}
         for i, r in enumerate(array(data, "roads", "")):
             p = f"roads[{i}]"
-            obj(r, p, required=("id", "closed", "centerline", "left_m", "right_m"), optional=("zones",))
+            obj(r, p, required=("id", "closed", "centerline", "left_m", "right_m"),
+                optional=("zones", "lane_lines_m"))
             rid = string(r, "id", p)
             if rid in roads:
                 raise InputError(f"{p}.id: duplicate road id {rid!r}")
             closed = boolean(r, "closed", p, False)
             zones = tuple(_zone(z, f"{p}.zones[{j}]") for j, z in enumerate(array(r, "zones", p, [])))
+            left_m, right_m = number(r, "left_m", p, lo=0.0), number(r, "right_m", p, hi=0.0)
             roads[rid] = Road(id=rid, path=_path(points(r, "centerline", p), closed, f"{p}.centerline"),
-                              left_m=number(r, "left_m", p, lo=0.0), right_m=number(r, "right_m", p, hi=0.0),
-                              zones=zones)
+                              left_m=left_m, right_m=right_m, zones=zones,
+                              lane_lines_m=_lane_lines(r, p, left_m, right_m))
         if not roads:
             raise InputError("roads: at least one road is needed")
         lanes: dict[str, Lane] = {}

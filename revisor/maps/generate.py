@@ -120,7 +120,7 @@ def build(name: str, scale: float, description: str, speed_limit_mps: float, veh
         "vehicle": vehicle,
         "roads": [
             {"id": "loop", "closed": True, "centerline": loop, "left_m": lane_m, "right_m": -lane_m,
-             "zones": [
+             "lane_lines_m": [0.0], "zones": [
                  {"id": "merge", "kind": "merge", "s_from_m": round(ramp["merge_s"][0], 3),
                   "s_to_m": round(ramp["merge_s"][1], 3), "right_m": -2.0 * lane_m,
                   "note": "acceleration lane of the on-ramp widens the drivable area on the right"},
