@@ -239,11 +239,14 @@ def lane_return_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float |
     else ``None`` (no lane lines, not straddling, off the road's frame as in :func:`braking_steer_rad`).
 
     Why: braking at the current offset (:func:`braking_steer_rad`) keeps a lane change the gatekeeper
-    stopped half done. In the SUMO experiment (seed 99) the ego stood 0.45 m into the target lane for 10 s,
-    0.25 m beside a truck passing in it: every step in which its wheel had turned toward the truck counted
-    the truck against the braking backup, so full braking alternated with the planner's next try, and the
-    run missed its goal. Back in its lane nothing conflicts, and the planner can try again when the gap is
-    there."""
+    stopped half done. In the SUMO experiment (seed 99, the core before) the ego stood 0.45 m into the
+    target lane for 10 s, 0.25 m beside a truck passing in it: every step in which its wheel had turned
+    toward the truck counted the truck against the braking backup, so full braking alternated with the
+    planner's next try, and the run missed its goal. In its lane the truck is no conflict, and the planner
+    can try again when the gap is there. (Not yet in that very case: there the way back is not verified
+    either, since moving toward the lane's centre moves toward the car following in that lane, which the
+    gatekeeper then counts as cut in front of, as for a lane change; the ego straddled 13.4-21 s on this
+    core. Telling a move within the lane from a lane change needs the lanes in the gatekeeper too.)"""
     if road is None or inp.road is None or not inp.road.lane_lines_m \
             or abs(road.mu_rad) > GATEKEEPER.aligned_rad:
         return None
