@@ -104,6 +104,7 @@ except ImportError:  # pragma: no cover - numba missing: the numpy reference, sl
     _kernel = None
 USE_KERNEL = True  # False: the numpy reference (the kernel's equivalence tests switch it)
 _NO_ROAD = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
+_NO_LANES = np.zeros(0)  # the kernel's lane lines when the road has none
 # _Gate._ok_with's parameter variants (contact only, the estimated motion alone) and their kernel vectors,
 # keyed by the gate's parameters and the changes: a handful, built once.
 _VARIANTS: dict[tuple, tuple[GatekeeperParams, GatekeeperParams, np.ndarray | None]] = {}
@@ -505,6 +506,8 @@ class _Gate:
         self.road = inp.road.path if inp.road is not None else None
         self.lateral_mps = _lateral_speed_mps(inp, road)
         self.heading_error_rad = road.mu_rad if road is not None else 0.0
+        self.lanes = inp.road.lane_lines_m if inp.road is not None else ()
+        self._lanes_arr = np.array(self.lanes, dtype=np.float64) if self.lanes else _NO_LANES
         self._sets: ObstacleSets | None = None
         # The kernel's obstacle sets (gatekeeper_kernel.obstacle_sets), built on the first check and kept for
         # the gate's later ones (the fallback stages check several times, the drive-through with a longer
@@ -557,7 +560,8 @@ class _Gate:
                 first_a, first_t = (cand_a, cand_t) if own else (cand_a[:0], cand_t[:0])
                 v, first, which, self._kernel_sets = _kernel.check_keeping_sets(
                     self.inp.ego, self.accel_min, first_a, first_t, self.obs, has_road, *road, _KERNEL_PARAMS,
-                    self.lateral_mps, self.inp.limits.steer_max_rad, self.heading_error_rad, self.steps)
+                    self.lateral_mps, self.inp.limits.steer_max_rad, self.heading_error_rad, self.steps,
+                    self._lanes_arr)
                 if own:
                     return Verdict(v, first, which)
             v, first, which = _kernel.check_sets(self.inp.ego, backup, cand_a, cand_t,
@@ -566,7 +570,7 @@ class _Gate:
             return Verdict(v, first, which)
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,
-                                       self.steps, self.lateral_mps, self.heading_error_rad)
+                                       self.steps, self.lateral_mps, self.heading_error_rad, self.lanes)
         roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, backup, self.road, prm,
                            self.steps, self.inp.limits.steer_max_rad)
         return verify(self.inp.ego, roll, self._sets, prm, backup, tan_steer)
@@ -617,11 +621,12 @@ class _Gate:
             road = self.road.arrays() if self.road is not None else _NO_ROAD
             has_road = self.road is not None
             sets = _kernel.obstacle_sets(self.inp.ego, self.accel_min, self.obs, has_road, *road, variant[2],
-                                         self.lateral_mps, self.heading_error_rad, self.steps)
+                                         self.lateral_mps, self.heading_error_rad, self.steps,
+                                         self._lanes_arr)
             return bool(_kernel.check_sets(self.inp.ego, backup, a, t, *sets, has_road, *road, variant[2],
                                            self.inp.limits.steer_max_rad, self.steps)[0][0])
         sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, prm, self.steps,
-                             self.lateral_mps, self.heading_error_rad)
+                             self.lateral_mps, self.heading_error_rad, self.lanes)
         roll = ego_rollout(self.inp.ego, a, t, backup, self.road, prm, self.steps,
                            self.inp.limits.steer_max_rad)
         return bool(verify(self.inp.ego, roll, sets, prm, backup, t).verified[0])

@@ -55,13 +55,19 @@ _ROADS = RoadArrays()
 
 def check_each(ego: np.ndarray, accel_min: np.ndarray, cand_a: np.ndarray, cand_t: np.ndarray,
                obs: list[np.ndarray], paths: list[ReferencePath], params: np.ndarray, lateral: np.ndarray,
-               steer_max: np.ndarray, heading_error: np.ndarray, steps: np.ndarray) -> np.ndarray:
+               steer_max: np.ndarray, heading_error: np.ndarray, steps: np.ndarray,
+               lanes: list[tuple[float, ...]] | None = None) -> np.ndarray:
     """Per vehicle (rows of ``ego``, one entry each in the other arguments; ``obs`` each vehicle's
-    obstacle rows, ``paths`` its road): whether ``check`` verifies its one candidate."""
+    obstacle rows, ``paths`` its road, ``lanes`` its road's lane lines, ``None``: none known): whether
+    ``check`` verifies its one candidate."""
     n = ego.shape[0]
     out = np.zeros(n, dtype=np.bool_)
     if n == 0:
         return out
+    n_lanes = np.array([len(x) for x in lanes] if lanes is not None else [0] * n, dtype=np.int64)
+    lanes_2d = np.zeros((n, max(int(n_lanes.max()), 1)))
+    for v in np.flatnonzero(n_lanes).tolist():
+        lanes_2d[v, :n_lanes[v]] = lanes[v]  # type: ignore[index]
     path_of, (starts, dirs, lens, heads, cums, seg_off, vert_off, closed, length) = _ROADS.lookup(paths)
     obs_off = np.zeros(n + 1, dtype=np.int64)
     obs_off[1:] = np.cumsum([o.shape[0] for o in obs])
@@ -70,7 +76,8 @@ def check_each(ego: np.ndarray, accel_min: np.ndarray, cand_a: np.ndarray, cand_
                 np.ascontiguousarray(np.concatenate(obs), dtype=np.float64), obs_off, path_of, starts, dirs,
                 lens, heads, cums, seg_off, vert_off, closed, length, params,
                 np.asarray(lateral, dtype=np.float64), np.asarray(steer_max, dtype=np.float64),
-                np.asarray(heading_error, dtype=np.float64), np.asarray(steps, dtype=np.int64), out)
+                np.asarray(heading_error, dtype=np.float64), np.asarray(steps, dtype=np.int64), lanes_2d,
+                n_lanes, out)
     return out
 
 
@@ -87,7 +94,7 @@ def warm_up() -> None:
     obs = np.array([[30.0, 0.0, 4.5, 1.8, 0.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
     check_each(ego, np.array([-6.0]), np.array([0.0]), np.array([0.0]), [obs], [path],
                params_vector(GatekeeperParams()), np.array([0.0]), np.array([0.5]), np.array([0.0]),
-               np.array([40]))
+               np.array([40]), [(1.75,)])
 
 
 warm_up()

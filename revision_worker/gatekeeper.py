@@ -46,7 +46,10 @@ oriented rectangle that contains every position the obstacle can be in:
 way, is left out unless the ego moves sideways toward it (``toward_ratio``): the
 ego braking in its lane is never at fault for a follower (the fault rule, ``revisor.fault``), and counting
 it would freeze a stopped ego for good when a car creeps up behind. One the ego is moving over toward is
-kept, so a lane change in front of a fast follower is not verified.
+kept, so a lane change in front of a fast follower is not verified. Where the road gives its lane
+lines, "in the ego's lane" is read from them (:func:`same_lane_mask`: both centres in one lane, across the
+road): a car following in the lane that holds the ego's centre is a follower however far it is off the
+ego's line, and a move toward it within that lane no cut-in.
 **Side followers**: a vehicle wholly behind the ego, heading its way, off the ego's line (its centre more
 than ``follower_offset_ratio`` x the ego's width to a side: in another lane, or in the lane a straddling
 ego has half entered), the ego not moving over toward it now, is left out *for a candidate whose rollout
@@ -487,6 +490,31 @@ def along_road(obs: np.ndarray, heading: np.ndarray, moving: np.ndarray, road: R
     return RoadRows(rows, np.array(s0), np.array(d0), np.array(dpsi_), np.array(road_h))
 
 
+def same_lane_mask(ego: np.ndarray, road: ReferencePath | None, road_rows: RoadRows | None,
+                   lane_lines_m: tuple[float, ...], n: int, prm: GatekeeperParams,
+                   ego_heading_error_rad: float) -> np.ndarray:
+    """(N,) the obstacle moves along the road in the lane that holds the ego's centre, by the road's lane
+    lines (both read across the road, as :func:`responsibility_lateral_m`; all False without lane lines).
+
+    Why: the responsibility rule took "in the ego's lane" for "within ``follower_offset_ratio`` x its
+    width of the ego's line", so a car following in the ego's own lane while the ego stood 1.1 m off the
+    lane's centre (a lane change stopped half done) was a *side* follower, and the way back to the lane's
+    centre a move toward it, as if cutting in front of it: not verified (SUMO seed 99). The fault rule
+    sees no lane change there; neither does the gatekeeper now."""
+    out = np.zeros(n, dtype=bool)
+    if not lane_lines_m or road is None or road_rows is None or not road_rows.rows \
+            or abs(ego_heading_error_rad) > prm.aligned_rad:
+        return out
+    pe = road.project(float(ego[0]), float(ego[1]))
+    if not road.closed and not 0.0 <= pe.s_m <= road.length_m:
+        return out
+    lines = np.asarray(lane_lines_m, dtype=np.float64)
+    lane_ego = int(np.count_nonzero(lines < pe.d_m))
+    lane_obs = (lines[None, :] < road_rows.d_m[:, None]).sum(axis=1)
+    out[np.array(road_rows.rows)] = lane_obs == lane_ego
+    return out
+
+
 def responsibility_lateral_m(ego: np.ndarray, obs: np.ndarray, road: ReferencePath | None,
                              road_rows: RoadRows | None, prm: GatekeeperParams,
                              ego_heading_error_rad: float) -> np.ndarray:
@@ -513,9 +541,10 @@ def responsibility_lateral_m(ego: np.ndarray, obs: np.ndarray, road: ReferencePa
 
 def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road: ReferencePath | None,
                   prm: GatekeeperParams, steps: int, ego_lateral_mps: float = 0.0,
-                  ego_heading_error_rad: float = 0.0) -> ObstacleSets:
+                  ego_heading_error_rad: float = 0.0, lane_lines_m: tuple[float, ...] = ()) -> ObstacleSets:
     """Each obstacle's motion set over the horizon (module docstring). ``obs``: (N, 7) or (N, 11)
-    (``revisor.geometry.TRACKED_OBSTACLE_COLUMNS``: with acceleration and sigmas)."""
+    (``revisor.geometry.TRACKED_OBSTACLE_COLUMNS``: with acceleration and sigmas); ``lane_lines_m``: the
+    road's lane lines (increasing; empty: unknown), for the responsibility rule's same lane."""
     n = obs.shape[0]
     t = np.arange(steps + 1) * prm.dt_s
     x, y, length, width, yaw, vx, vy = (obs[:, k] for k in range(7))
@@ -548,7 +577,8 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     d_lat = responsibility_lateral_m(ego, obs, road, road_rows, prm, ego_heading_error_rad)
     same_dir = np.cos(heading - eyaw) >= math.cos(prm.follower_angle_rad)
     behind = same_dir & (d_lon < 0.0)
-    toward = moving_toward(d_lat, ewid, ego_lateral_mps, ego_heading_error_rad, prm)
+    same_lane = same_lane_mask(ego, road, road_rows, lane_lines_m, n, prm, ego_heading_error_rad)
+    toward = moving_toward(d_lat, ewid, ego_lateral_mps, ego_heading_error_rad, prm) & ~same_lane
     resp_s = np.where(behind & toward, prm.cut_in_response_s, prm.response_s)[:, None]
     v_hi = (speed + prm.sigma_k * v_sig)[:, None]
     a_hi = np.maximum(a_along, 0.0)[:, None]
@@ -596,8 +626,11 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
         pyaw[r] = th + (box_yaw[r] - road_rows.heading_rad)[:, None]
     # Responsibility: followers in the ego's lane (module docstring).
     follower = followers_behind(d_lon, d_lat, same_dir, elen, ewid, width, ego_lateral_mps, prm,
-                                ego_heading_error_rad, length)
+                                ego_heading_error_rad, length) & ~same_lane
     follower &= np.abs(d_lat) <= prm.follower_offset_ratio * ewid
+    # One following in the ego's own lane (by the lane lines) is a follower however far off the ego's line,
+    # and a move toward it within the lane no cut-in (same_lane_mask).
+    follower |= same_dir & (d_lon + 0.5 * length < -0.5 * elen) & same_lane
     considered = ~follower
     # Vehicles behind in the lane the ego is moving over into: standing does not absolve it of them.
     cut_in = behind & toward

@@ -198,24 +198,24 @@ def _overlap(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw):
 
 @njit(cache=True)
 def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len, heading_v, cum, closed,
-          length, p, lateral_mps, steer_max, heading_err, n_steps):
+          length, p, lateral_mps, steer_max, heading_err, n_steps, lanes):
     """Verdicts ``(verified, first_conflict_s, obstacle)`` of the candidates ``(cand_a, cand_t)``; the
     arguments are :func:`revision_worker.gatekeeper` inputs as arrays (road: ``ReferencePath.arrays()``,
     ignored when ``has_road`` is False; ``p``: :func:`params_vector`). :func:`obstacle_sets` then
-    :func:`check_sets`."""
+    :func:`check_sets`. ``lanes``: the road's lane lines (increasing; empty: unknown)."""
     sets_f, flags, side_s = obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, heading_v,
-                                          cum, closed, length, p, lateral_mps, heading_err, n_steps)
+                                          cum, closed, length, p, lateral_mps, heading_err, n_steps, lanes)
     return check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, start, seg_dir,
                       seg_len, heading_v, cum, closed, length, p, steer_max, n_steps)
 
 
 @njit(cache=True)
 def check_keeping_sets(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len, heading_v, cum,
-                       closed, length, p, lateral_mps, steer_max, heading_err, n_steps):
+                       closed, length, p, lateral_mps, steer_max, heading_err, n_steps, lanes):
     """:func:`check`, also returning the sets: ``(verified, first_conflict_s, obstacle, (sets_f, flags,
     side_s))``; a gate's first check (one dispatch instead of two), its later ones :func:`check_sets`."""
     sets_f, flags, side_s = obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, heading_v,
-                                          cum, closed, length, p, lateral_mps, heading_err, n_steps)
+                                          cum, closed, length, p, lateral_mps, heading_err, n_steps, lanes)
     verified, first, which = check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road,
                                         start, seg_dir, seg_len, heading_v, cum, closed, length, p, steer_max,
                                         n_steps)
@@ -223,8 +223,18 @@ def check_keeping_sets(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg
 
 
 @njit(cache=True)
+def _lane_of(d, lanes):
+    """The index of the lane holding offset ``d`` (lane lines ``lanes``, increasing): lines below it."""
+    k = 0
+    for line in lanes:
+        if line < d:
+            k += 1
+    return k
+
+
+@njit(cache=True)
 def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, heading_v, cum, closed, length, p,
-                  lateral_mps, heading_err, n_steps):
+                  lateral_mps, heading_err, n_steps, lanes):
     """The obstacles' motion sets and responsibility flags (``gatekeeper.obstacle_sets`` and the t = 0
     overlap of ``gatekeeper.verify``), as ``(sets_f, flags, side_s)``: ``sets_f`` (6, N, K + 1) the sets'
     x, y, yaw, half length, half width, circumradius; ``flags`` (5, N) considered, cut in, oncoming, side
@@ -294,6 +304,11 @@ def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, headin
         drifting = lateral_mps * sgn > toward_ratio * ewid
         turned = math.sin(heading_err) * sgn > math.sin(toward_h)
         toward = (drifting or turned) and abs(d_lat) > p[25] * ewid
+        # in the ego's own lane by the road's lane lines (gatekeeper.obstacle_sets): a move within it is
+        # no cut-in, and one following in it is a follower however far off the ego's line
+        same_lane = lanes.shape[0] > 0 and aligned_road and ego_on_road \
+            and _lane_of(d0, lanes) == _lane_of(d_ego, lanes)
+        toward = toward and not same_lane
         r_s = cut_in_resp_s if behind and toward else resp_s
         v_r = v_hi + a_hi * r_s
         rel = abs(_remainder(yaw - heading))
@@ -307,7 +322,7 @@ def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, headin
         oncoming_[i] = moving and (math.cos(heading - yaw0) <= -math.cos(foll_angle)
                                    or (aligned_road and cos_psi < 0.0))  # gatekeeper.oncoming_mask
         if same_dir and d_lon + 0.5 * length_o < -0.5 * elen and not toward:
-            if abs(d_lat) < 0.5 * (ewid + width) and abs(d_lat) <= p[26] * ewid:
+            if same_lane or (abs(d_lat) < 0.5 * (ewid + width) and abs(d_lat) <= p[26] * ewid):
                 considered[i] = False
             else:
                 side_f[i] = True
@@ -506,7 +521,8 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
 
 @njit(cache=True)
 def check_each(ego, accel_min, cand_a, cand_t, obs, obs_off, path_of, starts, dirs, lens, heads, cums,
-                seg_off, vert_off, closed, length, params, lateral, steer_max, heading_error, steps, out):
+                seg_off, vert_off, closed, length, params, lateral, steer_max, heading_error, steps, lanes,
+                n_lanes, out):
     """``out[v]``: vehicle ``v``'s candidate ``(cand_a[v], cand_t[v])`` verified by :func:`check` on its
     obstacles ``obs[obs_off[v]:obs_off[v + 1]]`` and its road (slot ``path_of[v]`` of the concatenated
     arrays); :func:`revision_worker.gate_batch_kernel.check_each` packs the arguments. Here, in the file of
@@ -519,7 +535,7 @@ def check_each(ego, accel_min, cand_a, cand_t, obs, obs_off, path_of, starts, di
         verified, _, _ = check(ego[v], accel_min[v], cand_a[v:v + 1], cand_t[v:v + 1],
                                obs[obs_off[v]:obs_off[v + 1]], True, starts[s0:s1], dirs[s0:s1], lens[s0:s1],
                                heads[v0:v1], cums[v0:v1], closed[p], length[p], params, lateral[v],
-                               steer_max[v], heading_error[v], steps[v])
+                               steer_max[v], heading_error[v], steps[v], lanes[v, :n_lanes[v]])
         out[v] = verified[0]
 
 
@@ -532,13 +548,13 @@ def warm_up() -> None:
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
     args = (ego, -6.0, np.array([0.0]), np.array([0.0]), obs, True, pts[:-1], seg / seg_len[:, None],
             seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]),
-            params_vector(GatekeeperParams()), 0.0, 0.5, 0.0, 40)
+            params_vector(GatekeeperParams()), 0.0, 0.5, 0.0, 40, np.array([1.75]))
     check(*args)
     # core._Gate's entry points: the first check keeping the sets, the later ones on them
     *_, sets = check_keeping_sets(*args)
     check_sets(*args[:4], *sets, *args[5:14], args[15], args[17])
     # ... and a variant's own sets (core._Gate._ok_with: the estimated motion alone)
-    obstacle_sets(args[0], args[1], *args[4:15], args[16], args[17])
+    obstacle_sets(args[0], args[1], *args[4:15], args[16], args[17], args[18])
 
 
 warm_up()

@@ -41,7 +41,8 @@ def check(req: dict, accel: float, steer_rad: float, drive_off: bool = False, pr
     path = inp.road.path if inp.road is not None else None
     a_min = inp.limits.accel_min_mps2
     steps = horizon_steps(float(inp.ego[3]), a_min, prm)
-    sets = obstacle_sets(inp.ego, inp.obstacles, a_min, path, prm, steps)
+    lanes = inp.road.lane_lines_m if inp.road is not None else ()
+    sets = obstacle_sets(inp.ego, inp.obstacles, a_min, path, prm, steps, lane_lines_m=lanes)
     tan = np.array([math.tan(steer_rad)])
     roll = ego_rollout(inp.ego, np.array([accel]), tan, a_min, path, prm, steps)
     return bool(verify(inp.ego, roll, sets, prm, *((a_min, tan) if drive_off else ())).verified[0])
@@ -472,3 +473,17 @@ def test_the_drive_through_follows_the_road_and_does_not_arc_round_a_stopped_car
         assert gate.ok(-6.0, 0.0)  # braking stops short of it
         assert not gate.ok_through(-3.5, tan_steer)  # -3.5 m/s^2 kept does not
         assert not gate.ok_through(-3.5, tan_steer, contact_only=True)
+
+
+def test_a_car_following_in_the_egos_own_lane_is_a_follower_however_far_off_its_line():
+    """SUMO seed 99: a lane change stopped half done left the ego 1.1 m right of its lane's centre, a car
+    following in that lane behind it. Read by offset alone that car was a side follower, and the way back
+    to the lane's centre a move toward it, as if cutting in front of it: not verified. With the road's lane
+    lines it is the follower in the ego's own lane, and going back is no cut-in. A car in the next lane
+    behind is still one the ego must not move toward."""
+    lanes = {**ROAD, "lane_lines_m": [1.75]}
+    same = {"ego": ego(10.0, y_m=-1.1), "road": lanes, "obstacles": [car(-9.0, 0.0, vx=14.0)]}
+    assert not check({**same, "road": ROAD}, 0.0, 0.1, drive_off=True)  # offsets alone: a cut-in
+    assert check(same, 0.0, 0.1, drive_off=True)
+    other = {"ego": ego(10.0, y_m=1.0), "road": lanes, "obstacles": [car(-9.0, 3.5, vx=14.0)]}
+    assert not check(other, 0.0, 0.1, drive_off=True)  # toward a follower in the next lane

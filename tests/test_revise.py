@@ -340,5 +340,5 @@ def test_a_straddling_ego_brakes_back_into_its_lane_not_at_the_line():
 def test_bad_lane_lines_are_rejected(lines):
     req = request()
     req["road"]["lane_lines_m"] = lines
-    with pytest.raises(ValueError, match="road.lane_lines_m"):
+    with pytest.raises(ValueError, match=r"road\.lane_lines_m"):
         revise(req)
