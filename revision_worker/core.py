@@ -244,10 +244,11 @@ def lane_return_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float |
     target lane for 10 s, 0.25 m beside a truck passing in it: every step in which its wheel had turned
     toward the truck counted the truck against the braking backup, so full braking alternated with the
     planner's next try, and the run missed its goal. In its lane the truck is no conflict, and the planner
-    can try again when the gap is there. (Not yet in that very case: there the way back is not verified
-    either, since moving toward the lane's centre moves toward the car following in that lane, which the
-    gatekeeper then counts as cut in front of, as for a lane change; the ego straddled 13.4-21 s on this
-    core. Telling a move within the lane from a lane change needs the lanes in the gatekeeper too.)"""
+    can try again when the gap is there. The way back moves toward the car following in that lane; the
+    gatekeeper reads it as the follower in the ego's own lane by the same lane lines
+    (``gatekeeper.same_lane_mask``), not as a car the ego cuts in front of. (Where the planner itself keeps
+    the ego across the line and the gatekeeper verifies it, the nominal goes out: seed 99 still straddles
+    13.4-21 s, mostly on passthrough steps.)"""
     if road is None or inp.road is None or not inp.road.lane_lines_m \
             or abs(road.mu_rad) > GATEKEEPER.aligned_rad:
         return None
