@@ -222,16 +222,25 @@ def braking_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float:
     last = _LAST_BRAKING_STEER
     if last[0] is inp and last[1] is road:
         return last[2]
-    ego = inp.ego
     lim = inp.limits.steer_max_rad
     if abs(road.mu_rad) > GATEKEEPER.aligned_rad:
         steer = min(max(inp.nominal_steer_rad, -lim), lim)
     else:
-        kappa = float(lookahead_curvature(inp.road.path, road.s_m, float(ego[4])))
-        steer = lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]),
-                                       float(ego[3]), float(ego[6]), lim, curvature_1pm=kappa)
+        steer = _road_wheel_rad(inp, road)
     _LAST_BRAKING_STEER = (inp, road, steer)
     return steer
+
+
+def _road_wheel_rad(inp: RevisionInput, road: RoadTerms, d_target_m: float | None = None) -> float:
+    """:func:`revision_worker.road.lane_keeping_steer_rad` for the ego of ``inp`` on its road (``inp.road``
+    not ``None``): the curvature fed forward over the next car length, at the current offset or toward
+    ``d_target_m``."""
+    assert inp.road is not None
+    ego = inp.ego
+    kappa = float(lookahead_curvature(inp.road.path, road.s_m, float(ego[4])))
+    return lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, float(ego[5]), float(ego[3]),
+                                  float(ego[6]), inp.limits.steer_max_rad, curvature_1pm=kappa,
+                                  d_target_m=d_target_m)
 
 
 def lane_return_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float | None:
@@ -252,16 +261,10 @@ def lane_return_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float |
     if road is None or inp.road is None or not inp.road.lane_lines_m \
             or abs(road.mu_rad) > GATEKEEPER.aligned_rad:
         return None
-    ego = inp.ego
-    width = float(ego[5])
+    width = float(inp.ego[5])
     centre = straddled_lane_centre_m(road.d_m, width, inp.road.right_m, inp.road.left_m,
                                      inp.road.lane_lines_m, _STRADDLE_RATIO * width)
-    if centre is None:
-        return None
-    kappa = float(lookahead_curvature(inp.road.path, road.s_m, float(ego[4])))
-    return lane_keeping_steer_rad(road, inp.road.left_m, inp.road.right_m, width, float(ego[3]),
-                                  float(ego[6]), inp.limits.steer_max_rad, curvature_1pm=kappa,
-                                  d_target_m=centre)
+    return None if centre is None else _road_wheel_rad(inp, road, centre)
 
 
 def _in_lane_wheels(inp: RevisionInput, road: RoadTerms | None) -> list[tuple[float, str]]:

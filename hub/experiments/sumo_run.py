@@ -296,25 +296,15 @@ class SumoWorld:
             i = int(idx)
             left = 0.5 * widths[i] + sum(widths[i + 1:])
             right = -(0.5 * widths[i] + sum(widths[:i]))
+            self._lane_lines[lane_id] = tuple(right + sum(widths[:j]) for j in range(1, n))
         res = (ReferencePath(pts), left, right)
         self._lane_paths[lane_id] = res
         return res
 
     def _lane_lines_of(self, lane_id: str) -> tuple[float, ...]:
         """The lane lines of the edge of :meth:`_path_of`'s lane, as offsets from that lane's centre."""
-        lines = self._lane_lines.get(lane_id)
-        if lines is not None:
-            return lines
-        normal = [c for c in self._lane_chain_of(lane_id) if not c.startswith(":")]
-        lines = ()
-        if normal:
-            edge, idx = normal[0].rsplit("_", 1)
-            widths = [self.ls.lane.getWidth(f"{edge}_{i}") for i in range(self.ls.edge.getLaneNumber(edge))]
-            i = int(idx)
-            right = -(0.5 * widths[i] + sum(widths[:i]))
-            lines = tuple(right + sum(widths[:j]) for j in range(1, len(widths)))
-        self._lane_lines[lane_id] = lines
-        return lines
+        self._path_of(lane_id)
+        return self._lane_lines.get(lane_id, ())
 
     def _approach_prio(self, vid: str, lane: str) -> None:
         if not lane or lane.startswith(":"):
