@@ -67,7 +67,8 @@ class Road(NamedTuple):
     left_m: float
     right_m: float
     # Offsets of the lane lines between the edges, increasing (optional: () = lanes unknown). They let the
-    # braking fallback steer a straddling ego back into one lane (core.braking_steer_rad).
+    # braking fallback steer a straddling ego back into one lane (core.lane_return_steer_rad) and the
+    # gatekeeper tell the follower in the ego's own lane (gatekeeper.same_lane_mask).
     lane_lines_m: tuple[float, ...] = ()
 
 
