@@ -71,6 +71,7 @@ LCA_LEFT, LCA_RIGHT = 2, 4
 LCA_BLOCKED = 268459520
 LCA_REASONS = 8 | 16 | 32 | 64  # strategic, cooperative, speed gain, keep right
 ASSUMED_LEADER_DECEL_MPS2 = 4.5  # what the nominal planner assumes a leader can brake at
+SUMO_DEFAULT_LANE_CHANGE_MODE = 0b011001010101  # 1621: SUMO's own default (TraCI setLaneChangeMode)
 
 
 @dataclass(frozen=True)
@@ -357,6 +358,11 @@ class SumoWorld:
             elif action == "release":
                 ls.vehicle.setSpeed(vid, -1.0)
                 ls.vehicle.setDecel(vid, 5.0)
+                # The disturbance is over: the driver changes lanes on its own again. A forced cut-in
+                # left with lane changing off stayed in the lane it was pushed into for good, even one
+                # that ends (seed 50: pushed into the ego's acceleration lane, it stood at the lane's
+                # end for the rest of the run, and the ego behind it for 61 s).
+                ls.vehicle.setLaneChangeMode(vid, SUMO_DEFAULT_LANE_CHANGE_MODE)
         if t < self._next_event_t or not ego_lane or ego_lane.startswith(":"):
             return
         self._next_event_t = t + float(self.rng.uniform(*self.cfg.event_gap_s))
