@@ -332,7 +332,8 @@ def _gate_passes(inputs: list[RevisionInput], roads: list[RoadTerms | None],
             [prepared[i][1] for i in batch], [inp.road.path for inp in sel], core._KERNEL_PARAMS,
             [_lateral_speed_mps(inp, roads[i]) for i, inp in zip(batch, sel, strict=True)],
             [inp.limits.steer_max_rad for inp in sel], [roads[i].mu_rad for i in batch],
-            [prepared[i][0] for i in batch], [inp.road.lane_lines_m for inp in sel])
+            [prepared[i][0] for i in batch], [inp.road.lane_lines_m for inp in sel],
+            [core.backup_return_d_m(inp, roads[i]) for i, inp in zip(batch, sel, strict=True)])
         for i, ok in zip(batch, verified.tolist(), strict=True):
             out[i] = ok
     return out

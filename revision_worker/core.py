@@ -258,13 +258,27 @@ def lane_return_steer_rad(inp: RevisionInput, road: RoadTerms | None) -> float |
     (``gatekeeper.same_lane_mask``), not as a car the ego cuts in front of. (Where the planner itself keeps
     the ego across the line and the gatekeeper verifies it, the nominal goes out: seed 99 still straddles
     13.4-21 s, mostly on passthrough steps.)"""
+    centre = backup_return_d_m(inp, road)
+    return None if math.isnan(centre) else _road_wheel_rad(inp, road, centre)
+
+
+def backup_return_d_m(inp: RevisionInput, road: RoadTerms | None) -> float:
+    """The road offset the gatekeeper's backup steers to while it brakes: the centre of the lane that holds
+    a straddling ego's centre (as :func:`lane_return_steer_rad`), else NaN (it brakes at the offset it has).
+
+    Why: the backup is what the fallback does when nothing better verifies, and for a straddling ego that
+    is braking *back into its lane* (:func:`_in_lane_wheels`, and the last stage's full braking). A backup
+    kept at the offset had the ego stand across the line, in the next lane's traffic: a lane change the
+    planner began and the gatekeeper stopped half done could verify no braking at all against the car
+    coming up in the target lane, and the ego braked at its limit across the line (SUMO, seed 59: about a
+    third of its "no command verified" steps, the ego 0.6-0.9 m into the target lane)."""
     if road is None or inp.road is None or not inp.road.lane_lines_m \
             or abs(road.mu_rad) > GATEKEEPER.aligned_rad:
-        return None
+        return math.nan
     width = float(inp.ego[5])
     centre = straddled_lane_centre_m(road.d_m, width, inp.road.right_m, inp.road.left_m,
                                      inp.road.lane_lines_m, _STRADDLE_RATIO * width)
-    return None if centre is None else _road_wheel_rad(inp, road, centre)
+    return math.nan if centre is None else centre
 
 
 def _in_lane_wheels(inp: RevisionInput, road: RoadTerms | None) -> list[tuple[float, str]]:
@@ -512,6 +526,7 @@ class _Gate:
         self.heading_error_rad = road.mu_rad if road is not None else 0.0
         self.lanes = inp.road.lane_lines_m if inp.road is not None else ()
         self._lanes_arr = np.array(self.lanes, dtype=np.float64) if self.lanes else _NO_LANES
+        self.return_d = backup_return_d_m(inp, road)
         self._sets: ObstacleSets | None = None
         # The kernel's obstacle sets (gatekeeper_kernel.obstacle_sets), built on the first check and kept for
         # the gate's later ones (the fallback stages check several times, the drive-through with a longer
@@ -565,18 +580,18 @@ class _Gate:
                 v, first, which, self._kernel_sets = _kernel.check_keeping_sets(
                     self.inp.ego, self.accel_min, first_a, first_t, self.obs, has_road, *road, _KERNEL_PARAMS,
                     self.lateral_mps, self.inp.limits.steer_max_rad, self.heading_error_rad, self.steps,
-                    self._lanes_arr)
+                    self._lanes_arr, self.return_d)
                 if own:
                     return Verdict(v, first, which)
             v, first, which = _kernel.check_sets(self.inp.ego, backup, cand_a, cand_t,
                                                  *self._kernel_sets, has_road, *road, params,
-                                                 self.inp.limits.steer_max_rad, self.steps)
+                                                 self.inp.limits.steer_max_rad, self.steps, self.return_d)
             return Verdict(v, first, which)
         if self._sets is None:
             self._sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, self.prm,
                                        self.steps, self.lateral_mps, self.heading_error_rad, self.lanes)
         roll = ego_rollout(self.inp.ego, accel_mps2, tan_steer, backup, self.road, prm,
-                           self.steps, self.inp.limits.steer_max_rad)
+                           self.steps, self.inp.limits.steer_max_rad, self.return_d)
         return verify(self.inp.ego, roll, self._sets, prm, backup, tan_steer)
 
     def ok(self, accel_mps2: float, tan_steer: float, contact_only: bool = False, mean_only: bool = False
@@ -628,11 +643,11 @@ class _Gate:
                                          self.lateral_mps, self.heading_error_rad, self.steps,
                                          self._lanes_arr)
             return bool(_kernel.check_sets(self.inp.ego, backup, a, t, *sets, has_road, *road, variant[2],
-                                           self.inp.limits.steer_max_rad, self.steps)[0][0])
+                                           self.inp.limits.steer_max_rad, self.steps, self.return_d)[0][0])
         sets = obstacle_sets(self.inp.ego, self.obs, self.accel_min, self.road, prm, self.steps,
                              self.lateral_mps, self.heading_error_rad, self.lanes)
         roll = ego_rollout(self.inp.ego, a, t, backup, self.road, prm, self.steps,
-                           self.inp.limits.steer_max_rad)
+                           self.inp.limits.steer_max_rad, self.return_d)
         return bool(verify(self.inp.ego, roll, sets, prm, backup, t).verified[0])
 
     def first_conflict_s(self) -> float:
@@ -695,13 +710,15 @@ def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, acce
                    ) -> tuple[float | None, float, str]:
     """Braking in lane, as little as verifies: ``(accel, steer, how)`` with the first wheel of
     :func:`_in_lane_wheels` for which some of :func:`_brake_levels` verifies, at the largest such level
-    (accel ``None`` if none does; the steer is then the one at the current offset)."""
+    (accel ``None`` if none does; the steer and how are then the backup's: back into the lane for a
+    straddling ego, else at the current offset)."""
     levels = _brake_levels(inp, accel_cap_mps2)
-    for steer, how in _in_lane_wheels(inp, road):
+    wheels = _in_lane_wheels(inp, road)
+    for steer, how in wheels:
         ok = np.flatnonzero(gate.check(levels, np.full(levels.shape, math.tan(steer))).verified)
         if ok.size:
             return float(levels[ok[0]]), steer, how
-    return None, braking_steer_rad(inp, road), ""
+    return None, *wheels[0]  # the backup's own wheel (backup_return_d_m)
 
 
 def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: dict[str, Any],
@@ -723,7 +740,8 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
     a_r, t_r = _no_more_aggressive(inp, parts, road, *rejected)
     where = " along the road" if road is not None else ""
     # Each wheel of _in_lane_wheels in turn (back into the lane first, for a straddling ego).
-    for steer, how in _in_lane_wheels(inp, road):
+    wheels = _in_lane_wheels(inp, road)
+    for steer, how in wheels:
         t_lane = math.tan(steer)
         # (np.concatenate, not np.r_: the same arrays for a fraction of np.r_'s ~5 us of index parsing)
         verdict = gate.check(np.concatenate(([a_q], levels, [a_r])),
@@ -739,7 +757,9 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
             response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
                             reason=f"{reason}; in lane{where}{how} at {a:+.2f} m/s^2 (verified)")
             return response
-    # Nothing verified: the rest goes on from the last verdict, the wheel at the current offset.
+    # Nothing verified: the rest goes on from the last verdict (the wheel at the current offset), the
+    # drive-through and full braking with the backup's own wheel (back into the lane for a straddler).
+    steer, how = wheels[0]
     if _unmeasured_standing(inp, parts, gate, response, reason):
         return response
     latest = float(verdict.first_conflict_s[1:-1].max())
@@ -753,7 +773,7 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
     if _drive_through(inp, gate, steer, response, reason):
         return response
     response.update(accel_mps2=inp.limits.accel_min_mps2, steer_rad=steer, status="fallback", active=[],
-                    reason=f"{reason}; maximum braking{where} (no command verified)")
+                    reason=f"{reason}; maximum braking{where}{how} (no command verified)")
     return response
 
 
@@ -955,7 +975,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
             or _drive_through(inp, gate, steer_brake, response, reason):
         return response
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",
-                    reason=f"{reason}; maximum braking{where} (no command verified)", active=[])
+                    reason=f"{reason}; maximum braking{where}{how} (no command verified)", active=[])
     return response
 
 

@@ -56,10 +56,12 @@ _ROADS = RoadArrays()
 def check_each(ego: np.ndarray, accel_min: np.ndarray, cand_a: np.ndarray, cand_t: np.ndarray,
                obs: list[np.ndarray], paths: list[ReferencePath], params: np.ndarray, lateral: np.ndarray,
                steer_max: np.ndarray, heading_error: np.ndarray, steps: np.ndarray,
-               lanes: list[tuple[float, ...]] | None = None) -> np.ndarray:
+               lanes: list[tuple[float, ...]] | None = None, return_d: list[float] | None = None
+               ) -> np.ndarray:
     """Per vehicle (rows of ``ego``, one entry each in the other arguments; ``obs`` each vehicle's
-    obstacle rows, ``paths`` its road, ``lanes`` its road's lane lines, ``None``: none known): whether
-    ``check`` verifies its one candidate."""
+    obstacle rows, ``paths`` its road, ``lanes`` its road's lane lines, ``None``: none known;
+    ``return_d`` the offset its backup returns to, ``None`` or NaN: none): whether ``check`` verifies its
+    one candidate."""
     n = ego.shape[0]
     out = np.zeros(n, dtype=np.bool_)
     if n == 0:
@@ -77,7 +79,8 @@ def check_each(ego: np.ndarray, accel_min: np.ndarray, cand_a: np.ndarray, cand_
                 lens, heads, cums, seg_off, vert_off, closed, length, params,
                 np.asarray(lateral, dtype=np.float64), np.asarray(steer_max, dtype=np.float64),
                 np.asarray(heading_error, dtype=np.float64), np.asarray(steps, dtype=np.int64), lanes_2d,
-                n_lanes, out)
+                n_lanes, np.full(n, np.nan) if return_d is None else np.asarray(return_d, dtype=np.float64),
+                out)
     return out
 
 

@@ -302,12 +302,13 @@ def _arc(x0, y0, yaw0, v0, a, kappa, t):
 
 def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, accel_min_mps2: float,
                 road: ReferencePath | None, prm: GatekeeperParams, steps: int,
-                steer_max_rad: float = 0.5) -> Backup:
+                steer_max_rad: float = 0.5, return_d_m: float = math.nan) -> Backup:
     """Hold each candidate ``(a, tan delta)`` for ``hold_s``, then the backup (module docstring).
 
-    ``ego``: ``EGO_FIELDS`` (x, y, yaw, v, length, width, wheelbase); candidates are arrays (C,). This is
-    the reference implementation (a loop over time steps); ``gatekeeper_kernel.check`` is the same,
-    compiled.
+    ``ego``: ``EGO_FIELDS`` (x, y, yaw, v, length, width, wheelbase); candidates are arrays (C,);
+    ``return_d_m``: the road offset the backup's wheel steers to (``revision_worker.core.backup_return_d_m``:
+    the centre of the lane a straddling ego's centre is in), NaN: it keeps the offset it has. This is the
+    reference implementation (a loop over time steps); ``gatekeeper_kernel.check`` is the same, compiled.
     """
     x0, y0, yaw0, v0, _, _, wheelbase = (float(v) for v in ego[:7])
     accel_now = float(ego[8]) if len(ego) > 8 and prm.accel_from_actual else math.nan
@@ -354,7 +355,10 @@ def ego_rollout(ego: np.ndarray, accel_mps2: np.ndarray, tan_steer: np.ndarray, 
         if road is not None:
             kap = lookahead_curvature(road, s_f, ell)
             metric = np.maximum(1.0 - d_f * kap, 0.1)
-            target = np.clip(np.arctan(wheelbase * kap / metric) - mu, -steer_max_rad, steer_max_rad)
+            target = np.arctan(wheelbase * kap / metric) - mu
+            if not math.isnan(return_d_m):  # the Stanley term of road.lane_keeping_steer_rad
+                target = target - np.arctan2(d_f - return_d_m, vm + 0.5)
+            target = np.clip(target, -steer_max_rad, steer_max_rad)
             delta = delta + np.clip(target - delta, -rate, rate)
             mu = mu + (vm * np.tan(delta) / wheelbase - kap * vm * np.cos(mu) / metric) * prm.dt_s
             s_f = s_f + vm * np.cos(mu) / metric * prm.dt_s

@@ -198,27 +198,28 @@ def _overlap(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw):
 
 @njit(cache=True)
 def check(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len, heading_v, cum, closed,
-          length, p, lateral_mps, steer_max, heading_err, n_steps, lanes):
+          length, p, lateral_mps, steer_max, heading_err, n_steps, lanes, return_d):
     """Verdicts ``(verified, first_conflict_s, obstacle)`` of the candidates ``(cand_a, cand_t)``; the
     arguments are :func:`revision_worker.gatekeeper` inputs as arrays (road: ``ReferencePath.arrays()``,
     ignored when ``has_road`` is False; ``p``: :func:`params_vector`). :func:`obstacle_sets` then
-    :func:`check_sets`. ``lanes``: the road's lane lines (increasing; empty: unknown)."""
+    :func:`check_sets`. ``lanes``: the road's lane lines (increasing; empty: unknown); ``return_d``: the
+    road offset the backup's wheel steers to (NaN: the offset it has; ``gatekeeper.ego_rollout``)."""
     sets_f, flags, side_s = obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, heading_v,
                                           cum, closed, length, p, lateral_mps, heading_err, n_steps, lanes)
     return check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, start, seg_dir,
-                      seg_len, heading_v, cum, closed, length, p, steer_max, n_steps)
+                      seg_len, heading_v, cum, closed, length, p, steer_max, n_steps, return_d)
 
 
 @njit(cache=True)
 def check_keeping_sets(ego, accel_min, cand_a, cand_t, obs, has_road, start, seg_dir, seg_len, heading_v, cum,
-                       closed, length, p, lateral_mps, steer_max, heading_err, n_steps, lanes):
+                       closed, length, p, lateral_mps, steer_max, heading_err, n_steps, lanes, return_d):
     """:func:`check`, also returning the sets: ``(verified, first_conflict_s, obstacle, (sets_f, flags,
     side_s))``; a gate's first check (one dispatch instead of two), its later ones :func:`check_sets`."""
     sets_f, flags, side_s = obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, heading_v,
                                           cum, closed, length, p, lateral_mps, heading_err, n_steps, lanes)
     verified, first, which = check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road,
                                         start, seg_dir, seg_len, heading_v, cum, closed, length, p, steer_max,
-                                        n_steps)
+                                        n_steps, return_d)
     return verified, first, which, (sets_f, flags, side_s)
 
 
@@ -368,7 +369,7 @@ def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, headin
 
 @njit(cache=True)
 def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, start, seg_dir, seg_len,
-               heading_v, cum, closed, length, p, steer_max, n_steps):
+               heading_v, cum, closed, length, p, steer_max, n_steps, return_d):
     """:func:`check` on sets built by :func:`obstacle_sets` (with the same ``ego``, ``accel_min``, road
     and ``n_steps``; ``p`` may differ from theirs in the hold and the clearance only)."""
     hold, lag, dt, steer_rate = p[0], p[1], p[2], p[4]
@@ -447,7 +448,10 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
                 if has_road:
                     kap = _lookahead_curvature(s_f, elen, seg_len, heading_v, cum, closed, length)
                     metric = max(1.0 - d_f * kap, 0.1)
-                    target = min(max(math.atan(wheelbase * kap / metric) - mu, -steer_max), steer_max)
+                    target = math.atan(wheelbase * kap / metric) - mu
+                    if not math.isnan(return_d):  # the Stanley term of road.lane_keeping_steer_rad
+                        target -= math.atan2(d_f - return_d, vm + 0.5)
+                    target = min(max(target, -steer_max), steer_max)
                     delta = delta + min(max(target - delta, -rate), rate)
                     mu = mu + (vm * math.tan(delta) / wheelbase - kap * vm * math.cos(mu) / metric) * dt
                     s_f = s_f + vm * math.cos(mu) / metric * dt
@@ -522,7 +526,7 @@ def check_sets(ego, accel_min, cand_a, cand_t, sets_f, flags, side_s, has_road, 
 @njit(cache=True)
 def check_each(ego, accel_min, cand_a, cand_t, obs, obs_off, path_of, starts, dirs, lens, heads, cums,
                 seg_off, vert_off, closed, length, params, lateral, steer_max, heading_error, steps, lanes,
-                n_lanes, out):
+                n_lanes, return_d, out):
     """``out[v]``: vehicle ``v``'s candidate ``(cand_a[v], cand_t[v])`` verified by :func:`check` on its
     obstacles ``obs[obs_off[v]:obs_off[v + 1]]`` and its road (slot ``path_of[v]`` of the concatenated
     arrays); :func:`revision_worker.gate_batch_kernel.check_each` packs the arguments. Here, in the file of
@@ -535,7 +539,7 @@ def check_each(ego, accel_min, cand_a, cand_t, obs, obs_off, path_of, starts, di
         verified, _, _ = check(ego[v], accel_min[v], cand_a[v:v + 1], cand_t[v:v + 1],
                                obs[obs_off[v]:obs_off[v + 1]], True, starts[s0:s1], dirs[s0:s1], lens[s0:s1],
                                heads[v0:v1], cums[v0:v1], closed[p], length[p], params, lateral[v],
-                               steer_max[v], heading_error[v], steps[v], lanes[v, :n_lanes[v]])
+                               steer_max[v], heading_error[v], steps[v], lanes[v, :n_lanes[v]], return_d[v])
         out[v] = verified[0]
 
 
@@ -548,11 +552,11 @@ def warm_up() -> None:
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
     args = (ego, -6.0, np.array([0.0]), np.array([0.0]), obs, True, pts[:-1], seg / seg_len[:, None],
             seg_len, np.zeros(2), np.array([0.0, seg_len[0]]), False, float(seg_len[0]),
-            params_vector(GatekeeperParams()), 0.0, 0.5, 0.0, 40, np.array([1.75]))
+            params_vector(GatekeeperParams()), 0.0, 0.5, 0.0, 40, np.array([1.75]), math.nan)
     check(*args)
     # core._Gate's entry points: the first check keeping the sets, the later ones on them
     *_, sets = check_keeping_sets(*args)
-    check_sets(*args[:4], *sets, *args[5:14], args[15], args[17])
+    check_sets(*args[:4], *sets, *args[5:14], args[15], args[17], args[19])
     # ... and a variant's own sets (core._Gate._ok_with: the estimated motion alone)
     obstacle_sets(args[0], args[1], *args[4:15], args[16], args[17], args[18])
 

@@ -487,3 +487,21 @@ def test_a_car_following_in_the_egos_own_lane_is_a_follower_however_far_off_its_
     assert check(same, 0.0, 0.1, drive_off=True)
     other = {"ego": ego(10.0, y_m=1.0), "road": lanes, "obstacles": [car(-9.0, 3.5, vx=14.0)]}
     assert not check(other, 0.0, 0.1, drive_off=True)  # toward a follower in the next lane
+
+
+@settings(max_examples=60, deadline=None)
+@given(d0=st.floats(0.9, 1.6), speed=st.floats(6.0, 25.0), target=st.sampled_from([0.0, 3.5]))
+def test_the_backup_returns_a_straddling_ego_to_its_lane_centre(d0, speed, target):
+    """With a return offset (``core.backup_return_d_m``) the backup brakes toward that lane's centre: it
+    ends no farther from the centre than it started, and nearer than the backup kept at its offset, which
+    ends where it started (both braking to a stop on a straight road)."""
+    e = np.array([0.0, d0, 0.0, speed, 4.5, 1.8, 2.7])
+    path = ReferencePath(np.array(STRAIGHT))
+    steps = horizon_steps(speed, -6.0, PRM)
+    a, t = np.array([-6.0]), np.array([0.0])
+    back = ego_rollout(e, a, t, -6.0, path, PRM, steps, 0.5, target)
+    kept = ego_rollout(e, a, t, -6.0, path, PRM, steps, 0.5)
+    end_back, end_kept = d0 + back.lateral_m[0, -1], d0 + kept.lateral_m[0, -1]
+    assert abs(end_kept - d0) < 1e-6
+    assert abs(end_back - target) < abs(d0 - target) - 0.05
+    assert np.all(back.speed_mps[0, -5:] == 0.0)  # it still stops

@@ -69,21 +69,26 @@ def test_kernel_matches_the_numpy_reference(road_kind):
     no_road = (np.zeros((1, 2)), np.ones((1, 2)), np.ones(1), np.zeros(2), np.zeros(2), False, 1.0)
     arrays = road.arrays() if road is not None else no_road
     params_nd = gatekeeper_kernel.params_vector(NO_DEEPER)
-    n_conflicts = n_side = n_standing = n_deeper = n_lanes = 0
+    n_conflicts = n_side = n_standing = n_deeper = n_lanes = n_return = 0
     for _ in range(300):
         ego, obs, cand_a, cand_t, lateral = _scene(rng, road)
         steps = horizon_steps(float(ego[3]), -6.0, PRM, ego, obs, road)
         heading_err = float(rng.normal(0.0, 0.1))
         # the road's lane line between its lanes at 0 and 3.5 m, in half the scenes
         lanes = (1.75,) if road is not None and rng.random() < 0.5 else ()
+        # the backup steering back to a lane's centre (core.backup_return_d_m) in half the road scenes
+        ret = float(rng.choice([0.0, 3.5])) if road is not None and rng.random() < 0.5 else math.nan
         sets = obstacle_sets(ego, obs, -6.0, road, PRM, steps, lateral, heading_err, lanes)
-        roll = ego_rollout(ego, cand_a, cand_t, -6.0, road, PRM, steps, 0.5)
+        roll = ego_rollout(ego, cand_a, cand_t, -6.0, road, PRM, steps, 0.5, ret)
         ref = verify(ego, roll, sets, PRM, -6.0, cand_t)
         if lanes:
             plain = obstacle_sets(ego, obs, -6.0, road, PRM, steps, lateral, heading_err)
             n_lanes += int((ref.verified != verify(ego, roll, plain, PRM, -6.0, cand_t).verified).sum())
+        if not math.isnan(ret):
+            kept = ego_rollout(ego, cand_a, cand_t, -6.0, road, PRM, steps, 0.5)
+            n_return += int((ref.verified != verify(ego, kept, sets, PRM, -6.0, cand_t).verified).sum())
         got = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays, params,
-                                      lateral, 0.5, heading_err, steps, np.array(lanes))
+                                      lateral, 0.5, heading_err, steps, np.array(lanes), ret)
         assert np.array_equal(ref.verified, got[0]), (ego, obs, cand_a, cand_t)
         assert np.allclose(ref.first_conflict_s, got[1])
         assert np.array_equal(ref.obstacle, got[2])
@@ -92,18 +97,19 @@ def test_kernel_matches_the_numpy_reference(road_kind):
         ref_st = verify(ego, roll, sets, STANDING_TOWARD, -6.0, cand_t)
         n_standing += int((ref.verified != ref_st.verified).sum())
         got_st = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays,
-                                         params_st, lateral, 0.5, heading_err, steps, np.array(lanes))
+                                         params_st, lateral, 0.5, heading_err, steps, np.array(lanes), ret)
         assert np.array_equal(ref_st.verified, got_st[0]) and np.array_equal(ref_st.obstacle, got_st[2])
         ref_nd = verify(ego, roll, sets, NO_DEEPER, -6.0, cand_t)
         n_deeper += int((ref.verified != ref_nd.verified).sum())
         got_nd = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays,
-                                         params_nd, lateral, 0.5, heading_err, steps, np.array(lanes))
+                                         params_nd, lateral, 0.5, heading_err, steps, np.array(lanes), ret)
         assert np.array_equal(ref_nd.verified, got_nd[0]) and np.array_equal(ref_nd.obstacle, got_nd[2])
     assert n_conflicts > 50  # the scenes exercise both verdicts
     assert n_side > 0, n_side  # ... and the side-follower rule
     assert n_standing > 0, n_standing  # ... and the standing rule's option
     assert n_deeper > 0, n_deeper  # ... and the no-deeper standing rule
     assert road is None or n_lanes > 0, n_lanes  # ... and the same-lane follower rule
+    assert road is None or n_return > 0, n_return  # ... and the backup's return into a lane
 
 
 def test_cached_kernels_call_only_their_own_file():
@@ -157,6 +163,7 @@ def test_sets_built_once_serve_every_hold_and_clearance(road_kind):
         ego, obs, cand_a, cand_t, lateral = _scene(rng, road)
         steps = horizon_steps(float(ego[3]), -6.0, PRM, ego, obs, road)
         heading_err = float(rng.normal(0.0, 0.1))
+        ret = 0.0 if road is not None and rng.random() < 0.5 else math.nan
         sets = gatekeeper_kernel.obstacle_sets(ego, -6.0, obs, road is not None, *arrays, params, lateral,
                                                heading_err, steps, np.zeros(0))
         verdicts = []
@@ -164,9 +171,9 @@ def test_sets_built_once_serve_every_hold_and_clearance(road_kind):
                         {"hold_s": steps * PRM.dt_s, "clearance_ratio": 0.0}):
             p = gatekeeper_kernel.params_vector(dataclasses.replace(PRM, **changes))
             got = gatekeeper_kernel.check_sets(ego, -6.0, cand_a, cand_t, *sets, road is not None, *arrays, p,
-                                               0.5, steps)
+                                               0.5, steps, ret)
             ref = gatekeeper_kernel.check(ego, -6.0, cand_a, cand_t, obs, road is not None, *arrays, p,
-                                          lateral, 0.5, heading_err, steps, np.zeros(0))
+                                          lateral, 0.5, heading_err, steps, np.zeros(0), ret)
             for a, b in zip(got, ref, strict=True):
                 assert np.array_equal(a, b), changes
             verdicts.append(got[0])

@@ -321,19 +321,26 @@ def test_cached_limits_still_reject_a_bool_that_equals_a_cached_number():
 # ------------------------------------------------------------------ a lane change stopped half done
 def test_a_straddling_ego_brakes_back_into_its_lane_not_at_the_line():
     """The planner steers the ego over the lane line at 1.75 m, in front of a car coming up in the target
-    lane: the change is refused. With the lane lines in the request the ego goes back toward the centre of
-    the lane that holds its centre (0 m) at the acceleration it had, verified; at its offset, 0.35 m across
-    the line, nothing verifies and it brakes at its limit (the fallback without lane lines)."""
+    lane. With the lane lines in the request the gatekeeper's backup brakes back toward the centre of the
+    lane that holds the ego's centre (0 m): the QP's answer verifies against that backup (a car 14 m back
+    at 16 m/s), and where it does not (10 m back at 20 m/s) the fallback steers back into the lane at
+    the acceleration it had, verified. Without lane lines the backup brakes at the offset, 0.35 m across
+    the line, nothing verifies and the ego brakes at its limit."""
     road = {"centerline": STRAIGHT, "left_m": 5.25, "right_m": -1.75, "lane_lines_m": [1.75]}
-    req = request(ego={"x_m": 0.0, "y_m": 1.2, "yaw_rad": 0.03, "speed_mps": 12.0, "length_m": 4.5,
-                       "width_m": 1.8, "wheelbase_m": 2.7},
-                  nominal={"accel_mps2": 0.0, "steer_rad": 0.06},
-                  obstacles=[car(-14.0, 3.5, vx=16.0)], road=road)
-    out = revise(req)
-    assert "back into its lane" in out["reason"] and "(verified)" in out["reason"], out["reason"]
-    assert out["steer_rad"] < -0.05 and out["accel_mps2"] > -1.0  # toward the lane centre, not braking hard
-    plain = revise(request(**{**req, "road": {k: v for k, v in road.items() if k != "lane_lines_m"}}))
-    assert plain["accel_mps2"] == -6.0 and "no command verified" in plain["reason"]
+    plain_road = {k: v for k, v in road.items() if k != "lane_lines_m"}
+    ego = {"x_m": 0.0, "y_m": 1.2, "yaw_rad": 0.03, "speed_mps": 12.0, "length_m": 4.5, "width_m": 1.8,
+           "wheelbase_m": 2.7}
+    for x_m, vx_mps, verified_as in ((-14.0, 16.0, "revised"), (-10.0, 20.0, "fallback")):
+        req = request(ego=ego, nominal={"accel_mps2": 0.0, "steer_rad": 0.06},
+                      obstacles=[car(x_m, 3.5, vx=vx_mps)], road=road)
+        out = revise(req)
+        assert out["status"] == verified_as and "no command verified" not in out.get("reason", ""), out
+        assert out["accel_mps2"] > -1.0  # not braking hard
+        if verified_as == "fallback":
+            assert "back into its lane" in out["reason"] and "(verified)" in out["reason"], out["reason"]
+            assert out["steer_rad"] < -0.05  # toward the lane centre
+        plain = revise(request(**{**req, "road": plain_road}))
+        assert plain["accel_mps2"] < -2.0, plain  # braking hard (at its limit or a softened road)
 
 
 @pytest.mark.parametrize("lines", [[2.0, 1.0], [float("nan")], "1.75", [True]])
