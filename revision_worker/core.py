@@ -281,17 +281,6 @@ def backup_return_d_m(inp: RevisionInput, road: RoadTerms | None) -> float:
     return math.nan if centre is None else centre
 
 
-def _latest(first_conflict_s: list[float]) -> int:
-    """Which of the in-lane wheels (:func:`_in_lane_wheels`, in order) to brake with when braking with none
-    of them verifies: the one whose full braking keeps clear longest, the first of equals (the backup's
-    own, :func:`backup_return_d_m`). Why not always the backup's: it is certified one step ahead, under the
-    obstacles' motion bounds; when nothing verifies now something broke those bounds, and the way back
-    into the lane may lead toward it (encounters swerve_brake #5: a car swerving into the ego's lane, the
-    ego half in the next lane; steering back toward it, it was hit at 3.9 s, braking at its offset it
-    was not)."""
-    return max(range(len(first_conflict_s)), key=lambda k: (first_conflict_s[k], -k))
-
-
 def _in_lane_wheels(inp: RevisionInput, road: RoadTerms | None) -> list[tuple[float, str]]:
     """The wheels braking in lane tries, in order, with how the reason names them: back into the lane
     for a straddling ego (:func:`lane_return_steer_rad`), then along the road at the current offset."""
@@ -721,18 +710,15 @@ def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, acce
                    ) -> tuple[float | None, float, str]:
     """Braking in lane, as little as verifies: ``(accel, steer, how)`` with the first wheel of
     :func:`_in_lane_wheels` for which some of :func:`_brake_levels` verifies, at the largest such level
-    (accel ``None`` if none does; the steer and how are then those of the wheel whose full braking keeps
-    clear longest, :func:`_latest`)."""
+    (accel ``None`` if none does; the steer and how are then the backup's: back into the lane for a
+    straddling ego, else at the current offset)."""
     levels = _brake_levels(inp, accel_cap_mps2)
     wheels = _in_lane_wheels(inp, road)
-    clear_s = []
     for steer, how in wheels:
-        verdict = gate.check(levels, np.full(levels.shape, math.tan(steer)))
-        ok = np.flatnonzero(verdict.verified)
+        ok = np.flatnonzero(gate.check(levels, np.full(levels.shape, math.tan(steer))).verified)
         if ok.size:
             return float(levels[ok[0]]), steer, how
-        clear_s.append(float(verdict.first_conflict_s[-1]))  # full braking's
-    return None, *wheels[_latest(clear_s)]
+    return None, *wheels[0]  # the backup's own wheel (backup_return_d_m)
 
 
 def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: dict[str, Any],
@@ -755,13 +741,11 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
     where = " along the road" if road is not None else ""
     # Each wheel of _in_lane_wheels in turn (back into the lane first, for a straddling ego).
     wheels = _in_lane_wheels(inp, road)
-    verdicts = []
     for steer, how in wheels:
         t_lane = math.tan(steer)
         # (np.concatenate, not np.r_: the same arrays for a fraction of np.r_'s ~5 us of index parsing)
         verdict = gate.check(np.concatenate(([a_q], levels, [a_r])),
                              np.concatenate(([t_lane], np.full(levels.shape, t_lane), [t_r])))
-        verdicts.append(verdict)
         if verdict.verified[0] and a_q > float(levels[0]):
             response.update(accel_mps2=a_q, steer_rad=steer, status="revised", active=[],
                             reason=f"{reason}; its acceleration {a_q:+.2f} m/s^2 kept in lane{where}{how} "
@@ -773,9 +757,9 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
             response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
                             reason=f"{reason}; in lane{where}{how} at {a:+.2f} m/s^2 (verified)")
             return response
-    # Nothing verified: the rest goes on with the wheel whose full braking keeps clear longest (_latest).
-    pick = _latest([float(v.first_conflict_s[-2]) for v in verdicts])
-    (steer, how), verdict = wheels[pick], verdicts[pick]
+    # Nothing verified: the rest goes on from the last verdict (the wheel at the current offset), the
+    # drive-through and full braking with the backup's own wheel (back into the lane for a straddler).
+    steer, how = wheels[0]
     if _unmeasured_standing(inp, parts, gate, response, reason):
         return response
     latest = float(verdict.first_conflict_s[1:-1].max())

@@ -349,15 +349,3 @@ def test_bad_lane_lines_are_rejected(lines):
     req["road"]["lane_lines_m"] = lines
     with pytest.raises(ValueError, match=r"road\.lane_lines_m"):
         revise(req)
-
-
-def test_unverified_braking_takes_the_wheel_that_keeps_clear_longest():
-    """When braking with no in-lane wheel verifies, the one whose full braking meets its first conflict
-    latest brakes; of equals the first (the backup's own, back into the lane)."""
-    from revision_worker.core import _latest
-
-    assert _latest([0.3, 0.5]) == 1
-    assert _latest([0.6, 0.5]) == 0
-    assert _latest([0.4, 0.4]) == 0
-    assert _latest([math.inf, 0.2]) == 0
-    assert _latest([0.7]) == 0
