@@ -78,3 +78,28 @@ def test_fixed_seed_is_deterministic():
     a = run_once(RunConfig(seed=3, revision=False, duration_s=10.0))
     b = run_once(RunConfig(seed=3, revision=False, duration_s=10.0))
     assert a.to_json() == {**b.to_json(), "wall_s": a.wall_s}
+
+
+def test_a_released_cut_in_changes_lanes_on_its_own_again(monkeypatch):
+    """A cut-in is forced with SUMO's lane changing off; when its disturbance is released the driver gets
+    SUMO's default lane-change mode back (left off, a car pushed into a lane that ends stood at its end for
+    the rest of the run, and the ego behind it)."""
+    pytest.importorskip("libsumo", reason="SUMO (libsumo) is not installed")
+    import hub.experiments.sumo_run as sr
+
+    modes: list[int] = []
+    forced: list[int] = []
+    original = sr.SumoWorld._disturb
+
+    def spy(self, t: float, ego_lane: str) -> None:
+        due = [(item[1], item[2][0]) for item in self._pending if item[0] <= t]
+        original(self, t, ego_lane)
+        alive = set(self.ls.vehicle.getIDList())
+        for action, vid in due:
+            if vid in alive and action in ("change", "release"):
+                (forced if action == "change" else modes).append(self.ls.vehicle.getLaneChangeMode(vid))
+
+    monkeypatch.setattr(sr.SumoWorld, "_disturb", spy)
+    sr.run_once(sr.RunConfig(seed=8, revision=False, duration_s=30.0))
+    assert forced and set(forced) == {0}, forced  # forced in with lane changing off ...
+    assert modes and set(modes) == {sr.SUMO_DEFAULT_LANE_CHANGE_MODE}, modes  # ... and given it back
