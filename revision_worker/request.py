@@ -16,7 +16,13 @@ import numpy as np
 
 from revisor.contract import MODES
 from revisor.errors import InputError, finite_number
-from revisor.geometry import DEFAULT_MARGIN_RATIO, MOTION_COLUMNS, OBSTACLE_COLUMNS, TRACKED_OBSTACLE_COLUMNS
+from revisor.geometry import (
+    DEFAULT_MARGIN_RATIO,
+    MOTION_COLUMNS,
+    OBSTACLE_COLUMNS,
+    TRACKED_OBSTACLE_COLUMNS,
+    bounded_accel,
+)
 from revisor.reference_path import ReferencePath
 from revisor.vehicle import Limits
 
@@ -150,7 +156,7 @@ def _obstacles(raw: Any) -> np.ndarray:
     elif arr.shape[0] and (arr[:, 9:11] < 0.0).any():
         i = int(np.argmax((arr[:, 9] < 0.0) | (arr[:, 10] < 0.0)))
         raise InputError(f"obstacles[{i}] v_sigma_mps and a_sigma_mps2 must not be negative")
-    return arr
+    return bounded_accel(arr)  # (a copy if it shortens any: a caller's array is left as it was)
 
 
 # Roads are usually the same few centerlines over and over: build each ReferencePath once. The cache holds the

@@ -47,6 +47,7 @@ from revisor.geometry import (
     OBSTACLE_COLUMNS,
     SCENE_COLUMNS,
     TRACKED_OBSTACLE_COLUMNS,
+    bounded_accel,
     box_polygons,
     boxes_corners,
 )
@@ -194,6 +195,7 @@ def parse_scene(arr: NDArray[Any], header: Mapping[str, Any]) -> SceneArrays:
         obs[:, len(OBSTACLE_COLUMNS):] = boxes[:, len(BOX_COLUMNS):]
     # The core wants positive sizes; a one-cell-thin grid box may have width 0: give it a hair.
     np.maximum(obs[:, 2:4], 1e-6, out=obs[:, 2:4])
+    obs = bounded_accel(obs)  # no acceleration beyond a road user's grip (the tracker's noise)
     lab = np.asarray(labels, dtype=object).reshape(-1)
     speed = np.hypot(obs[:, 5], obs[:, 6]) + 2.0 * obs[:, 9]
     return SceneArrays(obstacles=obs, labels=lab, unlabelled=lab == "",

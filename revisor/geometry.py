@@ -23,9 +23,9 @@ import shapely
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["BOX_COLUMNS", "DEFAULT_MARGIN_RATIO", "KIND_DETECTED", "KIND_SUPPLEMENTARY", "MOTION_COLUMNS",
-           "OBSTACLE_COLUMNS", "SCENE_COLUMNS", "SUPPLEMENTARY_COLUMNS", "TRACKED_OBSTACLE_COLUMNS",
-           "UNKNOWN_SPEED_SIGMA_MPS", "box_corners", "box_polygons", "boxes_corners", "ellipse_axes",
-           "overlapping_pairs", "rectangles_overlap"]
+           "OBSTACLE_ACCEL_MAX_MPS2", "OBSTACLE_COLUMNS", "SCENE_COLUMNS", "SUPPLEMENTARY_COLUMNS",
+           "TRACKED_OBSTACLE_COLUMNS", "UNKNOWN_SPEED_SIGMA_MPS", "bounded_accel", "box_corners",
+           "box_polygons", "boxes_corners", "ellipse_axes", "overlapping_pairs", "rectangles_overlap"]
 
 BOX_COLUMNS = ("x_m", "y_m", "length_m", "width_m", "yaw_rad", "vx_mps", "vy_mps", "kind")
 OBSTACLE_COLUMNS = BOX_COLUMNS[:7]  # what the revision core reads of an obstacle
@@ -36,10 +36,30 @@ OBSTACLE_COLUMNS = BOX_COLUMNS[:7]  # what the revision core reads of an obstacl
 MOTION_COLUMNS = ("ax_mps2", "ay_mps2", "v_sigma_mps", "a_sigma_mps2")
 TRACKED_OBSTACLE_COLUMNS = OBSTACLE_COLUMNS + MOTION_COLUMNS
 SCENE_COLUMNS = BOX_COLUMNS + MOTION_COLUMNS
+#: No obstacle's acceleration counts beyond this (1.2 g, past any road user's tyre grip; accelerations are
+#: not scaled in the 1:10 sandbox either). A tracker's estimate above it is noise or a mis-association,
+#: not motion: in the SUMO experiment 0.7 % of the tracked rows the worker received had more than 20 m/s^2,
+#: up to 555, and each such row's motion set covered everything ahead of it over the gatekeeper's horizon.
+OBSTACLE_ACCEL_MAX_MPS2 = 12.0
 #: A ``v_sigma_mps`` at or above this says no velocity has been measured yet: a new track's first frame (the
 #: hub's tracker starts a track at 20 m/s; one more frame with a camera's noise brings it under 2 m/s).
 UNKNOWN_SPEED_SIGMA_MPS = 10.0
 SUPPLEMENTARY_COLUMNS = BOX_COLUMNS[:5]
+
+
+def bounded_accel(obs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``obs`` (rows of ``TRACKED_OBSTACLE_COLUMNS`` or longer, the acceleration in columns 7, 8) with
+    every acceleration longer than :data:`OBSTACLE_ACCEL_MAX_MPS2` shortened to it, its direction kept:
+    the estimate projected onto what a road user can do. The same array if none is (no copy), else a copy."""
+    if obs.shape[0] == 0 or obs.shape[1] < 9:
+        return obs
+    a = np.hypot(obs[:, 7], obs[:, 8])
+    over = a > OBSTACLE_ACCEL_MAX_MPS2
+    if not over.any():
+        return obs
+    out = obs.copy()
+    out[over, 7:9] *= (OBSTACLE_ACCEL_MAX_MPS2 / a[over])[:, None]
+    return out
 KIND_DETECTED = 0.0
 KIND_SUPPLEMENTARY = 1.0
 

@@ -273,3 +273,35 @@ def test_the_actual_actuators_reach_the_core():
     assert math.isnan(parse_request(req).ego[8])
     with pytest.raises(InputError, match=r"ego\.accel_mps2"):
         parse_request({**req, "ego": {**req["ego"], "accel_mps2": float("nan")}})
+
+
+@settings(max_examples=80, deadline=None)
+@given(accels=st.lists(st.tuples(st.floats(-600.0, 600.0), st.floats(-600.0, 600.0)), min_size=1, max_size=6))
+def test_no_tracked_acceleration_reaches_the_core_beyond_a_road_users_grip(accels):
+    """A scene's (and a request's) acceleration longer than ``OBSTACLE_ACCEL_MAX_MPS2`` is shortened to it,
+    its direction kept; shorter ones pass bit for bit, and the caller's array is left as it was."""
+    from revision_worker.request import parse_request
+    from revisor.geometry import OBSTACLE_ACCEL_MAX_MPS2, SCENE_COLUMNS
+
+    rows = np.zeros((len(accels), len(SCENE_COLUMNS)))
+    rows[:, 0] = np.arange(len(accels)) * 10.0 + 20.0
+    rows[:, 2:4] = (4.5, 1.8)
+    rows[:, 5] = 8.0
+    rows[:, 8:10] = accels
+    before = rows.copy()
+    scene = parse_scene(rows, {"labels": [f"t{i}" for i in range(len(accels))], "stamp_ns": NOW_NS})
+    tracked = np.c_[rows[:, :7], rows[:, 8:12]]
+    tracked_before = tracked.copy()
+    direct = parse_request({"ego": {"x_m": 0.0, "y_m": 0.0, "yaw_rad": 0.0, "speed_mps": 5.0, "length_m": 4.5,
+                            "width_m": 1.8, "wheelbase_m": 2.7},
+                            "nominal": {"accel_mps2": 0.0, "steer_rad": 0.0}, "obstacles": tracked}).obstacles
+    assert np.array_equal(rows, before) and np.array_equal(tracked, tracked_before)
+    for got in (scene.obstacles, direct):
+        a_in = np.hypot(rows[:, 8], rows[:, 9])
+        a_out = np.hypot(got[:, 7], got[:, 8])
+        assert (a_out <= OBSTACLE_ACCEL_MAX_MPS2 * (1 + 1e-12)).all()
+        keep = a_in <= OBSTACLE_ACCEL_MAX_MPS2
+        assert np.array_equal(got[keep, 7:9], rows[keep, 8:10])
+        long_ = ~keep
+        assert np.allclose(got[long_, 7] * rows[long_, 9], got[long_, 8] * rows[long_, 8])  # same direction
+        assert (got[long_, 7] * rows[long_, 8] + got[long_, 8] * rows[long_, 9] > 0).all()
