@@ -710,15 +710,15 @@ def _least_braking(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, acce
                    ) -> tuple[float | None, float, str]:
     """Braking in lane, as little as verifies: ``(accel, steer, how)`` with the first wheel of
     :func:`_in_lane_wheels` for which some of :func:`_brake_levels` verifies, at the largest such level
-    (accel ``None`` if none does; the steer and how are then the backup's: back into the lane for a
-    straddling ego, else at the current offset)."""
+    (accel ``None`` if none does; the steer and how are then those at the current offset: with nothing
+    verified, no sideways move, see :func:`_brake_in_lane`)."""
     levels = _brake_levels(inp, accel_cap_mps2)
     wheels = _in_lane_wheels(inp, road)
     for steer, how in wheels:
         ok = np.flatnonzero(gate.check(levels, np.full(levels.shape, math.tan(steer))).verified)
         if ok.size:
             return float(levels[ok[0]]), steer, how
-    return None, *wheels[0]  # the backup's own wheel (backup_return_d_m)
+    return None, *wheels[-1]  # at the current offset: nothing sideways that is not verified
 
 
 def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: dict[str, Any],
@@ -757,9 +757,12 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
             response.update(accel_mps2=a, steer_rad=steer, status="fallback", active=[],
                             reason=f"{reason}; in lane{where}{how} at {a:+.2f} m/s^2 (verified)")
             return response
-    # Nothing verified: the rest goes on from the last verdict (the wheel at the current offset), the
-    # drive-through and full braking with the backup's own wheel (back into the lane for a straddler).
-    steer, how = wheels[0]
+    # Nothing verified: the rest goes on from the last verdict, with the wheel at the current offset. Not
+    # the backup's way back into the lane: when no braking on it verifies, what it was certified under
+    # (the obstacles' motion bounds) no longer holds, and a sideways move nobody verified is one the fault
+    # rule can blame on the ego. Braking back into the lane unverified, the ego moved over at 1.7-1.9 m/s
+    # into a tailgater passing it (encounters tailgater #852, #979, #2126 at fault on 174d20b).
+    steer, how = wheels[-1]
     if _unmeasured_standing(inp, parts, gate, response, reason):
         return response
     latest = float(verdict.first_conflict_s[1:-1].max())

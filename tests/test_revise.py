@@ -343,6 +343,22 @@ def test_a_straddling_ego_brakes_back_into_its_lane_not_at_the_line():
         assert plain["accel_mps2"] < -2.0, plain  # braking hard (at its limit or a softened road)
 
 
+def test_with_nothing_verified_a_straddling_ego_brakes_at_its_offset_not_sideways():
+    """The car coming up in the target lane is 6 m back at 20 m/s: no braking verifies, not even back into
+    the lane. Full braking then keeps the wheel at the current offset (here it cancels the heading, -0.03
+    rad), not the way back (-0.13 rad): a sideways move nobody verified is one the fault rule can blame on
+    the ego (encounters tailgater #979 on 174d20b: braking back into its lane unverified, the ego moved
+    over at 1.9 m/s into the tailgater passing it)."""
+    road = {"centerline": STRAIGHT, "left_m": 5.25, "right_m": -1.75, "lane_lines_m": [1.75]}
+    req = request(ego={"x_m": 0.0, "y_m": 1.2, "yaw_rad": 0.03, "speed_mps": 12.0, "length_m": 4.5,
+                       "width_m": 1.8, "wheelbase_m": 2.7},
+                  nominal={"accel_mps2": 0.0, "steer_rad": 0.06}, obstacles=[car(-6.0, 3.5, vx=20.0)],
+                  road=road)
+    out = revise(req)
+    assert "no command verified" in out["reason"] and "back into its lane" not in out["reason"], out["reason"]
+    assert out["accel_mps2"] == -6.0 and abs(out["steer_rad"] + 0.03) < 0.01, out
+
+
 @pytest.mark.parametrize("lines", [[2.0, 1.0], [float("nan")], "1.75", [True]])
 def test_bad_lane_lines_are_rejected(lines):
     req = request()
