@@ -267,7 +267,8 @@ def backup_return_d_m(inp: RevisionInput, road: RoadTerms | None) -> float:
     a straddling ego's centre (as :func:`lane_return_steer_rad`), else NaN (it brakes at the offset it has).
 
     Why: the backup is what the fallback does when nothing better verifies, and for a straddling ego that
-    is braking *back into its lane* (:func:`_in_lane_wheels`, and the last stage's full braking). A backup
+    is braking *back into its lane* (:func:`_in_lane_wheels`; only when that verifies: with nothing
+    verified the ego brakes at its offset, :func:`_brake_in_lane`). A backup
     kept at the offset had the ego stand across the line, in the next lane's traffic: a lane change the
     planner began and the gatekeeper stopped half done could verify no braking at all against the car
     coming up in the target lane, and the ego braked at its limit across the line (SUMO, seed 59: about a
@@ -762,7 +763,7 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
     # (the obstacles' motion bounds) no longer holds, and a sideways move nobody verified is one the fault
     # rule can blame on the ego. Braking back into the lane unverified, the ego moved over at 1.7-1.9 m/s
     # into a tailgater passing it (encounters tailgater #852, #979, #2126 at fault on 174d20b).
-    steer, how = wheels[-1]
+    steer = wheels[-1][0]
     if _unmeasured_standing(inp, parts, gate, response, reason):
         return response
     latest = float(verdict.first_conflict_s[1:-1].max())
@@ -776,7 +777,7 @@ def _brake_in_lane(inp: RevisionInput, parts: Assembled, gate: _Gate, response: 
     if _drive_through(inp, gate, steer, response, reason):
         return response
     response.update(accel_mps2=inp.limits.accel_min_mps2, steer_rad=steer, status="fallback", active=[],
-                    reason=f"{reason}; maximum braking{where}{how} (no command verified)")
+                    reason=f"{reason}; maximum braking{where} (no command verified)")
     return response
 
 
@@ -978,7 +979,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
             or _drive_through(inp, gate, steer_brake, response, reason):
         return response
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",
-                    reason=f"{reason}; maximum braking{where}{how} (no command verified)", active=[])
+                    reason=f"{reason}; maximum braking{where} (no command verified)", active=[])
     return response
 
 

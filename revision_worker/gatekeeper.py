@@ -18,7 +18,9 @@ toward the candidate's at ``steer_rate_radps`` (:func:`hold_wheel`); then the ba
 builds up with the actuator lag ``lag_s`` (``a(t) = a_min + (a_hold - a_min) exp(-t / lag_s)``) and, on a
 road, runs in the Frenet frame (eq. (frenet system)) with the fallback's lane-keeping steer (feed-forward
 of the curvature over the next car length, :func:`lookahead_curvature`, minus the heading error, at the
-offset it has), reached from the wheel's angle at the end of the hold at ``steer_rate_radps``: the heading
+offset it has, or for an ego straddling a lane line toward the centre of the lane that holds its centre:
+``return_d_m``, ``core.backup_return_d_m``, the fallback's braking back into its lane), reached from the
+wheel's angle at the end of the hold at ``steer_rate_radps``: the heading
 keeps turning while the wheel comes round, which at low speed is most of the story. Without a road the
 wheel returns to straight at the same rate.
 
