@@ -57,7 +57,7 @@ import numpy as np
 
 __all__ = ["CROSSING_ANGLE_RAD", "CUT_IN_WINDOW_S", "HEAD_ON_ANGLE_RAD", "LATERAL_SPEED_MPS",
            "LATERAL_WINDOW_S", "OUTSIDE_LANES_TOLERANCE_M", "REAR_END_OVERLAP_M", "LaneFacts", "Party",
-           "Verdict", "classify", "lane_facts", "outside_lanes"]
+           "Verdict", "classify", "lane_facts", "outside_lanes", "straddles_line"]
 
 CROSSING_ANGLE_RAD = math.radians(40.0)
 HEAD_ON_ANGLE_RAD = math.radians(140.0)
@@ -211,9 +211,18 @@ def lane_facts(t_s: Sequence[float], d_m: Sequence[float], boundaries_m: Sequenc
     k = int(np.searchsorted(t, t[-1] - LATERAL_WINDOW_S - 1e-9))
     k = min(k, len(t) - 2) if len(t) > 1 else 0
     lat_v = 0.0 if len(t) == 1 or t[-1] <= t[k] else float((d[-1] - d[k]) / (t[-1] - t[k]))
-    straddles = bool(np.any(np.abs(bounds - d[-1]) < half_width_m))
+    straddles = straddles_line(float(d[-1]), half_width_m, bounds)
     before = None if not len(changed) else str(int(lane[int(changed[-1])]))
     return LaneFacts(since, straddles and abs(lat_v) > LATERAL_SPEED_MPS, lat_v, str(int(lane[-1])), before)
+
+
+def straddles_line(d_m: float, half_width_m: float, boundaries_m: Sequence[float]) -> bool:
+    """Whether a body centred at lateral offset ``d_m`` with ``half_width_m`` reaches across one of the
+    lane lines or edges ``boundaries_m``: the body half of :attr:`Party.changing_lane` (the other half is
+    moving sideways faster than :data:`LATERAL_SPEED_MPS`). The heading's swing of the corners is not
+    counted: a car turned a little inside its lane is not yet changing lanes."""
+    b = np.asarray(boundaries_m, dtype=np.float64)
+    return bool(np.any(np.abs(b - d_m) < half_width_m))
 
 
 def outside_lanes(d_extent_m: tuple[float, float], lanes_m: tuple[float, float] | None) -> bool | None:

@@ -286,3 +286,24 @@ def test_in_the_loop_an_oncoming_car_swerving_into_the_ego_s_lane_is_at_fault_he
                                                    "duration_s": 1.5})]))
     assert (c["kind"], c["ego_at_fault"]) == ("head_on", False), c
     assert "the other outside its direction's lanes" in c["reason"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-6.0, 6.0), st.floats(0.3, 1.2))
+def test_a_body_straddles_a_line_iff_it_reaches_across_it(d_m, half_width_m):
+    """The body half of a lane change (what the SUMO world asks of the ego, and lane_facts of everyone):
+    the body ``d +- half_width`` reaches across one of the lines; inside its lane it does not."""
+    lines = (-1.75, 1.75)
+    across = any(d_m - half_width_m < b < d_m + half_width_m for b in lines)
+    assert fault.straddles_line(d_m, half_width_m, lines) == across
+    # lane_facts asks the same of the last sample: moving fast and straddling = changing lane
+    t = np.array([0.0, 0.2])
+    f = fault.lane_facts(t, np.array([d_m - 0.2, d_m]), lines, half_width_m)
+    assert f.changing_lane == across
+
+
+def test_an_ego_drifting_inside_its_lane_toward_the_line_is_not_changing_lanes():
+    """SUMO seed 23: the ego's centre 0.74 m right of its lane's centre, moving right at 0.3 m/s; its body
+    (1.8 m wide) ends 0.11 m short of the line at 1.75 m. Not a lane change, however fast it drifts."""
+    assert not fault.straddles_line(-0.74, 0.9, (-1.75, 1.75))
+    assert fault.straddles_line(-0.90, 0.9, (-1.75, 1.75))

@@ -713,13 +713,21 @@ class SumoWorld:
                                lane=lane if normal else None, lane_before=self._lane_before.get(vid))
 
         # Mid lane change (fault.Party.changing_lane) is what the ego's body does, as in the Frenet worlds
-        # (fault.lane_facts): moving sideways faster than fault.LATERAL_SPEED_MPS toward a vehicle in the
-        # lane it is changing into. The nominal's wish alone is not a lane change: a revised ego held
-        # (or stopped) short of the target lane is not cutting in, however long its planner keeps asking.
+        # (fault.lane_facts): its body straddles a lane line of its lane (fault.straddles_line) while it
+        # moves sideways faster than fault.LATERAL_SPEED_MPS toward a vehicle in the lane it is changing
+        # into. The nominal's wish alone is not a lane change: a revised ego held (or stopped) short of
+        # the target lane is not cutting in, however long its planner keeps asking, and neither is one
+        # drifting toward the line inside its own lane (seed 23: the ego's body 0.1 m short of the line,
+        # a follower in its lane swerving out to pass it clipped its rear corner; SUMO had just switched
+        # the follower's lane index to the target lane, and the contact was called the ego's cut-in).
         intended = self._target is not None and o.lane == self._target
         d_lat_o = (o.x - ego.x_m) * nx + (o.y - ego.y_m) * ny
         ego_toward_mps = ego_lat_v * (1.0 if d_lat_o > 0.0 else -1.0)
-        ego_changing = intended and ego_toward_mps > fault.LATERAL_SPEED_MPS
+        straddling = True  # no lane geometry (a junction lane): the sideways motion alone, as before
+        if pp is not None and self._lane_lines_of(ego_lane):
+            straddling = fault.straddles_line(pp[0].project(ego.x_m, ego.y_m).d_m, 0.5 * p.width_m,
+                                              self._lane_lines_of(ego_lane))
+        ego_changing = intended and straddling and ego_toward_mps > fault.LATERAL_SPEED_MPS
         ego_p = party(EGO, ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m, ego_lat_v, ego_changing,
                       ego_lane)
         o_p = party(o.vid, o.x, o.y, o.yaw, o.length, o.width, o_lat_v, abs(o.lat) > 0.3, o.lane)
