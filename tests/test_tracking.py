@@ -246,3 +246,56 @@ def test_no_id_switch_over_forty_seeds_with_frequent_misses(scale):
     switches = sum(run(script, scale=scale, seed=seed, miss=0.15)[2]
                    for script in (braking_leader, cut_in) for seed in range(40))
     assert switches == 0
+
+
+def _box(x, y, yaw=0.0):
+    return [x, y, 4.5, 1.8, yaw, 0.0, 0.0, KIND_DETECTED]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(5.0, 30.0), st.floats(0.5, 4.0), st.sampled_from([1.0, -1.0]), st.integers(0, 2))
+def test_a_jump_no_motion_explains_makes_the_motion_uncertain_not_wild(v_mps, jump_m, side, misses):
+    """A car at constant speed, seen noise-free, is displaced sideways by ``jump_m`` between two updates
+    (a simulator's one-step lane change; after ``misses`` missed frames): the track keeps its id, its
+    position follows the measurement, but its velocity and acceleration are not learned from the jump
+    (before the reset, SUMO's tracks reported up to 555 m/s^2 with a sigma of 0.8): no acceleration beyond
+    a road user's grip, the velocity's sigma covers the jump, and two frames later the velocity is the
+    car's again."""
+    tracker = Tracker(TrackerParams.for_scale(1.0, pos_sigma_m=0.0))
+    k, t = 0, 0.0
+    for k in range(40):
+        rows, ids = tracker.update(np.array([_box(v_mps * k * DT, 0.0)]), k * DT)
+    first = ids[0]
+    y = side * jump_m
+    for _ in range(misses):  # missed frames: the track coasts
+        k += 1
+        tracker.update(np.empty((0, 8)), k * DT)
+    for step in range(3):
+        k += 1
+        t = k * DT
+        rows, ids = tracker.update(np.array([_box(v_mps * t, y)]), t)
+        assert ids == [first]
+        r = rows[0]
+        assert math.hypot(r[COL["ax_mps2"]], r[COL["ay_mps2"]]) <= 12.0
+        if step == 0:
+            assert abs(r[COL["y_m"]] - y) < 0.01
+            assert r[COL["v_sigma_mps"]] >= 0.9 * jump_m / ((1 + misses) * DT)
+    assert math.hypot(r[COL["vx_mps"]] - v_mps, r[COL["vy_mps"]]) < 0.5
+
+
+@pytest.mark.parametrize("decel", [4.0, 6.0, 9.0])
+def test_a_braking_onset_a_car_can_do_is_learned_not_reset(decel):
+    """The reset is for jumps no motion explains: a car starting to brake at up to 9 m/s^2 (seen
+    noise-free, where every innovation is far outside the filter's gate) keeps its confident track, and
+    its deceleration is seen within a few frames."""
+    tracker = Tracker(TrackerParams.for_scale(1.0, pos_sigma_m=0.0))
+    v0, t_b = 20.0, 2.0
+    a_seen = []
+    for k in range(60):
+        t = k * DT
+        tb = max(t - t_b, 0.0)
+        rows, _ = tracker.update(np.array([_box(v0 * t - 0.5 * decel * tb * tb, 0.0)]), t)
+        if t > t_b:
+            a_seen.append((rows[0][COL["ax_mps2"]], rows[0][COL["a_sigma_mps2"]]))
+    assert all(s < 1.5 for _, s in a_seen)  # never made uncertain again
+    assert abs(a_seen[4][0] + decel) < 0.25 * decel  # seen within five frames
