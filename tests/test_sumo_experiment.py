@@ -103,3 +103,31 @@ def test_a_released_cut_in_changes_lanes_on_its_own_again(monkeypatch):
     sr.run_once(sr.RunConfig(seed=8, revision=False, duration_s=30.0))
     assert forced and set(forced) == {0}, forced  # forced in with lane changing off ...
     assert modes and set(modes) == {sr.SUMO_DEFAULT_LANE_CHANGE_MODE}, modes  # ... and given it back
+
+
+def test_the_detector_noise_option_reaches_the_boxes_the_tracker_gets(monkeypatch):
+    """``--pos-noise-m`` / ``--yaw-noise-rad``: the SUMO world's detector boxes are off the truth by that
+    much (the published Table I keeps exact poses)."""
+    pytest.importorskip("libsumo", reason="SUMO (libsumo) is not installed")
+    import numpy as np
+
+    import hub.experiments.sumo_run as sr
+    import hub.world as world
+
+    errors: list[tuple[float, float, float]] = []
+    original = world._detect
+
+    def spy(bodies, centres, p, rng):
+        rows, truth = original(bodies, centres, p, rng)
+        by_id = {b.id: b for b in bodies}
+        for row, vid in zip(rows, truth, strict=True):
+            b = by_id[vid]
+            errors.append((row[0] - b.x_m, row[1] - b.y_m, math.remainder(row[4] - b.yaw_rad, math.tau)))
+        return rows, truth
+
+    monkeypatch.setattr(world, "_detect", spy)
+    sr.run_once(sr.RunConfig(seed=3, revision=False, duration_s=8.0, pos_sigma_m=0.1, yaw_sigma_rad=0.02))
+    e = np.asarray(errors)
+    assert len(e) > 200
+    assert np.std(e[:, 0]) == pytest.approx(0.1, rel=0.2) and np.std(e[:, 1]) == pytest.approx(0.1, rel=0.2)
+    assert np.std(e[:, 2]) == pytest.approx(0.02, rel=0.2)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import os
 import sys
@@ -81,13 +82,20 @@ def summarise(results: Iterable[Any]) -> dict[str, Any]:
     }
 
 
+def _noise_text(noise: dict[str, float] | None) -> str:
+    if not noise or not (noise.get("pos_sigma_m") or noise.get("yaw_sigma_rad")):
+        return "; exact detector poses"
+    return (f"; detector noise {noise['pos_sigma_m']} m / {noise['yaw_sigma_rad']} rad (1 sigma)")
+
+
 def markdown(doc: dict[str, Any]) -> str:
     n = doc["runs"]
     lines = [
         f"# SUMO continuous traffic flow: {n} runs, seeds {doc['seed']}..{doc['seed'] + n - 1}",
         "",
         f"Ego route {doc['route_length_m']:.0f} m (straight, curve, on-ramp merge, junction); "
-        f"at most {doc['duration_s']:.0f} s of driving per run; step {doc['step_s']} s.",
+        f"at most {doc['duration_s']:.0f} s of driving per run; step {doc['step_s']} s"
+        + _noise_text(doc.get("detector_noise")) + ".",
         "",
         "| Method | Accident number | At-fault accident number | Reached goal | Collisions (at fault) "
         "| Mean distance [m] | Mean off-road [s] | Max road excursion [m] | Mean standstill (held) [s] |",
@@ -210,8 +218,8 @@ def _run_isolated_task(task: tuple[Any, Path]) -> Any:
 
 
 def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work: Path,
-                   show_progress: bool = True, failure_dir: Path | None = None, jobs: int = 1
-                   ) -> dict[str, Any]:
+                   show_progress: bool = True, failure_dir: Path | None = None, jobs: int = 1,
+                   pos_sigma_m: float = 0.0, yaw_sigma_rad: float = 0.0) -> dict[str, Any]:
     """Both arms over ``runs`` seeds. A failed revision is listed in its run's ``failures`` with the
     request saved as JSON under ``failure_dir``. ``jobs`` runs at once (each in its own forked child,
     :func:`hub.experiments.sumo_run.run_isolated`; the results do not depend on it)."""
@@ -226,7 +234,8 @@ def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work:
     bar = _progress(2 * runs, "sumo") if show_progress else None
     t0 = time.perf_counter()
     cfgs = [(key, RunConfig(seed=seed + i, revision=revision, duration_s=duration_s, step_s=step_s,
-                            failure_dir=None if failure_dir is None else str(failure_dir)))
+                            failure_dir=None if failure_dir is None else str(failure_dir),
+                            pos_sigma_m=pos_sigma_m, yaw_sigma_rad=yaw_sigma_rad))
             for i in range(runs) for key, revision in ARMS]
     def run_dir(k: int) -> Path:  # each run its own routes file (written per run); the network is shared
         d = work / f"run{k:04d}"
@@ -257,6 +266,7 @@ def run_experiment(runs: int, seed: int, duration_s: float, step_s: float, work:
         bar.close()
     doc: dict[str, Any] = {
         "runs": runs, "seed": seed, "duration_s": duration_s, "step_s": step_s,
+        "detector_noise": {"pos_sigma_m": pos_sigma_m, "yaw_sigma_rad": yaw_sigma_rad},
         "route_length_m": round(_route_length(net), 1), "wall_s": round(time.perf_counter() - t0, 1),
         "provenance": prov,
     }
@@ -281,7 +291,8 @@ def _cmd_sumo(args: argparse.Namespace) -> int:
                        else Path(tempfile.gettempdir()) / f"revisor-sumo-failures-{os.getpid()}")
         doc = run_experiment(args.runs, args.seed, args.duration_s, args.step_s, work,
                              show_progress=not args.no_progress, failure_dir=failure_dir,
-                             jobs=args.jobs or os.cpu_count() or 1)
+                             jobs=args.jobs or os.cpu_count() or 1, pos_sigma_m=args.pos_noise_m,
+                             yaw_sigma_rad=args.yaw_noise_rad)
         traj = doc.pop("_trajectories")
         if args.out is not None:
             out = Path(args.out)
@@ -296,6 +307,13 @@ def _cmd_sumo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _non_negative(text: str) -> float:
+    v = float(text)
+    if not (math.isfinite(v) and v >= 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return v
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="revisor experiment", description="the paper's experiments")
     sub = parser.add_subparsers(dest="experiment", required=True)
@@ -305,6 +323,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration-s", type=float, default=120.0,
                    help="maximum ego driving time per run, s (default 120; the route takes ~70 s)")
     p.add_argument("--step-s", type=float, default=0.05, help="simulation step, s (default 0.05)")
+    p.add_argument("--pos-noise-m", type=_non_negative, default=0.0,
+                   help="detector position noise, 1 sigma per axis, m (default 0: exact poses)")
+    p.add_argument("--yaw-noise-rad", type=_non_negative, default=0.0,
+                   help="detector heading noise, 1 sigma, rad (default 0)")
     p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
     p.add_argument("--out", default=None, help="write results.json, results.md and network.png here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")

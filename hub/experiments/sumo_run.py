@@ -6,7 +6,8 @@ code. Per step of ``step_s``:
 
 1. **Truth** from SUMO's vehicle states within ``perception_range_m`` of the ego, the ego included.
 2. **Perception** as the fleet's (:func:`hub.world.perceive`): detector boxes labelled with vehicle ids,
-   each vehicle missed with probability ``miss_prob`` per frame (seeded), plus an occupancy grid around
+   each vehicle missed with probability ``miss_prob`` per frame (seeded), its pose off by ``pos_sigma_m`` /
+   ``yaw_sigma_rad`` of Gaussian noise (0 by default: exact poses), plus an occupancy grid around
    the ego (``grid_half_m``, ``grid_res_m``) rasterised by the fleet's camera from *every* footprint,
    converted by ``perception_bridge`` into supplementary boxes (static: a grid carries no velocity) and
    fused by the hub's fusion. A missed vehicle is seen only as a static supplementary box.
@@ -85,6 +86,10 @@ class RunConfig:
     grid_half_m: float = 24.0
     grid_res_m: float = 0.4
     miss_prob: float = 0.1
+    # The detector's position and heading noise, 1 sigma (0: exact poses, the published Table I). With
+    # noise the tracker's filter is tuned to it (hub.world.perception_tracker), as the fleet's hub is.
+    pos_sigma_m: float = 0.0
+    yaw_sigma_rad: float = 0.0
     event_gap_s: tuple[float, float] = (1.5, 4.0)
     event_weights: tuple[tuple[str, float], ...] = (
         ("cut_in", 0.4), ("brake", 0.3), ("side_swipe", 0.15), ("tailgate", 0.15))
@@ -658,7 +663,8 @@ class SumoWorld:
         self.steps = 0
         self.begin()
         grid = GridWindow(cfg.grid_res_m, cfg.grid_half_m)
-        misses = DetectorNoise(pos_sigma_m=0.0, yaw_sigma_rad=0.0, miss_prob=cfg.miss_prob)
+        misses = DetectorNoise(pos_sigma_m=cfg.pos_sigma_m, yaw_sigma_rad=cfg.yaw_sigma_rad,
+                               miss_prob=cfg.miss_prob)
         perception = Perception(detector_range_m=cfg.perception_range_m, noise=misses, grid=grid,
                                 seed=cfg.seed)
         excursion = {"max": 0.0, "offroad_s": 0.0, "supp": 0, "still": 0.0, "held": 0.0}
