@@ -36,6 +36,7 @@ import numpy as np
 
 from hub.scenario import Scenario, VehicleSpec
 from hub.world import Body, Contact, GridWindow, Perception, StepRecord, run_world, single_road_map
+from perception_bridge.camera import DetectorNoise
 from revision_worker.requests import RoadWindows
 from revisor import fault
 from revisor.contract import MODES
@@ -383,10 +384,12 @@ def judge(scenario: Scenario, trace: Mapping[str, np.ndarray], contact: Contact)
 
 
 def perception_of(scenario: Scenario, supplementary: bool) -> Perception:
-    """The scenario's sensors: every vehicle detected (noise-free), plus its grid if it has one."""
-    g = scenario.grid
+    """The scenario's sensors: every vehicle detected (with the file's detector noise and misses; by default
+    exact and every one), plus its grid if it has one."""
+    g, d = scenario.grid, scenario.detector
     grid = None if g is None else GridWindow(g.resolution_m, g.half_size_m)
-    return Perception(grid=grid, supplementary=supplementary)
+    noise = DetectorNoise(pos_sigma_m=d.pos_sigma_m, yaw_sigma_rad=d.yaw_sigma_rad, miss_prob=d.miss_prob)
+    return Perception(grid=grid, supplementary=supplementary, noise=noise, seed=d.seed)
 
 
 # ----------------------------------------------------------------------------------------------------------

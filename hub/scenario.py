@@ -36,7 +36,9 @@ A scenario file holds (every length in metres, every time in seconds, angles as 
               of its behaviour stay in the reference's own frame (left of the centerline positive)
         path: [[x, y], ...] (>= 2 points; optional): the vehicle's own reference line instead of the road's
               centerline (crossing traffic); s_m, lane_offset_m and behaviour offsets are along/beside it
-    perception: {grid: {resolution_m, half_size_m}}  (optional: rasterise an occupancy grid around the ego)
+    perception: {grid: {resolution_m, half_size_m}, detector: {pos_sigma_m, yaw_sigma_rad, miss_prob, seed}}
+        (optional) grid: rasterise an occupancy grid around the ego; detector: the detector's Gaussian pose
+        noise (1 sigma) and miss probability per frame, drawn from ``seed`` (default: exact poses, no miss)
     revision: {params: {...}}  (optional tuning handed to revision_worker.revise unchanged)
 
 Unknown keys are rejected with the key's path (``vehicles[2].behaviour.kynd``), as are wrong types and
@@ -167,6 +169,16 @@ class GridSpec:
 
 
 @dataclass(frozen=True)
+class DetectorSpec:
+    """The detector's imperfections (``perception.detector``); all 0: exact poses, every vehicle seen."""
+
+    pos_sigma_m: float = 0.0
+    yaw_sigma_rad: float = 0.0
+    miss_prob: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     title: str
@@ -180,6 +192,7 @@ class Scenario:
     vehicles: tuple[VehicleSpec, ...]
     grid: GridSpec | None = None
     revision_params: dict[str, Any] = field(default_factory=dict)
+    detector: DetectorSpec = DetectorSpec()
 
     def shortened(self) -> Scenario:
         """The CI form: the same scenario, cut to ``short_duration_s``."""
@@ -464,14 +477,24 @@ def parse(data: Any, *, where: str = "scenario") -> Scenario:
     if len(set(ids)) != len(ids):
         raise top.error("vehicles", f"ids must be unique, got {ids}")
     grid = None
+    detector = DetectorSpec()
     perception = top.obj("perception", None)
     if perception is not None:
-        perception.check_keys({"grid"})
+        perception.check_keys({"grid", "detector"})
         g = perception.obj("grid", None)
         if g is not None:
             g.check_keys({"resolution_m", "half_size_m"})
             res = g.num("resolution_m", lo=0.01, hi=2.0)
             grid = GridSpec(resolution_m=res, half_size_m=g.num("half_size_m", lo=5 * res, hi=200.0))
+        d = perception.obj("detector", None)
+        if d is not None:
+            d.check_keys({"pos_sigma_m", "yaw_sigma_rad", "miss_prob", "seed"})
+            seed = d.num("seed", 0, lo=0, hi=2.0 ** 31)
+            if seed != int(seed):
+                raise d.error("seed", f"must be an integer, got {seed}")
+            detector = DetectorSpec(pos_sigma_m=d.num("pos_sigma_m", 0.0, lo=0.0, hi=2.0),
+                                    yaw_sigma_rad=d.num("yaw_sigma_rad", 0.0, lo=0.0, hi=0.5),
+                                    miss_prob=d.num("miss_prob", 0.0, lo=0.0, hi=0.9), seed=int(seed))
     revision = top.obj("revision", None)
     params: dict[str, Any] = {}
     if revision is not None:
@@ -482,7 +505,7 @@ def parse(data: Any, *, where: str = "scenario") -> Scenario:
     return Scenario(name=name, title=top.text("title"), paper=top.text("paper", ""),
                     description=top.text("description", ""), dt_s=dt_s, duration_s=duration_s,
                     short_duration_s=short, road=road, ego=ego, vehicles=vehicles, grid=grid,
-                    revision_params=params)
+                    revision_params=params, detector=detector)
 
 
 def list_names(directory: Path = SCENARIO_DIR) -> list[str]:

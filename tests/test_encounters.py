@@ -150,3 +150,44 @@ def test_the_drive_through_does_not_pass_a_stopped_car_on_a_curve():
     sc = scenario_mod.parse(enc.encounter(1, "oncoming_escape", 1202))
     assert enc.oracle(sc, ("brake",))[0].ok
     assert not run(sc, "full").collisions
+
+
+def test_a_noisy_detector_reaches_the_arm_with_revision_and_its_worst_case_files(tmp_path, capsys):
+    """``--pos-noise-m`` / ``--yaw-noise-rad`` / ``--miss-prob``: the arm with revision sees the encounter
+    through that detector (the scenario file's ``perception.detector``, seeded per encounter), the worst
+    cases replay with it, and the arm without revision is the same run as with exact detections."""
+    import numpy as np
+
+    import hub.world as world
+
+    data = enc.with_detector(enc.encounter(3, "cut_in", 0), {"pos_sigma_m": 0.2, "yaw_sigma_rad": 0.0,
+                                                              "miss_prob": 0.3})
+    sc = scenario_mod.parse(data)
+    assert (sc.detector.pos_sigma_m, sc.detector.miss_prob) == (0.2, 0.3)
+    errors, seen, truth_n = [], [0], [0]
+    original = world._detect
+
+    def spy(bodies, centres, p, rng):
+        rows, ids = original(bodies, centres, p, rng)
+        by_id = {b.id: b for b in bodies}
+        truth_n[0] += len(bodies)
+        seen[0] += len(rows)
+        errors.extend(row[0] - by_id[i].x_m for row, i in zip(rows, ids, strict=True))
+        return rows, ids
+
+    world._detect = spy
+    try:
+        run(sc, "full")
+    finally:
+        world._detect = original
+    assert np.std(errors) == pytest.approx(0.2, rel=0.25)
+    assert 0.55 < seen[0] / truth_n[0] < 0.85  # 30 % missed
+    argv = ["encounters", "--n", "3", "--seed", "3", "--json", "--no-progress", "--jobs", "1",
+            "--families", "cut_in", "hard_brake", "crossing"]
+    assert main([*argv, "--pos-noise-m", "0.05", "--miss-prob", "0.05", "--out", str(tmp_path)]) == 0
+    noisy = json.loads(capsys.readouterr().out)
+    assert noisy["detector"]["pos_sigma_m"] == 0.05
+    assert scenario_mod.load(noisy["worst_case_files"][0]).detector.pos_sigma_m == 0.05
+    assert main(argv) == 0
+    exact = json.loads(capsys.readouterr().out)
+    assert exact["detector"] == {} and exact["without_revision"] == noisy["without_revision"]

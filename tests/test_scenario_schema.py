@@ -112,6 +112,14 @@ def test_the_ego_lane_change_may_sit_in_its_planner_too_but_only_once():
                                                   "hold_s": 1, "accel_mps2": 1, "until_speed_mps": 0}),
      r"behaviour\.until_speed_mps: unknown key"),
     (lambda d: d["vehicles"][0].update(s_m=500.0), r"vehicles\[0\]: s_m: 500.0 lies beyond the end"),
+    (lambda d: d.update(perception={"detector": {"pos_sigma": 0.1}}),
+     r"perception\.detector\.pos_sigma: unknown key"),
+    (lambda d: d.update(perception={"detector": {"miss_prob": 1.5}}),
+     r"perception\.detector\.miss_prob: must be <= 0.9"),
+    (lambda d: d.update(perception={"detector": {"pos_sigma_m": -0.1}}),
+     r"perception\.detector\.pos_sigma_m: must be >= 0"),
+    (lambda d: d.update(perception={"detector": {"seed": 1.5}}),
+     r"perception\.detector\.seed: must be an integer"),
 ])
 def test_bad_extensions_are_clear_errors(edit, message):
     data = _base(vehicles=[_bv()])

@@ -345,6 +345,12 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--worst", type=int, default=10, help="at most this many worst-case files (default 10)")
     e.add_argument("--families", nargs="+", metavar="FAMILY", default=None, help="only these families")
     e.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    e.add_argument("--pos-noise-m", type=_non_negative, default=0.0,
+                   help="detector position noise of the arm with revision, 1 sigma per axis, m (default 0)")
+    e.add_argument("--yaw-noise-rad", type=_non_negative, default=0.0,
+                   help="detector heading noise, 1 sigma, rad (default 0)")
+    e.add_argument("--miss-prob", type=_non_negative, default=0.0,
+                   help="probability that the detector misses a vehicle in a frame (default 0)")
     e.add_argument("--off-loop", choices=("direct", "world"), default="direct",
                    help="the run without revision: the world driven directly (default; the same run, "
                         "checked by the tests) or through hub.closed_loop.run's idle perception and worker")

@@ -37,6 +37,7 @@ import math
 import os
 import sys
 import time
+import zlib
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -580,11 +581,28 @@ def filter_draw(seed: int, family: str, k: int) -> dict[str, Any]:
 OFF_LOOPS = ("direct", "world")
 
 
-def run_draw(seed: int, family: str, k: int, off_loop: str = "direct") -> dict[str, Any]:
+def with_detector(data: dict[str, Any], detector: Mapping[str, float] | None) -> dict[str, Any]:
+    """The encounter's scenario data seen through a detector with noise and misses (the scenario file's
+    ``perception.detector``: ``pos_sigma_m``, ``yaw_sigma_rad``, ``miss_prob``); None or all zero: exact,
+    as drawn. The detector's seed is the draw's own (its name's), so each encounter draws other noise."""
+    if not detector or not any(detector.values()):
+        return data
+    out = dict(data)
+    perception = dict(out.get("perception") or {})
+    seed = zlib.crc32(str(data["name"]).encode()) & 0x7FFFFFFF
+    perception["detector"] = {**{k: float(v) for k, v in detector.items()}, "seed": seed}
+    out["perception"] = perception
+    return out
+
+
+def run_draw(seed: int, family: str, k: int, off_loop: str = "direct",
+             detector: Mapping[str, float] | None = None) -> dict[str, Any]:
     """Both arms of one kept encounter; the ``off`` arm by :func:`run_off_direct` (``off_loop="direct"``)
     or by :func:`hub.closed_loop.run` (``"world"``): the same run, the first without the idle
-    perception and worker."""
-    sc = scenario_mod.parse(encounter(seed, family, k), where=f"encounter {family} #{k}")
+    perception and worker. ``detector``: :func:`with_detector` (only the arm with revision sees it:
+    without revision the nominal goes to the wheels whatever the cameras see)."""
+    data = with_detector(encounter(seed, family, k), detector)
+    sc = scenario_mod.parse(data, where=f"encounter {family} #{k}")
     off = run_off_direct(sc) if off_loop == "direct" else run_summary(sc, "off")
     return {"family": family, "k": k, "with_revision": run_summary(sc, "full"), "without_revision": off}
 
@@ -657,12 +675,13 @@ def _map(tasks: list[tuple[str, int, str, int]], jobs: int, pool: Any, on_done: 
 
 
 def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequence[str] | None = None,
-                   show_progress: bool = True, max_draws_factor: int = 20, off_loop: str = "direct"
-                   ) -> dict[str, Any]:
+                   show_progress: bool = True, max_draws_factor: int = 20, off_loop: str = "direct",
+                   detector: Mapping[str, float] | None = None) -> dict[str, Any]:
     """Draw and filter until ``n`` encounters are kept (split over the families), run both arms of each.
 
     Returns the result document (see :func:`markdown` and the module docstring). ``jobs``: worker
-    processes (None: ``os.cpu_count()``; 1: in this process)."""
+    processes (None: ``os.cpu_count()``; 1: in this process). ``detector``: the cameras' noise and
+    misses for the arm with revision (:func:`with_detector`; None: exact detections)."""
     from hub.experiments.cli import _progress, provenance
 
     fams = list(families or FAMILIES)
@@ -731,7 +750,7 @@ def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequ
                                     f"w/o {stats['collisions']['without_revision']}")
                 bar.update(1)
 
-        runs = _map([("run", seed, f, k, off_loop) for f, k in chosen], jobs, pool, run_done)
+        runs = _map([("run", seed, f, k, off_loop, detector) for f, k in chosen], jobs, pool, run_done)
         if bar is not None:
             bar.close()
     finally:
@@ -739,7 +758,7 @@ def run_experiment(n: int, seed: int, *, jobs: int | None = None, families: Sequ
             pool.shutdown()
     wall = time.perf_counter() - t0
     return assemble(n, seed, fams, quota, filtered, next_k, chosen, runs, wall_s=wall, filter_wall_s=t_filter,
-                    jobs=jobs, provenance=prov, off_loop=off_loop)
+                    jobs=jobs, provenance=prov, off_loop=off_loop, detector=dict(detector or {}))
 
 
 def assemble(n: int, seed: int, fams: Sequence[str], quota: Mapping[str, int],
@@ -787,6 +806,7 @@ def assemble(n: int, seed: int, fams: Sequence[str], quota: Mapping[str, int],
                    "filter_wall_s": _r(extra.get("filter_wall_s", 0.0), 2),
                    "jobs": extra.get("jobs")},
         "off_loop": extra.get("off_loop"),
+        "detector": extra.get("detector") or {},
         "provenance": extra.get("provenance"),
         "encounters": [{"family": r["family"], "k": r["k"], **{a: _brief(r[a]) for a in ARMS}} for r in runs],
     }
@@ -827,7 +847,7 @@ def write_worst(doc: dict[str, Any], out: Path, cap: int = 10) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for e in worst_cases(doc, cap):
-        data = encounter(doc["seed"], e["family"], e["k"])
+        data = with_detector(encounter(doc["seed"], e["family"], e["k"]), doc.get("detector"))
         w, wo = e["with_revision"], e["without_revision"]
 
         def said(r: dict[str, Any]) -> str:
@@ -855,6 +875,14 @@ def _arm_row(label: str, s: dict[str, Any], n: int) -> str:
             f"| {s['mean_abs_delta_steer_rad']} | {s['fallback_share']} |")
 
 
+def _detector_text(doc: dict[str, Any]) -> str:
+    d = doc.get("detector") or {}
+    if not any(d.values()):
+        return "Exact detections."
+    return (f"Detector of the arm with revision: position noise {d.get('pos_sigma_m', 0.0)} m, heading noise "
+            f"{d.get('yaw_sigma_rad', 0.0)} rad (1 sigma), misses {d.get('miss_prob', 0.0)} per frame.")
+
+
 def markdown(doc: dict[str, Any]) -> str:
     n = doc["runs"]
     t = doc["timing"]
@@ -862,7 +890,7 @@ def markdown(doc: dict[str, Any]) -> str:
         f"# Encounters: {n} kept of {doc['drawn']} drawn, seed {doc['seed']}",
         "",
         f"Each kept encounter has an open-loop ego policy ({', '.join(doc['policies'])}, wheel following the "
-        "lane) without any contact or road departure; see docs/encounters/README.md.",
+        "lane) without any contact or road departure; see docs/encounters/README.md. " + _detector_text(doc),
         "",
         "| Method | Collisions | At fault | Road departures | Standstill runs | Min distance [m] "
         "| mean abs(a-a0) [m/s2] | mean abs(d-d0) [rad] | Fallback share |",
@@ -930,8 +958,11 @@ def command(args: Any) -> int:
               file=sys.stderr)
         return 2
     try:
+        detector = {"pos_sigma_m": args.pos_noise_m, "yaw_sigma_rad": args.yaw_noise_rad,
+                    "miss_prob": args.miss_prob}
         doc = run_experiment(args.n, args.seed, jobs=args.jobs, families=fams,
-                             show_progress=not args.no_progress, off_loop=args.off_loop)
+                             show_progress=not args.no_progress, off_loop=args.off_loop,
+                             detector=detector if any(detector.values()) else None)
     except InputError as exc:  # a generated encounter the schema refuses: a bug of the generator
         print(f"revisor experiment encounters: {exc}", file=sys.stderr)
         return 2
