@@ -38,16 +38,16 @@ operations over all tracks at once, well under a millisecond per frame for tens 
 * **Manoeuvre reset**: a matched measurement farther from the track's prediction than the gate's sigmas
   plus what an acceleration change of ``jump_accel_mps2`` (24 m/s^2: full braking to full acceleration at
   a road user's grip) since the track's last update explains is no motion the filter may learn from: a
-  simulator's one-step lane change (SUMO moves a car a lane width in one step), a box taken over from a
-  neighbour. Fed to the update as it is, such a jump went into the velocity and acceleration through the
-  filter's gains; with exact detections (SUMO's) the tracks reported up to 555 m/s^2 with a sigma of
-  0.8 m/s^2, 0.7 % of the rows beyond 20 m/s^2. Instead, before the update the position variance grows by
-  the jump, the velocity variance by the jump over the time since the last update, the acceleration's is
-  the new-track prior again, and the cross terms are dropped: the track takes the measured position and
-  keeps its predicted velocity and acceleration, now *uncertain* (a jump of 3.5 m in one frame reports a
-  velocity sigma of 70 m/s: the revision treats it as unmeasured for that frame), and the next frames
-  measure them again. Measured in SUMO (seeds 59, 64, 34 000 rows): rows beyond 12 m/s^2 2.0 % -> 0.4 %,
-  beyond 20 m/s^2 0.71 % -> 0.12 %, none beyond 50 (56 before). A braking onset a car can do is far
+  simulator's one-step move, a box taken over from a neighbour, a detection after grid updates that pulled
+  the filtered position off by part of a cell. Fed to the update as it is, such a jump went into the
+  velocity and acceleration through the filter's gains; with exact detections (SUMO's) the tracks reported
+  up to 555 m/s^2 with a sigma of 0.8 m/s^2, 0.7 % of the rows beyond 20 m/s^2. Instead, before the update
+  the position variance grows by the jump and its covariances with velocity and acceleration are dropped:
+  the track takes the measured position and keeps its velocity and acceleration as predicted, with their
+  variances. (Tried first: also the velocity variance grown by the jump over the time since the last
+  update and the acceleration's reset to the prior. It fired about twice a second in SUMO, mostly on a
+  detection returning after grid updates, and each time made a car's velocity "unknown" for the
+  gatekeeper; SUMO 100 seeds: 96/99 at the goal against 99/100.) A braking onset a car can do is far
   inside the limit (one frame of 9 m/s^2 more is 11 mm) and is learned as before.
 * **Life cycle**: a measurement no track takes starts a track. A detection track not updated in a frame
   *coasts*: it is reported at its predicted position, with its growing uncertainty, for up to
@@ -106,8 +106,8 @@ class TrackerParams:
     max_back_s: float = 1.0  # a frame this much older than the last restarts the tracks
     # A track whose measurement lies farther from its prediction than an acceleration change of this much
     # since its last update explains (plus the gate's sigmas) has done no motion the filter can learn from
-    # (a simulator's one-step lane change, a neighbour's box taken over): its velocity and acceleration
-    # are not updated from the jump but made uncertain again (module docstring, "Manoeuvre reset").
+    # (a simulator's one-step move, a neighbour's box taken over): its position is re-anchored, its
+    # velocity and acceleration are not updated from the jump (module docstring, "Manoeuvre reset").
     # 24 m/s^2: from full braking to full acceleration at a road user's grip
     # (2 x revisor.geometry.OBSTACLE_ACCEL_MAX_MPS2); accelerations do not scale with the map.
     jump_accel_mps2: float = 24.0
@@ -174,6 +174,7 @@ class Tracker:
         self.hits = np.empty(0, dtype=np.int64)
         self.misses = np.empty(0, dtype=np.int64)  # consecutive frames without an update
         self.ids = np.empty(0, dtype=object)
+        self.resets = 0  # manoeuvre resets so far (module docstring), for diagnostics
         self._fq: tuple[tuple[float, float], NDArray[np.float64], NDArray[np.float64]] | None = None
 
     def __len__(self) -> int:
@@ -276,9 +277,8 @@ class Tracker:
                      dt: float) -> None:
         """Manoeuvre reset (module docstring) of the matched tracks ``ti`` whose position innovation
         ``innov`` (k, 2) no physical motion explains: before their update, the position variance grows by
-        the jump, the velocity variance by the jump over the time since the last update, the acceleration's
-        is the new-track prior, and the cross terms are dropped, so the update takes the measured position
-        and leaves the velocity and acceleration where they were predicted, now uncertain."""
+        the jump and its covariances with the velocity and acceleration are dropped, so the update takes
+        the measured position and leaves the velocity and acceleration (and their variances) as predicted."""
         p = self.params
         tau = dt * (1.0 + self.misses[ti])  # since the track's last update
         jump = np.hypot(innov[:, 0], innov[:, 1])
@@ -287,12 +287,11 @@ class Tracker:
         hit = jump > limit
         if not hit.any():
             return
-        k, j2, t2 = ti[hit], jump[hit] ** 2, tau[hit] ** 2
-        P = np.zeros((len(k), 3, 3))
-        P[:, 0, 0] = self.P[k, 0, 0] + j2
-        P[:, 1, 1] = self.P[k, 1, 1] + j2 / t2
-        P[:, 2, 2] = np.maximum(self.P[k, 2, 2], p.accel_sigma0_mps2 ** 2)
-        self.P[k] = P
+        k = ti[hit]
+        self.P[k, 0, 0] += jump[hit] ** 2
+        self.P[k, 0, 1:] = 0.0
+        self.P[k, 1:, 0] = 0.0
+        self.resets += int(hit.sum())
 
     def _associate(self, z: NDArray[np.float64], zc: NDArray[np.float64], r2: NDArray[np.float64],
                    grid_meas: NDArray[np.bool_]

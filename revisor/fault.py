@@ -38,10 +38,13 @@ are along the left normal of the ego's lane:
    is at least the other's lateral speed toward the ego.
 
 The lane information a world gives the rule (:class:`Party`): ``since_lane_change_s`` (time since the lane
-index last changed), ``changing_lane`` and ``lateral_speed_mps``. A SUMO world reads them from SUMO; a
-world with a Frenet road (the scenario suite, the encounters) derives them from a vehicle's lateral offset
-history on the road with :func:`lane_facts`: the lanes are the intervals between the road's edges and its
-lane lines.
+index last changed), ``changing_lane`` and ``lateral_speed_mps``. A world with a Frenet road (the scenario
+suite, the encounters) derives them from a vehicle's lateral offset history on the road with
+:func:`lane_facts`: the lanes are the intervals between the road's edges and its lane lines, and a vehicle
+changes lanes while its body straddles one of them (:func:`straddles_line`) and it moves sideways faster
+than ``LATERAL_SPEED_MPS``. A SUMO world reads the lane ids and the times of their changes from SUMO, and
+asks the same of the ego's body (straddling a lane line of its lane, moving toward the other, into whose
+lane its planner steers).
 
 Pure functions on plain data: no role, no middleware.
 """

@@ -258,9 +258,8 @@ def test_a_jump_no_motion_explains_makes_the_motion_uncertain_not_wild(v_mps, ju
     """A car at constant speed, seen noise-free, is displaced sideways by ``jump_m`` between two updates
     (a simulator's one-step lane change; after ``misses`` missed frames): the track keeps its id, its
     position follows the measurement, but its velocity and acceleration are not learned from the jump
-    (before the reset, SUMO's tracks reported up to 555 m/s^2 with a sigma of 0.8): no acceleration beyond
-    a road user's grip, the velocity's sigma covers the jump, and two frames later the velocity is the
-    car's again."""
+    (before the reset, SUMO's tracks reported up to 555 m/s^2 with a sigma of 0.8): the car's velocity and
+    no acceleration, in that frame and after."""
     tracker = Tracker(TrackerParams.for_scale(1.0, pos_sigma_m=0.0))
     k, t = 0, 0.0
     for k in range(40):
@@ -276,11 +275,11 @@ def test_a_jump_no_motion_explains_makes_the_motion_uncertain_not_wild(v_mps, ju
         rows, ids = tracker.update(np.array([_box(v_mps * t, y)]), t)
         assert ids == [first]
         r = rows[0]
-        assert math.hypot(r[COL["ax_mps2"]], r[COL["ay_mps2"]]) <= 12.0
+        assert math.hypot(r[COL["ax_mps2"]], r[COL["ay_mps2"]]) < 1.0
+        assert math.hypot(r[COL["vx_mps"]] - v_mps, r[COL["vy_mps"]]) < 0.1
         if step == 0:
             assert abs(r[COL["y_m"]] - y) < 0.01
-            assert r[COL["v_sigma_mps"]] >= 0.9 * jump_m / ((1 + misses) * DT)
-    assert math.hypot(r[COL["vx_mps"]] - v_mps, r[COL["vy_mps"]]) < 0.5
+    assert tracker.resets == 1
 
 
 @pytest.mark.parametrize("decel", [4.0, 6.0, 9.0])
@@ -297,5 +296,5 @@ def test_a_braking_onset_a_car_can_do_is_learned_not_reset(decel):
         rows, _ = tracker.update(np.array([_box(v0 * t - 0.5 * decel * tb * tb, 0.0)]), t)
         if t > t_b:
             a_seen.append((rows[0][COL["ax_mps2"]], rows[0][COL["a_sigma_mps2"]]))
-    assert all(s < 1.5 for _, s in a_seen)  # never made uncertain again
+    assert tracker.resets == 0 and all(s < 1.5 for _, s in a_seen)  # a motion, learned as such
     assert abs(a_seen[4][0] + decel) < 0.25 * decel  # seen within five frames
