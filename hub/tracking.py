@@ -35,20 +35,6 @@ operations over all tracks at once, well under a millisecond per frame for tens 
   manoeuvre ending faster than the motion model foresaw, e.g. a sandbox lane change in a dozen frames).
   All gates are fractions of the objects' own sizes or of the noise: the same numbers hold in the 1:10
   sandbox and full size.
-* **Manoeuvre reset**: a matched measurement farther from the track's prediction than the gate's sigmas
-  plus what an acceleration change of ``jump_accel_mps2`` (24 m/s^2: full braking to full acceleration at
-  a road user's grip) since the track's last update explains is no motion the filter may learn from: a
-  simulator's one-step move, a box taken over from a neighbour, a detection after grid updates that pulled
-  the filtered position off by part of a cell. Fed to the update as it is, such a jump went into the
-  velocity and acceleration through the filter's gains; with exact detections (SUMO's) the tracks reported
-  up to 555 m/s^2 with a sigma of 0.8 m/s^2, 0.7 % of the rows beyond 20 m/s^2. Instead, before the update
-  the position variance grows by the jump and its covariances with velocity and acceleration are dropped:
-  the track takes the measured position and keeps its velocity and acceleration as predicted, with their
-  variances. (Tried first: also the velocity variance grown by the jump over the time since the last
-  update and the acceleration's reset to the prior. It fired about twice a second in SUMO, mostly on a
-  detection returning after grid updates, and each time made a car's velocity "unknown" for the
-  gatekeeper; SUMO 100 seeds: 96/99 at the goal against 99/100.) A braking onset a car can do is far
-  inside the limit (one frame of 9 m/s^2 more is 11 mm) and is learned as before.
 * **Life cycle**: a measurement no track takes starts a track. A detection track not updated in a frame
   *coasts*: it is reported at its predicted position, with its growing uncertainty, for up to
   ``coast_frames`` frames once confirmed (two updates), and kept ``keep_frames`` frames (unreported) to
@@ -104,13 +90,6 @@ class TrackerParams:
     keep_frames: int = 8  # ... and kept (not reported) this many, to take its object back after a long miss
     grid_keep_frames: int = 2  # a grid track is kept (not reported) this many frames for its id
     max_back_s: float = 1.0  # a frame this much older than the last restarts the tracks
-    # A track whose measurement lies farther from its prediction than an acceleration change of this much
-    # since its last update explains (plus the gate's sigmas) has done no motion the filter can learn from
-    # (a simulator's one-step move, a neighbour's box taken over): its position is re-anchored, its
-    # velocity and acceleration are not updated from the jump (module docstring, "Manoeuvre reset").
-    # 24 m/s^2: from full braking to full acceleration at a road user's grip
-    # (2 x revisor.geometry.OBSTACLE_ACCEL_MAX_MPS2); accelerations do not scale with the map.
-    jump_accel_mps2: float = 24.0
     min_sigma_m: float = 1e-3  # floor of the measurement noise (a noise-free simulation still filters)
 
     def __post_init__(self) -> None:
@@ -119,7 +98,7 @@ class TrackerParams:
                 and self.accel_sigma0_mps2 > 0 and self.jerk_psd > 0 and self.gate_sigmas > 0
                 and self.near_frac >= 0 and self.max_jump_frac > 0 and self.size_ratio >= 1
                 and self.kind_penalty >= 0 and 0 <= self.coast_frames <= self.keep_frames
-                and self.grid_keep_frames >= 0 and self.max_back_s >= 0 and self.jump_accel_mps2 > 0):
+                and self.grid_keep_frames >= 0 and self.max_back_s >= 0):
             raise ValueError(f"bad tracker parameters {self}")
 
     @staticmethod
@@ -174,7 +153,6 @@ class Tracker:
         self.hits = np.empty(0, dtype=np.int64)
         self.misses = np.empty(0, dtype=np.int64)  # consecutive frames without an update
         self.ids = np.empty(0, dtype=object)
-        self.resets = 0  # manoeuvre resets so far (module docstring), for diagnostics
         self._fq: tuple[tuple[float, float], NDArray[np.float64], NDArray[np.float64]] | None = None
 
     def __len__(self) -> int:
@@ -221,8 +199,6 @@ class Tracker:
         # Kalman update of the matched tracks (position measurement, both axes with one gain).
         updated = np.zeros(len(self), dtype=bool)
         if len(ti):
-            if dt > 0:
-                self._reset_jumps(ti, zc[mj] - self.x[ti, 0, :], r_eff, dt)
             P = self.P[ti]
             S = P[:, 0, 0] + r_eff
             K = P[:, :, 0] / S[:, None]  # (k, 3)
@@ -272,26 +248,6 @@ class Tracker:
             meas_kind, det = meas_kind[alive], det[alive]
         out = (self.misses == 0) | (det & (self.hits >= 2) & (self.misses <= p.coast_frames))
         return self._rows(out, meas_kind), self.ids[out].tolist()
-
-    def _reset_jumps(self, ti: NDArray[np.intp], innov: NDArray[np.float64], r_eff: NDArray[np.float64],
-                     dt: float) -> None:
-        """Manoeuvre reset (module docstring) of the matched tracks ``ti`` whose position innovation
-        ``innov`` (k, 2) no physical motion explains: before their update, the position variance grows by
-        the jump and its covariances with the velocity and acceleration are dropped, so the update takes
-        the measured position and leaves the velocity and acceleration (and their variances) as predicted."""
-        p = self.params
-        tau = dt * (1.0 + self.misses[ti])  # since the track's last update
-        jump = np.hypot(innov[:, 0], innov[:, 1])
-        S = self.P[ti, 0, 0] + r_eff
-        limit = 0.5 * p.jump_accel_mps2 * tau * tau + p.gate_sigmas * np.sqrt(np.maximum(S, 0.0))
-        hit = jump > limit
-        if not hit.any():
-            return
-        k = ti[hit]
-        self.P[k, 0, 0] += jump[hit] ** 2
-        self.P[k, 0, 1:] = 0.0
-        self.P[k, 1:, 0] = 0.0
-        self.resets += int(hit.sum())
 
     def _associate(self, z: NDArray[np.float64], zc: NDArray[np.float64], r2: NDArray[np.float64],
                    grid_meas: NDArray[np.bool_]
