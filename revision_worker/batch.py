@@ -46,7 +46,7 @@ from revision_worker.core import (
     risky_obstacles,
     road_terms_of,
 )
-from revision_worker.gatekeeper import oncoming_mask
+from revision_worker.gatekeeper import moving_mask, oncoming_mask
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
 from revision_worker.road import RoadTerms, road_terms_rows
 from revisor.geometry import TRACKED_OBSTACLE_COLUMNS
@@ -183,7 +183,7 @@ def _gate_prepared(inputs: list[RevisionInput], obs: np.ndarray, ego_rows: np.nd
     owner = np.repeat(np.arange(n), counts)
     speed = np.hypot(obs[:, 5], obs[:, 6])
     heading = np.arctan2(obs[:, 6], obs[:, 5])
-    moving = speed > 1e-3
+    moving = moving_mask(obs, prm)
     cos_rel = np.cos(heading - ego_rows[:, 2])
     onc = moving & (cos_rel <= -math.cos(prm.follower_angle_rad))
     # gatekeeper.oncoming_mask's road test, for the few rows it projects (heading > 90 deg away)

@@ -78,6 +78,7 @@ from revision_worker.gatekeeper import (
     followers_behind,
     horizon_steps,
     lookahead_curvature,
+    moving_mask,
     obstacle_sets,
     responsibility_lateral_m,
     verify,
@@ -887,14 +888,14 @@ def _rear_followers(inp: RevisionInput, parts: Assembled, idx: np.ndarray) -> np
     b = parts.barrier
     obs = inp.obstacles[idx]
     ego = inp.ego
-    speed = np.hypot(obs[:, 5], obs[:, 6])
-    heading = np.where(speed > 1e-3, np.arctan2(obs[:, 6], obs[:, 5]), obs[:, 4])
+    moving = moving_mask(obs, GATEKEEPER)
+    heading = np.where(moving, np.arctan2(obs[:, 6], obs[:, 5]), obs[:, 4])
     same = np.cos(heading - float(ego[2])) >= math.cos(GATEKEEPER.follower_angle_rad)
     road = parts.road
     mu = road.mu_rad if road is not None else 0.0
     # sideways offsets as the gatekeeper's rule reads them: across the road where both follow it
     path = inp.road.path if inp.road is not None else None
-    rows = along_road(obs, heading, speed > 1e-3, path, GATEKEEPER) if path is not None and len(idx) else None
+    rows = along_road(obs, heading, moving, path, GATEKEEPER) if path is not None and len(idx) else None
     d_lat = responsibility_lateral_m(ego, obs, path, rows, GATEKEEPER, mu)
     return followers_behind(b.d1[idx], d_lat, same, float(ego[4]), float(ego[5]), obs[:, 3],
                             _lateral_speed_mps(inp, road), GATEKEEPER, mu, obs[:, 2])

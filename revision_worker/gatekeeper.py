@@ -109,7 +109,7 @@ from revisor.reference_path import ReferencePath
 _STANDING_MPS = 1e-6  # the rollout has stopped
 
 __all__ = ["Backup", "GatekeeperParams", "ObstacleSets", "Verdict", "ego_rollout", "hold_wheel",
-           "obstacle_sets", "oncoming_mask", "verify"]
+           "moving_mask", "obstacle_sets", "oncoming_mask", "verify"]
 
 
 @dataclass(frozen=True)
@@ -238,6 +238,22 @@ class Verdict(NamedTuple):
     obstacle: np.ndarray  # (C,) index of the obstacle of the first overlap (-1 if none)
 
 
+def moving_mask(obs: np.ndarray, prm: GatekeeperParams) -> np.ndarray:
+    """Which obstacles move, for the direction of their motion sets, the road they follow and the
+    oncoming test: a speed beyond 1e-3 m/s *and* beyond ``sigma_k`` of its velocity sigma (the tracker's
+    ``v_sigma_mps``, column 9 of ``obs`` when given), as the acceleration counts only where it stands out
+    of its noise. A standing car seen by a noisy camera has a velocity estimate of the noise's size in a
+    random direction (~0.3 m/s per axis at 5 cm): read as its direction of travel, that pointed its set
+    backwards, toward the ego braking behind it, and sideways into the next lane; and an ego braking in
+    lane to stop short of it was not verified (encounters oncoming_escape with a noisy detector: the ego
+    escaped sideways off the road instead). Not moving, its set extends along its box's heading from
+    where it stands, by its speed plus ``sigma_k`` sigmas (a pull-out forward; a slow reverse within the
+    noise is not covered)."""
+    speed = np.hypot(obs[:, 5], obs[:, 6])
+    v_sig = obs[:, 9] if obs.shape[1] >= 10 else 0.0
+    return speed > np.maximum(1e-3, prm.sigma_k * v_sig)
+
+
 def oncoming_mask(ego_yaw_rad: float, x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray,
                   moving: np.ndarray, prm: GatekeeperParams, road: ReferencePath | None = None) -> np.ndarray:
     """Which obstacles are oncoming traffic: moving against the ego's heading (beyond
@@ -280,7 +296,7 @@ def horizon_steps(speed_mps: float, accel_min_mps2: float, prm: GatekeeperParams
     if ego is not None and obs is not None and obs.shape[0]:
         speed = np.hypot(obs[:, 5], obs[:, 6])
         heading = np.arctan2(obs[:, 6], obs[:, 5])
-        onc = oncoming_mask(float(ego[2]), obs[:, 0], obs[:, 1], heading, speed > 1e-3, prm, road)
+        onc = oncoming_mask(float(ego[2]), obs[:, 0], obs[:, 1], heading, moving_mask(obs, prm), prm, road)
         if onc.any():
             dist = np.hypot(obs[onc, 0] - float(ego[0]), obs[onc, 1] - float(ego[1]))
             v_hi = speed[onc] + (prm.sigma_k * obs[onc, 9] if obs.shape[1] >= 11 else 0.0)
@@ -562,7 +578,7 @@ def obstacle_sets(ego: np.ndarray, obs: np.ndarray, accel_min_mps2: float, road:
     else:
         ax = ay = v_sig = np.zeros(n)
     speed = np.hypot(vx, vy)
-    moving = speed > 1e-3
+    moving = moving_mask(obs, prm)
     heading = np.where(moving, np.arctan2(vy, vx), yaw)
     ch, sh = np.cos(heading), np.sin(heading)
     a_along = ax * ch + ay * sh

@@ -277,7 +277,7 @@ def obstacle_sets(ego, accel_min, obs, has_road, start, seg_dir, seg_len, headin
             ax = 0.0
             ay = 0.0
         speed = math.hypot(vx, vy)
-        moving = speed > 1e-3
+        moving = speed > max(1e-3, sigma_k * v_sig)  # gatekeeper.moving_mask
         heading = math.atan2(vy, vx) if moving else yaw
         ch, sh = math.cos(heading), math.sin(heading)
         a_along = ax * ch + ay * sh

@@ -505,3 +505,35 @@ def test_the_backup_returns_a_straddling_ego_to_its_lane_centre(d0, speed, targe
     assert abs(end_kept - d0) < 1e-6
     assert abs(end_back - target) < abs(d0 - target) - 0.05
     assert np.all(back.speed_mps[0, -5:] == 0.0)  # it still stops
+
+
+def _least_verified_gap_m(obstacle_motion: dict) -> float:
+    """The nearest stopped car ahead (m, centre) behind which full braking from 15 m/s verifies."""
+    for x in np.arange(15.0, 60.0, 0.25):
+        if check({"ego": ego(15.0), "obstacles": [car(float(x), 0.0, **obstacle_motion)], "road": ROAD},
+                 -6.0, 0.0):
+            return float(x)
+    return math.inf
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.0, 2.0 * math.pi), st.floats(0.0, 0.95), st.sampled_from([0.1, 0.3, 0.6]))
+def test_a_standing_cars_velocity_noise_does_not_point_its_set_at_the_ego(angle, share, v_sigma):
+    """A stopped car seen by a noisy camera: its tracked velocity is noise, ``share`` of 2 sigma in any
+    direction ``angle``. Braking in lane behind it needs no more room than behind the same car tracked
+    exactly: its set is not pointed backwards at the ego (or sideways) by the noise's direction. (With the
+    direction read from the noise, a backwards estimate needed ~2 m more at 0.3 m/s sigma; in the
+    encounters with a noisy detector the ego then escaped sideways off the road.)"""
+    exact = _least_verified_gap_m({"v_sigma_mps": v_sigma, "a_sigma_mps2": 1.0, "ax_mps2": 0.0,
+                                   "ay_mps2": 0.0})
+    v = share * 2.0 * v_sigma
+    noisy = _least_verified_gap_m({"vx_mps": v * math.cos(angle), "vy_mps": v * math.sin(angle),
+                                   "v_sigma_mps": v_sigma, "a_sigma_mps2": 1.0, "ax_mps2": 0.0, "ay_mps2": 0.0})
+    assert noisy <= exact + 0.25
+
+
+def test_a_car_really_backing_toward_the_ego_still_counts():
+    """Beyond its noise a velocity is a motion: a car reversing at 1.5 m/s (sigma 0.3) toward the ego needs
+    more room behind it than a standing one."""
+    motion = {"v_sigma_mps": 0.3, "a_sigma_mps2": 1.0, "ax_mps2": 0.0, "ay_mps2": 0.0}
+    assert _least_verified_gap_m({**motion, "vx_mps": -1.5}) > _least_verified_gap_m(motion) + 2.0
