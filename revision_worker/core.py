@@ -908,7 +908,9 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
     road = parts.road
     G, b, names = qp.G, qp.b, qp.names
 
-    def accept(u: np.ndarray, why: str, active: list[str]) -> dict[str, Any] | None:
+    def accept(u: np.ndarray, why: str, active: list[str], on_road: bool = False) -> dict[str, Any] | None:
+        """``u`` (or braking with the nominal's wheel in place of its swerve) if it verifies; ``on_road``:
+        and only if it keeps the body on the road (:func:`_stays_on_road`; stage (d))."""
         a_v = _verified_braking(inp, qp, gate, u) if _swerves_around_threat_ahead(inp, parts, qp, u) else None
         if a_v is not None:
             response.update(accel_mps2=a_v, steer_rad=inp.nominal_steer_rad, status="fallback", active=[],
@@ -917,7 +919,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
                                    f"threat ahead, braking at {a_v:+.2f} m/s^2 (verified)")
             return response
         a, t = _no_more_aggressive(inp, parts, road, float(u[0]), float(u[1]))
-        if not gate.ok(a, t):
+        if not gate.ok(a, t) or (on_road and not _stays_on_road(inp, gate, a, t)):
             return None
         response.update(accel_mps2=a, steer_rad=math.atan(t), status="fallback", reason=f"{reason}; {why}",
                         active=active)
@@ -969,7 +971,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
         u, slack = _soft_solve(qp, target, [(G_c, b_c, None), (G_r, b_r, prm.road_slack_weight)])
         if u is not None:
             out = accept(u, "feasibility constraints relaxed, road constraints softened "
-                            f"(slack {slack[0]:.3g})", _active(G_c, b_c, u, names[:qp.n_cbf]))
+                            f"(slack {slack[0]:.3g})", _active(G_c, b_c, u, names[:qp.n_cbf]), on_road=True)
             if out is not None:
                 return out
     # (e) the backup: maximum braking with the wheel following the road (straight without a road). A "least
@@ -982,6 +984,37 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
     response.update(accel_mps2=lim.accel_min_mps2, steer_rad=steer_brake, status="fallback",
                     reason=f"{reason}; maximum braking{where} (no command verified)", active=[])
     return response
+
+
+#: How much farther beyond the road's edge than now a sideways escape (stage (d)) may take the body (m).
+_ROAD_EXCESS_TOL_M = 0.05
+
+
+def _stays_on_road(inp: RevisionInput, gate: _Gate, accel_mps2: float, tan_steer: float) -> bool:
+    """Whether the gatekeeper's rollout of ``(accel_mps2, tan_steer)`` (held, then braking along the road
+    at the offset reached) keeps the ego's body inside the road's edges, or, for an ego already beyond
+    one, takes it no farther beyond (by more than :data:`_ROAD_EXCESS_TOL_M`). The body's reach sideways
+    is ``revision_worker.road``'s extent ``(w/2) |cos mu| + (l/2) |sin mu|`` at each step.
+
+    Why: stage (d) softens the road rows to find a sideways escape and the gatekeeper checks obstacles
+    only, so an escape *off the road* went out whenever braking in lane was not verified for one step.
+    With a noisy detector the verdicts flicker at their margin, and in the encounters' oncoming_escape the
+    ego took one such step every few, each 0.15-0.2 m toward the edge, the in-lane steps in between
+    holding the offset reached: 1.3 m off its lane's centre, its body over the edge (10 of the 12 road
+    departures in the first 2 000 with 5 cm of noise), where braking in lane avoided every contact. A
+    sideways escape may use the road's whole width, not leave it; off the road is not a safe place the
+    revision may choose for the planner."""
+    if inp.road is None:
+        return True
+    ego = inp.ego
+    roll = ego_rollout(ego, np.array([accel_mps2]), np.array([tan_steer]), gate.accel_min, gate.road,
+                       gate.prm, gate.steps, inp.limits.steer_max_rad, gate.return_d)
+    d0 = gate.road.project(float(ego[0]), float(ego[1])).d_m
+    d = d0 + roll.lateral_m[0]
+    mu = roll.heading_rel_rad[0]
+    extent = 0.5 * float(ego[5]) * np.abs(np.cos(mu)) + 0.5 * float(ego[4]) * np.abs(np.sin(mu))
+    excess = np.maximum(np.maximum(inp.road.right_m + extent - d, d - (inp.road.left_m - extent)), 0.0)
+    return float(excess.max()) <= float(excess[0]) + _ROAD_EXCESS_TOL_M
 
 
 def _soft_solve(qp: RevisionQp, target: tuple[float, float],

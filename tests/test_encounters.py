@@ -191,3 +191,16 @@ def test_a_noisy_detector_reaches_the_arm_with_revision_and_its_worst_case_files
     assert main(argv) == 0
     exact = json.loads(capsys.readouterr().out)
     assert exact["detector"] == {} and exact["without_revision"] == noisy["without_revision"]
+
+
+def test_with_a_noisy_detector_a_stopped_car_ahead_is_braked_for_in_lane_not_escaped_off_the_road():
+    """oncoming_escape #0 (seed 1) seen through a 5 cm / 0.01 rad / 2 % detector: braking in lane is
+    verified on most steps but not on all, as the noisy sets flicker at their margin. On those steps the
+    sideways escape with the road rows softened (fallback stage (d)) used to go out, 0.15-0.2 m toward the
+    edge each time, and the ego ended 1.3 m off its lane's centre with its body over the road's edge. No
+    escape may leave the road: the ego stays in its lane and touches nobody."""
+    noise = {"pos_sigma_m": 0.05, "yaw_sigma_rad": 0.01, "miss_prob": 0.02}
+    sc = scenario_mod.parse(enc.with_detector(enc.encounter(1, "oncoming_escape", 0), noise))
+    m = run(sc, "full").metrics
+    assert not m["collision"] and not m["road_departure"], m
+    assert m["max_lateral_offset_m"] < 0.5, m
