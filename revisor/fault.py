@@ -107,13 +107,18 @@ def _cut_in(p: Party, other: Party) -> bool:
     been in the other's lane since before the window and is now leaving it. (Encounters hard_brake #117,
     #1102, #1378: the ego swerved from its lane toward the next, stopped with its centre a few centimetres
     over the lane line, and the follower in the ego's own lane ran into it. It was called the ego's
-    cut-in, though the follower had been behind it in that lane all along.)"""
-    if not (p.changing_lane or p.since_lane_change_s <= CUT_IN_WINDOW_S):
+    cut-in, though the follower had been behind it in that lane all along.) The move out counts only for a
+    lane change within the window: one that is mid lane change now, long after it left the other's lane, is
+    on a new manoeuvre, and one coming back toward the other's lane is a cut-in (SUMO seed 15: a car that had
+    left the ego's lane long before swerved back into it right in front of the ego and braked; its old lane
+    change was read as "moving out", and the ego was blamed for hitting its leader)."""
+    recent = p.since_lane_change_s <= CUT_IN_WINDOW_S
+    if not (p.changing_lane or recent):
         return False
     if p.lane is None or other.lane is None:
         return True
-    if p.lane_before is not None and p.lane_before == other.lane and p.lane != other.lane:
-        return False  # it left the other's lane
+    if recent and p.lane_before is not None and p.lane_before == other.lane and p.lane != other.lane:
+        return False  # its lane change within the window left the other's lane
     return not (p.lane == other.lane and p.since_lane_change_s > CUT_IN_WINDOW_S)
 
 

@@ -69,6 +69,19 @@ def test_a_lane_change_out_of_the_others_lane_is_no_cut_in():
     assert not fault.classify(ego_in_2, leader_in).ego_at_fault
 
 
+def test_coming_back_into_the_others_lane_long_after_leaving_it_is_a_cut_in():
+    """SUMO seed 15: a car had left the ego's lane (2 -> 3) long before; now, mid lane change, it swerves
+    back into lane 2 right in front of the ego and brakes, and the ego behind touches it. Its old lane change
+    is no "move out" any more: the manoeuvre now is toward the ego's lane, a cut-in, not the ego's fault.
+    The same car leaving lane 2 within the window is a move out (the ego hitting it is at fault)."""
+    ego = fault.Party(0.0, 0.0, 0.0, 4.6, 1.9, 0.0, math.inf, False, lane="2")
+    coming_back = fault.Party(3.9, 1.5, -0.15, 4.5, 1.8, -1.8, 20.0, True, lane="3", lane_before="2")
+    v = fault.classify(ego, coming_back)
+    assert v.kind == "rear_end_ego_behind" and not v.ego_at_fault, v
+    just_left = fault.Party(3.9, 1.5, 0.15, 4.5, 1.8, 1.8, 1.0, True, lane="3", lane_before="2")
+    assert fault.classify(ego, just_left).ego_at_fault
+
+
 def test_lane_facts_name_the_lane_left_in_the_last_change():
     t = np.arange(0.0, 3.0, 0.05)
     d = np.minimum(0.0 + 2.0 * t, 3.5)  # from the lane (-2.5, 1.75] into (1.75, 5.25]

@@ -528,7 +528,8 @@ def test_a_standing_cars_velocity_noise_does_not_point_its_set_at_the_ego(angle,
                                    "ay_mps2": 0.0})
     v = share * 2.0 * v_sigma
     noisy = _least_verified_gap_m({"vx_mps": v * math.cos(angle), "vy_mps": v * math.sin(angle),
-                                   "v_sigma_mps": v_sigma, "a_sigma_mps2": 1.0, "ax_mps2": 0.0, "ay_mps2": 0.0})
+                                   "v_sigma_mps": v_sigma, "a_sigma_mps2": 1.0, "ax_mps2": 0.0,
+                                   "ay_mps2": 0.0})
     assert noisy <= exact + 0.25
 
 
