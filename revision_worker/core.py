@@ -85,7 +85,13 @@ from revision_worker.gatekeeper import (
 )
 from revision_worker.qp import QpSolver
 from revision_worker.request import RevisionInput, RevisionParams, parse_request
-from revision_worker.road import RoadTerms, lane_keeping_steer_rad, road_terms, straddled_lane_centre_m
+from revision_worker.road import (
+    RoadTerms,
+    lane_keeping_steer_rad,
+    lateral_extent_m,
+    road_terms,
+    straddled_lane_centre_m,
+)
 from revisor.fault import LATERAL_SPEED_MPS
 from revisor.geometry import TRACKED_OBSTACLE_COLUMNS, UNKNOWN_SPEED_SIGMA_MPS
 
@@ -919,7 +925,7 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
                                    f"threat ahead, braking at {a_v:+.2f} m/s^2 (verified)")
             return response
         a, t = _no_more_aggressive(inp, parts, road, float(u[0]), float(u[1]))
-        if not gate.ok(a, t) or (on_road and not _stays_on_road(inp, gate, a, t)):
+        if not gate.ok(a, t) or (on_road and not _stays_on_road(inp, road, gate, a, t)):
             return None
         response.update(accel_mps2=a, steer_rad=math.atan(t), status="fallback", reason=f"{reason}; {why}",
                         active=active)
@@ -990,11 +996,13 @@ def _fallback(inp: RevisionInput, qp: RevisionQp, parts: Assembled, gate: _Gate,
 _ROAD_EXCESS_TOL_M = 0.05
 
 
-def _stays_on_road(inp: RevisionInput, gate: _Gate, accel_mps2: float, tan_steer: float) -> bool:
+def _stays_on_road(inp: RevisionInput, road: RoadTerms | None, gate: _Gate, accel_mps2: float,
+                   tan_steer: float) -> bool:
     """Whether the gatekeeper's rollout of ``(accel_mps2, tan_steer)`` (held, then braking along the road
     at the offset reached) keeps the ego's body inside the road's edges, or, for an ego already beyond
     one, takes it no farther beyond (by more than :data:`_ROAD_EXCESS_TOL_M`). The body's reach sideways
-    is ``revision_worker.road``'s extent ``(w/2) |cos mu| + (l/2) |sin mu|`` at each step.
+    is ``revision_worker.road.lateral_extent_m`` at each step (its heading error from the road; the
+    curvature's sagitta left out).
 
     Why: stage (d) softens the road rows to find a sideways escape and the gatekeeper checks obstacles
     only, so an escape *off the road* went out whenever braking in lane was not verified for one step.
@@ -1004,15 +1012,13 @@ def _stays_on_road(inp: RevisionInput, gate: _Gate, accel_mps2: float, tan_steer
     departures in the first 2 000 with 5 cm of noise), where braking in lane avoided every contact. A
     sideways escape may use the road's whole width, not leave it; off the road is not a safe place the
     revision may choose for the planner."""
-    if inp.road is None:
+    if inp.road is None or road is None:
         return True
     ego = inp.ego
     roll = ego_rollout(ego, np.array([accel_mps2]), np.array([tan_steer]), gate.accel_min, gate.road,
                        gate.prm, gate.steps, inp.limits.steer_max_rad, gate.return_d)
-    d0 = gate.road.project(float(ego[0]), float(ego[1])).d_m
-    d = d0 + roll.lateral_m[0]
-    mu = roll.heading_rel_rad[0]
-    extent = 0.5 * float(ego[5]) * np.abs(np.cos(mu)) + 0.5 * float(ego[4]) * np.abs(np.sin(mu))
+    d = road.d_m + roll.lateral_m[0]  # the rollout's offsets are from the ego's on this very path
+    extent = lateral_extent_m(float(ego[5]), float(ego[4]), roll.heading_rel_rad[0])
     excess = np.maximum(np.maximum(inp.road.right_m + extent - d, d - (inp.road.left_m - extent)), 0.0)
     return float(excess.max()) <= float(excess[0]) + _ROAD_EXCESS_TOL_M
 

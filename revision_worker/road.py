@@ -23,7 +23,7 @@ ego frame. Eq. (road cons) with
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -87,6 +87,14 @@ def road_terms_rows(paths: list[ReferencePath], ego: np.ndarray, left_m: list[fl
                                    np.array(right_m, dtype=np.float64), np.array(gamma, dtype=np.float64))
 
 
+def lateral_extent_m(width_m: float, length_m: float, mu_rad: Any, kappa_1pm: Any = 0.0) -> Any:
+    """How far the body's corners reach sideways from its centre's offset (the module docstring's ``e``):
+    ``(w/2) |cos mu| + (l/2) |sin mu| + (l/2)^2 |kappa| / 2``; floats or numpy arrays alike."""
+    half_l = 0.5 * length_m
+    return (0.5 * width_m * np.abs(np.cos(mu_rad)) + half_l * np.abs(np.sin(mu_rad))
+            + 0.5 * half_l * half_l * np.abs(kappa_1pm))
+
+
 def road_terms_reference(path: ReferencePath, left_m: float, right_m: float, x_m: float, y_m: float,
                          yaw_rad: float, speed_mps: float, length_m: float, width_m: float,
                          wheelbase_m: float, gamma: float) -> RoadTerms:
@@ -95,8 +103,7 @@ def road_terms_reference(path: ReferencePath, left_m: float, right_m: float, x_m
     d, kappa = proj.d_m, proj.curvature_1pm
     mu = wrap_angle(yaw_rad - proj.heading_rad)
     sin_mu, cos_mu = math.sin(mu), math.cos(mu)
-    half_l = 0.5 * length_m
-    extent = 0.5 * width_m * abs(cos_mu) + half_l * abs(sin_mu) + 0.5 * half_l * half_l * abs(kappa)
+    extent = lateral_extent_m(width_m, length_m, mu, kappa)
     h_r0 = d - (right_m + extent)
     h_r1 = (left_m - extent) - d
     d_dot = speed_mps * sin_mu
