@@ -729,10 +729,10 @@ class SumoWorld:
         intended = self._target is not None and o.lane == self._target
         d_lat_o = (o.x - ego.x_m) * nx + (o.y - ego.y_m) * ny
         ego_toward_mps = ego_lat_v * (1.0 if d_lat_o > 0.0 else -1.0)
+        lines = self._lane_lines_of(ego_lane) if pp is not None else ()
         straddling = True  # no lane geometry (a junction lane): the sideways motion alone, as before
-        if pp is not None and self._lane_lines_of(ego_lane):
-            straddling = fault.straddles_line(pp[0].project(ego.x_m, ego.y_m).d_m, 0.5 * p.width_m,
-                                              self._lane_lines_of(ego_lane))
+        if lines:
+            straddling = fault.straddles_line(pp[0].project(ego.x_m, ego.y_m).d_m, 0.5 * p.width_m, lines)
         ego_changing = intended and straddling and ego_toward_mps > fault.LATERAL_SPEED_MPS
         ego_p = party(EGO, ego.x_m, ego.y_m, ego.yaw_rad, p.length_m, p.width_m, ego_lat_v, ego_changing,
                       ego_lane)
